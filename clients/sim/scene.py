@@ -57,7 +57,9 @@ class CameraInfo:
     mount_roll_rad: float = 0.0
 
     @classmethod
-    def from_fov(cls, width_px: int = 256, height_px: int = 144, hfov_deg: float = 90.0, **mount) -> CameraInfo:
+    def from_fov(
+        cls, width_px: int = 256, height_px: int = 144, hfov_deg: float = 90.0, **mount
+    ) -> CameraInfo:
         """Square-pixel pinhole with horizontal field of view ``hfov_deg``:
         ``fx = fy = (W / 2) / tan(hfov / 2)``, principal point at the image centre."""
         f = (width_px / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)

@@ -208,6 +208,10 @@ class NormalisedControl:
     steer: float
 
     def __post_init__(self) -> None:
-        for name, value, lo in (("throttle", self.throttle, 0.0), ("brake", self.brake, 0.0), ("steer", self.steer, -1.0)):
+        for name, value, lo in (
+            ("throttle", self.throttle, 0.0),
+            ("brake", self.brake, 0.0),
+            ("steer", self.steer, -1.0),
+        ):
             if not (np.isfinite(value) and lo <= value <= 1.0):
                 raise ValueError(f"{name}={value} outside [{lo}, 1]")

@@ -1,0 +1,214 @@
+"""CARNOVEL metrics: per-episode records, per-suite aggregation, the paper-style table.
+
+Per episode (one route, one seed): success (reached within 7.5 m of the destination before a
+collision or the step limit), collisions, lane invasions, distance driven [m].
+
+Per suite, computed for each seed over that seed's routes, then reported as mean ± std over
+seeds (population std, 0 for a single seed):
+
+* success rate = successful episodes / episodes, in [0, 1];
+* infractions per km = (collisions + lane invasions) / (distance driven / 1000 m), summed over
+  the seed's episodes (a seed that drove no distance counts its infractions over 1 m, so a
+  stationary collision is not hidden by a division by zero);
+* distance = mean distance driven per episode [m].
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections import defaultdict
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+__all__ = [
+    "EpisodeRecord",
+    "SuiteSummary",
+    "summarise_suite",
+    "summarise",
+    "format_table",
+    "EpisodeStore",
+]
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """Outcome of one evaluation episode.
+
+    Attributes:
+        suite, route_index, seed: which episode.
+        agent: agent name.
+        success: reached the destination (within 7.5 m) without ending on a collision.
+        termination: ``"success"``, ``"collision"``, ``"timeout"`` or ``"error"``.
+        collisions: number of distinct collision events.
+        lane_invasions: number of distinct lane-invasion events.
+        distance_m: distance driven by the ego [m].
+        steps: control steps simulated.
+        deadline_misses: steps whose control missed its deadline (fail-safe brake applied).
+        wall_time_s: wall-clock duration of the episode [s].
+        latency_p50_ms, latency_p99_ms: agent response time percentiles [ms] (None if unmeasured).
+    """
+
+    suite: str
+    route_index: int
+    seed: int
+    agent: str
+    success: bool
+    termination: str
+    collisions: int
+    lane_invasions: int
+    distance_m: float
+    steps: int
+    deadline_misses: int = 0
+    wall_time_s: float = 0.0
+    latency_p50_ms: float | None = None
+    latency_p99_ms: float | None = None
+
+    @property
+    def key(self) -> str:
+        """File-name-safe identifier ``<suite>__r<route>__s<seed>``."""
+        return episode_key(self.suite, self.route_index, self.seed)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> EpisodeRecord:
+        names = {f.name for f in fields(cls)}
+        missing = names - set(data) - {"deadline_misses", "wall_time_s", "latency_p50_ms", "latency_p99_ms"}
+        if missing:
+            raise ValueError(f"episode record lacks fields {sorted(missing)}")
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def episode_key(suite: str, route_index: int, seed: int) -> str:
+    return f"{suite}__r{route_index:02d}__s{seed:04d}"
+
+
+@dataclass(frozen=True)
+class SuiteSummary:
+    """Mean ± std over seeds of a suite's metrics (see the module docstring)."""
+
+    suite: str
+    episodes: int
+    seeds: int
+    success_rate: float
+    success_rate_std: float
+    infractions_per_km: float
+    infractions_per_km_std: float
+    distance_m: float
+    distance_m_std: float
+    collisions: int
+    lane_invasions: int
+    deadline_misses: int
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    n = len(values)
+    mean = sum(values) / n
+    var = sum((v - mean) ** 2 for v in values) / n
+    return mean, math.sqrt(var)
+
+
+def summarise_suite(records: list[EpisodeRecord]) -> SuiteSummary:
+    """Aggregate the episodes of one suite (all records must share the suite)."""
+    if not records:
+        raise ValueError("no episodes to summarise")
+    suites = {r.suite for r in records}
+    if len(suites) != 1:
+        raise ValueError(f"records mix suites {sorted(suites)}")
+    by_seed: dict[int, list[EpisodeRecord]] = defaultdict(list)
+    for r in records:
+        by_seed[r.seed].append(r)
+    success, infra, dist = [], [], []
+    for seed_records in by_seed.values():
+        n = len(seed_records)
+        success.append(sum(r.success for r in seed_records) / n)
+        km = max(sum(r.distance_m for r in seed_records), 1.0) / 1000.0
+        infra.append(sum(r.collisions + r.lane_invasions for r in seed_records) / km)
+        dist.append(sum(r.distance_m for r in seed_records) / n)
+    (s_m, s_s), (i_m, i_s), (d_m, d_s) = _mean_std(success), _mean_std(infra), _mean_std(dist)
+    return SuiteSummary(
+        suite=records[0].suite,
+        episodes=len(records),
+        seeds=len(by_seed),
+        success_rate=s_m,
+        success_rate_std=s_s,
+        infractions_per_km=i_m,
+        infractions_per_km_std=i_s,
+        distance_m=d_m,
+        distance_m_std=d_s,
+        collisions=sum(r.collisions for r in records),
+        lane_invasions=sum(r.lane_invasions for r in records),
+        deadline_misses=sum(r.deadline_misses for r in records),
+    )
+
+
+def summarise(records: list[EpisodeRecord]) -> dict[str, SuiteSummary]:
+    """Per-suite summaries, in the order suites first appear."""
+    by_suite: dict[str, list[EpisodeRecord]] = {}
+    for r in records:
+        by_suite.setdefault(r.suite, []).append(r)
+    return {suite: summarise_suite(rs) for suite, rs in by_suite.items()}
+
+
+def format_table(agent: str, summaries: dict[str, SuiteSummary]) -> str:
+    """The paper's layout: one row per suite, Success (%), Infractions/km and Distance (m),
+    each as mean ± std over seeds."""
+    header = f"{'agent: ' + agent:<22} {'Success (%)':>15} {'Infra/km':>17} {'Distance (m)':>19} {'eps':>5}"
+    lines = [header, "-" * len(header)]
+    for suite, s in summaries.items():
+        lines.append(
+            f"{suite:<22} {100 * s.success_rate:>8.1f} ± {100 * s.success_rate_std:<4.1f}"
+            f" {s.infractions_per_km:>9.2f} ± {s.infractions_per_km_std:<5.2f}"
+            f" {s.distance_m:>10.1f} ± {s.distance_m_std:<6.1f} {s.episodes:>5d}"
+        )
+    return "\n".join(lines)
+
+
+class EpisodeStore:
+    """One JSON file per finished episode under ``<root>/episodes/``, written atomically
+    (temporary file + ``os.replace``) so an interrupted evaluation resumes where it stopped."""
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+        self.episodes_dir = self.root / "episodes"
+        self.episodes_dir.mkdir(parents=True, exist_ok=True)
+
+    def path(self, suite: str, route_index: int, seed: int) -> Path:
+        return self.episodes_dir / f"{episode_key(suite, route_index, seed)}.json"
+
+    def has(self, suite: str, route_index: int, seed: int) -> bool:
+        return self.path(suite, route_index, seed).exists()
+
+    def write(self, record: EpisodeRecord) -> Path:
+        target = self.path(record.suite, record.route_index, record.seed)
+        atomic_write_json(target, record.to_json())
+        return target
+
+    def load_all(self, agent: str | None = None) -> list[EpisodeRecord]:
+        """All stored records (optionally only those of ``agent``), sorted by key."""
+        records = []
+        for p in sorted(self.episodes_dir.glob("*.json")):
+            rec = EpisodeRecord.from_json(json.loads(p.read_text()))
+            if agent is None or rec.agent == agent:
+                records.append(rec)
+        return records
+
+
+def atomic_write_json(path: Path, data: dict) -> None:
+    """Write ``data`` as JSON to ``path`` atomically (same-directory temp file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True, allow_nan=True)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

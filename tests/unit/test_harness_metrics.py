@@ -1,0 +1,69 @@
+import json
+import math
+
+import pytest
+
+from clients.harness.metrics import EpisodeRecord, EpisodeStore, format_table, summarise, summarise_suite
+
+
+def rec(suite="hills", route=0, seed=0, success=True, coll=0, inv=0, dist=1000.0):
+    return EpisodeRecord(
+        suite=suite,
+        route_index=route,
+        seed=seed,
+        agent="a",
+        success=success,
+        termination="success" if success else "collision",
+        collisions=coll,
+        lane_invasions=inv,
+        distance_m=dist,
+        steps=100,
+    )
+
+
+def test_suite_summary_means_and_stds_over_seeds():
+    # seed 0: 2/2 success, 1 infraction over 2 km -> 0.5/km, mean distance 1000
+    # seed 1: 1/2 success, 3 infractions over 1 km -> 3/km, mean distance 500
+    records = [
+        rec(seed=0, route=0, inv=1),
+        rec(seed=0, route=1),
+        rec(seed=1, route=0, coll=1, inv=2, success=False, dist=400.0),
+        rec(seed=1, route=1, dist=600.0),
+    ]
+    s = summarise_suite(records)
+    assert s.episodes == 4 and s.seeds == 2
+    assert s.success_rate == pytest.approx(0.75)
+    assert s.success_rate_std == pytest.approx(0.25)
+    assert s.infractions_per_km == pytest.approx((0.5 + 3.0) / 2)
+    assert s.infractions_per_km_std == pytest.approx(1.25)
+    assert s.distance_m == pytest.approx(750.0)
+    assert s.collisions == 1 and s.lane_invasions == 3
+
+
+def test_zero_distance_does_not_hide_infractions():
+    s = summarise_suite([rec(success=False, coll=1, dist=0.0)])
+    assert math.isfinite(s.infractions_per_km) and s.infractions_per_km == pytest.approx(1000.0)
+
+
+def test_mixed_suites_rejected_and_empty_rejected():
+    with pytest.raises(ValueError):
+        summarise_suite([rec(suite="hills"), rec(suite="busy_town")])
+    with pytest.raises(ValueError):
+        summarise_suite([])
+
+
+def test_store_round_trip_and_resume(tmp_path):
+    store = EpisodeStore(tmp_path)
+    r = rec(route=3, seed=7)
+    assert not store.has("hills", 3, 7)
+    path = store.write(r)
+    assert store.has("hills", 3, 7)
+    assert json.loads(path.read_text())["route_index"] == 3
+    assert EpisodeStore(tmp_path).load_all() == [r]
+    assert not list(store.episodes_dir.glob(".*.tmp"))
+
+
+def test_table_lists_every_suite():
+    table = format_table("expert", summarise([rec(suite="hills"), rec(suite="roundabouts", success=False)]))
+    assert "hills" in table and "roundabouts" in table
+    assert "100.0" in table and "0.0" in table
