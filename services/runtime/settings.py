@@ -1,0 +1,122 @@
+"""Service settings from the environment (pydantic-settings).
+
+Every service reads the same :class:`ServiceSettings` fields under its own environment
+prefix ``DGP_<SERVICE>_`` (upper case, ``-`` becomes ``_``), e.g. for ``mpc``::
+
+    DGP_MPC_ZENOH_MODE=client                 # client | peer | router
+    DGP_MPC_ZENOH_CONNECT=tcp/router:7447     # comma-separated zenoh endpoints to connect to
+    DGP_MPC_ZENOH_LISTEN=                     # comma-separated endpoints to listen on
+    DGP_MPC_VEHICLE=*                         # vehicle id (or "*" for all) to serve
+    DGP_MPC_INSTANCE_ID=mpc-1                 # liveliness instance name (default <host>-<pid>)
+    DGP_MPC_METRICS_PORT=9102                 # Prometheus exporter port, 0 = off
+    DGP_MPC_LOG_LEVEL=INFO
+
+>>> s = load_settings("goal-flow", zenoh_connect="tcp/10.0.0.2:7447,tcp/10.0.0.3:7447")
+>>> s.zenoh_connect
+['tcp/10.0.0.2:7447', 'tcp/10.0.0.3:7447']
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from services.runtime.topics import validate_id
+
+__all__ = [
+    "DEFAULT_ROUTER_ENDPOINT",
+    "ServiceSettings",
+    "env_prefix",
+    "load_settings",
+    "default_instance_id",
+]
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where services look for the zenoh router unless told otherwise (localhost only)."""
+
+_ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
+
+S = TypeVar("S", bound="ServiceSettings")
+
+
+def env_prefix(service: str) -> str:
+    """The environment prefix of a service: ``"goal-flow"`` -> ``"DGP_GOAL_FLOW_"``."""
+    return "DGP_" + re.sub(r"[^A-Za-z0-9]", "_", service).upper() + "_"
+
+
+def default_instance_id() -> str:
+    """``<hostname>-<pid>``, sanitised to a valid key-expression chunk."""
+    raw = f"{socket.gethostname()}-{os.getpid()}"
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", raw).lstrip("-_.") or f"pid-{os.getpid()}"
+
+
+def _split_endpoints(value: Any) -> Any:
+    if isinstance(value, str):
+        return [part.strip() for part in value.split(",") if part.strip()]
+    return value
+
+
+class ServiceSettings(BaseSettings):
+    """Settings every service shares. Subclass to add service-specific fields.
+
+    Attributes:
+        zenoh_mode: zenoh session mode; services are ``"client"`` of a router.
+        zenoh_connect: endpoints to connect to, e.g. ``["tcp/127.0.0.1:7447"]``.
+        zenoh_listen: endpoints to listen on (used in router/peer mode).
+        vehicle: vehicle id to serve, or ``"*"`` for every vehicle.
+        instance_id: name of this instance in its liveliness token.
+        metrics_port: TCP port of the Prometheus exporter on 127.0.0.1; 0 disables it.
+        log_level: Python logging level name.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="DGP_SERVICE_", extra="ignore", validate_default=True)
+
+    zenoh_mode: Literal["client", "peer", "router"] = "client"
+    zenoh_connect: Annotated[list[str], NoDecode] = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
+    zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    vehicle: str = "*"
+    instance_id: str = Field(default_factory=default_instance_id)
+    metrics_port: int = Field(default=0, ge=0, le=65535)
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
+
+    @field_validator("zenoh_connect", "zenoh_listen", mode="before")
+    @classmethod
+    def _parse_endpoints(cls, value: Any) -> Any:
+        return _split_endpoints(value)
+
+    @field_validator("zenoh_connect", "zenoh_listen")
+    @classmethod
+    def _check_endpoints(cls, value: list[str]) -> list[str]:
+        for endpoint in value:
+            if not _ENDPOINT_RE.match(endpoint):
+                raise ValueError(f"not a zenoh endpoint: {endpoint!r} (expected e.g. tcp/127.0.0.1:7447)")
+        return value
+
+    @field_validator("vehicle")
+    @classmethod
+    def _check_vehicle(cls, value: str) -> str:
+        return value if value == "*" else validate_id(value, "vehicle")
+
+    @field_validator("instance_id")
+    @classmethod
+    def _check_instance(cls, value: str) -> str:
+        return validate_id(value, "instance_id")
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _upper_level(cls, value: Any) -> Any:
+        return value.upper() if isinstance(value, str) else value
+
+
+def load_settings(service: str, cls: type[S] = ServiceSettings, **overrides: Any) -> S:
+    """Settings of ``service`` from ``DGP_<SERVICE>_*`` environment variables.
+
+    Keyword ``overrides`` (e.g. from command-line flags) win over the environment; pass only the
+    ones that were actually given.
+    """
+    return cls(_env_prefix=env_prefix(service), **overrides)
