@@ -50,7 +50,9 @@ FULL_CASES = [(k, n) for k in (1, 16, 64, 256) for n in (20, 40)]
 QUICK_CASES = [(64, 40)]
 
 
-def make_problems(k: int, horizon: int, dt_s: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def make_problems(
+    k: int, horizon: int, dt_s: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Draw ``k`` problems: initial states ``(k, 4)`` and goal states ``(k, 4)``.
 
     Each problem has its own road (straight with probability 1/3, else an arc of curvature
@@ -193,7 +195,9 @@ def _parse_cases(text: str) -> list[tuple[int, int]]:
     return cases
 
 
-def run_case(k: int, n: int, base: ilqr.ILQRConfig, rng: np.random.Generator, repeats: int, ref_repeats: int) -> dict:
+def run_case(
+    k: int, n: int, base: ilqr.ILQRConfig, rng: np.random.Generator, repeats: int, ref_repeats: int
+) -> dict:
     """One case: the same batch through both solvers; timings and per-problem cost ratios."""
     cfg = replace(base, horizon=n)
     x0, goals = make_problems(k, n, cfg.dt_s, rng)
@@ -205,6 +209,13 @@ def run_case(k: int, n: int, base: ilqr.ILQRConfig, rng: np.random.Generator, re
         sol = ilqr.solve(x0, goals, cfg)
         times.append((time.perf_counter() - t0) * 1e3)
     assert sol is not None
+    par_cfg = replace(cfg, parallel=not cfg.parallel)
+    ilqr.warmup(par_cfg)
+    other_times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ilqr.solve(x0, goals, par_cfg)
+        other_times.append((time.perf_counter() - t0) * 1e3)
     ref_times, warnings = [], 0
     ref_u = np.zeros((k, n, 2))
     for _ in range(ref_repeats):
@@ -219,6 +230,7 @@ def run_case(k: int, n: int, base: ilqr.ILQRConfig, rng: np.random.Generator, re
         "K": k,
         "N": n,
         "ours_ms": ours_ms,
+        "ours_parallel_ms" if not cfg.parallel else "ours_serial_ms": float(np.median(other_times)),
         "reference_ms": ref_ms,
         "speedup": ref_ms / ours_ms,
         "cost_ratio_median": float(np.median(ratio)),
@@ -238,7 +250,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="only K=64, N=40 with one reference solve")
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this path")
     parser.add_argument("--seed", type=int, default=0, help="problem generator seed")
-    parser.add_argument("--repeats", type=int, default=None, help="timed solves of ours (default 20, quick 10)")
+    parser.add_argument(
+        "--repeats", type=int, default=None, help="timed solves of ours (default 20, quick 10)"
+    )
     parser.add_argument("--cases", type=_parse_cases, default=None, help=argparse.SUPPRESS)  # e.g. 4x10,8x20
     args = parser.parse_args(argv)
 
@@ -248,14 +262,17 @@ def main(argv: list[str] | None = None) -> int:
     base = ilqr.ILQRConfig()
     rng = np.random.default_rng(args.seed)
     results = []
-    header = f"{'K':>4} {'N':>3} {'ours ms':>9} {'ref ms':>10} {'speedup':>8} {'ratio med':>10} {'ratio max':>10}"
-    print(header)
+    print(
+        f"{'K':>4} {'N':>3} {'ours ms':>9} {'threads ms':>10} {'ref ms':>10} {'speedup':>8} "
+        f"{'ratio med':>10} {'ratio max':>10}"
+    )
     for k, n in cases:
         row = run_case(k, n, base, rng, repeats, ref_repeats)
         results.append(row)
+        other = row.get("ours_parallel_ms", row.get("ours_serial_ms"))
         print(
-            f"{k:>4} {n:>3} {row['ours_ms']:>9.3f} {row['reference_ms']:>10.1f} {row['speedup']:>8.0f} "
-            f"{row['cost_ratio_median']:>10.6f} {row['cost_ratio_max']:>10.6f}",
+            f"{k:>4} {n:>3} {row['ours_ms']:>9.3f} {other:>10.3f} {row['reference_ms']:>10.1f} "
+            f"{row['speedup']:>8.0f} {row['cost_ratio_median']:>10.6f} {row['cost_ratio_max']:>10.6f}",
             flush=True,
         )
     report = {"cases": results, "machine": _machine(base), "config": asdict(base), "seed": args.seed}

@@ -171,6 +171,7 @@ class RoadNetwork:
         self.priority = np.array([ln.priority for ln in lanes])
         self.width = np.array([ln.width_m for ln in lanes])
         self.entry_v_safe = np.array([ln.v_safe[0] for ln in lanes])
+        self.conflict_ids = [np.array(sorted(ln.conflicts), dtype=np.int64) for ln in lanes]
         # Segments, lane-contiguous.
         a = np.concatenate([ln.points[:-1] for ln in lanes])
         b = np.concatenate([ln.points[1:] for ln in lanes])

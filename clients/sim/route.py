@@ -38,6 +38,7 @@ class PlannedRoute:
         destination: ``(2,)`` destination point.
         v_safe: ``(N,)`` speed limit anticipating curves and limits ahead [m/s].
         kappa: ``(N,)`` signed curvature [1/m].
+        junctions: ``(lane, s_start, s_end, next lane)`` of every junction lane on the route.
     """
 
     lanes: list[int]
@@ -49,7 +50,7 @@ class PlannedRoute:
     destination: np.ndarray
     v_safe: np.ndarray
     kappa: np.ndarray
-    junctions: list[tuple[int, float, float]]
+    junctions: list[tuple[int, float, float, int]]
 
     def project(self, xy: np.ndarray, hint_s: float | None = None, window_m: tuple[float, float] = (-10.0, 40.0)) -> tuple[float, float, float]:
         """Route Frenet ``(s, d, distance)`` of a point, searching ``hint_s + window`` first (so a
@@ -181,7 +182,7 @@ class RoutePlanner:
         hdg = np.unwrap(np.arctan2(np.gradient(points[:, 1]), np.gradient(points[:, 0])))
         kappa = np.gradient(hdg, s)
         junctions = [
-            (lane_id, float(lane_start[k]), float(lane_start[k] + net.length[lane_id]))
+            (lane_id, float(lane_start[k]), float(lane_start[k] + net.length[lane_id]), lanes[k + 1] if k + 1 < len(lanes) else -1)
             for k, lane_id in enumerate(lanes)
             if net.is_junction[lane_id]
         ]

@@ -33,13 +33,34 @@ import numpy as np
 
 from clients.sim.network import RoadNetwork
 
-__all__ = ["EGO_ID", "PATH_LANES", "IDMParams", "Traffic"]
+__all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]
 
 PATH_LANES = 4
 """Lanes of look-ahead kept per NPC."""
 EGO_ID = -1
 """Holder id of the ego in the reservation table."""
 _KEY = 10_000.0  # lane stride in the sorted (lane, s) keys; lanes are shorter than this
+
+
+@dataclass(frozen=True)
+class EgoInput:
+    """What the traffic needs to know about the ego in one step.
+
+    Attributes:
+        objects: ``(lane, s, speed along the lane, length)`` for every lane whose centre line passes
+            within 2.1 m of the ego's centre (NPCs on those lanes treat the ego as an obstacle).
+        window: route junction lanes the ego is approaching or in (grants outside it lapse).
+        request: the next route junction lane the ego asks for (-1: none), ``exit_lane`` the lane after it.
+        stationary_s: how long the ego has been standing still [s].
+        length_m: ego body length [m].
+    """
+
+    objects: list[tuple[int, float, float, float]]
+    window: set[int]
+    request: int = -1
+    exit_lane: int = -1
+    stationary_s: float = 0.0
+    length_m: float = 4.6
 
 
 @dataclass(frozen=True)
@@ -86,10 +107,12 @@ class Traffic:
         self.path[:, 0] = self.lane
         for k in range(1, PATH_LANES):
             self.path[:, k] = [self._choose(int(j)) for j in self.path[:, k - 1]]
-        self.holders: dict[int, set[int]] = {}  # junction lane -> NPC ids holding it (ego claims kept apart)
-        self.holds: list[dict[int, int]] = [{} for _ in range(n)]  # per NPC: held lane -> exit lane
-        self.wait_since: dict[int, tuple[int, int]] = {}  # NPC -> (requested lane, step)
-        self.ego_claims: set[int] = set()
+        self.hold = np.full((n, 3), -1, dtype=np.int64)  # junction lanes each NPC holds (-1: none)
+        self.hold_exit = np.full((n, 3), -1, dtype=np.int64)  # the lane after each held one
+        self.wait_since: dict[int, tuple[int, int]] = {}  # requester -> (requested lane, first step)
+        self.ego_grants: dict[int, int] = {}  # lane -> step of the grant
+        self.ego_holds: set[int] = set()
+        self.last_gaps = (np.zeros(n), np.zeros(n), np.zeros(n))
         self.step_count = 0
         self.xy = np.zeros((n, 2))
         self.yaw = np.zeros(n)
@@ -155,28 +178,24 @@ class Traffic:
         return np.where(ok, idx_c, -1)
 
     # ------------------------------------------------------------------ step
-    def step(self, dt_s: float, ego_objects: list[tuple[int, float, float, float]], ego_claims: set[int],
-             stop_points: tuple[np.ndarray, np.ndarray]) -> None:
+    def step(self, dt_s: float, ego: EgoInput, stop_points: tuple[np.ndarray, np.ndarray]) -> None:
         """Advance all NPCs by ``dt_s``.
 
         Args:
-            ego_objects: ``(lane, s, speed along the lane, length)`` for every lane the ego body overlaps.
-            ego_claims: junction lanes the ego is about to enter or is in.
-            stop_points: ``(lanes, s)`` of active stop points (occupied crosswalks), front bumper stops there.
+            ego: the ego's lane occupancy and junction request.
+            stop_points: ``(lanes, s)`` of active stop points (occupied crosswalks); front bumpers stop there.
         """
-        if self.n == 0:
-            return
-        p, net, n = self.p, self.net, self.n
         self.step_count += 1
-        self.ego_claims = ego_claims
+        p, net, n = self.p, self.net, self.n
         D = self.path_offsets()
         half = self.length / 2.0
         # Objects: NPC centres, rear proxies of NPCs that just changed lane, the ego.
         rear = (self.prev >= 0) & (self.s < half)
-        o_lane = np.concatenate([self.lane, self.prev[rear], [e[0] for e in ego_objects]]).astype(np.int64)
-        o_s = np.concatenate([self.s, net.length[self.prev[rear]] + self.s[rear], [e[1] for e in ego_objects]])
-        o_v = np.concatenate([self.v, self.v[rear], [max(e[2], 0.0) for e in ego_objects]])
-        o_len = np.concatenate([self.length, self.length[rear], [e[3] for e in ego_objects]])
+        eo = ego.objects
+        o_lane = np.concatenate([self.lane, self.prev[rear], [e[0] for e in eo]]).astype(np.int64)
+        o_s = np.concatenate([self.s, net.length[self.prev[rear]] + self.s[rear], [e[1] for e in eo]])
+        o_v = np.concatenate([self.v, self.v[rear], [max(e[2], 0.0) for e in eo]])
+        o_len = np.concatenate([self.length, self.length[rear], [e[3] for e in eo]])
         o_key = o_lane * _KEY + o_s
         order = np.argsort(o_key)
         o_key, o_s, o_v, o_len = o_key[order], o_s[order], o_v[order], o_len[order]
@@ -184,13 +203,14 @@ class Traffic:
         s_thr = np.full((n, PATH_LANES), -50.0)
         s_thr[:, 0] = self.s + 1e-3
         hit = self._first_ahead(o_key, self.path, s_thr)
-        dist = np.where(hit >= 0, D + o_s[hit], np.inf)
+        dist = np.where(hit >= 0, D + o_s[np.maximum(hit, 0)], np.inf)
         k_lead = np.argmin(dist, axis=1)
         rows = np.arange(n)
         j = hit[rows, k_lead]
         lead_dist = dist[rows, k_lead]
-        lead_gap = lead_dist - half - np.where(j >= 0, o_len[j] / 2.0, 0.0)
-        lead_v = np.where(j >= 0, o_v[j], 0.0)
+        lead_len = np.where(j >= 0, o_len[np.maximum(j, 0)], 0.0)
+        lead_gap = lead_dist - half - lead_len / 2.0
+        lead_v = np.where(j >= 0, o_v[np.maximum(j, 0)], 0.0)
         # Stop points: occupied crosswalks.
         stop_gap = np.full(n, np.inf)
         sl, ss = stop_points
@@ -200,12 +220,11 @@ class Traffic:
             thr = np.full((n, PATH_LANES), -50.0)
             thr[:, 0] = self.s + half - 0.3
             sh = self._first_ahead(s_key, self.path, thr)
-            sd = np.where(sh >= 0, D + s_s[sh], np.inf)
-            stop_gap = np.min(sd, axis=1) - half
-        # Junction reservations.
-        lead_rear = lead_dist - np.where(j >= 0, o_len[j] / 2.0, 0.0)
-        stop_gap = np.minimum(stop_gap, self._reservations(D, lead_rear, half))
-        # Free-road speed.
+            stop_gap = np.min(np.where(sh >= 0, D + s_s[np.maximum(sh, 0)], np.inf), axis=1) - half
+        junction_gap = self._reservations(D, lead_dist - lead_len / 2.0, half, ego)
+        self.last_gaps = (lead_gap, stop_gap, junction_gap)  # for diagnostics
+        stop_gap = np.minimum(stop_gap, junction_gap)
+        # Free-road speed: own limit, then the limits of the lanes ahead.
         v0 = self.speed_factor * net.polys.attribute("v_safe", self.lane, self.s)
         ahead = np.sqrt(net.entry_v_safe[self.path[:, 1:]] ** 2 + 2 * p.b * np.maximum(D[:, 1:] - half[:, None], 0.0))
         v0 = np.maximum(np.minimum(v0, ahead.min(axis=1)), 0.5)
@@ -218,7 +237,7 @@ class Traffic:
         a = np.clip(p.a_max * (free - inter), -p.max_decel, p.a_max)
         v_new = np.maximum(v + a * dt_s, 0.0)
         ds = 0.5 * (v + v_new) * dt_s
-        limit = np.maximum(np.minimum(lead_gap - 0.3, np.where(np.isfinite(stop_gap), stop_gap, np.inf)), 0.0)
+        limit = np.maximum(np.minimum(lead_gap - 0.3, stop_gap), 0.0)
         clamp = ds > limit
         ds = np.where(clamp, limit, ds)
         v_new = np.where(clamp, np.minimum(v_new, ds / dt_s), v_new)
@@ -227,53 +246,80 @@ class Traffic:
         self._advance_lanes()
         self._update_pose()
 
-    def _reservations(self, D: np.ndarray, lead_rear: np.ndarray, half: np.ndarray) -> np.ndarray:
+    def _reservations(self, D: np.ndarray, lead_rear: np.ndarray, half: np.ndarray, ego: EgoInput) -> np.ndarray:
         """Update the reservation table; return each NPC's gap to its next unreserved junction lane."""
         net, n = self.net, self.n
-        # Release reservations the vehicle has left; force-hold a junction lane it is on.
-        active = np.flatnonzero(net.is_junction[self.lane] | np.array([bool(h) for h in self.holds]))
-        for i in active:
-            held = self.holds[i]
-            if held:
-                for lane in list(held):
-                    on = lane == self.lane[i] or (lane == self.prev[i] and self.s[i] < half[i] + 1.0) or lane in self.path[i, 1:]
-                    if not on:
-                        del held[lane]
-                        self.holders.get(lane, set()).discard(i)
-            cur = int(self.lane[i])
-            if net.is_junction[cur] and cur not in held:
-                held[cur] = int(self.path[i, 1])
-                self.holders.setdefault(cur, set()).add(i)
-        jf = net.is_junction[self.path].copy()
-        jf[:, 0] = False
-        held_mask = np.zeros_like(jf)
-        for i in active:
-            if self.holds[i]:
-                held_mask[i] = np.isin(self.path[i], list(self.holds[i]))
-        need = jf & ~held_mask
+        hold = self.hold
+        # Release what the vehicle has left (rear out of the lane); hold a junction lane it is on.
+        keep = (hold == self.lane[:, None]) | ((hold == self.prev[:, None]) & (self.s < half + 1.0)[:, None])
+        keep |= (hold[:, :, None] == self.path[:, None, 1:]).any(axis=2)
+        hold[~keep] = -1
+        cur_j = net.is_junction[self.lane] & ~(hold == self.lane[:, None]).any(axis=1)
+        for i in np.flatnonzero(cur_j):
+            self._add_hold(i, int(self.lane[i]), int(self.path[i, 1]))
+        held_count = np.bincount(hold[hold >= 0], minlength=len(net.lanes))
+        self._ego_reservation(ego)
+        # First unreserved junction lane ahead of each NPC.
+        need = net.is_junction[self.path] & ~(self.path[:, :, None] == hold[:, None, :]).any(axis=2)
+        need[:, 0] = False
         has = need.any(axis=1)
         k_need = np.argmax(need, axis=1)
         rows = np.arange(n)
         d_need = np.where(has, D[rows, k_need], np.inf)
         gap = d_need - half - 0.5
-        # Requests from the front vehicle of each queue.
+        # Requests from the front vehicle of each queue, granted in order of priority then waiting time.
+        lane_need = self.path[rows, k_need]
+        prio = net.priority[lane_need]
         req_dist = np.maximum(20.0, self.v**2 / 4.0 + 10.0)
-        prio = net.priority[self.path[rows, k_need]]
         req_dist = np.where(prio > 0, np.maximum(req_dist, 30.0), req_dist)
         want = np.flatnonzero(has & (gap < req_dist) & (lead_rear > d_need - 0.5))
-        if len(want):
-            order = sorted(want, key=lambda i: (-prio[i], self._wait(i, int(self.path[i, k_need[i]])), i))
-            for i in order:
+        requests = [(-int(prio[i]), self._wait(int(i), int(lane_need[i])), int(i)) for i in want]
+        if ego.request >= 0 and ego.request not in self.ego_holds:
+            requests.append((-int(net.priority[ego.request]), self._wait(EGO_ID, ego.request), EGO_ID))
+        blocked: set[int] = set()
+        for _, _, i in sorted(requests):
+            if i == EGO_ID:
+                lane, exit_lane, length = ego.request, ego.exit_lane, ego.length_m
+            else:
                 k = int(k_need[i])
-                lane = int(self.path[i, k])
-                exit_lane = int(self.path[i, k + 1]) if k + 1 < self.path.shape[1] else -1
-                if self._grantable(i, lane, exit_lane):
-                    self.holds[i][lane] = exit_lane
-                    self.holders.setdefault(lane, set()).add(i)
-                    self.wait_since.pop(i, None)
-                    gap[i] = np.inf
-        # Vehicles that already hold their next junction lane see no stop there.
+                lane = int(lane_need[i])
+                exit_lane = int(self.path[i, k + 1]) if k + 1 < PATH_LANES else -1
+                length = float(self.length[i])
+            conf = net.conflict_ids[lane]
+            if held_count[conf].any() or any(c in self.ego_holds or c in blocked for c in conf):
+                blocked.add(lane)
+                continue
+            if not self._room(i, exit_lane, length):
+                continue
+            self.wait_since.pop(i, None)
+            held_count[lane] += 1
+            if i == EGO_ID:
+                self.ego_grants[lane] = self.step_count
+                self.ego_holds.add(lane)
+            else:
+                self._add_hold(i, lane, exit_lane)
+                gap[i] = np.inf
         return gap
+
+    def _ego_reservation(self, ego: EgoInput) -> None:
+        """The ego holds the junction lanes it physically overlaps and the grants it has not yet used up.
+        A grant lapses when the lane leaves the ego's route window, or when the ego has not entered it
+        3 s after the grant and has been standing still for 1 s."""
+        phys = {lane for lane, *_ in ego.objects if self.net.is_junction[lane]}
+        for lane in list(self.ego_grants):
+            idle = ego.stationary_s > 1.0 and self.step_count - self.ego_grants[lane] > 60 and lane not in phys
+            if lane not in ego.window or idle:
+                del self.ego_grants[lane]
+        self.ego_holds = set(self.ego_grants) | phys
+
+    def _add_hold(self, i: int, lane: int, exit_lane: int) -> None:
+        free = np.flatnonzero(self.hold[i] < 0)
+        if len(free) == 0:  # path lanes are few; drop the oldest
+            self.hold[i, :-1] = self.hold[i, 1:]
+            self.hold_exit[i, :-1] = self.hold_exit[i, 1:]
+            free = [self.hold.shape[1] - 1]
+        self.hold[i, free[0]] = lane
+        self.hold_exit[i, free[0]] = exit_lane
 
     def _wait(self, i: int, lane: int) -> int:
         rec = self.wait_since.get(i)
@@ -282,25 +328,18 @@ class Traffic:
             return self.step_count
         return rec[1]
 
-    def _grantable(self, i: int, lane: int, exit_lane: int) -> bool:
-        net = self.net
-        for c in net.lanes[lane].conflicts:
-            if c in self.ego_claims:
-                return False
-            hs = self.holders.get(c)
-            if hs and (len(hs) > 1 or i not in hs):
-                return False
-        if exit_lane < 0 or net.is_junction[exit_lane]:
+    def _room(self, i: int, exit_lane: int, length: float) -> bool:
+        """Room on the lane after the junction: the rear of the last vehicle on it, minus the space the
+        other holders heading there will take, must leave ``length + 2.5`` m."""
+        if exit_lane < 0 or self.net.is_junction[exit_lane]:
             return True
-        # Room after the junction: rear of the last vehicle already on the exit lane, minus what
-        # the other reservation holders heading there will occupy.
         on_exit = self.lane == exit_lane
         rear = float(np.min(self.s[on_exit] - self.length[on_exit] / 2.0)) if on_exit.any() else np.inf
-        demand = 0.0
-        for h, hold in enumerate(self.holds):
-            if h != i and exit_lane in hold.values() and self.lane[h] != exit_lane:
-                demand += self.length[h] + 2.5
-        return rear - demand >= self.length[i] + 2.5
+        heading = (self.hold_exit == exit_lane).any(axis=1) & (self.lane != exit_lane)
+        if i >= 0:
+            heading[i] = False
+        demand = float(np.sum(self.length[heading] + 2.5))
+        return rear - demand >= length + 2.5
 
     def _advance_lanes(self) -> None:
         over = np.flatnonzero(self.s >= self.net.length[self.lane])
@@ -313,9 +352,6 @@ class Traffic:
                 self.lane[i] = self.path[i, 0]
 
     # ------------------------------------------------------------- queries
-    def conflicting_holders(self, lane: int) -> list[int]:
-        """NPC ids holding a reservation of a junction lane that conflicts with ``lane``."""
-        out: list[int] = []
-        for c in self.net.lanes[lane].conflicts:
-            out.extend(self.holders.get(c, ()))
-        return out
+    def holders_of(self, lanes: np.ndarray | list[int]) -> np.ndarray:
+        """NPC ids holding a reservation of any of ``lanes``."""
+        return np.flatnonzero(np.isin(self.hold, np.asarray(list(lanes), dtype=np.int64)).any(axis=1))

@@ -5,12 +5,12 @@ Construction (``CubicSplinePath(waypoints)``), for waypoints ``q_0 .. q_{P-1}`` 
 1. Chord spline. ``t_i = sum_{k<i} |q_{k+1} - q_k|`` (cumulative chord length); ``x(t)`` and
    ``y(t)`` are cubic splines through ``(t_i, q_i)`` (not-a-knot by default, or natural). Two
    waypoints give a straight line, three a parabola.
-2. Arc length. Each chord interval is split into ``m_i = ceil(|q_{i+1} - q_i| / h)`` equal
-   sub-intervals (``h = knot_spacing_m``); ``s(t) = int_0^t |r'(tau)| dtau`` is integrated on each
-   with 5-point Gauss-Legendre (error far below 1e-9 m for road-like curves).
+2. Arc length. Each chord interval is split into ``m_i`` equal sub-intervals, enough that knots
+   are at most ``h = knot_spacing_m`` apart and the heading turns by at most 0.05 rad between
+   them; ``s(t) = int_0^t |r'(tau)| dtau`` is integrated on each with 5-point Gauss-Legendre.
 3. Re-parameterisation. The path used everywhere is the C2 cubic spline ``r(s)`` through the dense
    knots ``(s_j, r(t_j))`` with the ends clamped to the unit tangents, so ``|dr/ds| = 1`` up to the
-   interpolation error (about 1e-7 at ``h = 0.5 m`` for curvature radii of a few metres).
+   interpolation error (below 1e-5, typically 1e-7).
 
 Extrapolation: for ``s < 0`` or ``s > L`` the path continues along straight rays,
 ``r(s) = r(c) + (s - c) r'(c)`` with ``c = clip(s, 0, L)``; there the heading is the end heading and
@@ -18,16 +18,24 @@ the curvature is 0. So goals past the route end keep a valid Frenet frame.
 
 Frenet frame: ``t(s) = r'(s) / |r'(s)|``, left normal ``n(s) = [-t_y, t_x]``,
 ``from_frenet(s, d) = r(s) + d n(s)``. ``to_frenet(p)`` is the closest point of the extended path
-(curve plus both rays): ``s* = argmin_s |p - r(s)|`` and ``d = n(s*) . (p - r(s*))``, positive to the
-left. The search is exact in the sense of a branch-and-bound: every cubic piece whose distance lower
-bound (distance to its chord minus a bound on its sagitta, ``h^2 max|r''| / 8``) is below the best
-distance found so far is refined with safeguarded Newton steps on ``(r(s) - p) . r'(s) = 0``; the
-two rays are solved in closed form. It runs as one numba kernel (compiled on first use, cached).
+(curve plus both rays): ``s* = argmin_s |p - r(s)|``, ``d = n(s*) . (p - r(s*))`` (positive left).
 
-Validity: ``(s, d) -> p -> (s, d)`` is the identity where the closest point is unique, i.e. for
-``|d|`` below the radius of curvature and below half the distance to any other part of the route
-(on hairpins the other branch can be closer). At points equidistant from two branches any of the
-closest points may be returned.
+Closest-point search (one numba kernel, compiled on first use and cached on disk): the rays are
+solved in closed form; a seed piece beside the nearest knot is refined by safeguarded Newton on
+``g(s) = (r(s) - p) . r'(s) = 0``. If the result is stationary and closer than the path's *reach*
+``tau`` (a lower bound computed at construction: ``min(1 / max|kappa|, bottleneck / 2)``), it is
+the global closest point (Federer). Otherwise a branch and bound refines every piece whose
+distance lower bound (distance to its chord minus its sagitta bound ``h^2 max|r''| / 8``) is below
+the best distance found; pieces come in groups of 8 with bounding circles. The search therefore
+returns the global closest point on hairpins too (checked against brute force in the tests).
+
+Validity domain: ``(s, d) -> p -> (s, d)`` is the identity where the closest point is unique:
+``|d| < tau`` is sufficient (:attr:`CubicSplinePath.reach_m`; ``tau <= 1 / max|kappa|``, and on
+hairpins ``tau`` is at most half the gap between the branches), for ``s`` on the route or on the
+rays up to ``max(1 km, 10 L)`` beyond it. ``p -> (s, d) -> p`` is the identity for every finite
+``p``: the extended path is C1 without ends, so its closest point is stationary and ``p - r(s)`` is
+normal to it. At points equidistant from two branches (the medial axis) either closest point may
+be returned.
 """
 
 from __future__ import annotations
@@ -44,6 +52,10 @@ _DUPLICATE_TOL_M = 1e-9
 """Consecutive waypoints closer than this [m] are treated as one point (the later is dropped)."""
 _GROUP_SIZE = 8
 """Cubic pieces per bounding circle in the closest-point search."""
+_PROBES = 16
+"""Tangent probes per chord interval used to place the arc-length knots."""
+_MAX_KNOT_TURN_RAD = 0.05
+"""Largest heading change between arc-length knots [rad]; keeps ``| |dr/ds| - 1 |`` below ~1e-6."""
 _REACH_MAX_KNOTS = 4000
 """Above this many knots the bottleneck check (quadratic in knots) is skipped: no reach shortcut."""
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
@@ -55,7 +67,8 @@ class CubicSplinePath:
     Args:
         waypoints_xy_m: ``(P, 2)`` world-frame points ``[x_m, y_m]`` in route order, ``P >= 2``,
             finite. Consecutive exact duplicates are dropped.
-        knot_spacing_m: largest spacing of the arc-length knots [m] (accuracy/speed trade-off).
+        knot_spacing_m: largest spacing of the arc-length knots [m] (accuracy/speed trade-off);
+            tight curves get denser knots (at most 0.05 rad of heading change apart).
         bc_type: end condition of the chord spline, ``"not-a-knot"`` (default: reproduces a
             cubic, keeps curvature at the ends) or ``"natural"`` (zero curvature at the ends).
 
@@ -93,12 +106,25 @@ class CubicSplinePath:
         chord_spline = CubicSpline(t, q, axis=0, bc_type=bc_type)
         chord_speed = chord_spline.derivative()
 
-        # 2. dense knots in t, arc length per sub-interval by Gauss-Legendre
-        m = np.maximum(1, np.ceil(chord / knot_spacing_m).astype(int))
+        # 2. dense knots in t: per chord interval, equidistribute the cost
+        #    (arc length / h + heading change / _MAX_KNOT_TURN_RAD), so knots are at most ~h apart
+        #    and turn by at most ~0.05 rad; then the arc length per sub-interval by Gauss-Legendre
+        u = np.linspace(0.0, 1.0, _PROBES + 1)
+        t_probe = t[:-1, None] + chord[:, None] * u[None, :]  # (P-1, K+1)
+        d_probe = chord_speed(t_probe)
+        angle = np.unwrap(np.arctan2(d_probe[..., 1], d_probe[..., 0]), axis=1)
+        step = np.linalg.norm(np.diff(chord_spline(t_probe), axis=1), axis=-1)
+        cost = step / knot_spacing_m + np.abs(np.diff(angle, axis=1)) / _MAX_KNOT_TURN_RAD
+        cum = np.concatenate([np.zeros((chord.size, 1)), np.cumsum(cost, axis=1)], axis=1)
+        m = np.maximum(1, np.ceil(cum[:, -1] - 1e-9)).astype(int)
         seg = np.repeat(np.arange(chord.size), m)
-        k = np.concatenate([np.arange(mi) for mi in m])
-        dt = (chord / m)[seg]
-        t_knots = np.concatenate([t[seg] + k * dt, [t[-1]]])
+        k = np.arange(seg.size) - np.repeat(np.cumsum(m) - m, m)
+        # global monotone cost curve (interval i spans [i, i + 1)) inverted at each knot's level
+        levels = seg + k / m[seg]
+        curve = (np.arange(chord.size)[:, None] + cum / cum[:, -1:]).ravel()
+        t_knots = np.concatenate([np.interp(levels, curve, t_probe.ravel()), [t[-1]]])
+        t_knots[np.cumsum(m) - m] = t[:-1]  # knots on the waypoints exactly
+        dt = np.diff(t_knots)
         mid, half = t_knots[:-1] + 0.5 * dt, 0.5 * dt
         speed = np.linalg.norm(chord_speed(mid[:, None] + half[:, None] * _GAUSS_X[None, :]), axis=-1)
         s_knots = np.concatenate([[0.0], np.cumsum(half * (speed @ _GAUSS_W))])
@@ -114,8 +140,6 @@ class CubicSplinePath:
         self._knots = np.ascontiguousarray(s_knots)
         self._knot_xy = np.ascontiguousarray(r_knots)
         self._length = float(s_knots[-1])
-        self._start_tangent = u_start
-        self._end_tangent = u_end
         self._search = _search_tables(self._knots, self._knot_xy, self._coef)
         self._max_curvature: float | None = None
 
@@ -136,6 +160,15 @@ class CubicSplinePath:
         return self._knots.copy()
 
     @property
+    def reach_m(self) -> float:
+        """Lower bound ``tau`` [m] on the reach of the extended path; 0 when none was established.
+
+        Every point closer than ``tau`` to the path has a unique closest point, so Frenet
+        coordinates with ``|d_m| < reach_m`` round-trip exactly. ``inf`` for a straight path.
+        """
+        return float(self._search[-1][9])
+
+    @property
     def max_abs_curvature_per_m(self) -> float:
         """Largest ``|curvature|`` over ``[0, L]`` [1/m] (sampled 8 times per knot interval)."""
         if self._max_curvature is None:
@@ -147,8 +180,9 @@ class CubicSplinePath:
         return self._max_curvature
 
     # ------------------------------------------------------------------ evaluation
-    def _local(self, s_m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(e, r, r', r'')`` at ``c = clip(s, 0, L)`` (origin-relative) and ``e = s - c``."""
+    def _local(self, s_m: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(e, r, r', r'')``: ``r`` and its derivatives at ``c = clip(s, 0, L)`` (origin-relative),
+        and ``e = s - c`` (the distance travelled along a ray)."""
         s = np.asarray(s_m, dtype=float)
         c = np.clip(s, 0.0, self._length)
         j = np.clip(np.searchsorted(self._knots, c, side="right") - 1, 0, self._knots.size - 2)
@@ -157,26 +191,26 @@ class CubicSplinePath:
         r = ((a[..., 3] * u + a[..., 2]) * u + a[..., 1]) * u + a[..., 0]
         d1 = (3.0 * a[..., 3] * u + 2.0 * a[..., 2]) * u + a[..., 1]
         d2 = 6.0 * a[..., 3] * u + 2.0 * a[..., 2]
-        return s - c, r, d1, d2, c
+        return s - c, r, d1, d2
 
     def position(self, s_m: Any) -> np.ndarray:
         """World position ``r(s)`` [m], shape ``s.shape + (2,)`` (linear beyond the ends)."""
-        e, r, d1, _, _ = self._local(s_m)
+        e, r, d1, _ = self._local(s_m)
         return self._origin + r + e[..., None] * d1
 
     def tangent(self, s_m: Any) -> np.ndarray:
         """Unit tangent ``t(s) = r'(s) / |r'(s)|``, shape ``s.shape + (2,)``."""
-        _, _, d1, _, _ = self._local(s_m)
+        _, _, d1, _ = self._local(s_m)
         return d1 / np.linalg.norm(d1, axis=-1, keepdims=True)
 
     def heading(self, s_m: Any) -> np.ndarray:
         """Heading of the path ``atan2(y'(s), x'(s))`` [rad] in ``(-pi, pi]``, shape ``s.shape``."""
-        _, _, d1, _, _ = self._local(s_m)
+        _, _, d1, _ = self._local(s_m)
         return np.arctan2(d1[..., 1], d1[..., 0])
 
     def curvature(self, s_m: Any) -> np.ndarray:
         """Signed curvature ``(x' y'' - y' x'') / |r'|^3`` [1/m], positive turning left; 0 beyond the ends."""
-        e, _, d1, d2, _ = self._local(s_m)
+        e, _, d1, d2 = self._local(s_m)
         cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
         k = cross / np.linalg.norm(d1, axis=-1) ** 3
         return np.where(e == 0.0, k, 0.0)
@@ -184,7 +218,7 @@ class CubicSplinePath:
     def from_frenet(self, s_m: Any, d_m: Any) -> np.ndarray:
         """World point ``r(s) + d n(s)`` [m] for arc length ``s`` and left offset ``d``; broadcasts."""
         s, d = np.broadcast_arrays(np.asarray(s_m, dtype=float), np.asarray(d_m, dtype=float))
-        e, r, d1, _, _ = self._local(s)
+        e, r, d1, _ = self._local(s)
         t = d1 / np.linalg.norm(d1, axis=-1, keepdims=True)
         normal = np.stack([-t[..., 1], t[..., 0]], axis=-1)
         return self._origin + r + e[..., None] * d1 + d[..., None] * normal
@@ -252,17 +286,21 @@ def _search_tables(knots: np.ndarray, knot_xy: np.ndarray, coef: np.ndarray) -> 
     sagitta = h**2 / 8.0 * acc * 1.01 + 1e-12
     n_pieces = h.size
     bounds = np.append(np.arange(0, n_pieces, _GROUP_SIZE), n_pieces).astype(np.int64)
-    centres = np.empty((bounds.size - 1, 2))
-    radii = np.empty(bounds.size - 1)
-    for g in range(bounds.size - 1):
-        a, b = bounds[g], bounds[g + 1]
-        pts = knot_xy[a : b + 1]
-        centres[g] = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        radii[g] = np.max(np.linalg.norm(pts - centres[g], axis=1)) + np.max(sagitta[a:b])
+    starts, ends = bounds[:-1], bounds[1:]  # group g holds pieces starts[g] .. ends[g] - 1
+    lo = np.minimum(np.minimum.reduceat(knot_xy[:-1], starts, axis=0), knot_xy[ends])
+    hi = np.maximum(np.maximum.reduceat(knot_xy[:-1], starts, axis=0), knot_xy[ends])
+    centres = 0.5 * (lo + hi)
+    group = np.repeat(np.arange(starts.size), np.diff(bounds))
+    spread = np.maximum(
+        np.maximum.reduceat(np.linalg.norm(knot_xy[:-1] - centres[group], axis=1), starts),
+        np.linalg.norm(knot_xy[ends] - centres, axis=1),
+    )
+    radii = spread + np.maximum.reduceat(sagitta, starts)
     d_start = coef[0, :, 1] / np.linalg.norm(coef[0, :, 1])
     d_end = _end_tangent(knots, coef)
     reach = _reach_lower_bound(knots, knot_xy, coef, acc)
-    rays = np.array([*knot_xy[0], *d_start, *knot_xy[-1], *d_end, knots[-1], reach])
+    extent = _ray_extent(float(knots[-1]))
+    rays = np.array([*knot_xy[0], *d_start, *knot_xy[-1], *d_end, knots[-1], reach, extent])
     return (
         knots,
         knot_xy,
@@ -322,20 +360,31 @@ def _reach_lower_bound(knots: np.ndarray, knot_xy: np.ndarray, coef: np.ndarray,
     ja = np.nonzero(turning[-1] - turning[:-1] >= math.pi * (1.0 - 1e-9))[0]
     if ja.size:
         gaps.append(float(np.min(_ray_distance(knot_xy[ja], p1, t1))) - slack)
-    # the two rays: 0 if they cross, else the smaller distance of one origin to the other ray
+    # the two rays, truncated at `extent`: 0 if they cross, else an end point's distance to the other
+    extent = _ray_extent(float(knots[-1]))
+    q0, q1 = p0 - extent * t0, p1 + extent * t1
     cross = t0[0] * t1[1] - t0[1] * t1[0]
     delta = p1 - p0
-    crossing = False
     if abs(cross) > 1e-12:
         a_ = (delta[0] * t1[1] - delta[1] * t1[0]) / cross  # p0 + a t0 = p1 + b t1
         b_ = (delta[0] * t0[1] - delta[1] * t0[0]) / cross
-        crossing = a_ <= 0.0 and b_ >= 0.0
-    if crossing:
-        gaps.append(0.0)
-    else:
-        gaps.append(float(_ray_distance(p0[None], p1, t1)[0]))
-        gaps.append(float(_ray_distance(p1[None], p0, -t0)[0]))
+        if -extent <= a_ <= 0.0 and 0.0 <= b_ <= extent:
+            gaps.append(0.0)
+    gaps.append(float(np.min(_segment_distance(np.stack([p0, q0]), p1, q1))))
+    gaps.append(float(np.min(_segment_distance(np.stack([p1, q1]), p0, q0))))
     return max(0.0, min(tau, 0.5 * min(gaps)))
+
+
+def _ray_extent(length_m: float) -> float:
+    """Length [m] of the rays considered by the reach bound; farther ray points are never certified."""
+    return max(1000.0, 10.0 * length_m)
+
+
+def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of ``(n, 2)`` points to the segment ``[a, b]``."""
+    ab = b - a
+    lam = np.clip((points - a) @ ab / max(float(ab @ ab), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(points - a - lam[:, None] * ab, axis=1)
 
 
 def _ray_distance(points: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -353,14 +402,16 @@ def _end_tangent(knots: np.ndarray, coef: np.ndarray) -> np.ndarray:
 
 _KERNEL: Callable[..., None] | None = None
 _newton_jit: Callable[..., None] | None = None  # set by _kernel(); called from the kernel
+_bracketed_jit: Callable[..., float] | None = None  # set by _kernel(); called from _newton_pieces
 
 
 def _kernel() -> Callable[..., None]:
     """The numba-compiled closest-point kernel (compiled on first use, cached on disk)."""
-    global _KERNEL, _newton_jit
+    global _KERNEL, _newton_jit, _bracketed_jit
     if _KERNEL is None:
         import numba  # lazy: no numba import or compilation at module import
 
+        _bracketed_jit = numba.njit(cache=True, nogil=True)(_bracketed_minimum)
         _newton_jit = numba.njit(cache=True, nogil=True)(_newton_pieces)
         _KERNEL = numba.njit(cache=True, nogil=True)(_project_points)
     return _KERNEL
@@ -409,15 +460,75 @@ def _newton_pieces(
             u[k] = min(knots[j + 1] - knots[j], max(0.0, uk - (rx * vx + ry * vy) / hess))
     for k in range(piece.shape[0]):
         j = piece[k]
+        px = pts[owner[k], 0]
+        py = pts[owner[k], 1]
         uk = u[k]
-        rx = ((coef[j, 3] * uk + coef[j, 2]) * uk + coef[j, 1]) * uk + coef[j, 0] - pts[owner[k], 0]
-        ry = ((coef[j, 7] * uk + coef[j, 6]) * uk + coef[j, 5]) * uk + coef[j, 4] - pts[owner[k], 1]
+        rx = ((coef[j, 3] * uk + coef[j, 2]) * uk + coef[j, 1]) * uk + coef[j, 0] - px
+        ry = ((coef[j, 7] * uk + coef[j, 6]) * uk + coef[j, 5]) * uk + coef[j, 4] - py
         vx = (3.0 * coef[j, 3] * uk + 2.0 * coef[j, 2]) * uk + coef[j, 1]
         vy = (3.0 * coef[j, 7] * uk + 2.0 * coef[j, 6]) * uk + coef[j, 5]
-        d2 = rx * rx + ry * ry
         grad = rx * vx + ry * vy
-        dist2[k] = d2
-        stationary[k] = grad * grad <= 1e-16 * (vx * vx + vy * vy) * d2 + 1e-30
+        is_stationary = grad * grad <= 1e-16 * (vx * vx + vy * vy) * (rx * rx + ry * ry) + 1e-30
+        if not is_stationary:  # rare: near a centre of curvature, or the minimum is at an end
+            uk = _bracketed_jit(px, py, j, knots, coef)
+            u[k] = uk
+            rx = ((coef[j, 3] * uk + coef[j, 2]) * uk + coef[j, 1]) * uk + coef[j, 0] - px
+            ry = ((coef[j, 7] * uk + coef[j, 6]) * uk + coef[j, 5]) * uk + coef[j, 4] - py
+            vx = (3.0 * coef[j, 3] * uk + 2.0 * coef[j, 2]) * uk + coef[j, 1]
+            vy = (3.0 * coef[j, 7] * uk + 2.0 * coef[j, 6]) * uk + coef[j, 5]
+            grad = rx * vx + ry * vy
+            is_stationary = grad * grad <= 1e-16 * (vx * vx + vy * vy) * (rx * rx + ry * ry) + 1e-30
+        dist2[k] = rx * rx + ry * ry
+        stationary[k] = is_stationary
+
+
+def _bracketed_minimum(
+    px: float, py: float, j: int, knots: np.ndarray, coef: np.ndarray
+) -> float:  # pragma: no cover - runs compiled
+    """Minimiser ``u`` of ``|r(u) - p|^2`` on piece ``j`` by bracketing its derivative ``g(u)``.
+
+    ``g(0) >= 0`` or ``g(h) <= 0`` puts the minimum at an end (the smaller end when both);
+    otherwise ``g(0) < 0 < g(h)`` brackets a minimum, found by Newton steps that fall back to
+    bisection whenever they leave the bracket (``rtsafe``), to 1e-13 m.
+    """
+    h = knots[j + 1] - knots[j]
+    c0x = coef[j, 0] - px
+    c0y = coef[j, 4] - py
+    c1x, c2x, c3x = coef[j, 1], coef[j, 2], coef[j, 3]
+    c1y, c2y, c3y = coef[j, 5], coef[j, 6], coef[j, 7]
+    g0 = c0x * c1x + c0y * c1y
+    rhx = ((c3x * h + c2x) * h + c1x) * h + c0x
+    rhy = ((c3y * h + c2y) * h + c1y) * h + c0y
+    g1 = rhx * ((3.0 * c3x * h + 2.0 * c2x) * h + c1x) + rhy * ((3.0 * c3y * h + 2.0 * c2y) * h + c1y)
+    if g0 >= 0.0 and g1 <= 0.0:
+        return 0.0 if c0x * c0x + c0y * c0y <= rhx * rhx + rhy * rhy else h
+    if g0 >= 0.0:
+        return 0.0
+    if g1 <= 0.0:
+        return h
+    lo = 0.0
+    hi = h
+    uk = 0.5 * h
+    for _ in range(100):
+        rx = ((c3x * uk + c2x) * uk + c1x) * uk + c0x
+        ry = ((c3y * uk + c2y) * uk + c1y) * uk + c0y
+        vx = (3.0 * c3x * uk + 2.0 * c2x) * uk + c1x
+        vy = (3.0 * c3y * uk + 2.0 * c2y) * uk + c1y
+        wx = 6.0 * c3x * uk + 2.0 * c2x
+        wy = 6.0 * c3y * uk + 2.0 * c2y
+        g = rx * vx + ry * vy
+        if g < 0.0:
+            lo = uk
+        else:
+            hi = uk
+        dg = vx * vx + vy * vy + rx * wx + ry * wy
+        nxt = uk - g / dg if dg > 0.0 else 0.5 * (lo + hi)
+        if not (lo < nxt < hi):
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - uk) < 1e-13 or hi - lo < 1e-13:
+            return nxt
+        uk = nxt
+    return uk
 
 
 def _project_points(
@@ -455,7 +566,7 @@ def _project_points(
     n = pts.shape[0]
     n_groups = radii.shape[0]
     n_pieces = knots.shape[0] - 1
-    x0, y0, tx0, ty0, x1, y1, tx1, ty1, length, reach = (
+    x0, y0, tx0, ty0, x1, y1, tx1, ty1, length, reach, extent = (
         rays[0],
         rays[1],
         rays[2],
@@ -466,6 +577,7 @@ def _project_points(
         rays[7],
         rays[8],
         rays[9],
+        rays[10],
     )
     certain2 = (0.999 * reach) ** 2
     best = np.empty(n)
@@ -491,10 +603,11 @@ def _project_points(
         d1 = (px - x1 - e1 * tx1) ** 2 + (py - y1 - e1 * ty1) ** 2
         if d0 <= d1:
             best[i], best_piece[i], best_u[i] = d0, -1, e0
-            done[i] = e0 < 0.0 and d0 < certain2  # the projection on the ray is stationary
+            # the projection on a ray is stationary; far out on a ray the reach bound does not hold
+            done[i] = e0 < 0.0 and d0 < certain2 and 2.0 * math.sqrt(d0) - e0 < extent
         else:
             best[i], best_piece[i], best_u[i] = d1, -2, e1
-            done[i] = e1 > 0.0 and d1 < certain2
+            done[i] = e1 > 0.0 and d1 < certain2 and 2.0 * math.sqrt(d1) + e1 < extent
         for g in range(n_groups):  # branch-free, vectorisable
             group_d2[g] = (px - centre_x[g]) ** 2 + (py - centre_y[g]) ** 2
         g_seed = 0
@@ -510,9 +623,12 @@ def _project_points(
                 k_near = k
         # the piece after the nearest knot, or the one before when p lies behind the knot
         j = min(k_near, n_pieces - 1)
-        if k_near > 0 and (px - knot_xy[k_near, 0]) * chord_cx[k_near - 1] + (
-            py - knot_xy[k_near, 1]
-        ) * chord_cy[k_near - 1] < 0.0:
+        if (
+            k_near > 0
+            and (px - knot_xy[k_near, 0]) * chord_cx[k_near - 1]
+            + (py - knot_xy[k_near, 1]) * chord_cy[k_near - 1]
+            < 0.0
+        ):
             j = k_near - 1
         lam = ((px - chord_ax[j]) * chord_cx[j] + (py - chord_ay[j]) * chord_cy[j]) * inv_chord2[j]
         seed[i] = j
@@ -576,7 +692,9 @@ def _project_points(
     # 4. Newton on the candidates, keep the closest, then (s, d)
     cand_d2 = np.empty(n_cand)
     cand_stationary = np.empty(n_cand, dtype=np.bool_)
-    newton(pts, cand_owner[:n_cand], cand_piece[:n_cand], cand_u[:n_cand], cand_d2, cand_stationary, knots, coef)
+    newton(
+        pts, cand_owner[:n_cand], cand_piece[:n_cand], cand_u[:n_cand], cand_d2, cand_stationary, knots, coef
+    )
     for k in range(n_cand):
         i = cand_owner[k]
         if cand_d2[k] < best[i]:

@@ -11,17 +11,22 @@ with diagonal ``Q = diag(q_diag)``, ``R = diag(r_diag)``. The goal's yaw is firs
 relative to the initial yaw, ``g_yaw = x0_yaw + wrap(g_yaw - x0_yaw)``, so the yaw error is a
 plain difference.
 
-Algorithm (control-limited iLQR, Tassa, Mansard & Todorov, ICRA 2014), one problem at a time:
+Algorithm (control-limited DDP/iLQR, Tassa, Mansard & Todorov, ICRA 2014), per problem:
 
 1. Roll out the current controls (clipped into the box), cost ``J``.
-2. Backward pass on the Gauss-Newton model (first-order dynamics ``A_k, B_k``, exact
-   quadratic cost): ``Q_uu = 2R + B^T V' B``, ``Q_ux = B^T V' A``, ``Q_u = 2R u + B^T v'``,
-   with Levenberg-Marquardt regularisation of the value Hessian,
-   ``Q~_uu = Q_uu + mu B^T B`` and ``Q~_ux = Q_ux + mu B^T A``. The feed-forward step solves
-   the box QP ``min_du 0.5 du^T Q~_uu du + Q_u^T du  s.t.  u_min - u_k <= du <= u_max - u_k``;
-   with 2-D controls it is solved exactly (interior Newton point, else the best of the four
-   clipped edge minimisers, which is the fixed point of Tassa's projected-Newton boxQP). The
-   feedback gain is ``-Q~_uu,ff^{-1} Q~_ux`` on the free controls and zero on the clamped ones.
+2. Backward pass on the local quadratic model: ``Q_uu = 2R + B^T V' B``, ``Q_ux = B^T V' A``,
+   ``Q_xx = A^T V' A``, ``Q_u = 2R u + B^T v'``, ``Q_x = A^T v'`` (Gauss-Newton / iLQR), plus,
+   with ``second_order`` (default), the dynamics' second derivatives contracted with the
+   co-state ``v'`` (full DDP, quadratic convergence near the optimum; needed for goals the
+   car cannot reach exactly, where Gauss-Newton converges only linearly). Where the DDP
+   ``Q_uu`` is not positive definite (a saturated steer under a large co-state) that step
+   uses the Gauss-Newton ``Q_uu``; if a pass still fails, the whole pass is redone in
+   Gauss-Newton form. Levenberg-Marquardt regularisation of the value Hessian:
+   ``Q~_uu = Q_uu + mu B^T B``, ``Q~_ux = Q_ux + mu B^T A``. The feed-forward step solves the
+   box QP ``min_du 0.5 du^T Q~_uu du + Q_u^T du  s.t.  u_min - u_k <= du <= u_max - u_k``,
+   exactly for 2-D controls (interior Newton point, else the best of the four clipped edge
+   minimisers: the fixed point of Tassa's projected-Newton boxQP). The feedback gain is
+   ``-Q~_uu,ff^{-1} Q~_ux`` on the free controls and zero on the clamped ones.
 3. Forward pass ``u_k' = clip(u_k + alpha k_k + K_k (x_k' - x_k))`` with a backtracking line
    search over ``alpha in 10^linspace(0, -3, line_search_steps)`` on the true cost, accepting
    the first strict decrease. On failure ``mu`` grows by ``mu_factor`` (from ``mu_min``), on
@@ -30,10 +35,16 @@ Algorithm (control-limited iLQR, Tassa, Mansard & Todorov, ICRA 2014), one probl
    predicted decrease is below ``tol * J`` (a stationary point, e.g. a warm start at the
    optimum); otherwise it stops after ``max_iter`` backward passes.
 
+The problem is not convex (S-bends with a saturated steer have several local minima). A cold
+solve (no ``u_init``) with ``multi_start`` therefore runs twice, from zero controls and from a
+constant pure-pursuit guess (:func:`_pursuit_guess`), and keeps the lower cost; a warm start
+(``u_init``) runs once.
+
 The kernels are plain Python functions jitted with ``numba.njit(cache=True)`` lazily on the
-first :func:`solve` (or :func:`warmup`), never at import. The bicycle's functions are jitted
-from :mod:`services.core.bicycle` unchanged. A batch runs one problem per loop iteration,
-either serially or over threads with ``numba.prange`` (``ILQRConfig.parallel``).
+first :func:`solve` (or :func:`warmup`), never at import. The bicycle's functions
+(``step_scalar``, ``derivative_entries``) are jitted from :mod:`services.core.bicycle`
+unchanged. A batch runs one problem per loop iteration, serially or over threads with
+``numba.prange`` (``ILQRConfig.parallel``).
 
 >>> import numpy as np
 >>> sol = solve(np.array([0.0, 0.0, 5.0, 0.0]), np.array([[10.0, 0.5, 5.0, 0.0]]))
@@ -68,13 +79,17 @@ class ILQRConfig:
             ``[1/m^2, 1/m^2, s^2/m^2, 1/rad^2]``.
         r_diag: per-step control weights for ``[accel, steer]`` in ``[s^4/m^2, 1/rad^2]``.
         u_min, u_max: control box ``[accel_mps2, steer_rad]``; ``u_min < u_max``.
-        max_iter: most backward passes per problem.
+        max_iter: most backward passes per problem and start.
         tol: convergence threshold on the relative cost decrease per iteration.
-        mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt regularisation schedule.
+        mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt regularisation schedule
+            (``mu`` is added to the value Hessian, units of ``V_xx``).
         line_search_steps: number of step sizes ``10^linspace(0, -3, n)`` tried per iteration.
         parallel: run the K problems over numba threads (``prange``) instead of serially.
-            On the 2-core development machine the serial loop is as fast or faster for
-            K <= 256 (see ``bench/mpc.py``), so it is the default.
+            On the shared 2-core development machine threads lose to the serial loop at
+            K <= 64 and are erratic under load (``bench/mpc.py`` reports both), so serial is
+            the default.
+        second_order: add the dynamics' second derivatives (DDP) to the Gauss-Newton model.
+        multi_start: on a cold solve also start from the pure-pursuit guess; keep the better.
     """
 
     horizon: int = 40
@@ -130,7 +145,7 @@ class ILQRSolution:
         states: ``(K, N + 1, 4)`` optimal state trajectories, ``states[:, 0]`` the initial states.
         controls: ``(K, N, 2)`` optimal controls ``[accel_mps2, steer_rad]``, inside the box.
         costs: ``(K,)`` objective ``J`` at the solution.
-        iterations: ``(K,)`` backward passes used.
+        iterations: ``(K,)`` iterations (backward passes) used, summed over the starts.
         converged: ``(K,)`` whether the tolerance was met before ``max_iter`` / ``mu_max``.
         goals: ``(K, 4)`` the goals as solved (yaw unwrapped relative to the initial yaw).
         solve_time_ms: wall time of :func:`solve` without the one-off compilation [ms].
@@ -290,7 +305,15 @@ def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  #
         r01 = h01
         r11 = h11 + mu * b31 * b31
         ok, k0, k1, f0, f1 = _box_qp2(
-            r00, r01, r11, qu0, qu1, umin[0] - u[k, 0], umax[0] - u[k, 0], umin[1] - u[k, 1], umax[1] - u[k, 1]
+            r00,
+            r01,
+            r11,
+            qu0,
+            qu1,
+            umin[0] - u[k, 0],
+            umax[0] - u[k, 0],
+            umin[1] - u[k, 1],
+            umax[1] - u[k, 1],
         )
         if not ok:
             return False, 0.0, 0.0
@@ -358,14 +381,26 @@ def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  #
         m12 = h01 * K02 + h11 * K12 + u12
         m13 = h01 * K03 + h11 * K13 + u13
         v00 = x00 + K00 * m00 + K10 * m10 + u00 * K00 + u10 * K10
-        v01 = x01 + 0.5 * (K00 * m01 + K10 * m11 + u00 * K01 + u10 * K11 + K01 * m00 + K11 * m10 + u01 * K00 + u11 * K10)
-        v02 = x02 + 0.5 * (K00 * m02 + K10 * m12 + u00 * K02 + u10 * K12 + K02 * m00 + K12 * m10 + u02 * K00 + u12 * K10)
-        v03 = x03 + 0.5 * (K00 * m03 + K10 * m13 + u00 * K03 + u10 * K13 + K03 * m00 + K13 * m10 + u03 * K00 + u13 * K10)
+        v01 = x01 + 0.5 * (
+            K00 * m01 + K10 * m11 + u00 * K01 + u10 * K11 + K01 * m00 + K11 * m10 + u01 * K00 + u11 * K10
+        )
+        v02 = x02 + 0.5 * (
+            K00 * m02 + K10 * m12 + u00 * K02 + u10 * K12 + K02 * m00 + K12 * m10 + u02 * K00 + u12 * K10
+        )
+        v03 = x03 + 0.5 * (
+            K00 * m03 + K10 * m13 + u00 * K03 + u10 * K13 + K03 * m00 + K13 * m10 + u03 * K00 + u13 * K10
+        )
         v11 = x11 + K01 * m01 + K11 * m11 + u01 * K01 + u11 * K11
-        v12 = x12 + 0.5 * (K01 * m02 + K11 * m12 + u01 * K02 + u11 * K12 + K02 * m01 + K12 * m11 + u02 * K01 + u12 * K11)
-        v13 = x13 + 0.5 * (K01 * m03 + K11 * m13 + u01 * K03 + u11 * K13 + K03 * m01 + K13 * m11 + u03 * K01 + u13 * K11)
+        v12 = x12 + 0.5 * (
+            K01 * m02 + K11 * m12 + u01 * K02 + u11 * K12 + K02 * m01 + K12 * m11 + u02 * K01 + u12 * K11
+        )
+        v13 = x13 + 0.5 * (
+            K01 * m03 + K11 * m13 + u01 * K03 + u11 * K13 + K03 * m01 + K13 * m11 + u03 * K01 + u13 * K11
+        )
         v22 = x22 + K02 * m02 + K12 * m12 + u02 * K02 + u12 * K12
-        v23 = x23 + 0.5 * (K02 * m03 + K12 * m13 + u02 * K03 + u12 * K13 + K03 * m02 + K13 * m12 + u03 * K02 + u13 * K12)
+        v23 = x23 + 0.5 * (
+            K02 * m03 + K12 * m13 + u02 * K03 + u12 * K13 + K03 * m02 + K13 * m12 + u03 * K02 + u13 * K12
+        )
         v33 = x33 + K03 * m03 + K13 * m13 + u03 * K03 + u13 * K13
     return True, dV1, dV2
 
@@ -481,7 +516,9 @@ def _pursuit_guess(x0, g, umin, umax, L, dt, u):  # pragma: no cover
         u[k, 1] = steer
 
 
-def _solve_problem(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas):  # pragma: no cover
+def _solve_problem(
+    x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+):  # pragma: no cover
     """Solve from ``u``; with ``multi_start`` also from :func:`_pursuit_guess`, keeping the lower cost."""
     J, it, conv = _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alphas)
     if multi_start:
@@ -498,14 +535,18 @@ def _solve_problem(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, 
     return J, it, conv
 
 
-def _solve_batch_serial(x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas):  # pragma: no cover
+def _solve_batch_serial(
+    x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+):  # pragma: no cover
     for b in range(goals.shape[0]):
         costs[b], iters[b], conv[b] = _solve_problem(
             x0s[b], goals[b], us[b], xs[b], q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
         )
 
 
-def _solve_batch_parallel(x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas):  # pragma: no cover
+def _solve_batch_parallel(
+    x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+):  # pragma: no cover
     for b in _prange(goals.shape[0]):
         costs[b], iters[b], conv[b] = _solve_problem(
             x0s[b], goals[b], us[b], xs[b], q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
@@ -532,7 +573,16 @@ def _compile() -> None:
         inline = dict(cache=True, inline="always")
         mod["_step_scalar"] = numba.njit(**inline)(bicycle.step_scalar)
         mod["_derivative_entries"] = numba.njit(**inline)(bicycle.derivative_entries)
-        for name in ("_rollout_cost", "_box_qp2", "_backward", "_forward", "_solve_one", "_pursuit_guess", "_solve_problem", "_solve_batch_serial"):
+        for name in (
+            "_rollout_cost",
+            "_box_qp2",
+            "_backward",
+            "_forward",
+            "_solve_one",
+            "_pursuit_guess",
+            "_solve_problem",
+            "_solve_batch_serial",
+        ):
             mod[name] = numba.njit(cache=True, error_model="numpy")(mod[name])
         mod["_solve_batch_parallel"] = numba.njit(cache=True, error_model="numpy", parallel=True)(
             _solve_batch_parallel
@@ -553,7 +603,9 @@ def prepare_goals(x0: np.ndarray, goals: np.ndarray) -> np.ndarray:
     return g
 
 
-def objective(x0: np.ndarray, goals: np.ndarray, controls: np.ndarray, config: ILQRConfig | None = None) -> np.ndarray:
+def objective(
+    x0: np.ndarray, goals: np.ndarray, controls: np.ndarray, config: ILQRConfig | None = None
+) -> np.ndarray:
     """The objective ``J`` of control sequences on the true dynamics (numpy rollout).
 
     Args:
@@ -662,7 +714,13 @@ def solve(
     )
     elapsed_ms = (time.perf_counter() - t0) * 1e3
     return ILQRSolution(
-        states=xs, controls=us, costs=costs, iterations=iters, converged=conv, goals=g, solve_time_ms=elapsed_ms
+        states=xs,
+        controls=us,
+        costs=costs,
+        iterations=iters,
+        converged=conv,
+        goals=g,
+        solve_time_ms=elapsed_ms,
     )
 
 

@@ -127,7 +127,8 @@ def parse(message_type: type[M], payload: bytes | bytearray | memoryview | M) ->
         return message_type.FromString(bytes(payload))
     except (_ProtoDecodeError, RuntimeError, ValueError, TypeError) as exc:
         raise DecodeError(
-            f"payload ({len(payload)} bytes) is not a valid {message_type.DESCRIPTOR.name}: {exc}", malformed=True
+            f"payload ({len(payload)} bytes) is not a valid {message_type.DESCRIPTOR.name}: {exc}",
+            malformed=True,
         ) from exc
 
 
@@ -408,7 +409,8 @@ def encode_plan(header: header_pb2.Header, plan: Plan) -> plan_pb2.Plan:
 
 _STATE_NAMES = ("x_m", "y_m", "speed_mps", "yaw_rad")
 _SCALAR_NAMES = ("cost", "goal_log_prob", "max_route_offset_m", "score")
-_TRAJ_LENGTHS = tuple((name, 1, "N + 1") for name in _STATE_NAMES) + (
+_TRAJ_LENGTHS = (
+    *((name, 1, "N + 1") for name in _STATE_NAMES),
     ("accel_mps2", 0, "N"),
     ("steer_rad", 0, "N"),
 )
@@ -426,15 +428,20 @@ def decode_plan(payload: bytes | plan_pb2.Plan) -> PlanMessage:
     cands = msg.candidates
     for i, c in enumerate(cands):
         for name, expected, label in _TRAJ_LENGTHS:
-            if len(getattr(c, name)) != n + expected:
+            got = len(getattr(c, name))
+            if got != n + expected:
                 raise DecodeError(
-                    f"Plan.candidates[{i}].{name}: {len(getattr(c, name))} values, expected {label} = {n + expected}"
+                    f"Plan.candidates[{i}].{name}: {got} values, expected {label} = {n + expected}"
                 )
     states = np.array([[c.x_m[:], c.y_m[:], c.speed_mps[:], c.yaw_rad[:]] for c in cands]).transpose(0, 2, 1)
     controls = np.array([[c.accel_mps2[:], c.steer_rad[:]] for c in cands]).transpose(0, 2, 1)
     scalars = np.array([[c.cost, c.goal_log_prob, c.max_route_offset_m, c.score] for c in cands])
     admissible = np.array([c.admissible for c in cands], dtype=bool)
-    for arr, names in ((states, _STATE_NAMES), (controls, ("accel_mps2", "steer_rad")), (scalars, _SCALAR_NAMES)):
+    for arr, names in (
+        (states, _STATE_NAMES),
+        (controls, ("accel_mps2", "steer_rad")),
+        (scalars, _SCALAR_NAMES),
+    ):
         bad = ~np.isfinite(arr)
         if np.any(bad):
             i, *rest = (int(a[0]) for a in np.nonzero(bad))
@@ -580,7 +587,9 @@ class CameraModel:
 _CAMERA_FIELDS = tuple(f.name for f in fields(CameraModel))
 
 
-def encode_camera_info(camera: CameraLike, out: sensors_pb2.CameraInfo | None = None) -> sensors_pb2.CameraInfo:
+def encode_camera_info(
+    camera: CameraLike, out: sensors_pb2.CameraInfo | None = None
+) -> sensors_pb2.CameraInfo:
     """Camera intrinsics and mounting -> ``dgp.v1.CameraInfo``."""
     msg = sensors_pb2.CameraInfo() if out is None else out
     for name in _CAMERA_FIELDS:
@@ -612,7 +621,10 @@ _ENCODINGS = {
 
 
 def encode_image(
-    image_rgb: np.ndarray, encoding: str = "rgb8", out: sensors_pb2.Image | None = None, jpeg_quality: int = 90
+    image_rgb: np.ndarray,
+    encoding: str = "rgb8",
+    out: sensors_pb2.Image | None = None,
+    jpeg_quality: int = 90,
 ) -> sensors_pb2.Image:
     """``(H, W, 3)`` uint8 RGB array -> ``dgp.v1.Image`` as raw rows (``"rgb8"``), PNG or JPEG."""
     img = np.asarray(image_rgb)
@@ -646,7 +658,9 @@ def decode_image(msg: sensors_pb2.Image, where: str = "Image") -> np.ndarray:
         if step < 3 * w:
             raise DecodeError(f"{where}.step_bytes: {step} < 3 * width_px = {3 * w}")
         if len(msg.data) != step * h:
-            raise DecodeError(f"{where}.data: {len(msg.data)} bytes, expected step_bytes * height_px = {step * h}")
+            raise DecodeError(
+                f"{where}.data: {len(msg.data)} bytes, expected step_bytes * height_px = {step * h}"
+            )
         rows = np.frombuffer(msg.data, dtype=np.uint8).reshape(h, step)
         return rows[:, : 3 * w].reshape(h, w, 3)
     if msg.encoding in (sensors_pb2.Image.ENCODING_PNG, sensors_pb2.Image.ENCODING_JPEG):

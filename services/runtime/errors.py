@@ -100,7 +100,9 @@ def make_error(
         vehicle_id: used when ``header`` is ``None``.
         schema_version: schema version stamped when ``header`` is ``None``.
     """
-    err = error_pb2.Error(service=service, code=code, message=message[:MAX_ERROR_MESSAGE_CHARS], key_expr=key_expr)
+    err = error_pb2.Error(
+        service=service, code=code, message=message[:MAX_ERROR_MESSAGE_CHARS], key_expr=key_expr
+    )
     if header is not None:
         err.header.CopyFrom(header)
     else:

@@ -64,7 +64,10 @@ class ServiceMetrics:
             "dgp_messages_received", "Inputs that arrived", ["service", "source"], registry=self.registry
         )
         self._processed = Counter(
-            "dgp_messages_processed", "Inputs that produced outputs", ["service", "source"], registry=self.registry
+            "dgp_messages_processed",
+            "Inputs that produced outputs",
+            ["service", "source"],
+            registry=self.registry,
         )
         self._dropped = Counter(
             "dgp_messages_dropped",

@@ -80,11 +80,13 @@ def validate_id(value: str, what: str = "id") -> str:
     Returns ``value``; raises ``ValueError`` otherwise.
     """
     if not isinstance(value, str) or not _ID_RE.match(value):
-        raise ValueError(f"{what} must be a non-empty string of [A-Za-z0-9_.-] not starting with [_.-], got {value!r}")
+        raise ValueError(
+            f"{what} must be a non-empty string of [A-Za-z0-9_.-] not starting with [_.-], got {value!r}"
+        )
     return value
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Topic:
     """One per-vehicle stream.
 
@@ -97,6 +99,8 @@ class Topic:
         priority: zenoh priority of the samples.
         latest_only: whether a consumer may drop all but the newest unprocessed sample.
         express: send without batching (lower latency for small, frequent messages).
+
+    Topics compare and hash by ``template`` (so ``ERROR("mpc") == ERROR("mpc")``) and can key dicts.
     """
 
     name: str
@@ -111,6 +115,12 @@ class Topic:
     def __post_init__(self) -> None:
         if self.template.count("{vehicle}") != 1 or not self.template.startswith(PREFIX + "/"):
             raise ValueError(f"bad topic template {self.template!r}")
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Topic) and other.template == self.template
+
+    def __hash__(self) -> int:
+        return hash(self.template)
 
     def key(self, vehicle: str) -> str:
         """The key expression of this stream for one vehicle."""
@@ -142,7 +152,11 @@ class Topic:
 
     def publisher_options(self) -> dict[str, object]:
         """Keyword arguments for ``zenoh.Session.declare_publisher`` / ``put`` with this QoS."""
-        return {"congestion_control": self.congestion_control, "priority": self.priority, "express": self.express}
+        return {
+            "congestion_control": self.congestion_control,
+            "priority": self.priority,
+            "express": self.express,
+        }
 
 
 def _stream(name: str, message: type[Message], priority: zenoh.Priority) -> Topic:
@@ -247,7 +261,7 @@ class _AliveKeys:
     def parse(self, key_expr: str | zenoh.KeyExpr) -> tuple[str, str]:
         """``(service, instance)`` of a token key; ``ValueError`` if it is not one."""
         parts = str(key_expr).split("/")
-        head = PREFIX.split("/") + ["alive"]
+        head = [*PREFIX.split("/"), "alive"]
         if len(parts) == len(head) + 2 and parts[: len(head)] == head:
             service, instance = parts[-2:]
             if _ID_RE.match(service) and _ID_RE.match(instance):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.core.bicycle import BicycleParams, jacobians, rollout, step
+from services.core.bicycle import BicycleParams, contracted_hessians_into, jacobians, rollout, step
 
 L = 2.7
 
@@ -33,6 +33,40 @@ def test_jacobians_match_central_differences(seed: int) -> None:
     assert A.shape == (4, 4) and B.shape == (4, 2)
     np.testing.assert_allclose(A, A_fd, atol=1e-8)
     np.testing.assert_allclose(B, B_fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_contracted_hessians_match_differences_of_jacobians(seed: int) -> None:
+    """sum_i lam_i d2 x'_i / dz2 equals the derivative of lam^T [A B] in z = (x, u)."""
+    rng = np.random.default_rng(10 + seed)
+    state = np.array([rng.normal(), rng.normal(), rng.uniform(-2, 15), rng.uniform(-np.pi, np.pi)])
+    control = np.array([rng.uniform(-6, 3), rng.uniform(-0.6, 0.6)])
+    lam = rng.normal(size=4)
+    dt = 0.05
+    Hxx, Hux, Huu = np.empty((4, 4)), np.empty((2, 4)), np.empty((2, 2))
+    contracted_hessians_into(state, control, L, dt, lam, Hxx, Hux, Huu)
+
+    def grad_lam(z: np.ndarray) -> np.ndarray:
+        A, B = jacobians(z[:4], z[4:], L, dt)
+        return np.concatenate([lam @ A, lam @ B])
+
+    H_fd = _central_fd(grad_lam, np.concatenate([state, control]))
+    np.testing.assert_allclose(Hxx, H_fd[:4, :4], atol=1e-7)
+    np.testing.assert_allclose(Hux, H_fd[4:, :4], atol=1e-7)
+    np.testing.assert_allclose(Huu, H_fd[4:, 4:], atol=1e-7)
+
+
+def test_jacobian_sparsity_used_by_the_ilqr_kernel() -> None:
+    """The iLQR backward pass relies on A - I and B being non-zero only at these entries."""
+    rng = np.random.default_rng(5)
+    mask_a = np.zeros((4, 4), bool)
+    mask_a[[0, 0, 1, 1, 3], [2, 3, 2, 3, 2]] = True
+    mask_b = np.zeros((4, 2), bool)
+    mask_b[[2, 3], [0, 1]] = True
+    for _ in range(10):
+        state = np.concatenate([rng.normal(size=2) * 50, [rng.uniform(-5, 20)], [rng.uniform(-4, 4)]])
+        A, B = jacobians(state, np.array([rng.uniform(-6, 3), rng.uniform(-0.6, 0.6)]), L, 0.05)
+        assert np.all((A - np.eye(4))[~mask_a] == 0.0) and np.all(B[~mask_b] == 0.0)
 
 
 def test_step_known_values() -> None:
@@ -74,9 +108,7 @@ def test_constant_steer_converges_to_circle() -> None:
 
 def test_rollout_equals_repeated_step_batched() -> None:
     rng = np.random.default_rng(3)
-    x0 = np.column_stack(
-        [rng.normal(size=(3, 2)) * 10, rng.uniform(0, 12, 3), rng.uniform(-np.pi, np.pi, 3)]
-    )
+    x0 = np.column_stack([rng.normal(size=(3, 2)) * 10, rng.uniform(0, 12, 3), rng.uniform(-np.pi, np.pi, 3)])
     controls = np.column_stack([rng.uniform(-6, 3, 3 * 7), rng.uniform(-0.6, 0.6, 3 * 7)]).reshape(3, 7, 2)
     states = rollout(x0, controls, L, 0.05)
     assert states.shape == (3, 8, 4)

@@ -1,0 +1,147 @@
+"""The ``dgp`` command: one entry point that dispatches to the module doing the work.
+
+Every subcommand imports its target lazily (``importlib``) and passes the remaining arguments
+through, so ``dgp serve mpc --help`` shows the mpc service's own options. A target that does not
+exist yet fails with ``dgp <cmd>: not implemented yet`` and exit status 2.
+
+=====================================  ====================================
+command                                runs ``main(argv)`` of
+=====================================  ====================================
+``dgp serve router``                   ``services.runtime.router``
+``dgp serve <perception|goal-flow|``   ``services.<name>.service``
+``mpc|gateway>``
+``dgp up``                             ``services.runtime.supervisor``
+``dgp bench <name>``                   ``bench.<name>``
+``dgp eval``                           ``clients.harness.eval``
+``dgp collect``                        ``clients.harness.collect``
+``dgp train <perception|goal-flow|``   ``training.<name>``
+``actuation>``
+``dgp predict-goals``                  ``clients.http.cli``
+=====================================  ====================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import re
+import sys
+from collections.abc import Sequence
+
+__all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "main"]
+
+SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "gateway")
+"""What ``dgp serve`` can run."""
+TRAIN_TARGETS = ("perception", "goal-flow", "actuation")
+"""What ``dgp train`` can train."""
+
+_PASS_THROUGH = {
+    "up": ("services.runtime.supervisor", "run the local stack: router + services as supervised processes"),
+    "eval": ("clients.harness.eval", "evaluate an agent on the built-in simulator's suites"),
+    "collect": ("clients.harness.collect", "collect expert demonstrations for training"),
+    "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
+}
+_NAME_RE = re.compile(r"^[a-z][a-z0-9_-]*$")
+
+
+def _module_name(name: str) -> str:
+    return name.replace("-", "_")
+
+
+def target_module(command: str, name: str | None = None) -> str:
+    """Module path that ``dgp <command> [name]`` runs, e.g. ``("serve", "goal-flow")`` ->
+    ``"services.goal_flow.service"``."""
+    if command == "serve":
+        return (
+            "services.runtime.router" if name == "router" else f"services.{_module_name(name or '')}.service"
+        )
+    if command == "bench":
+        return f"bench.{_module_name(name or '')}"
+    if command == "train":
+        return f"training.{_module_name(name or '')}"
+    return _PASS_THROUGH[command][0]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (used for help and for validating the command and target name)."""
+    parser = argparse.ArgumentParser(
+        prog="dgp",
+        description="DGP stack: goal prediction and conformant planning as real-time services over zenoh.",
+        epilog="Arguments after the command (and its target) go to the target; e.g. `dgp serve mpc --help`.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="<command>", required=True)
+    serve = sub.add_parser(
+        "serve",
+        help="run one service (or the zenoh router) in the foreground",
+        description="Run one service, or the zenoh router, until SIGINT/SIGTERM. "
+        "Settings come from DGP_<SERVICE>_* environment variables (see `dgp serve <name> --help`).",
+    )
+    serve.add_argument("name", choices=SERVE_TARGETS, help="what to run")
+    bench = sub.add_parser(
+        "bench",
+        help="run a benchmark (prints and writes JSON)",
+        description="Run bench/<name>.py, e.g. `dgp bench mpc --quick --json results/bench-mpc.json`.",
+    )
+    bench.add_argument("name", help="benchmark name (a module in bench/), e.g. mpc")
+    train = sub.add_parser(
+        "train",
+        help="train one model",
+        description="Train one trainable part; see `dgp train <name> --help`.",
+    )
+    train.add_argument("name", choices=TRAIN_TARGETS, help="what to train")
+    for command, (_module, text) in _PASS_THROUGH.items():
+        sub.add_parser(
+            command, help=text, description=f"{text}. Options: `dgp {command} --help`.", add_help=False
+        )
+    return parser
+
+
+def _not_implemented(label: str, module: str) -> int:
+    print(f"dgp {label}: not implemented yet (module {module} does not exist)", file=sys.stderr)
+    return 2
+
+
+def _dispatch(label: str, module_name: str, argv: list[str]) -> int:
+    try:
+        spec = importlib.util.find_spec(module_name)
+    except ModuleNotFoundError:  # a parent package is missing
+        spec = None
+    if spec is None:
+        return _not_implemented(label, module_name)
+    module = importlib.import_module(module_name)
+    entry = getattr(module, "main", None)
+    if not callable(entry):
+        print(f"dgp {label}: not implemented yet ({module_name} has no main())", file=sys.stderr)
+        return 2
+    result = entry(argv)
+    return int(result) if isinstance(result, int) else 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``dgp`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        if not args or args[0].startswith("-"):
+            parser.parse_args(args[:1])  # prints help / usage error and raises SystemExit
+            return 2
+        command = args[0]
+        takes_name = command in ("serve", "bench", "train")
+        head = args[:2] if takes_name else args[:1]
+        ns = parser.parse_args(head)
+        rest = args[len(head) :]
+        name = getattr(ns, "name", None)
+        if command == "bench" and not _NAME_RE.match(name or ""):
+            parser.error(f"bad benchmark name {name!r}")
+        label = f"{command} {name}" if takes_name else command
+        return _dispatch(label, target_module(command, name), rest)
+    except SystemExit as exc:  # argparse (ours or the target's) exits for --help and usage errors
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""Conformant planner: K goal hypotheses -> K iLQR trajectories -> one choice -> first action.
+
+``Planner.plan`` solves one box-constrained iLQR problem per goal (batched, :mod:`services.mpc.ilqr`)
+from the ego state, measures every candidate's lateral offset from the route (closest-point
+Frenet projection of all ``K * (N + 1)`` states on the route's cubic spline), and chooses.
+
+Choice rule. A candidate is *admissible* when ``max_k |d_k| <= road_half_width_m`` along its
+states (and, with a clearance hook, its clearance is at least ``min_clearance_m``). Among the
+admissible candidates the planner picks the maximiser of::
+
+    score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k|
+
+(``log_prob`` of the goal under the goal model [nats], ``cost`` the iLQR objective, ``d`` in
+metres). If no candidate is admissible it picks the one with the smallest ``max |d|`` and the
+plan says so (``Plan.admissible`` all False).
+
+Warm start. The planner keeps the chosen control sequence of its last plan (one planner per
+vehicle). The next ``plan`` shifts it by one step (drops ``u_0``, repeats the last control)
+and hands it to iLQR as the initial guess for all K problems, so a steady scene converges in
+a few iterations. Without a previous plan (first call, after :meth:`Planner.reset`, or when
+the horizon changed) the solve is cold (iLQR's zero and pure-pursuit starts).
+
+``Planner.act`` maps the chosen trajectory's first control ``[accel_mps2, steer_rad]`` to a
+normalised throttle/brake/steer command with the actuation map.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.core.actuation import ActuationMap
+from services.core.frenet import frenet_to_states
+from services.core.spline import CubicSplinePath
+from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
+from services.mpc import ilqr
+from services.mpc.ilqr import ILQRConfig
+
+__all__ = ["ClearanceFn", "Planner", "PlannerConfig", "goal_set_from_frenet"]
+
+ClearanceFn = Callable[[np.ndarray], np.ndarray]
+"""Obstacle clearance hook: candidate states ``(K, N + 1, 4)`` -> ``(K,)`` clearance [m]
+(e.g. the smallest distance to any obstacle along each candidate)."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner settings.
+
+    Attributes:
+        ilqr: the trajectory optimiser's settings (horizon, weights, control box).
+        w_log_prob: weight of the goal's log-probability in the score [1/nat].
+        w_cost: weight of the iLQR objective in the score.
+        w_route_offset: weight of the mean |lateral offset| from the route [1/m].
+        road_half_width_m: admissible |lateral offset| [m]; ``None`` uses the route's
+            ``road_half_width_m``.
+        clearance_fn: optional obstacle clearance hook (:data:`ClearanceFn`).
+        min_clearance_m: candidates whose clearance is below this [m] are inadmissible.
+        warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
+    """
+
+    ilqr: ILQRConfig = field(default_factory=ILQRConfig)
+    w_log_prob: float = 1.0
+    w_cost: float = 0.1
+    w_route_offset: float = 0.5
+    road_half_width_m: float | None = None
+    clearance_fn: ClearanceFn | None = None
+    min_clearance_m: float = 0.0
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("w_log_prob", "w_cost", "w_route_offset", "min_clearance_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.road_half_width_m is not None and not (
+            math.isfinite(self.road_half_width_m) and self.road_half_width_m > 0.0
+        ):
+            raise ValueError(f"road_half_width_m must be positive, got {self.road_half_width_m}")
+
+
+def goal_set_from_frenet(route: Route, frenet: np.ndarray, log_prob: np.ndarray | None = None) -> GoalSet:
+    """Build a :class:`GoalSet` from Frenet goals ``(K, 4)`` ``[s_m, d_m, speed_mps, dyaw_rad]``.
+
+    The Cartesian goals are ``frenet_to_states`` on the route's cubic spline; ``log_prob``
+    defaults to zeros.
+    """
+    f = np.asarray(frenet, dtype=float).reshape(-1, 4)
+    path = CubicSplinePath(route.waypoints_xy_m)
+    lp = np.zeros(f.shape[0]) if log_prob is None else np.asarray(log_prob, dtype=float)
+    return GoalSet(frenet=f, cartesian=frenet_to_states(path, f), log_prob=lp)
+
+
+class Planner:
+    """Goals -> trajectories -> choice -> control, for one vehicle (it keeps a warm start).
+
+    Args:
+        config: planner settings (default :class:`PlannerConfig`).
+        actuation: the physical -> normalised command map (default ``ActuationMap.default()``,
+            loaded on first use of :meth:`act`).
+
+    >>> import numpy as np
+    >>> from services.core.types import EgoState, GoalSet, Route
+    >>> route = Route(np.column_stack([np.arange(0.0, 40.0, 2.0), np.zeros(20)]))
+    >>> goals = GoalSet(frenet=np.zeros((2, 4)), cartesian=[[12.0, 0.0, 6.0, 0.0], [12.0, 9.0, 6.0, 0.0]],
+    ...                 log_prob=[0.0, 0.0])
+    >>> plan = Planner().plan(EgoState(0.0, 0.0, 6.0, 0.0), route, goals)
+    >>> plan.chosen, plan.admissible.tolist()
+    (0, [True, False])
+    """
+
+    def __init__(self, config: PlannerConfig | None = None, actuation: ActuationMap | None = None) -> None:
+        self.config = config or PlannerConfig()
+        self._actuation = actuation
+        self._previous_controls: np.ndarray | None = None
+        self._path: CubicSplinePath | None = None
+        self._path_waypoints: np.ndarray | None = None
+
+    @property
+    def actuation(self) -> ActuationMap:
+        """The actuation map in use."""
+        if self._actuation is None:
+            self._actuation = ActuationMap.default()
+        return self._actuation
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. at a new episode)."""
+        self._previous_controls = None
+
+    def warm_start_controls(self) -> np.ndarray | None:
+        """The initial guess the next :meth:`plan` will use, ``(N, 2)``, or None for a cold start."""
+        prev = self._previous_controls
+        if not self.config.warm_start or prev is None or prev.shape[0] != self.config.ilqr.horizon:
+            return None
+        return np.concatenate([prev[1:], prev[-1:]], axis=0)
+
+    def _route_path(self, route: Route) -> CubicSplinePath:
+        wp = route.waypoints_xy_m
+        if self._path is None or self._path_waypoints is None or not np.array_equal(wp, self._path_waypoints):
+            self._path = CubicSplinePath(wp)
+            self._path_waypoints = wp.copy()
+        return self._path
+
+    def plan(self, ego: EgoState, route: Route, goals: GoalSet) -> Plan:
+        """Solve for every goal, score the candidates and choose one (see the module docstring).
+
+        Raises:
+            ValueError: for an empty goal set or non-finite ego state / goals.
+        """
+        cfg = self.config
+        if len(goals) == 0:
+            raise ValueError("goal set is empty")
+        x0 = ego.as_array()
+        sol = ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
+
+        k = sol.states.shape[0]
+        path = self._route_path(route)
+        _, d = path.to_frenet(sol.states[..., :2])
+        abs_d = np.abs(d.reshape(k, -1))
+        max_offset = abs_d.max(axis=1)
+        mean_offset = abs_d.mean(axis=1)
+        half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
+        admissible = max_offset <= half_width
+        if cfg.clearance_fn is not None:
+            clearance = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
+            if clearance.shape != (k,):
+                raise ValueError(f"clearance_fn must return shape ({k},), got {clearance.shape}")
+            admissible &= clearance >= cfg.min_clearance_m
+        scores = cfg.w_log_prob * goals.log_prob - cfg.w_cost * sol.costs - cfg.w_route_offset * mean_offset
+        if admissible.any():
+            chosen = int(np.argmax(np.where(admissible, scores, -np.inf)))
+        else:
+            chosen = int(np.argmin(max_offset))
+
+        self._previous_controls = sol.controls[chosen].copy()
+        return Plan(
+            states=sol.states,
+            controls=sol.controls,
+            costs=sol.costs,
+            goal_log_prob=goals.log_prob,
+            max_route_offset_m=max_offset,
+            admissible=admissible,
+            chosen=chosen,
+            iterations=int(sol.iterations.max()),
+            converged=bool(sol.converged.all()),
+            solve_time_ms=sol.solve_time_ms,
+            dt_s=cfg.ilqr.dt_s,
+            scores=scores,
+        )
+
+    def act(self, plan: Plan, speed_mps: float) -> tuple[NormalisedControl, float, float]:
+        """The chosen trajectory's first control as ``(normalised command, accel_mps2, steer_rad)``.
+
+        ``speed_mps`` is the ego's current speed (the actuation map depends on it).
+        """
+        accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
+        return self.actuation.to_normalised(accel, steer, speed_mps), accel, steer

@@ -1,0 +1,236 @@
+"""``dgp serve mpc``: the conformant planner as a service.
+
+Subscribes to ``GOALS`` (every vehicle, or ``DGP_MPC_VEHICLE``), and for each goal set runs
+``Planner.plan`` + ``Planner.act`` with one :class:`~services.mpc.planner.Planner` per vehicle
+(warm-started from its previous plan; reset when the header's ``episode_id`` changes), then
+publishes ``CONTROL`` (first) and ``PLAN`` for that vehicle with the goal set's sequence number.
+``RPC("mpc")`` takes a ``GoalSet`` and replies a ``PlannerOutput`` (control + plan) without
+publishing. Bad input becomes an ``Error`` on ``ERROR("mpc")``; the service keeps serving. The
+solver is compiled and run once (warm-up) before the liveliness token ``ALIVE("mpc", <instance>)``
+is declared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import sys
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from google.protobuf.message import Message
+
+from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
+from services.runtime import codec
+from services.runtime.loop import ServiceSpec, run_service
+from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.topics import CONTROL, GOALS, PLAN, Topic
+
+if TYPE_CHECKING:
+    from services.core.actuation import ActuationMap
+    from services.mpc.planner import Planner, PlannerConfig
+
+__all__ = ["SERVICE", "MpcResult", "VehiclePlanners", "build_spec", "warmup_goal_set", "main"]
+
+SERVICE = "mpc"
+"""Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_MPC_`` env prefix)."""
+
+log = logging.getLogger("dgp.mpc")
+
+
+@dataclass(frozen=True)
+class MpcResult:
+    """What one planning step produced.
+
+    Attributes:
+        plan: candidates and choice.
+        control: normalised command of the chosen trajectory's first step.
+        accel_mps2: its physical acceleration [m/s^2].
+        steer_rad: its physical steering angle [rad].
+    """
+
+    plan: Plan
+    control: NormalisedControl
+    accel_mps2: float
+    steer_rad: float
+
+
+class VehiclePlanners:
+    """One planner per vehicle (warm starts are per vehicle), reset on a new episode.
+
+    Args:
+        config: planner settings (default ``PlannerConfig()``).
+        factory: makes a planner, ``factory() -> Planner``; default
+            ``Planner(config, actuation=<one shared ActuationMap.default()>)``.
+        max_vehicles: planners kept; the least recently used is forgotten beyond it.
+    """
+
+    def __init__(
+        self,
+        config: PlannerConfig | None = None,
+        *,
+        factory: Callable[[], Planner] | None = None,
+        max_vehicles: int = 64,
+    ) -> None:
+        self._factory = factory
+        self._config = config
+        self._actuation: ActuationMap | None = None
+        self._max = max_vehicles
+        self._planners: collections.OrderedDict[str, tuple[str, Planner]] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def _make(self) -> Planner:
+        if self._factory is not None:
+            return self._factory()
+        from services.core.actuation import ActuationMap
+        from services.mpc.planner import Planner
+
+        if self._actuation is None:
+            self._actuation = ActuationMap.default()
+        return Planner(self._config, actuation=self._actuation)
+
+    def get(self, vehicle: str, episode: str) -> Planner:
+        """The planner of ``vehicle``, reset first if ``episode`` differs from its last one."""
+        with self._lock:
+            entry = self._planners.get(vehicle)
+            if entry is None:
+                planner = self._make()
+                log.info("new planner for vehicle %r (episode %r)", vehicle, episode)
+            else:
+                last_episode, planner = entry
+                if last_episode != episode:
+                    planner.reset()
+                    log.info("vehicle %r: new episode %r, planner reset", vehicle, episode)
+            self._planners[vehicle] = (episode, planner)
+            self._planners.move_to_end(vehicle)
+            while len(self._planners) > self._max:
+                self._planners.popitem(last=False)
+            return planner
+
+    def forget(self, vehicle: str) -> None:
+        """Drop the planner of ``vehicle``."""
+        with self._lock:
+            self._planners.pop(vehicle, None)
+
+    def __len__(self) -> int:
+        return len(self._planners)
+
+    def compute(self, msg: codec.GoalSetMessage) -> MpcResult:
+        """Plan for one decoded goal set and pick the first action."""
+        planner = self.get(msg.header.vehicle_id, msg.header.episode_id)
+        plan = planner.plan(msg.ego, msg.route, msg.goals)
+        control, accel, steer = planner.act(plan, msg.ego.speed_mps)
+        return MpcResult(plan=plan, control=control, accel_mps2=float(accel), steer_rad=float(steer))
+
+
+def _encode(msg: codec.GoalSetMessage, result: MpcResult) -> dict[Topic, Message]:
+    return {
+        CONTROL: codec.encode_control(
+            msg.header, result.control, accel_mps2=result.accel_mps2, steer_rad=result.steer_rad
+        ),
+        PLAN: codec.encode_plan(msg.header, result.plan),
+    }
+
+
+def _reply(messages: Mapping[Topic, Message]) -> Message:
+    return codec.encode_planner_output(messages[CONTROL], messages[PLAN])
+
+
+def warmup_goal_set(vehicle: str = "warmup", k: int = 8) -> bytes:
+    """A valid serialized ``GoalSet``: a straight 40 m route along +x, ego at 5 m/s, ``k`` goals
+    12 m ahead spread over +-1.5 m laterally."""
+    route = Route(np.column_stack([np.arange(0.0, 40.0, 2.0), np.zeros(20)]), road_half_width_m=3.5)
+    d = np.linspace(-1.5, 1.5, k)
+    frenet = np.column_stack([np.full(k, 12.0), d, np.full(k, 5.0), np.zeros(k)])
+    cartesian = np.column_stack([np.full(k, 12.0), d, np.full(k, 5.0), np.zeros(k)])
+    goals = GoalSet(frenet=frenet, cartesian=cartesian, log_prob=np.zeros(k))
+    header = codec.make_header(vehicle, episode_id="warmup")
+    return codec.encode_goal_set(header, goals, route, EgoState(0.0, 0.0, 5.0, 0.0)).SerializeToString()
+
+
+def build_spec(planners: VehiclePlanners | None = None) -> ServiceSpec:
+    """The mpc :class:`~services.runtime.loop.ServiceSpec` (GOALS -> CONTROL + PLAN, RPC -> PlannerOutput)."""
+    planners = planners or VehiclePlanners()
+
+    def warmup() -> None:
+        # Compile the solver and load the actuation map, end to end through the codec.
+        msg = codec.decode_goal_set(warmup_goal_set())
+        for _ in range(2):  # cold start, then warm start
+            _encode(msg, planners.compute(msg))
+        planners.forget(msg.header.vehicle_id)
+
+    return ServiceSpec(
+        name=SERVICE,
+        input=GOALS,
+        outputs=(CONTROL, PLAN),
+        decode=codec.decode_goal_set,
+        compute=planners.compute,
+        encode=_encode,
+        reply=_reply,
+        warmup=warmup,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the mpc service until SIGINT/SIGTERM; returns the exit status."""
+    p = env_prefix(SERVICE)
+    parser = argparse.ArgumentParser(
+        prog="dgp serve mpc",
+        description=(
+            "The conformant planner service. Subscribes to dgp/v1/<vehicle>/goals, plans with one\n"
+            "warm-started iLQR planner per vehicle, publishes dgp/v1/<vehicle>/control and .../plan\n"
+            "(same sequence number as the goal set), serves request/reply on dgp/v1/rpc/mpc\n"
+            "(GoalSet -> PlannerOutput), reports bad input on dgp/v1/<vehicle>/error/mpc and declares\n"
+            "dgp/v1/alive/mpc/<instance> once warmed up."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "environment (flags win):\n"
+            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
+            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
+            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
+            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
+            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
+            f"  {p}METRICS_PORT    Prometheus exporter port on 127.0.0.1, 0 = off (default 0)\n"
+            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
+        ),
+    )
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
+    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
+    parser.add_argument("--instance-id", help="liveliness instance name")
+    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
+    parser.add_argument("--log-level", help="logging level")
+    args = parser.parse_args(argv)
+    overrides = {
+        key: value
+        for key, value in (
+            ("zenoh_connect", args.connect),
+            ("vehicle", args.vehicle),
+            ("instance_id", args.instance_id),
+            ("metrics_port", args.metrics_port),
+            ("log_level", args.log_level),
+        )
+        if value is not None
+    }
+    try:
+        settings = load_settings(SERVICE, ServiceSettings, **overrides)
+    except ValueError as exc:
+        print(f"dgp serve mpc: bad settings: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log.info(
+        "mpc starting: connect %s, vehicle %r, instance %r, metrics port %d",
+        ",".join(settings.zenoh_connect),
+        settings.vehicle,
+        settings.instance_id,
+        settings.metrics_port,
+    )
+    return run_service(build_spec(), settings)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

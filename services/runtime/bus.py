@@ -1,0 +1,105 @@
+"""Zenoh session factory.
+
+* ``router`` mode listens on ``settings.zenoh_listen`` (default ``tcp/127.0.0.1:7447``) and
+  connects to ``zenoh_connect`` if given (router-to-router);
+* ``client`` mode connects to the explicit ``zenoh_connect`` endpoints (a router) and retries
+  for ``connect_timeout_s`` before failing;
+* multicast scouting is always off: nothing is discovered that was not configured.
+
+Always close sessions (``with open_session(...) as s:`` or ``s.close()``): a process that exits
+with an open zenoh session holding Python callbacks can hang in interpreter shutdown.
+
+>>> config = zenoh_config(mode="client", connect=["tcp/127.0.0.1:7447"])
+>>> config.get_json("mode")
+'client'
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+
+import zenoh
+
+from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, ServiceSettings
+
+__all__ = ["zenoh_config", "config_from_settings", "open_session", "open_router", "BusError"]
+
+log = logging.getLogger(__name__)
+
+
+class BusError(RuntimeError):
+    """The zenoh session could not be configured or opened."""
+
+
+def zenoh_config(
+    *,
+    mode: str = "client",
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    connect_timeout_s: float = 10.0,
+    timestamping: bool = False,
+) -> zenoh.Config:
+    """A zenoh ``Config`` with explicit endpoints and multicast scouting off.
+
+    Args:
+        mode: ``"client"``, ``"peer"`` or ``"router"``.
+        connect: endpoints to connect to (required in client mode).
+        listen: endpoints to listen on (router mode default: ``tcp/127.0.0.1:7447``).
+        connect_timeout_s: how long to retry the connect endpoints before ``open`` fails [s];
+            negative retries forever.
+        timestamping: stamp every publication with a zenoh HLC timestamp (not needed by the
+            pipeline, which carries its own timings).
+    """
+    if mode not in ("client", "peer", "router"):
+        raise BusError(f"zenoh mode must be client, peer or router, got {mode!r}")
+    if mode == "client" and not connect:
+        raise BusError("client mode needs at least one connect endpoint (e.g. tcp/127.0.0.1:7447)")
+    if mode == "router" and not listen:
+        listen = [DEFAULT_ROUTER_ENDPOINT]
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen or mode != "router":
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    timeout_ms = -1 if connect_timeout_s < 0 else int(connect_timeout_s * 1000)
+    config.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
+    # A client without its router is useless: fail open() after the timeout. Routers and peers
+    # keep retrying their connect endpoints in the background.
+    config.insert_json5("connect/exit_on_failure", json.dumps(mode == "client"))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("timestamping/enabled", json.dumps(bool(timestamping)))
+    return config
+
+
+def config_from_settings(settings: ServiceSettings, *, connect_timeout_s: float = 10.0) -> zenoh.Config:
+    """The zenoh ``Config`` described by a service's settings."""
+    return zenoh_config(
+        mode=settings.zenoh_mode,
+        connect=settings.zenoh_connect,
+        listen=settings.zenoh_listen,
+        connect_timeout_s=connect_timeout_s,
+    )
+
+
+def open_session(settings: ServiceSettings, *, connect_timeout_s: float = 10.0) -> zenoh.Session:
+    """Open the zenoh session described by ``settings``; raises :class:`BusError` on failure."""
+    config = config_from_settings(settings, connect_timeout_s=connect_timeout_s)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        where = settings.zenoh_listen if settings.zenoh_mode == "router" else settings.zenoh_connect
+        raise BusError(f"cannot open zenoh {settings.zenoh_mode} session on {where}: {exc}") from exc
+    log.debug("zenoh %s session %s open", settings.zenoh_mode, session.zid())
+    return session
+
+
+def open_router(
+    listen: Sequence[str] = (DEFAULT_ROUTER_ENDPOINT,), connect: Sequence[str] = ()
+) -> zenoh.Session:
+    """Open a zenoh session in router mode listening on ``listen``."""
+    try:
+        return zenoh.open(zenoh_config(mode="router", listen=listen, connect=connect, connect_timeout_s=-1))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot start zenoh router on {list(listen)}: {exc}") from exc

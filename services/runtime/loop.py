@@ -1,0 +1,586 @@
+"""The latest-only receive -> compute -> publish loop every service runs.
+
+A service is a :class:`ServiceSpec`: its input topic, ``decode`` (bytes -> typed input),
+``compute`` (typed input -> result), ``encode`` (input, result -> one message per output
+topic) and, for request/reply, how to build the reply. The shell does the rest:
+
+* **latest-only intake**: the zenoh callback (:meth:`ServiceLoop.offer`) keeps only the newest
+  unprocessed sample per vehicle; a sample replaced before the worker took it is counted as
+  dropped. Vehicles are served in the order they first became pending (no starvation).
+* **one worker thread** decodes, computes, encodes and publishes. Queries on ``RPC(name)`` go
+  through the same worker (before stream samples; bounded queue, ``CODE_OVERLOADED`` when
+  full), so ``compute`` never runs concurrently and may keep per-vehicle state. Queries are
+  answered by reply only (nothing is published).
+* **headers**: every output gets the input's header (vehicle, episode, sequence, sim time,
+  earlier timings) plus this service's :class:`StageTiming` entries ``<name>/transport``
+  (input send -> arrival), ``<name>/queue``, ``<name>/decode``, ``<name>/compute``,
+  ``<name>/encode``; ``send_time_unix_s`` is stamped just before serialization.
+* **errors**: any exception in decode/compute/encode becomes an ``Error`` published on
+  ``ERROR(name)`` for the vehicle (and ``reply_err`` with the ``Error`` bytes for a query); the
+  loop goes on.
+
+:class:`ServiceLoop` is transport-free (``publish(topic, key, payload)`` is injected), so it is
+unit-testable; :class:`Service` wires it to zenoh with settings, metrics, liveliness and signal
+handling, and :func:`run_service` is the one call a ``service.py`` ``main`` needs.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
+
+import zenoh
+from google.protobuf.message import Message
+
+from protos.dgp.v1 import header_pb2
+from services.runtime import errors as _errors
+from services.runtime.codec import SCHEMA_VERSION
+from services.runtime.topics import ERROR, RPC, Topic
+
+__all__ = [
+    "HasHeader",
+    "ServiceSpec",
+    "Publish",
+    "ServiceLoop",
+    "ZenohPublisher",
+    "Service",
+    "run_service",
+]
+
+log = logging.getLogger(__name__)
+
+
+class HasHeader(Protocol):
+    """A decoded input: anything with a protobuf ``header`` (all ``codec.*Message`` classes)."""
+
+    header: header_pb2.Header
+
+
+InT = TypeVar("InT", bound=HasHeader)
+OutT = TypeVar("OutT")
+
+Publish = Callable[[Topic, str, bytes], None]
+"""``publish(topic, key_expr, payload)``: send one serialized message."""
+
+
+@dataclass(frozen=True)
+class ServiceSpec(Generic[InT, OutT]):
+    """Everything service-specific the shell needs.
+
+    Attributes:
+        name: service name (``"mpc"``): metrics label, stage prefix, ``ERROR``/``RPC``/``ALIVE`` keys.
+        input: topic subscribed to (for every vehicle, or the one in the settings).
+        outputs: topics ``encode`` returns messages for.
+        decode: payload bytes -> typed input with a ``header``; raise ``DecodeError`` on bad input.
+        compute: typed input -> result. May keep state per ``input.header.vehicle_id``.
+        encode: ``(input, result)`` -> ``{topic: message}``, one message (with a ``header``
+            field) per output topic; headers are overwritten by the shell.
+        reply: builds the RPC reply from the encoded (header-stamped) outputs; ``None`` replies
+            the single output message (only valid with one output).
+        rpc: whether to serve ``RPC(name)``.
+        warmup: called once before the service subscribes and declares itself alive (e.g. to
+            compile a solver).
+    """
+
+    name: str
+    input: Topic
+    outputs: tuple[Topic, ...]
+    decode: Callable[[bytes], InT]
+    compute: Callable[[InT], OutT]
+    encode: Callable[[InT, OutT], Mapping[Topic, Message]]
+    reply: Callable[[Mapping[Topic, Message]], Message] | None = None
+    rpc: bool = True
+    warmup: Callable[[], None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.rpc and self.reply is None and len(self.outputs) != 1:
+            raise ValueError(f"{self.name}: a reply builder is needed with {len(self.outputs)} outputs")
+
+
+@dataclass
+class _StreamItem:
+    key_expr: str
+    payload: bytes
+    arrival_unix_s: float
+
+
+@dataclass
+class _QueryItem:
+    key_expr: str
+    payload: bytes
+    arrival_unix_s: float
+    reply: Callable[[bytes], None]
+    reply_err: Callable[[bytes], None]
+    finish: Callable[[], None] | None
+
+
+class ServiceLoop(Generic[InT, OutT]):
+    """Latest-only intake + one worker; transport-free.
+
+    Args:
+        spec: the service.
+        publish: sends one serialized message (see :data:`Publish`).
+        metrics: counters/histograms (``services.runtime.metrics.ServiceMetrics``); optional.
+        max_queries: bound of the query queue; a query beyond it is refused with ``CODE_OVERLOADED``.
+        clock: wall clock [s since the Unix epoch] (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        spec: ServiceSpec[InT, OutT],
+        publish: Publish,
+        metrics: Any | None = None,
+        *,
+        max_queries: int = 32,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.spec = spec
+        self._publish = publish
+        self.metrics = metrics
+        self._clock = clock
+        self._max_queries = max_queries
+        self._error_topic = ERROR(spec.name)
+        self._lock = threading.Condition()
+        self._pending: collections.OrderedDict[str, _StreamItem] = collections.OrderedDict()
+        self._queries: collections.deque[_QueryItem] = collections.deque()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._errors_logged = 0
+
+    # ------------------------------------------------------------------ intake (any thread)
+
+    def offer(self, key_expr: str, payload: bytes) -> None:
+        """Take one stream sample; replaces (and counts as dropped) an unprocessed older one of
+        the same vehicle."""
+        now = self._clock()
+        try:
+            vehicle = self.spec.input.vehicle_of(key_expr)
+        except ValueError:
+            vehicle = key_expr
+        self._count("received", "stream")
+        with self._lock:
+            item = self._pending.get(vehicle)
+            if item is not None:
+                item.key_expr, item.payload, item.arrival_unix_s = key_expr, payload, now
+                self._count("dropped", "stream")
+            else:
+                self._pending[vehicle] = _StreamItem(key_expr, payload, now)
+            self._lock.notify()
+
+    def offer_query(
+        self,
+        payload: bytes,
+        reply: Callable[[bytes], None],
+        reply_err: Callable[[bytes], None],
+        *,
+        key_expr: str = "",
+        finish: Callable[[], None] | None = None,
+    ) -> None:
+        """Queue one query; ``reply``/``reply_err`` send the answer, ``finish`` ends the query."""
+        item = _QueryItem(
+            key_expr or RPC(self.spec.name).key, payload, self._clock(), reply, reply_err, finish
+        )
+        self._count("received", "rpc")
+        with self._lock:
+            if len(self._queries) < self._max_queries:
+                self._queries.append(item)
+                self._lock.notify()
+                return
+        self._count("dropped", "rpc")
+        err = _errors.make_error(
+            self.spec.name,
+            _errors.OverloadedError.code,
+            f"{self.spec.name}: query queue full ({self._max_queries})",
+            key_expr=item.key_expr,
+        )
+        self._count_error(err.code)
+        self._answer_query(item, None, err.SerializeToString())
+
+    def pending(self) -> int:
+        """Number of stream samples and queries waiting for the worker."""
+        with self._lock:
+            return len(self._pending) + len(self._queries)
+
+    # ------------------------------------------------------------------ worker
+
+    def process_once(self, timeout_s: float = 0.0) -> bool:
+        """Process one waiting query or sample (waiting up to ``timeout_s``); ``False`` if none."""
+        with self._lock:
+            if not self._queries and not self._pending:
+                self._lock.wait_for(
+                    lambda: self._queries or self._pending or self._stop.is_set(), timeout=timeout_s
+                )
+            if self._queries:
+                item: _StreamItem | _QueryItem = self._queries.popleft()
+            elif self._pending:
+                _vehicle, item = self._pending.popitem(last=False)
+            else:
+                return False
+        try:
+            if isinstance(item, _QueryItem):
+                self._handle_query(item)
+            else:
+                self._handle_stream(item)
+        except Exception:  # the loop must survive anything, including a broken transport
+            log.exception("%s: unexpected failure while handling %s", self.spec.name, item.key_expr)
+        return True
+
+    def start(self) -> None:
+        """Run the worker in a daemon thread until :meth:`stop`."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"{self.spec.name}-worker", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the worker (after the item it is processing) and end waiting queries."""
+        self._stop.set()
+        with self._lock:
+            self._lock.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        with self._lock:
+            queries, self._queries = list(self._queries), collections.deque()
+        for q in queries:
+            self._finish(q)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.process_once(timeout_s=0.5)
+
+    # ------------------------------------------------------------------ processing
+
+    def _process(
+        self, payload: bytes, arrival_unix_s: float, expected_vehicle: str | None = None
+    ) -> tuple[InT, dict[Topic, Message]]:
+        """decode -> compute -> encode -> stamp headers; exceptions propagate (with the input
+        attached as ``exc.dgp_input`` once decoded)."""
+        name = self.spec.name
+        t_start = self._clock()
+        inp = self.spec.decode(payload)
+        t_decoded = self._clock()
+        try:
+            if expected_vehicle is not None and inp.header.vehicle_id != expected_vehicle:
+                raise _errors.DecodeError(
+                    f"header.vehicle_id {inp.header.vehicle_id!r} does not match the key's vehicle "
+                    f"{expected_vehicle!r}"
+                )
+            out = self.spec.compute(inp)
+            t_computed = self._clock()
+            messages = dict(self.spec.encode(inp, out))
+            t_encoded = self._clock()
+        except Exception as exc:
+            exc.dgp_input = inp  # type: ignore[attr-defined]
+            raise
+        missing = [t.name for t in self.spec.outputs if t not in messages]
+        if missing:
+            raise RuntimeError(f"{name}: encode returned no message for {missing}")
+        header = header_pb2.Header()
+        header.CopyFrom(inp.header)
+        header.schema_version = SCHEMA_VERSION
+        sent = inp.header.send_time_unix_s
+        stages = [
+            ("transport", sent, arrival_unix_s),
+            ("queue", arrival_unix_s, t_start),
+            ("decode", t_start, t_decoded),
+            ("compute", t_decoded, t_computed),
+            ("encode", t_computed, t_encoded),
+        ]
+        for stage, start, end in stages:
+            if stage == "transport" and sent <= 0.0:
+                continue
+            header.timings.add(stage=f"{name}/{stage}", start_unix_s=start, duration_ms=(end - start) * 1e3)
+            self._observe(stage, end - start)
+        self._observe("total", t_encoded - arrival_unix_s)
+        now = self._clock()
+        header.send_time_unix_s = now
+        for msg in messages.values():
+            msg.header.CopyFrom(header)  # type: ignore[attr-defined]
+        return inp, messages
+
+    def _handle_stream(self, item: _StreamItem) -> None:
+        vehicle_of_key = self._vehicle_of_key(item.key_expr)
+        try:
+            inp, messages = self._process(item.payload, item.arrival_unix_s, vehicle_of_key)
+        except Exception as exc:
+            self._report(exc, item.key_expr, vehicle=vehicle_of_key)
+            return
+        vehicle = inp.header.vehicle_id
+        for topic in self.spec.outputs:
+            self._publish(topic, topic.key(vehicle), messages[topic].SerializeToString())
+        self._count("processed", "stream")
+
+    def _handle_query(self, item: _QueryItem) -> None:
+        try:
+            _inp, messages = self._process(item.payload, item.arrival_unix_s)
+            if self.spec.reply is not None:
+                reply = self.spec.reply(messages)
+            else:
+                (reply,) = messages.values()
+        except Exception as exc:
+            inp = getattr(exc, "dgp_input", None)
+            vehicle = inp.header.vehicle_id if inp is not None else None
+            err = self._report(exc, item.key_expr, vehicle=vehicle)
+            self._answer_query(item, None, err.SerializeToString())
+            return
+        self._answer_query(item, reply.SerializeToString(), None)
+        self._count("processed", "rpc")
+
+    def _answer_query(self, item: _QueryItem, ok: bytes | None, err: bytes | None) -> None:
+        try:
+            if ok is not None:
+                item.reply(ok)
+            else:
+                item.reply_err(err or b"")
+        except Exception:
+            log.exception("%s: cannot answer query on %s", self.spec.name, item.key_expr)
+        finally:
+            self._finish(item)
+
+    @staticmethod
+    def _finish(item: _QueryItem) -> None:
+        if item.finish is not None:
+            try:
+                item.finish()
+            except Exception:
+                log.debug("query finish failed", exc_info=True)
+
+    def _vehicle_of_key(self, key_expr: str) -> str | None:
+        try:
+            return self.spec.input.vehicle_of(key_expr)
+        except ValueError:
+            return None
+
+    def _report(self, exc: Exception, key_expr: str, vehicle: str | None) -> Any:
+        """Build the ``Error`` for ``exc``, publish it for ``vehicle`` (if known), count and log it."""
+        code = _errors.error_code_of(exc)
+        inp = getattr(exc, "dgp_input", None)
+        text = str(exc) or type(exc).__name__
+        if not isinstance(exc, _errors.ServiceError):
+            text = f"{type(exc).__name__}: {text}"
+        err = _errors.make_error(
+            self.spec.name,
+            code,
+            text,
+            key_expr=key_expr,
+            header=inp.header if inp is not None else None,
+            vehicle_id=vehicle or "",
+        )
+        self._count_error(code)
+        self._errors_logged += 1
+        if self._errors_logged <= 20 or self._errors_logged % 100 == 0:
+            level = logging.ERROR if code == _errors.ServiceError.code else logging.WARNING
+            log.log(
+                level,
+                "%s: %s on %s: %s (error #%d)",
+                self.spec.name,
+                _errors.code_name(code),
+                key_expr,
+                text,
+                self._errors_logged,
+                exc_info=exc if level == logging.ERROR else None,
+            )
+        if vehicle:
+            try:
+                self._publish(self._error_topic, self._error_topic.key(vehicle), err.SerializeToString())
+            except Exception:
+                log.exception("%s: cannot publish error report", self.spec.name)
+        return err
+
+    # ------------------------------------------------------------------ metrics
+
+    def _count(self, what: str, source: str) -> None:
+        if self.metrics is not None:
+            getattr(self.metrics, what)(source)
+
+    def _count_error(self, code: int) -> None:
+        if self.metrics is not None:
+            self.metrics.error(_errors.code_name(code))
+
+    def _observe(self, stage: str, seconds: float) -> None:
+        if self.metrics is not None:
+            self.metrics.stage(stage, seconds)
+
+
+class ZenohPublisher:
+    """:data:`Publish` over a zenoh session: one declared publisher per key, with the topic's QoS
+    and encoding ``application/protobuf;<message full name>``."""
+
+    def __init__(self, session: zenoh.Session, max_publishers: int = 512) -> None:
+        self._session = session
+        self._max = max_publishers
+        self._publishers: collections.OrderedDict[str, zenoh.Publisher] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def __call__(self, topic: Topic, key_expr: str, payload: bytes) -> None:
+        with self._lock:
+            pub = self._publishers.get(key_expr)
+            if pub is None:
+                encoding = zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(topic.message.DESCRIPTOR.full_name)
+                pub = self._session.declare_publisher(
+                    key_expr, encoding=encoding, **topic.publisher_options()
+                )
+                self._publishers[key_expr] = pub
+                if len(self._publishers) > self._max:
+                    _key, old = self._publishers.popitem(last=False)
+                    old.undeclare()
+            else:
+                self._publishers.move_to_end(key_expr)
+        pub.put(payload)
+
+    def close(self) -> None:
+        """Undeclare every publisher."""
+        with self._lock:
+            pubs, self._publishers = list(self._publishers.values()), collections.OrderedDict()
+        for pub in pubs:
+            with contextlib.suppress(zenoh.ZError):
+                pub.undeclare()
+
+
+class Service(Generic[InT, OutT]):
+    """A :class:`ServiceSpec` running on zenoh.
+
+    ``start()``: open the session (unless one is given), start the metrics exporter, run
+    ``spec.warmup``, start the worker, subscribe to ``spec.input`` for ``settings.vehicle``,
+    declare the ``RPC(name)`` queryable, then the liveliness token ``ALIVE(name, instance_id)``.
+    ``stop()`` undoes it in reverse order and closes the session it opened.
+
+    Args:
+        spec: the service.
+        settings: a ``services.runtime.settings.ServiceSettings``.
+        session: an open session to use (not closed by :meth:`stop`); ``None`` opens one.
+    """
+
+    def __init__(
+        self, spec: ServiceSpec[InT, OutT], settings: Any, *, session: zenoh.Session | None = None
+    ) -> None:
+        from services.runtime.metrics import ServiceMetrics
+
+        self.spec = spec
+        self.settings = settings
+        self.metrics = ServiceMetrics(spec.name)
+        self._own_session = session is None
+        self.session = session
+        self.loop: ServiceLoop[InT, OutT] | None = None
+        self._publisher: ZenohPublisher | None = None
+        self._declared: list[Any] = []
+        self._started = False
+
+    def start(self) -> Service[InT, OutT]:
+        """Bring the service up (see the class docstring); returns ``self``."""
+        from services.runtime.bus import open_session
+        from services.runtime.liveliness import declare_alive
+
+        if self._started:
+            return self
+        try:
+            if self.session is None:
+                self.session = open_session(self.settings)
+            self.metrics.serve(self.settings.metrics_port)
+            if self.spec.warmup is not None:
+                t0 = time.perf_counter()
+                self.spec.warmup()
+                log.info("%s: warm-up done in %.2f s", self.spec.name, time.perf_counter() - t0)
+            self._publisher = ZenohPublisher(self.session)
+            self.loop = ServiceLoop(self.spec, self._publisher, self.metrics)
+            self.loop.start()
+            loop = self.loop
+            self._declared.append(
+                self.session.declare_subscriber(
+                    self.spec.input.wildcard(self.settings.vehicle),
+                    lambda sample: loop.offer(str(sample.key_expr), sample.payload.to_bytes()),
+                )
+            )
+            if self.spec.rpc:
+                self._declared.append(self.session.declare_queryable(RPC(self.spec.name).key, self._on_query))
+            self._declared.append(declare_alive(self.session, self.spec.name, self.settings.instance_id))
+        except BaseException:
+            self.stop()
+            raise
+        self._started = True
+        log.info(
+            "%s: serving %s for vehicle %r as instance %r (rpc %s)",
+            self.spec.name,
+            self.spec.input.wildcard(self.settings.vehicle),
+            self.settings.vehicle,
+            self.settings.instance_id,
+            RPC(self.spec.name).key if self.spec.rpc else "off",
+        )
+        return self
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        assert self.loop is not None
+        key = RPC(self.spec.name).key
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        self.loop.offer_query(
+            payload,
+            reply=lambda data: query.reply(key, data),
+            reply_err=lambda data: query.reply_err(data),
+            key_expr=str(query.key_expr),
+            finish=query.drop,
+        )
+
+    def stop(self) -> None:
+        """Go away: token, queryable and subscriber first, then the worker, then the session."""
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        if self.loop is not None:
+            self.loop.stop()
+        if self._publisher is not None:
+            self._publisher.close()
+            self._publisher = None
+        if self.session is not None and self._own_session:
+            self.session.close()
+            self.session = None
+        self.metrics.close()
+        self._started = False
+
+    def __enter__(self) -> Service[InT, OutT]:
+        return self.start()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+
+def run_service(
+    spec: ServiceSpec[Any, Any], settings: Any, *, stop_event: threading.Event | None = None
+) -> int:
+    """Run ``spec`` until SIGINT/SIGTERM (or ``stop_event``); the body of a service ``main``.
+
+    Returns the process exit status: 0 after a clean stop, 1 if the service could not start.
+    """
+    from services.runtime.bus import BusError
+
+    stop = stop_event or threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    service = Service(spec, settings)
+    try:
+        try:
+            service.start()
+        except BusError as exc:
+            log.error("%s: %s", spec.name, exc)
+            return 1
+        while not stop.wait(0.5):
+            pass
+        log.info("%s: stopping", spec.name)
+        return 0
+    finally:
+        service.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

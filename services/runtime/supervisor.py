@@ -1,0 +1,322 @@
+"""``dgp up``: the local stack as supervised processes.
+
+Starts a zenoh router (``dgp serve router``; skipped with ``--router ENDPOINT``, which connects
+the services to an existing one), then every service whose module exists (perception,
+goal-flow, mpc, gateway; or the ``--services`` list), each as ``python -m clients.cli serve
+<name>`` with ``DGP_<NAME>_ZENOH_CONNECT`` pointing at the router: the same commands compose
+runs. A child that exits is restarted after a back-off (1 s doubling to 30 s, reset once it has
+run for 30 s) unless ``--no-restart``. Liveliness tokens are watched and printed, so the status
+lines say when each service is *ready*, not just started. SIGINT/SIGTERM stop the services
+(SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, env_prefix
+
+__all__ = ["ALL_SERVICES", "available_services", "Child", "Supervisor", "main"]
+
+log = logging.getLogger("dgp.up")
+
+ALL_SERVICES = ("perception", "goal-flow", "mpc", "gateway")
+"""Services in start order (consumers of a stream after its producers do not matter: all latest-only)."""
+
+BACKOFF_INITIAL_S = 1.0
+BACKOFF_MAX_S = 30.0
+STABLE_AFTER_S = 30.0
+
+
+def available_services() -> list[str]:
+    """The services of :data:`ALL_SERVICES` whose ``services.<name>.service`` module exists."""
+    found = []
+    for name in ALL_SERVICES:
+        try:
+            if importlib.util.find_spec(f"services.{name.replace('-', '_')}.service") is not None:
+                found.append(name)
+        except ModuleNotFoundError:
+            continue
+    return found
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """``tcp/host:port`` -> ``(host, port)``; ``None`` for other protocols."""
+    if not endpoint.startswith("tcp/"):
+        return None
+    host, _, port = endpoint[4:].rpartition(":")
+    host = host.strip("[]")
+    if host in ("0.0.0.0", "::", ""):
+        host = "127.0.0.1"
+    return host, int(port)
+
+
+def wait_for_port(endpoint: str, timeout_s: float = 10.0) -> bool:
+    """Wait until a TCP endpoint accepts connections (non-TCP endpoints: return at once)."""
+    address = _tcp_address(endpoint)
+    if address is None:
+        return True
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(address, timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.1)
+    return False
+
+
+@dataclass
+class Child:
+    """One supervised process.
+
+    Attributes:
+        name: ``"router"`` or a service name.
+        argv: command line.
+        env: environment.
+        proc: the running process, if any.
+        restarts: how many times it was restarted.
+        backoff_s: delay before the next restart [s].
+        next_start: monotonic time of the next (re)start, ``None`` when running or given up.
+    """
+
+    name: str
+    argv: list[str]
+    env: dict[str, str]
+    proc: subprocess.Popen | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    backoff_s: float = BACKOFF_INITIAL_S
+    next_start: float | None = 0.0
+    ready: set[str] = field(default_factory=set)
+
+    def start(self) -> None:
+        # Same process group as the supervisor: Ctrl-C in a terminal reaches every child, and
+        # killing the supervisor's group cleans everything up.
+        self.proc = subprocess.Popen(self.argv, env=self.env)
+        self.started_at = time.monotonic()
+        self.next_start = None
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout_s: float) -> int | None:
+        """SIGTERM, then SIGKILL after ``timeout_s``; returns the exit status."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not stop within %.0f s; killing it", self.name, timeout_s)
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+class Supervisor:
+    """Start, watch, restart and stop the router and services (see the module docstring)."""
+
+    def __init__(
+        self,
+        services: Sequence[str],
+        *,
+        router: str | None = None,
+        listen: str = DEFAULT_ROUTER_ENDPOINT,
+        restart: bool = True,
+        stop_timeout_s: float = 10.0,
+        out=None,
+    ) -> None:
+        self.endpoint = router or listen
+        self.restart = restart
+        self.stop_timeout_s = stop_timeout_s
+        self.out = out or sys.stdout
+        self.stop_event = threading.Event()
+        python = sys.executable
+        base_env = dict(os.environ)
+        self.router: Child | None = None
+        if router is None:
+            env = dict(base_env)
+            env[env_prefix("router") + "ZENOH_LISTEN"] = listen
+            self.router = Child("router", [python, "-m", "clients.cli", "serve", "router"], env)
+        self.services: list[Child] = []
+        for name in services:
+            env = dict(base_env)
+            env[env_prefix(name) + "ZENOH_CONNECT"] = self.endpoint
+            self.services.append(Child(name, [python, "-m", "clients.cli", "serve", name], env))
+        self._watch_session = None
+        self._watcher = None
+
+    def say(self, text: str) -> None:
+        """Print one status line."""
+        print(f"[dgp up] {text}", file=self.out, flush=True)
+
+    # ----------------------------------------------------------------- lifecycle
+
+    def _start(self, child: Child) -> None:
+        child.start()
+        assert child.proc is not None
+        again = f" (restart {child.restarts})" if child.restarts else ""
+        self.say(f"{child.name}: started, pid {child.proc.pid}{again}")
+
+    def _watch_liveliness(self) -> None:
+        """Print when a service declares or loses its liveliness token (best effort)."""
+        import zenoh
+
+        from services.runtime.bus import BusError, zenoh_config
+        from services.runtime.liveliness import watch_alive
+
+        try:
+            self._watch_session = zenoh.open(
+                zenoh_config(mode="client", connect=[self.endpoint], connect_timeout_s=5.0)
+            )
+        except (BusError, zenoh.ZError) as exc:
+            self.say(f"cannot watch liveliness on {self.endpoint}: {exc}")
+            return
+        by_name = {c.name: c for c in self.services}
+
+        def on_change(service: str, instance: str, alive: bool) -> None:
+            child = by_name.get(service)
+            if child is not None:
+                (child.ready.add if alive else child.ready.discard)(instance)
+            self.say(f"{service}: {'ready' if alive else 'gone'} (instance {instance})")
+
+        self._watcher = watch_alive(self._watch_session, on_change)
+
+    def run(self) -> int:
+        """Start everything and supervise until :attr:`stop_event` is set; returns the exit status."""
+        try:
+            if self.router is not None:
+                self._start(self.router)
+                if not wait_for_port(self.endpoint, 15.0) or not self.router.running():
+                    self.say(f"router did not come up on {self.endpoint}")
+                    return 1
+            elif not wait_for_port(self.endpoint, 5.0):
+                self.say(f"no router reachable at {self.endpoint}")
+                return 1
+            self.say(f"router: {self.endpoint}")
+            self._watch_liveliness()
+            for child in self.services:
+                self._start(child)
+            self.say(f"supervising {', '.join(c.name for c in self.services) or 'no services'}; Ctrl-C stops")
+            while not self.stop_event.wait(0.2):
+                for child in ([self.router] if self.router else []) + self.services:
+                    self._check(child)
+            return 0
+        finally:
+            self.shutdown()
+
+    def _check(self, child: Child) -> None:
+        now = time.monotonic()
+        if child.running():
+            if now - child.started_at > STABLE_AFTER_S:
+                child.backoff_s = BACKOFF_INITIAL_S
+            return
+        if child.next_start is None and child.proc is not None:  # it just exited
+            code = child.proc.returncode
+            child.ready.clear()
+            if not self.restart:
+                self.say(f"{child.name}: exited with status {code}; not restarting (--no-restart)")
+                child.proc = None
+                child.next_start = float("inf")
+                return
+            self.say(f"{child.name}: exited with status {code}; restarting in {child.backoff_s:.0f} s")
+            child.next_start = now + child.backoff_s
+            child.backoff_s = min(child.backoff_s * 2.0, BACKOFF_MAX_S)
+            child.proc = None
+        if child.next_start is not None and now >= child.next_start and not self.stop_event.is_set():
+            child.restarts += 1
+            self._start(child)
+
+    def shutdown(self) -> None:
+        """Stop services (in reverse start order), then the router; idempotent."""
+        for child in reversed(self.services):
+            if child.running():
+                self.say(f"{child.name}: stopping")
+            code = child.stop(self.stop_timeout_s)
+            if code is not None:
+                self.say(f"{child.name}: stopped (status {code})")
+            child.proc = None
+        if self._watcher is not None:
+            self._watcher.undeclare()
+            self._watcher = None
+        if self._watch_session is not None:
+            self._watch_session.close()
+            self._watch_session = None
+        if self.router is not None and self.router.proc is not None:
+            code = self.router.stop(self.stop_timeout_s)
+            self.say(f"router: stopped (status {code})")
+            self.router.proc = None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``dgp up``: returns 0 after a clean stop, 1 if the router cannot start, 2 on bad options."""
+    parser = argparse.ArgumentParser(
+        prog="dgp up",
+        description=__doc__.split("\n\n")[1].replace("\n", " "),
+    )
+    parser.add_argument(
+        "--services",
+        default=None,
+        help=f"comma-separated services to run (default: those that exist of {', '.join(ALL_SERVICES)})",
+    )
+    parser.add_argument(
+        "--router",
+        metavar="ENDPOINT",
+        default=None,
+        help="use the zenoh router at ENDPOINT instead of starting one",
+    )
+    parser.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        default=DEFAULT_ROUTER_ENDPOINT,
+        help=f"where the started router listens (default {DEFAULT_ROUTER_ENDPOINT})",
+    )
+    parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
+    parser.add_argument(
+        "--stop-timeout",
+        type=float,
+        default=10.0,
+        help="seconds between SIGTERM and SIGKILL on stop (default 10)",
+    )
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    existing = available_services()
+    if args.services is None:
+        services = existing
+    else:
+        services = [s.strip() for s in args.services.split(",") if s.strip()]
+        unknown = [s for s in services if s not in ALL_SERVICES]
+        missing = [s for s in services if s in ALL_SERVICES and s not in existing]
+        if unknown:
+            parser.error(f"unknown service(s) {', '.join(unknown)}; choose from {', '.join(ALL_SERVICES)}")
+        if missing:
+            print(f"dgp up: service(s) {', '.join(missing)} not implemented yet", file=sys.stderr)
+            return 2
+    supervisor = Supervisor(
+        services,
+        router=args.router,
+        listen=args.listen,
+        restart=not args.no_restart,
+        stop_timeout_s=args.stop_timeout,
+    )
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: supervisor.stop_event.set())
+    return supervisor.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

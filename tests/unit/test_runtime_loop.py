@@ -1,0 +1,207 @@
+"""The latest-only service loop with a fake transport and a trivial compute."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from protos.dgp.v1 import error_pb2
+from services.core.types import EgoState, GoalSet, NormalisedControl, Route
+from services.runtime import codec
+from services.runtime.loop import ServiceLoop, ServiceSpec
+from services.runtime.metrics import ServiceMetrics
+from services.runtime.topics import CONTROL, ERROR, GOALS, RPC
+
+
+def goals_payload(vehicle: str = "ego-1", sequence: int = 0, k: int = 3, episode: str = "ep-1") -> bytes:
+    route = Route(np.c_[np.arange(10) * 2.0, np.zeros(10)])
+    frenet = np.c_[np.linspace(10, 20, k), np.zeros(k), np.full(k, 5.0), np.zeros(k)]
+    cart = np.c_[frenet[:, 0], np.zeros(k), frenet[:, 2], np.zeros(k)]
+    goals = GoalSet(frenet=frenet, cartesian=cart, log_prob=np.zeros(k))
+    header = codec.make_header(vehicle, episode_id=episode, sequence=sequence, sim_time_s=sequence * 0.05)
+    return codec.encode_goal_set(header, goals, route, EgoState(0.0, 0.0, 5.0, 0.0)).SerializeToString()
+
+
+class Recorder:
+    """A fake transport: records every publication."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, str, bytes]] = []
+        self.event = threading.Event()
+
+    def __call__(self, topic, key, payload) -> None:
+        self.sent.append((topic.name, key, payload))
+        self.event.set()
+
+    def on(self, name: str) -> list[tuple[str, bytes]]:
+        return [(k, p) for n, k, p in self.sent if n == name]
+
+
+def make_loop(compute=None, **kwargs):
+    """A service that answers a goal set with a control whose throttle is K / 10."""
+    seen: list[int] = []
+
+    def default_compute(inp: codec.GoalSetMessage) -> int:
+        seen.append(inp.header.sequence)
+        return len(inp.goals)
+
+    spec = ServiceSpec(
+        name="mpc",
+        input=GOALS,
+        outputs=(CONTROL,),
+        decode=codec.decode_goal_set,
+        compute=compute or default_compute,
+        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0.0, 0.0))},
+    )
+    recorder = Recorder()
+    metrics = ServiceMetrics("mpc")
+    return ServiceLoop(spec, recorder, metrics, **kwargs), recorder, metrics, seen
+
+
+def test_output_answers_the_input_sequence_with_stage_timings():
+    loop, rec, metrics, _ = make_loop()
+    loop.offer(GOALS.key("ego-1"), goals_payload(sequence=42, k=4))
+    assert loop.process_once()
+    [(key, payload)] = rec.on("control")
+    assert key == CONTROL.key("ego-1")
+    out = codec.decode_control(payload)
+    assert out.header.sequence == 42 and out.header.episode_id == "ep-1"
+    assert out.control.throttle == pytest.approx(0.4)
+    stages = [t.stage for t in out.header.timings]
+    assert stages == ["mpc/transport", "mpc/queue", "mpc/decode", "mpc/compute", "mpc/encode"]
+    assert all(t.duration_ms >= 0 for t in out.header.timings)
+    assert out.header.send_time_unix_s >= out.header.timings[-1].start_unix_s
+    assert metrics.value("dgp_messages_processed_total", source="stream") == 1
+    assert not loop.process_once()
+
+
+def test_latest_only_keeps_the_newest_sample_per_vehicle_and_counts_drops():
+    loop, rec, metrics, seen = make_loop()
+    for seq in range(3):
+        loop.offer(GOALS.key("ego-1"), goals_payload("ego-1", seq))
+    loop.offer(GOALS.key("ego-2"), goals_payload("ego-2", 7))
+    loop.offer(GOALS.key("ego-1"), goals_payload("ego-1", 3))
+    assert loop.pending() == 2
+    while loop.process_once():
+        pass
+    assert seen == [3, 7]  # ego-1 first: it became pending first
+    assert [k for k, _ in rec.on("control")] == [CONTROL.key("ego-1"), CONTROL.key("ego-2")]
+    assert metrics.value("dgp_messages_dropped_total", source="stream") == 3
+    assert metrics.value("dgp_messages_received_total", source="stream") == 5
+
+
+def test_malformed_payload_becomes_an_error_report_and_the_loop_goes_on():
+    loop, rec, metrics, _ = make_loop()
+    loop.offer(GOALS.key("ego-1"), b"\xff\x00garbage")
+    loop.process_once()
+    [(key, payload)] = rec.on("error/mpc")
+    assert key == ERROR("mpc").key("ego-1")
+    err = codec.decode_error(payload)
+    assert err.code == error_pb2.Error.CODE_MALFORMED
+    assert err.service == "mpc" and err.key_expr == GOALS.key("ego-1")
+    assert err.header.vehicle_id == "ego-1" and "GoalSet" in err.message
+    loop.offer(GOALS.key("ego-1"), goals_payload(sequence=5))
+    loop.process_once()
+    assert codec.decode_control(rec.on("control")[0][1]).header.sequence == 5
+    assert metrics.value("dgp_errors_total", code="malformed") == 1
+
+
+def test_out_of_contract_input_is_an_invalid_argument_error():
+    loop, rec, _, _ = make_loop()
+    msg = codec.parse(codec.goals_pb2.GoalSet, goals_payload(sequence=9))
+    msg.goals[1].s_m = float("nan")
+    loop.offer(GOALS.key("ego-1"), msg.SerializeToString())
+    loop.process_once()
+    err = codec.decode_error(rec.on("error/mpc")[0][1])
+    assert err.code == error_pb2.Error.CODE_INVALID_ARGUMENT
+    assert "goals[1].s_m" in err.message
+    assert not rec.on("control")
+
+
+def test_header_vehicle_must_match_the_key():
+    loop, rec, _, _ = make_loop()
+    loop.offer(GOALS.key("ego-1"), goals_payload(vehicle="ego-2"))
+    loop.process_once()
+    err = codec.decode_error(rec.on("error/mpc")[0][1])
+    assert err.code == error_pb2.Error.CODE_INVALID_ARGUMENT and "ego-2" in err.message
+    assert not rec.on("control")
+
+
+def test_compute_failure_is_reported_with_the_input_header():
+    def boom(inp):
+        raise ZeroDivisionError("solver exploded")
+
+    loop, rec, metrics, _ = make_loop(compute=boom)
+    loop.offer(GOALS.key("ego-1"), goals_payload(sequence=11))
+    loop.process_once()
+    err = codec.decode_error(rec.on("error/mpc")[0][1])
+    assert err.code == error_pb2.Error.CODE_INTERNAL
+    assert err.header.sequence == 11 and "ZeroDivisionError: solver exploded" in err.message
+    assert metrics.value("dgp_errors_total", code="internal") == 1
+
+
+def test_query_replies_without_publishing_and_errors_reply_err():
+    loop, rec, _, _ = make_loop()
+    answers: list[tuple[str, bytes]] = []
+    finished: list[int] = []
+
+    def submit(payload: bytes) -> None:
+        loop.offer_query(
+            payload,
+            reply=lambda b: answers.append(("ok", b)),
+            reply_err=lambda b: answers.append(("err", b)),
+            finish=lambda: finished.append(1),
+        )
+
+    submit(goals_payload(sequence=3, k=2))
+    submit(b"not a goal set")
+    while loop.process_once():
+        pass
+    assert [kind for kind, _ in answers] == ["ok", "err"]
+    assert codec.decode_control(answers[0][1]).header.sequence == 3
+    err = codec.decode_error(answers[1][1])
+    assert err.code == error_pb2.Error.CODE_MALFORMED and err.key_expr == RPC("mpc").key
+    assert len(finished) == 2
+    assert not rec.on("control") and not rec.on("error/mpc")  # vehicle unknown: reply only
+
+
+def test_full_query_queue_is_refused_as_overloaded():
+    loop, _, metrics, _ = make_loop(max_queries=1)
+    answers: list[tuple[str, bytes]] = []
+    for _ in range(2):
+        loop.offer_query(
+            goals_payload(), reply=lambda b: answers.append(("ok", b)), reply_err=lambda b: answers.append(("err", b))
+        )
+    assert [kind for kind, _ in answers] == ["err"]
+    assert codec.decode_error(answers[0][1]).code == error_pb2.Error.CODE_OVERLOADED
+    loop.process_once()
+    assert [kind for kind, _ in answers] == ["err", "ok"]
+    assert metrics.value("dgp_messages_dropped_total", source="rpc") == 1
+
+
+def test_worker_thread_serves_until_stopped():
+    loop, rec, _, _ = make_loop()
+    loop.start()
+    try:
+        loop.offer(GOALS.key("ego-1"), goals_payload(sequence=1))
+        assert rec.event.wait(5.0)
+    finally:
+        t0 = time.monotonic()
+        loop.stop()
+        assert time.monotonic() - t0 < 2.0
+    assert codec.decode_control(rec.on("control")[0][1]).header.sequence == 1
+
+
+def test_spec_with_several_outputs_needs_a_reply_builder():
+    with pytest.raises(ValueError, match="reply builder"):
+        ServiceSpec(
+            name="x",
+            input=GOALS,
+            outputs=(CONTROL, GOALS),
+            decode=codec.decode_goal_set,
+            compute=len,
+            encode=lambda i, o: {},
+        )
