@@ -184,6 +184,7 @@ def _machine(cfg: ilqr.ILQRConfig) -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_num_threads": torch.get_num_threads(),
         "ilqr_parallel": cfg.parallel,
+        "load_average_1m_at_end": os.getloadavg()[0],
     }
 
 
@@ -209,19 +210,20 @@ def run_case(
         sol = ilqr.solve(x0, goals, cfg)
         times.append((time.perf_counter() - t0) * 1e3)
     assert sol is not None
-    par_cfg = replace(cfg, parallel=not cfg.parallel)
-    ilqr.warmup(par_cfg)
-    other_times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        ilqr.solve(x0, goals, par_cfg)
-        other_times.append((time.perf_counter() - t0) * 1e3)
     ref_times, warnings = [], 0
     ref_u = np.zeros((k, n, 2))
     for _ in range(ref_repeats):
         ref_u, ms, w = solve_reference(x0, sol.goals, cfg)
         ref_times.append(ms)
         warnings += w
+    # The other kernel (threads vs serial) last, so its worker threads cannot disturb the others.
+    other_cfg = replace(cfg, parallel=not cfg.parallel)
+    ilqr.warmup(other_cfg)
+    other_times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ilqr.solve(x0, goals, other_cfg)
+        other_times.append((time.perf_counter() - t0) * 1e3)
     ours_cost = ilqr.objective(x0, goals, sol.controls, cfg)
     ref_cost = ilqr.objective(x0, goals, ref_u, cfg)
     ratio = ours_cost / ref_cost
@@ -261,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ref_repeats = 1 if (args.quick or args.cases) else max(1, min(3, repeats))
     base = ilqr.ILQRConfig()
     rng = np.random.default_rng(args.seed)
+    load_start = os.getloadavg()[0]
     results = []
     print(
         f"{'K':>4} {'N':>3} {'ours ms':>9} {'threads ms':>10} {'ref ms':>10} {'speedup':>8} "
@@ -275,7 +278,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['speedup']:>8.0f} {row['cost_ratio_median']:>10.6f} {row['cost_ratio_max']:>10.6f}",
             flush=True,
         )
-    report = {"cases": results, "machine": _machine(base), "config": asdict(base), "seed": args.seed}
+    machine = _machine(base)
+    machine["load_average_1m_at_start"] = load_start
+    report = {"cases": results, "machine": machine, "config": asdict(base), "seed": args.seed}
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2))

@@ -51,7 +51,7 @@ KERB_M = 0.3
 """Kerb width between the road edge and the sidewalk [m]."""
 SIDEWALK_M = 2.0
 """Sidewalk width [m]."""
-CROSSWALK_SETBACK_M = 8.5
+CROSSWALK_SETBACK_M = 10.0
 """Distance from the junction boundary (lane end) to the crosswalk centre [m]."""
 CROSSWALK_WIDTH_M = 3.0
 """Crosswalk width along the road [m]."""
@@ -378,13 +378,15 @@ class _Builder:
                 by_group.setdefault(ln.group, []).append(ln)
         for members in by_group.values():
             for a in members:
-                conf = set()
+                until: dict[int, float] = {}
                 for b in members:
                     if b.id != a.id:
-                        dmin = np.min(np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2))
-                        if dmin < CONFLICT_DISTANCE_M:
-                            conf.add(b.id)
-                a.conflicts = frozenset(conf)
+                        dist = np.min(np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2), axis=1)
+                        close = dist < CONFLICT_DISTANCE_M
+                        if close.any():
+                            until[b.id] = float(a.s[close].max())
+                a.conflicts = frozenset(until)
+                a.conflict_until = until
         network = RoadNetwork(lanes)
         sidewalks, crosswalks = self.pedestrian_paths(roads, network, inc)
         allpts = np.concatenate([ln.points for ln in lanes])

@@ -67,6 +67,9 @@ class Lane:
         edge: index of the road edge this lane belongs to (-1 for junction lanes).
         successors, predecessors: lane ids.
         conflicts: ids of junction lanes whose centre lines come within ``CONFLICT_DISTANCE_M``.
+        conflict_until: for each conflicting lane, the last arc length on *this* lane [m] that is
+            within ``CONFLICT_DISTANCE_M`` of it (a vehicle here stops blocking that lane once its
+            rear has passed this point).
     """
 
     id: int
@@ -83,6 +86,7 @@ class Lane:
     successors: list[int] = field(default_factory=list)
     predecessors: list[int] = field(default_factory=list)
     conflicts: frozenset[int] = frozenset()
+    conflict_until: dict[int, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.s = arclength(self.points)

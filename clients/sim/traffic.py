@@ -27,7 +27,7 @@ reservation is released once the vehicle's rear has left the junction lane.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -50,6 +50,7 @@ class EgoInput:
         objects: ``(lane, s, speed along the lane, length)`` for every lane whose centre line passes
             within 2.1 m of the ego's centre (NPCs on those lanes treat the ego as an obstacle).
         window: route junction lanes the ego is approaching or in (grants outside it lapse).
+        rear_on: arc length of the ego's rear on each ``window`` lane [m] (negative before it).
         request: the next route junction lane the ego asks for (-1: none), ``exit_lane`` the lane after it.
         stationary_s: how long the ego has been standing still [s].
         length_m: ego body length [m].
@@ -57,6 +58,7 @@ class EgoInput:
 
     objects: list[tuple[int, float, float, float]]
     window: set[int]
+    rear_on: dict[int, float] = field(default_factory=dict)
     request: int = -1
     exit_lane: int = -1
     stationary_s: float = 0.0
@@ -69,9 +71,9 @@ class IDMParams:
     time headway ``T`` [s], standstill gap ``s0`` [m] (``s0_stop`` to stop points), and the
     hard deceleration limit [m/s^2]."""
 
-    a_max: float = 1.6
+    a_max: float = 2.0
     b: float = 2.5
-    T: float = 1.3
+    T: float = 1.2
     s0: float = 2.0
     s0_stop: float = 0.8
     max_decel: float = 9.0
@@ -254,10 +256,14 @@ class Traffic:
         keep = (hold == self.lane[:, None]) | ((hold == self.prev[:, None]) & (self.s < half + 1.0)[:, None])
         keep |= (hold[:, :, None] == self.path[:, None, 1:]).any(axis=2)
         hold[~keep] = -1
+        self.hold_exit[~keep] = -1
         cur_j = net.is_junction[self.lane] & ~(hold == self.lane[:, None]).any(axis=1)
         for i in np.flatnonzero(cur_j):
             self._add_hold(i, int(self.lane[i]), int(self.path[i, 1]))
-        held_count = np.bincount(hold[hold >= 0], minlength=len(net.lanes))
+        rows_h, cols_h = np.nonzero(hold >= 0)
+        holders: dict[int, list[int]] = {}
+        for i, c in zip(rows_h.tolist(), cols_h.tolist(), strict=True):
+            holders.setdefault(int(hold[i, c]), []).append(i)
         self._ego_reservation(ego)
         # First unreserved junction lane ahead of each NPC.
         need = net.is_junction[self.path] & ~(self.path[:, :, None] == hold[:, None, :]).any(axis=2)
@@ -270,8 +276,8 @@ class Traffic:
         # Requests from the front vehicle of each queue, granted in order of priority then waiting time.
         lane_need = self.path[rows, k_need]
         prio = net.priority[lane_need]
-        req_dist = np.maximum(20.0, self.v**2 / 4.0 + 10.0)
-        req_dist = np.where(prio > 0, np.maximum(req_dist, 30.0), req_dist)
+        req_dist = np.maximum(12.0, self.v**2 / 5.0 + 6.0)
+        req_dist = np.where(prio > 0, np.maximum(req_dist, 25.0), req_dist)
         want = np.flatnonzero(has & (gap < req_dist) & (lead_rear > d_need - 0.5))
         requests = [(-int(prio[i]), self._wait(int(i), int(lane_need[i])), int(i)) for i in want]
         if ego.request >= 0 and ego.request not in self.ego_holds:
@@ -286,13 +292,13 @@ class Traffic:
                 exit_lane = int(self.path[i, k + 1]) if k + 1 < PATH_LANES else -1
                 length = float(self.length[i])
             conf = net.conflict_ids[lane]
-            if held_count[conf].any() or any(c in self.ego_holds or c in blocked for c in conf):
+            if any(c in blocked or self._still_conflicting(c, lane, holders, ego) for c in conf.tolist()):
                 blocked.add(lane)
                 continue
             if not self._room(i, exit_lane, length):
                 continue
             self.wait_since.pop(i, None)
-            held_count[lane] += 1
+            holders.setdefault(lane, []).append(i)
             if i == EGO_ID:
                 self.ego_grants[lane] = self.step_count
                 self.ego_holds.add(lane)
@@ -300,6 +306,25 @@ class Traffic:
                 self._add_hold(i, lane, exit_lane)
                 gap[i] = np.inf
         return gap
+
+    def _still_conflicting(self, other: int, lane: int, holders: dict[int, list[int]], ego: EgoInput) -> bool:
+        """Whether a holder of junction lane ``other`` has not yet left the part of ``other`` that
+        conflicts with ``lane`` (its rear before ``conflict_until`` + 1 m)."""
+        until = self.net.lanes[other].conflict_until[lane] + 1.0
+        for h in holders.get(other, ()):
+            if h == EGO_ID:
+                continue
+            if self.lane[h] == other:
+                rear = self.s[h] - self.length[h] / 2.0
+            elif self.prev[h] == other:
+                rear = self.net.length[other] + self.s[h] - self.length[h] / 2.0
+            else:
+                return True  # not there yet
+            if rear < until:
+                return True
+        if other in self.ego_holds:
+            return ego.rear_on.get(other, -np.inf) < until
+        return False
 
     def _ego_reservation(self, ego: EgoInput) -> None:
         """The ego holds the junction lanes it physically overlaps and the grants it has not yet used up.

@@ -52,6 +52,8 @@ _DUPLICATE_TOL_M = 1e-9
 """Consecutive waypoints closer than this [m] are treated as one point (the later is dropped)."""
 _GROUP_SIZE = 8
 """Cubic pieces per bounding circle in the closest-point search."""
+_CUSP_SPEED = 1e-3
+"""Chord-parameter speed ``|dr/dt|`` (about 1 normally) below which the spline has a cusp."""
 _PROBES = 16
 """Tangent probes per chord interval used to place the arc-length knots."""
 _MAX_KNOT_TURN_RAD = 0.05
@@ -112,6 +114,8 @@ class CubicSplinePath:
         u = np.linspace(0.0, 1.0, _PROBES + 1)
         t_probe = t[:-1, None] + chord[:, None] * u[None, :]  # (P-1, K+1)
         d_probe = chord_speed(t_probe)
+        if np.min(np.linalg.norm(d_probe, axis=-1)) < _CUSP_SPEED:
+            raise ValueError("the route doubles back on itself (the spline through it has a cusp)")
         angle = np.unwrap(np.arctan2(d_probe[..., 1], d_probe[..., 0]), axis=1)
         step = np.linalg.norm(np.diff(chord_spline(t_probe), axis=1), axis=-1)
         cost = step / knot_spacing_m + np.abs(np.diff(angle, axis=1)) / _MAX_KNOT_TURN_RAD

@@ -10,8 +10,8 @@ Always close sessions (``with open_session(...) as s:`` or ``s.close()``): a pro
 with an open zenoh session holding Python callbacks can hang in interpreter shutdown.
 
 >>> config = zenoh_config(mode="client", connect=["tcp/127.0.0.1:7447"])
->>> config.get_json("mode")
-'client'
+>>> json.loads(config.get_json("connect/endpoints"))
+['tcp/127.0.0.1:7447']
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ Every process writes its output to a log file; a readiness failure shows its tai
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -77,10 +78,8 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> int:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
-    try:  # leftovers of the group (e.g. children of a supervisor)
+    with contextlib.suppress(ProcessLookupError, PermissionError):  # leftovers (e.g. a supervisor's children)
         os.killpg(proc.pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
     return proc.returncode
 
 

@@ -29,7 +29,9 @@ def goal_set(vehicle: str, sequence: int, episode: str = "it-episode") -> bytes:
     goals = GoalSet(frenet=frenet, cartesian=cart, log_prob=-np.abs(d))
     header = codec.make_header(vehicle, episode_id=episode, sequence=sequence, sim_time_s=sequence * 0.05)
     ego = EgoState(0.0, 0.0, 5.0, 0.0, time_s=sequence * 0.05)
-    return codec.encode_goal_set(header, goals, route, ego, model_version="test", horizon_s=2.0).SerializeToString()
+    return codec.encode_goal_set(
+        header, goals, route, ego, model_version="test", horizon_s=2.0
+    ).SerializeToString()
 
 
 def collect(session, key: str, decode: Callable[[bytes], object]) -> tuple[object, queue.Queue]:

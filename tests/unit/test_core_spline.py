@@ -178,6 +178,43 @@ def test_hairpin_projection_is_the_global_closest_point(radius: float, straight:
     assert float(d_up) == pytest.approx(1.0, abs=1e-2)
 
 
+def _spiral(turn_per_step_rad: float, n_points: int) -> np.ndarray:
+    """Waypoints 2 m apart turning at a constant rate: loops over itself for long routes."""
+    heading = np.cumsum(np.full(n_points - 1, turn_per_step_rad))
+    steps = 2.0 * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, axis=0)])
+
+
+@pytest.mark.parametrize(
+    "waypoints",
+    [
+        pytest.param(_spiral(0.3, 30), id="loop"),
+        pytest.param(_spiral(0.45, 20), id="tight-loop"),
+        pytest.param(np.cumsum(np.random.default_rng(4).normal(0.0, 5.0, (10, 2)), axis=0), id="zigzag-a"),
+        pytest.param(np.cumsum(np.random.default_rng(9).normal(0.0, 5.0, (6, 2)), axis=0), id="zigzag-b"),
+    ],
+)
+def test_self_overlapping_routes_projection_is_the_global_closest_point(waypoints: np.ndarray) -> None:
+    path = CubicSplinePath(waypoints)
+    rng = np.random.default_rng(1)
+    xy = path.position(rng.uniform(-10.0, path.length_m + 10.0, 200)) + rng.normal(0.0, 4.0, (200, 2))
+    s, _ = path.to_frenet(xy)
+    coarse, fine = _brute_distance(path, xy)
+    ours = np.linalg.norm(path.position(s) - xy, axis=-1)
+    assert np.all(ours <= fine + 1e-9)
+    assert np.all(ours >= coarse - 5e-3)
+
+
+def test_reach_bounds() -> None:
+    straight = CubicSplinePath([[0.0, 0.0], [10.0, 0.0]])
+    assert straight.reach_m > 1e6  # no curvature: unbounded up to rounding
+    curvy = CubicSplinePath(_smooth_route(11, 20, max_turn_rad=2.0))
+    assert 0.0 < curvy.reach_m <= 1.0 / curvy.max_abs_curvature_per_m
+    hairpin = CubicSplinePath(_hairpin(6.0, 20.0))
+    assert 0.0 < hairpin.reach_m <= 6.0 * 1.01  # limited by the radius and by the 12 m gap / 2
+    assert CubicSplinePath(_spiral(0.3, 30)).reach_m == 0.0  # crosses itself
+
+
 def test_extrapolation_beyond_both_ends() -> None:
     pts = _smooth_route(3, 12, max_turn_rad=1.5)
     path = CubicSplinePath(pts)
@@ -230,6 +267,7 @@ def test_non_finite_points_give_nan() -> None:
         ([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], "shape"),
         ([0.0, 1.0, 2.0], "shape"),
         ([["a", "b"], ["c", "d"]], "numeric"),
+        ([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]], "doubles back"),
     ],
 )
 def test_bad_waypoints_are_rejected(waypoints: object, message: str) -> None:

@@ -20,6 +20,15 @@ GOAL_MEAN = torch.tensor([20.0, 0.5, 8.0, 0.05])
 GOAL_STD = torch.tensor([6.0, 1.2, 2.5, 0.1])
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small tensors: two OpenMP threads on a busy 2-core machine are up to 30x slower than one."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def _small(flow: str, **kw) -> GoalFlowConfig:
     return GoalFlowConfig(flow=flow, hidden_features=(32, 32), context_encoder=(32,), **kw)
 
@@ -88,7 +97,7 @@ def test_density_integrates_to_one_in_original_units(flow: str) -> None:
     """Riemann sum of p(x | c) over a 2-D grid covering the mass, in original units (std != 1)."""
     model = _random_model(flow, seed=4, dim=2, double=True)
     mean, std = GOAL_MEAN[:2].double(), GOAL_STD[:2].double()
-    n = 400
+    n = 300
     axes = [torch.linspace(float(m - 10 * s), float(m + 10 * s), n, dtype=torch.float64) for m, s in zip(mean, std)]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
     cell = float((axes[0][1] - axes[0][0]) * (axes[1][1] - axes[1][0]))

@@ -51,5 +51,7 @@ def test_every_source_declares_the_package_and_documents_the_rules(source):
 def test_generated_modules_import_by_package_path():
     from protos.dgp.v1 import control_pb2, header_pb2
 
-    assert control_pb2.Control.DESCRIPTOR.fields_by_name["header"].message_type is header_pb2.Header.DESCRIPTOR
+    assert (
+        control_pb2.Control.DESCRIPTOR.fields_by_name["header"].message_type is header_pb2.Header.DESCRIPTOR
+    )
     assert control_pb2.DESCRIPTOR.name == "protos/dgp/v1/control.proto"

@@ -54,7 +54,9 @@ def make_loop(compute=None, **kwargs):
         outputs=(CONTROL,),
         decode=codec.decode_goal_set,
         compute=compute or default_compute,
-        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0.0, 0.0))},
+        encode=lambda inp, k: {
+            CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0.0, 0.0))
+        },
     )
     recorder = Recorder()
     metrics = ServiceMetrics("mpc")
@@ -173,7 +175,9 @@ def test_full_query_queue_is_refused_as_overloaded():
     answers: list[tuple[str, bytes]] = []
     for _ in range(2):
         loop.offer_query(
-            goals_payload(), reply=lambda b: answers.append(("ok", b)), reply_err=lambda b: answers.append(("err", b))
+            goals_payload(),
+            reply=lambda b: answers.append(("ok", b)),
+            reply_err=lambda b: answers.append(("err", b)),
         )
     assert [kind for kind, _ in answers] == ["err"]
     assert codec.decode_error(answers[0][1]).code == error_pb2.Error.CODE_OVERLOADED

@@ -1,0 +1,198 @@
+"""``dgp eval``: CARNOVEL-lite evaluation of an agent on the built-in simulator.
+
+Runs every (route, seed) episode of the chosen suites, writes one record per episode as it
+finishes (``DIR/episodes/*.json``; a rerun skips finished episodes), then ``DIR/results.json``,
+``DIR/summary.png`` and one GIF per suite (``DIR/videos/<suite>.gif``, the first episode run
+of the suite in this invocation) and prints the paper-style table.
+
+Examples::
+
+    dgp eval --suite carnovel-lite --agent expert --seeds 3 --out results/expert
+    dgp eval --suite hills --agent route-mpc --seeds 1            # starts a local stack
+    dgp eval --suite busy_town --agent route-mpc --router tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from clients.harness.metrics import EpisodeRecord, EpisodeStore, atomic_write_json, format_table, summarise
+
+__all__ = ["main", "CARNOVEL_LITE", "AGENTS", "episode_plan"]
+
+CARNOVEL_LITE = ("abnormal_turns", "busy_town", "hills", "roundabouts")
+"""The unseen test suites of CARNOVEL-lite."""
+
+AGENTS = {
+    "expert": "privileged autopilot, in process (the upper bound)",
+    "route-mpc": "goals from the route ahead at the target speed, planned by the mpc service over zenoh (no perception)",
+    "dgp": "the full pipeline over zenoh: observation -> perception -> goal-flow -> mpc -> control",
+}
+
+log = logging.getLogger("dgp.eval")
+
+
+def episode_plan(
+    suites: list[str], seeds: int, seed_start: int, routes: list[int] | None
+) -> list[tuple[str, int, int]]:
+    """All ``(suite, route_index, seed)`` episodes, suite by suite, seed-major within a suite."""
+    from clients.sim.suites import num_routes
+
+    plan = []
+    for suite in suites:
+        n = num_routes(suite)
+        indices = range(n) if routes is None else [r for r in routes if 0 <= r < n]
+        for seed in range(seed_start, seed_start + seeds):
+            plan.extend((suite, r, seed) for r in indices)
+    return plan
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    from clients.sim.suites import SUITE_NAMES
+
+    p = argparse.ArgumentParser(
+        prog="dgp eval",
+        description=__doc__.split("\n\n")[0],
+        epilog="Agents: " + "; ".join(f"{k}: {v}" for k, v in AGENTS.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    choices = ["carnovel-lite", *[s for s in SUITE_NAMES if s != "town01"]]
+    p.add_argument(
+        "--suite", default="carnovel-lite", choices=choices, help="a suite, or carnovel-lite for all four"
+    )
+    p.add_argument("--agent", default="expert", choices=sorted(AGENTS), help="agent to evaluate")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per route (M in 'M x N scenes')")
+    p.add_argument("--seed-start", type=int, default=0, help="first seed")
+    p.add_argument("--routes", type=int, nargs="*", default=None, help="only these route indices")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default results/eval-<agent>)")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: 1500)")
+    p.add_argument("--no-video", action="store_true", help="skip the per-suite GIFs")
+    p.add_argument("--fresh", action="store_true", help="ignore finished episodes in --out and rerun them")
+    p.add_argument(
+        "--router",
+        default=None,
+        help="zenoh router endpoint for remote agents (default: start a local stack)",
+    )
+    p.add_argument("--deadline-ms", type=float, default=100.0, help="control deadline of remote agents [ms]")
+    p.add_argument("--vehicle", default="ego", help="vehicle id used on the bus")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    if args.out is None:
+        args.out = Path("results") / f"eval-{args.agent}"
+    return args
+
+
+def _write_results(out: Path, agent: str, records: list[EpisodeRecord]) -> dict:
+    summaries = summarise(records)
+    results = {
+        "agent": agent,
+        "suites": {
+            name: {
+                "success_rate": s.success_rate,
+                "success_rate_std": s.success_rate_std,
+                "infractions_per_km": s.infractions_per_km,
+                "infractions_per_km_std": s.infractions_per_km_std,
+                "distance_m": s.distance_m,
+                "distance_m_std": s.distance_m_std,
+                "episodes": s.episodes,
+                "seeds": s.seeds,
+                "collisions": s.collisions,
+                "lane_invasions": s.lane_invasions,
+                "deadline_misses": s.deadline_misses,
+            }
+            for name, s in summaries.items()
+        },
+    }
+    atomic_write_json(out / "results.json", results)
+    _plot(out / "summary.png", agent, summaries)
+    return results
+
+
+def _plot(path: Path, agent: str, summaries) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summaries)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
+    panels = (
+        (
+            "Success (%)",
+            [100 * summaries[n].success_rate for n in names],
+            [100 * summaries[n].success_rate_std for n in names],
+        ),
+        (
+            "Infractions / km",
+            [summaries[n].infractions_per_km for n in names],
+            [summaries[n].infractions_per_km_std for n in names],
+        ),
+        (
+            "Distance (m)",
+            [summaries[n].distance_m for n in names],
+            [summaries[n].distance_m_std for n in names],
+        ),
+    )
+    for ax, (title, values, stds) in zip(axes, panels, strict=True):
+        ax.bar(names, values, yerr=stds, capsize=3, color="#4a7ab5")
+        ax.set_title(title)
+        ax.tick_params(axis="x", rotation=30)
+    fig.suptitle(f"CARNOVEL-lite — {agent} (mean ± std over seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from tqdm import tqdm
+
+    from clients.harness.episode import run_episode
+    from clients.harness.factory import make_agent
+    from clients.harness.recorder import EpisodeRecorder
+
+    suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
+    plan = episode_plan(suites, args.seeds, args.seed_start, args.routes)
+    store = EpisodeStore(args.out)
+    todo = [e for e in plan if args.fresh or not store.has(*e)]
+    print(
+        f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
+    )
+    recorded: set[str] = set()
+    with make_agent(
+        args.agent, router=args.router, deadline_ms=args.deadline_ms, vehicle_id=args.vehicle
+    ) as agent:
+        bar = tqdm(todo, unit="ep", disable=args.quiet, dynamic_ncols=True)
+        for suite, route, seed in bar:
+            bar.set_description(f"{suite} r{route} s{seed}")
+            recorder = None
+            if not args.no_video and suite not in recorded:
+                recorder = EpisodeRecorder()
+            record = run_episode(
+                suite, route, seed, agent, max_steps=args.max_steps, hook=recorder, vehicle_id=args.vehicle
+            )
+            store.write(record)
+            if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is not None:
+                recorded.add(suite)
+            bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+    wanted = {(s, r, sd) for s, r, sd in plan}
+    records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]
+    if not records:
+        print("dgp eval: no episodes finished", file=sys.stderr)
+        return 1
+    results = _write_results(args.out, args.agent, records)
+    print(format_table(args.agent, summarise(records)))
+    print(f"results: {args.out / 'results.json'}")
+    log.debug(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

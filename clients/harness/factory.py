@@ -1,0 +1,130 @@
+"""Build agents by name, with the bus they need.
+
+Remote agents need a zenoh router and the services behind it. Given ``router`` they connect
+there; without it :class:`LocalStack` starts ``dgp up`` (router + the needed services) on a
+free local port for the duration of the evaluation and stops it afterwards.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+
+from clients.harness.agents import Agent, ExpertAgent
+
+__all__ = ["make_agent", "LocalStack", "REMOTE_AGENT_SERVICES"]
+
+REMOTE_AGENT_SERVICES = {"route-mpc": ("mpc",), "dgp": ("perception", "goal-flow", "mpc")}
+"""Services each remote agent needs alive."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LocalStack:
+    """``dgp up --services ...`` as a child process on ``tcp/127.0.0.1:<free port>``.
+
+    Use as a context manager; :attr:`endpoint` is the router's endpoint once entered.
+    """
+
+    def __init__(self, services: tuple[str, ...], start_timeout_s: float = 90.0) -> None:
+        self.services = services
+        self.start_timeout_s = start_timeout_s
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.process: subprocess.Popen | None = None
+
+    def __enter__(self) -> LocalStack:
+        cmd = [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "up",
+            "--listen",
+            self.endpoint,
+            "--services",
+            ",".join(self.services),
+        ]
+        self.process = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+        )
+        return self
+
+    def check(self) -> None:
+        """Raise with the stack's stderr if it has exited."""
+        if self.process is not None and self.process.poll() is not None:
+            err = self.process.stderr.read().decode(errors="replace") if self.process.stderr else ""
+            raise RuntimeError(f"local stack exited with code {self.process.returncode}:\n{err[-2000:]}")
+
+    def __exit__(self, *exc) -> None:
+        if self.process is None or self.process.poll() is not None:
+            return
+        os.killpg(self.process.pid, signal.SIGINT)
+        try:
+            self.process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+
+
+def _wait_services(session, services: tuple[str, ...], timeout_s: float, stack: LocalStack | None) -> None:
+    from services.runtime.liveliness import alive_instances
+
+    deadline = time.monotonic() + timeout_s
+    missing = list(services)
+    while time.monotonic() < deadline:
+        alive = {svc for svc, _ in alive_instances(session, None, timeout_s=0.5)}
+        missing = [s for s in services if s not in alive]
+        if not missing:
+            return
+        if stack is not None:
+            stack.check()
+        time.sleep(0.2)
+    raise RuntimeError(f"services not alive after {timeout_s:.0f} s: {', '.join(missing)}")
+
+
+@contextlib.contextmanager
+def make_agent(
+    name: str,
+    *,
+    router: str | None = None,
+    deadline_ms: float = 100.0,
+    vehicle_id: str = "ego",
+    start_timeout_s: float = 90.0,
+) -> Iterator[Agent]:
+    """The agent called ``name`` (see :data:`clients.harness.eval.AGENTS`), ready to drive."""
+    if name == "expert":
+        agent = ExpertAgent()
+        try:
+            yield agent
+        finally:
+            agent.close()
+        return
+    if name not in REMOTE_AGENT_SERVICES:
+        raise ValueError(f"unknown agent {name!r}; known: expert, {', '.join(REMOTE_AGENT_SERVICES)}")
+    import zenoh
+
+    from clients.harness.remote import PipelineAgent, RouteMpcAgent
+    from services.runtime.bus import zenoh_config
+
+    needed = REMOTE_AGENT_SERVICES[name]
+    with contextlib.ExitStack() as stack:
+        local = None
+        if router is None:
+            local = stack.enter_context(LocalStack(needed, start_timeout_s))
+            router = local.endpoint
+        session = zenoh.open(zenoh_config(mode="client", connect=[router], connect_timeout_s=start_timeout_s))
+        stack.callback(session.close)
+        _wait_services(session, needed, start_timeout_s, local)
+        cls = RouteMpcAgent if name == "route-mpc" else PipelineAgent
+        agent = cls(session, vehicle_id=vehicle_id, deadline_ms=deadline_ms)
+        stack.callback(agent.close)
+        yield agent

@@ -1,0 +1,225 @@
+"""Remote agents: the harness on one side of the bus, the services on the other.
+
+Each step a remote agent publishes one request message for its vehicle (an ``Observation`` on
+``OBS``, or a ``GoalSet`` on ``GOALS`` for the classical route-MPC agent) with a fresh sequence
+number, then waits for the ``Control`` on ``CONTROL`` whose header carries that sequence
+number. If none arrives within the deadline (default 100 ms) it answers the fail-safe brake
+(:data:`clients.harness.agents.FAIL_SAFE`) for that step, flagged ``fail_safe`` so the episode
+counts the miss; a late control for an old sequence number is ignored. The latest ``Plan`` for
+the vehicle is kept for drawing (goals and candidate trajectories).
+
+Key expressions come from :mod:`services.runtime.topics`, messages from
+:mod:`services.runtime.codec` (the platform's public API; no service module is imported).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from clients.harness.agents import FAIL_SAFE, AgentStep, EpisodeContext
+from services.core.frenet import frenet_to_states
+from services.core.spline import CubicSplinePath
+from services.core.types import EgoState, GoalSet, Route
+from services.runtime import codec, topics
+
+__all__ = ["RemoteAgent", "PipelineAgent", "RouteMpcAgent", "route_goals"]
+
+log = logging.getLogger(__name__)
+
+
+class RemoteAgent:
+    """Common machinery: sequence numbers, the control subscription, the deadline.
+
+    Args:
+        session: an open zenoh session (client of the router the services use).
+        vehicle_id: the vehicle's id on the bus.
+        deadline_ms: how long to wait for the answering control [ms].
+    """
+
+    name = "remote"
+    needs_camera = False
+
+    def __init__(self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0) -> None:
+        self.session = session
+        self.vehicle_id = topics.validate_id(vehicle_id, "vehicle id")
+        self.deadline_s = deadline_ms / 1000.0
+        self._lock = threading.Lock()
+        self._answered = threading.Condition(self._lock)
+        self._waiting_for = -1
+        self._control: codec.ControlMessage | None = None
+        self._plan: codec.PlanMessage | None = None
+        self._sequence = 0
+        self._episode_id = ""
+        self._context: EpisodeContext | None = None
+        self._subs = [
+            session.declare_subscriber(topics.CONTROL.key(self.vehicle_id), self._on_control),
+            session.declare_subscriber(topics.PLAN.key(self.vehicle_id), self._on_plan),
+        ]
+
+    # ------------------------------------------------------------------ bus callbacks
+    def _on_control(self, sample) -> None:
+        try:
+            msg = codec.decode_control(bytes(sample.payload))
+        except codec.DecodeError as exc:
+            log.warning("ignoring malformed control: %s", exc)
+            return
+        with self._answered:
+            if msg.header.episode_id == self._episode_id and msg.header.sequence == self._waiting_for:
+                self._control = msg
+                self._answered.notify_all()
+
+    def _on_plan(self, sample) -> None:
+        try:
+            msg = codec.decode_plan(bytes(sample.payload))
+        except codec.DecodeError:
+            return
+        with self._lock:
+            if msg.header.episode_id == self._episode_id:
+                self._plan = msg
+
+    # ------------------------------------------------------------------ agent protocol
+    def reset(self, env, context: EpisodeContext) -> None:
+        with self._lock:
+            self._context = context
+            self._episode_id = context.episode_id
+            self._sequence = 0
+            self._control = None
+            self._plan = None
+
+    def _header(self, obs) -> object:
+        self._sequence += 1
+        return codec.make_header(
+            self.vehicle_id, episode_id=self._episode_id, sequence=self._sequence, sim_time_s=obs.sim_time_s
+        )
+
+    def _request(self, obs) -> tuple[object, bytes]:
+        """The topic and payload to publish for ``obs`` (subclasses)."""
+        raise NotImplementedError
+
+    def act(self, obs) -> AgentStep:
+        topic, payload = self._request(obs)
+        with self._answered:
+            self._waiting_for = self._sequence
+            self._control = None
+        start = time.perf_counter()
+        self.session.put(topic.key(self.vehicle_id), payload, **topic.publisher_options())
+        deadline = start + self.deadline_s
+        with self._answered:
+            while self._control is None:
+                left = deadline - time.perf_counter()
+                if left <= 0 or not self._answered.wait(left):
+                    break
+            control, plan = self._control, self._plan
+            self._waiting_for = -1
+        latency_ms = (time.perf_counter() - start) * 1000.0
+        drawn = self._drawn(plan)
+        if control is None:
+            return AgentStep(control=FAIL_SAFE, fail_safe=True, latency_ms=latency_ms, **drawn)
+        return AgentStep(control=control.control, latency_ms=latency_ms, **drawn)
+
+    def _drawn(self, plan: codec.PlanMessage | None) -> dict:
+        if plan is None:
+            return {}
+        return {"trajectories_xy_m": plan.plan.states[:, :, :2], "chosen": int(plan.plan.chosen)}
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
+
+
+class PipelineAgent(RemoteAgent):
+    """The full DGP pipeline: publishes observations (camera, camera info, route, ego state)
+    on ``OBS``; perception, goal-flow and mpc answer with a control."""
+
+    name = "dgp"
+    needs_camera = True
+
+    def _request(self, obs) -> tuple[object, bytes]:
+        header = self._header(obs)
+        history = [EgoState.from_array(s) for s in obs.ego_history]
+        msg = codec.encode_observation(
+            header,
+            obs.image,
+            obs.camera,
+            obs.route,
+            obs.ego,
+            history,
+            target_speed_mps=obs.target_speed_mps,
+        )
+        return topics.OBS, msg.SerializeToString()
+
+
+def route_goals(
+    ego: EgoState,
+    route: Route,
+    target_speed_mps: float,
+    horizon_s: float,
+    lateral_offsets_m: tuple[float, ...] = (0.0, -0.5, 0.5, -1.0, 1.0),
+    speed_factors: tuple[float, ...] = (1.0, 0.75),
+    accel_mps2: float = 2.0,
+    decel_mps2: float = 3.0,
+    lateral_sigma_m: float = 0.5,
+    speed_sigma_mps: float = 1.0,
+) -> GoalSet:
+    """Goal hypotheses taken from the route ahead, without perception.
+
+    The nominal goal speed moves from the current speed ``v0`` towards the target speed ``v*``
+    within the acceleration limits, ``v_g = v0 + clip(v* - v0, -b T, a T)``; the nominal arc
+    length is the distance covered under that linear speed ramp, ``s_g = T (v0 + v_g) / 2``.
+    Candidates vary the lateral offset ``d`` and scale the speed (``f v_g``, distance scaled
+    alike); each gets the log-density of an independent Gaussian prior around the nominal goal,
+    ``log N(d; 0, sigma_d^2) + log N(f v_g; v_g, sigma_v^2)``. Goals are aligned with the route
+    (``dyaw = 0``) and converted to Cartesian with the route's spline.
+    """
+    path = CubicSplinePath(route.waypoints_xy_m)
+    v0 = max(ego.speed_mps, 0.0)
+    v_goal = v0 + float(np.clip(target_speed_mps - v0, -decel_mps2 * horizon_s, accel_mps2 * horizon_s))
+    v_goal = max(v_goal, 0.0)
+    frenet, log_prob = [], []
+    for f in speed_factors:
+        v = f * v_goal
+        s = horizon_s * (v0 + v) / 2.0
+        for d in lateral_offsets_m:
+            frenet.append((s, d, v, 0.0))
+            log_prob.append(
+                -0.5 * (d / lateral_sigma_m) ** 2
+                - 0.5 * ((v - v_goal) / speed_sigma_mps) ** 2
+                - np.log(2 * np.pi * lateral_sigma_m * speed_sigma_mps)
+            )
+    frenet = np.asarray(frenet)
+    return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=np.asarray(log_prob))
+
+
+class RouteMpcAgent(RemoteAgent):
+    """Classical baseline: goals from the route ahead at the target speed (:func:`route_goals`),
+    planned by the mpc service. No perception: it does not see other road users."""
+
+    name = "route-mpc"
+    needs_camera = False
+
+    def __init__(
+        self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0, horizon_s: float = 2.0
+    ) -> None:
+        super().__init__(session, vehicle_id, deadline_ms)
+        self.horizon_s = horizon_s
+        self._goals: GoalSet | None = None
+
+    def _request(self, obs) -> tuple[object, bytes]:
+        header = self._header(obs)
+        goals = route_goals(obs.ego, obs.route, obs.target_speed_mps, self.horizon_s)
+        self._goals = goals
+        msg = codec.encode_goal_set(
+            header, goals, obs.route, obs.ego, model_version="route-goals", horizon_s=self.horizon_s
+        )
+        return topics.GOALS, msg.SerializeToString()
+
+    def _drawn(self, plan) -> dict:
+        drawn = super()._drawn(plan)
+        if self._goals is not None:
+            drawn["goals_xy_m"] = self._goals.cartesian[:, :2]
+        return drawn

@@ -1,0 +1,101 @@
+"""Settings, the zenoh config factory, metrics and error mapping (no network)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from pydantic import ValidationError
+
+from protos.dgp.v1 import error_pb2
+from services.runtime import bus, errors
+from services.runtime.metrics import ServiceMetrics
+from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, ServiceSettings, env_prefix, load_settings
+
+
+def test_env_prefix_per_service():
+    assert env_prefix("mpc") == "DGP_MPC_"
+    assert env_prefix("goal-flow") == "DGP_GOAL_FLOW_"
+
+
+def test_defaults_are_a_localhost_client():
+    s = load_settings("mpc")
+    assert s.zenoh_mode == "client" and s.zenoh_connect == [DEFAULT_ROUTER_ENDPOINT]
+    assert DEFAULT_ROUTER_ENDPOINT == "tcp/127.0.0.1:7447"
+    assert s.vehicle == "*" and s.metrics_port == 0 and s.log_level == "INFO"
+    assert s.instance_id
+
+
+def test_environment_is_read_under_the_service_prefix_only(monkeypatch):
+    monkeypatch.setenv("DGP_MPC_ZENOH_CONNECT", "tcp/router:7447, tcp/10.0.0.2:7447")
+    monkeypatch.setenv("DGP_MPC_LOG_LEVEL", "debug")
+    monkeypatch.setenv("DGP_MPC_METRICS_PORT", "9102")
+    monkeypatch.setenv("DGP_PERCEPTION_VEHICLE", "ego-9")
+    mpc = load_settings("mpc")
+    assert mpc.zenoh_connect == ["tcp/router:7447", "tcp/10.0.0.2:7447"]
+    assert mpc.log_level == "DEBUG" and mpc.metrics_port == 9102 and mpc.vehicle == "*"
+    assert load_settings("perception").vehicle == "ego-9"
+    assert load_settings("mpc", vehicle="ego-1").vehicle == "ego-1"  # explicit overrides win
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        {"zenoh_connect": "127.0.0.1:7447"},
+        {"zenoh_mode": "server"},
+        {"vehicle": "a/b"},
+        {"instance_id": "x*"},
+        {"metrics_port": 70000},
+        {"log_level": "LOUD"},
+    ],
+)
+def test_bad_settings_are_refused(override):
+    with pytest.raises(ValidationError):
+        load_settings("mpc", **override)
+
+
+def test_subclasses_add_fields():
+    class MySettings(ServiceSettings):
+        samples: int = 64
+
+    s = load_settings("goal-flow", MySettings, samples=8)
+    assert isinstance(s, MySettings) and s.samples == 8
+
+
+def test_zenoh_config_has_explicit_endpoints_and_no_multicast():
+    c = bus.config_from_settings(
+        load_settings("mpc", zenoh_connect="tcp/10.1.1.1:7447"), connect_timeout_s=2.5
+    )
+    get = lambda config, key: json.loads(config.get_json(key))  # noqa: E731
+    assert get(c, "mode") == "client"
+    assert get(c, "connect/endpoints") == ["tcp/10.1.1.1:7447"]
+    assert get(c, "connect/timeout_ms") == 2500
+    assert get(c, "scouting/multicast/enabled") is False
+    router = bus.zenoh_config(mode="router")
+    assert get(router, "listen/endpoints") == [DEFAULT_ROUTER_ENDPOINT]
+    assert get(router, "connect/exit_on_failure") is False
+    with pytest.raises(bus.BusError, match="connect endpoint"):
+        bus.zenoh_config(mode="client", connect=[])
+
+
+def test_metrics_registries_are_independent():
+    a, b = ServiceMetrics("mpc"), ServiceMetrics("mpc")
+    a.received("stream")
+    a.dropped("stream", 2)
+    a.error("malformed")
+    a.stage("compute", 0.003)
+    assert a.value("dgp_messages_received_total", source="stream") == 1
+    assert a.value("dgp_messages_dropped_total", source="stream") == 2
+    assert a.value("dgp_errors_total", code="malformed") == 1
+    assert a.value("dgp_stage_seconds_count", stage="compute") == 1
+    assert b.value("dgp_messages_received_total", source="stream") == 0
+
+
+def test_exceptions_map_to_error_codes():
+    assert errors.error_code_of(errors.DecodeError("x", malformed=True)) == error_pb2.Error.CODE_MALFORMED
+    assert errors.error_code_of(errors.DecodeError("x")) == error_pb2.Error.CODE_INVALID_ARGUMENT
+    assert errors.error_code_of(errors.OverloadedError("x")) == error_pb2.Error.CODE_OVERLOADED
+    assert errors.error_code_of(KeyError("x")) == error_pb2.Error.CODE_INTERNAL
+    assert errors.code_name(error_pb2.Error.CODE_INVALID_ARGUMENT) == "invalid_argument"
+    err = errors.make_error("mpc", error_pb2.Error.CODE_MALFORMED, "bad", vehicle_id="v", key_expr="k")
+    assert err.header.vehicle_id == "v" and err.header.schema_version == 1 and err.header.send_time_unix_s > 0
