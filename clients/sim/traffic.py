@@ -276,7 +276,7 @@ class Traffic:
         # Requests from the front vehicle of each queue, granted in order of priority then waiting time.
         lane_need = self.path[rows, k_need]
         prio = net.priority[lane_need]
-        req_dist = np.maximum(12.0, self.v**2 / 5.0 + 6.0)
+        req_dist = np.maximum(15.0, self.v**2 / 3.0 + 10.0)
         req_dist = np.where(prio > 0, np.maximum(req_dist, 25.0), req_dist)
         want = np.flatnonzero(has & (gap < req_dist) & (lead_rear > d_need - 0.5))
         requests = [(-int(prio[i]), self._wait(int(i), int(lane_need[i])), int(i)) for i in want]

@@ -130,7 +130,7 @@ class World:
         if abs(self.route_d) < 4.0:
             front = self.route_s + ego.front_offset_m()
             rear = self.route_s - (ego.length_m - ego.front_offset_m())
-            reach = max(15.0, ego.v**2 / 6.0 + 8.0)
+            reach = max(15.0, ego.v**2 / 3.0 + 12.0)
             for lane, s0, s1, after in self.route.junctions:
                 if s0 - front < reach and s1 > rear - 1.0:
                     window.add(lane)

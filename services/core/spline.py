@@ -342,7 +342,7 @@ def _reach_lower_bound(knots: np.ndarray, knot_xy: np.ndarray, coef: np.ndarray,
     speed_floor = 0.999 * min(float(speed.min()), float(np.linalg.norm(coef[:, :, 1], axis=1).min()))
     kappa = acc / speed_floor**2
     k_max = float(kappa.max())
-    tau = math.inf if k_max == 0.0 else 1.0 / k_max
+    tau = math.inf if k_max < 1e-12 else 1.0 / k_max  # a straight path: no curvature limit
     turning = np.concatenate([[0.0], np.cumsum(kappa * h)])  # upper bound on turning from s=0
     if turning[-1] < math.pi * (1.0 - 1e-9):
         return tau

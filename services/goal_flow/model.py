@@ -113,7 +113,9 @@ class GoalFlowConfig:
         if self.activation not in _ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(_ACTIVATIONS)}, got {self.activation!r}")
         if self.context_dim < 1 or self.goal_dim < 2:
-            raise ValueError(f"need context_dim >= 1 and goal_dim >= 2, got {self.context_dim}, {self.goal_dim}")
+            raise ValueError(
+                f"need context_dim >= 1 and goal_dim >= 2, got {self.context_dim}, {self.goal_dim}"
+            )
         if self.transforms < 1 or self.bins < 2:
             raise ValueError(f"need transforms >= 1 and bins >= 2, got {self.transforms}, {self.bins}")
         if not self.hidden_features or min(self.hidden_features) < 1:
@@ -330,7 +332,9 @@ class GoalFlow(nn.Module):
         expected = model.state_dict()
         if set(tensors) != set(expected):
             missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-            raise ValueError(f"{path}: tensors do not match the config (missing {missing}, unexpected {extra})")
+            raise ValueError(
+                f"{path}: tensors do not match the config (missing {missing}, unexpected {extra})"
+            )
         model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
         model._model_version = info["model_version"]
         return model.eval()
@@ -519,7 +523,9 @@ def _checked(
         t = t.unsqueeze(0)
     if allow_leading_one and t.ndim == len(shape) + 1 and t.shape[0] == 1:
         t = t[0]
-    want = "(" + ", ".join("B" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+    want = (
+        "(" + ", ".join("B" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+    )
     if t.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, t.shape, strict=True)):
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
     if t.numel() == 0:

@@ -709,7 +709,7 @@ def solve(
         prm,
         int(cfg.max_iter),
         bool(cfg.second_order),
-        bool(cfg.multi_start),
+        bool(cfg.multi_start and u_init is None),
         alphas,
     )
     elapsed_ms = (time.perf_counter() - t0) * 1e3

@@ -126,6 +126,14 @@ class Planner:
             self._actuation = ActuationMap.default()
         return self._actuation
 
+    def warmup(self) -> None:
+        """Compile (or load from cache) the iLQR and spline kernels with one tiny plan; keeps no state."""
+        route = Route(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
+        goals = GoalSet(frenet=np.zeros((1, 4)), cartesian=[[5.0, 0.0, 2.0, 0.0]], log_prob=[0.0])
+        previous = self._previous_controls
+        self.plan(EgoState(0.0, 0.0, 2.0, 0.0), route, goals)
+        self._previous_controls = previous
+
     def reset(self) -> None:
         """Forget the warm start (e.g. at a new episode)."""
         self._previous_controls = None
@@ -148,11 +156,13 @@ class Planner:
         """Solve for every goal, score the candidates and choose one (see the module docstring).
 
         Raises:
-            ValueError: for an empty goal set or non-finite ego state / goals.
+            ValueError: for an empty goal set, non-finite ego state, goals or log-probabilities.
         """
         cfg = self.config
         if len(goals) == 0:
             raise ValueError("goal set is empty")
+        if not np.all(np.isfinite(goals.log_prob)):
+            raise ValueError("goal log-probabilities must be finite")
         x0 = ego.as_array()
         sol = ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
 
@@ -171,7 +181,8 @@ class Planner:
             admissible &= clearance >= cfg.min_clearance_m
         scores = cfg.w_log_prob * goals.log_prob - cfg.w_cost * sol.costs - cfg.w_route_offset * mean_offset
         if admissible.any():
-            chosen = int(np.argmax(np.where(admissible, scores, -np.inf)))
+            candidates = np.flatnonzero(admissible)
+            chosen = int(candidates[np.argmax(scores[candidates])])
         else:
             chosen = int(np.argmin(max_offset))
 

@@ -195,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
             f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
             f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
-            f"  {p}METRICS_PORT    Prometheus exporter port on 127.0.0.1, 0 = off (default 0)\n"
+            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
+            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
             f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
         ),
     )

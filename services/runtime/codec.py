@@ -46,6 +46,7 @@ from services.runtime.errors import DecodeError
 from services.runtime.topics import validate_id
 
 __all__ = [
+    "DecodeError",
     "SCHEMA_VERSION",
     "SPEED_LIMIT_MPS",
     "MAX_GOALS",

@@ -485,7 +485,7 @@ class Service(Generic[InT, OutT]):
         try:
             if self.session is None:
                 self.session = open_session(self.settings)
-            self.metrics.serve(self.settings.metrics_port)
+            self.metrics.serve(self.settings.metrics_port, self.settings.metrics_host)
             if self.spec.warmup is not None:
                 t0 = time.perf_counter()
                 self.spec.warmup()

@@ -9,6 +9,7 @@ prefix ``DGP_<SERVICE>_`` (upper case, ``-`` becomes ``_``), e.g. for ``mpc``::
     DGP_MPC_VEHICLE=*                         # vehicle id (or "*" for all) to serve
     DGP_MPC_INSTANCE_ID=mpc-1                 # liveliness instance name (default <host>-<pid>)
     DGP_MPC_METRICS_PORT=9102                 # Prometheus exporter port, 0 = off
+    DGP_MPC_METRICS_HOST=127.0.0.1            # exporter bind address (0.0.0.0 in containers)
     DGP_MPC_LOG_LEVEL=INFO
 
 >>> s = load_settings("goal-flow", zenoh_connect="tcp/10.0.0.2:7447,tcp/10.0.0.3:7447")
@@ -70,7 +71,8 @@ class ServiceSettings(BaseSettings):
         zenoh_listen: endpoints to listen on (used in router/peer mode).
         vehicle: vehicle id to serve, or ``"*"`` for every vehicle.
         instance_id: name of this instance in its liveliness token.
-        metrics_port: TCP port of the Prometheus exporter on 127.0.0.1; 0 disables it.
+        metrics_port: TCP port of the Prometheus exporter; 0 disables it.
+        metrics_host: address the exporter binds to (localhost unless told otherwise).
         log_level: Python logging level name.
     """
 
@@ -82,6 +84,7 @@ class ServiceSettings(BaseSettings):
     vehicle: str = "*"
     instance_id: str = Field(default_factory=default_instance_id)
     metrics_port: int = Field(default=0, ge=0, le=65535)
+    metrics_host: str = "127.0.0.1"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")

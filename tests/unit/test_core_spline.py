@@ -207,7 +207,7 @@ def test_self_overlapping_routes_projection_is_the_global_closest_point(waypoint
 
 def test_reach_bounds() -> None:
     straight = CubicSplinePath([[0.0, 0.0], [10.0, 0.0]])
-    assert straight.reach_m > 1e6  # no curvature: unbounded up to rounding
+    assert straight.reach_m == math.inf
     curvy = CubicSplinePath(_smooth_route(11, 20, max_turn_rad=2.0))
     assert 0.0 < curvy.reach_m <= 1.0 / curvy.max_abs_curvature_per_m
     hairpin = CubicSplinePath(_hairpin(6.0, 20.0))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -34,12 +35,19 @@ def _small(flow: str, **kw) -> GoalFlowConfig:
 
 
 def _random_model(flow: str, seed: int = 0, dim: int = 4, double: bool = False) -> GoalFlow:
-    """A flow with perturbed (non-trivial) weights and a non-identity normaliser."""
+    """A flow with perturbed weights, strong coupling between features and a non-identity normaliser.
+
+    At zuko's initialisation each transform barely depends on the earlier features; a unit-scale
+    goal block in every hyper-network's first layer makes the autoregressive structure matter.
+    """
     torch.manual_seed(seed)
     model = GoalFlow(_small(flow, goal_dim=dim))
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.1 * torch.randn_like(p))
+        for t in model.flow.transform.transforms:
+            first = t.hyper[0]
+            first.weight[:, :dim] = torch.randn(first.weight.shape[0], dim)
         model.normaliser.mean.copy_(GOAL_MEAN[:dim])
         model.normaliser.std.copy_(GOAL_STD[:dim])
     return model.double() if double else model
@@ -85,7 +93,9 @@ def test_log_det_matches_autograd_jacobian(flow: str) -> None:
     c = torch.randn(4, 256, dtype=torch.float64)
     _, ladj = model.transform(x, c)
     for i in range(x.shape[0]):
-        jac = torch.autograd.functional.jacobian(lambda xi, ci=c[i]: model.transform(xi[None], ci[None])[0][0], x[i])
+        jac = torch.autograd.functional.jacobian(
+            lambda xi, ci=c[i]: model.transform(xi[None], ci[None])[0][0], x[i]
+        )
         sign, logabsdet = torch.linalg.slogdet(jac)
         assert sign.item() > 0  # the flow is orientation preserving (monotone transforms)
         assert ladj[i].item() == pytest.approx(logabsdet.item(), abs=1e-8)
@@ -98,7 +108,10 @@ def test_density_integrates_to_one_in_original_units(flow: str) -> None:
     model = _random_model(flow, seed=4, dim=2, double=True)
     mean, std = GOAL_MEAN[:2].double(), GOAL_STD[:2].double()
     n = 300
-    axes = [torch.linspace(float(m - 10 * s), float(m + 10 * s), n, dtype=torch.float64) for m, s in zip(mean, std)]
+    axes = [
+        torch.linspace(float(m - 10 * s), float(m + 10 * s), n, dtype=torch.float64)
+        for m, s in zip(mean, std, strict=True)
+    ]
     grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 2)
     cell = float((axes[0][1] - axes[0][0]) * (axes[1][1] - axes[1][0]))
     for seed in range(2):
@@ -212,7 +225,7 @@ def test_corrupted_or_foreign_checkpoint_is_rejected(tmp_path) -> None:
     name = "normaliser.mean"
     tensors[name] = tensors[name] + 1.0
     raw_meta = {k: v for k, v in meta.items() if k != "config"}
-    raw_meta["config"] = __import__("json").dumps(meta["config"])
+    raw_meta["config"] = json.dumps(meta["config"])
     save_file(tensors, str(path), metadata=raw_meta)
     with pytest.raises(ValueError, match="content hash"):
         GoalFlow.load(path)

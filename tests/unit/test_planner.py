@@ -117,6 +117,8 @@ def test_act_maps_first_control_to_normalised_range() -> None:
 
 def test_default_actuation_map_is_loaded_lazily() -> None:
     planner = Planner()
+    planner.warmup()
+    assert planner.warm_start_controls() is None  # warm-up leaves no warm start behind
     plan = planner.plan(EGO, STRAIGHT, _goals(STRAIGHT, [[12.0, 0.0, 6.0, 0.0]], [0.0]))
     cmd, _, _ = planner.act(plan, 6.0)
     assert isinstance(planner.actuation, ActuationMap) and 0.0 <= cmd.throttle <= 1.0
@@ -142,6 +144,8 @@ def test_plan_fields_and_bad_input() -> None:
         Planner().plan(EGO, STRAIGHT, empty)
     with pytest.raises(ValueError):
         Planner().plan(EgoState(0.0, np.nan, 1.0, 0.0), STRAIGHT, _goals(STRAIGHT, [[5.0, 0, 1, 0]], [0.0]))
+    with pytest.raises(ValueError, match="log-prob"):
+        Planner().plan(EGO, STRAIGHT, _goals(STRAIGHT, [[5.0, 0, 1, 0]], [np.nan]))
     with pytest.raises(ValueError):
         PlannerConfig(w_cost=-1.0)
     with pytest.raises(ValueError):

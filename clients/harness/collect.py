@@ -1,0 +1,185 @@
+"""``dgp collect``: expert demonstrations on the training town for the learned parts.
+
+The privileged expert drives sampled ``town01`` routes. With ``--noise-std`` the *applied*
+command gets temporally correlated noise (an Ornstein–Uhlenbeck process per channel,
+``n' = -n / tau + sigma sqrt(2 / tau) xi``, stationary std ``sigma``) so the data shows
+recoveries, while the *recorded label* stays the clean expert command. Format and loader:
+:mod:`clients.harness.dataset`. Finished episodes are kept: a rerun resumes.
+
+Examples::
+
+    dgp collect --town town01 --episodes 40 --out data/town01
+    dgp collect --town town01 --episodes 2 --max-steps 200 --out /tmp/tiny --noise-std 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+
+__all__ = ["main", "collect_episode", "OrnsteinUhlenbeck"]
+
+
+class OrnsteinUhlenbeck:
+    """Exact discretisation of an OU process with stationary std ``sigma`` and time constant
+    ``tau_s``: ``n_{k+1} = a n_k + sigma sqrt(1 - a^2) xi``, ``a = exp(-dt / tau)``."""
+
+    def __init__(self, sigma: float, tau_s: float, dt_s: float, dims: int, rng: np.random.Generator) -> None:
+        self.sigma = sigma
+        self.a = math.exp(-dt_s / tau_s)
+        self.rng = rng
+        self.state = np.zeros(dims)
+
+    def __call__(self) -> np.ndarray:
+        self.state = self.a * self.state + self.sigma * math.sqrt(1 - self.a**2) * self.rng.standard_normal(
+            len(self.state)
+        )
+        return self.state
+
+
+def collect_episode(
+    town: str,
+    route_seed: int,
+    *,
+    images: bool = True,
+    noise_std: float = 0.0,
+    noise_tau_s: float = 0.6,
+    max_steps: int | None = None,
+) -> tuple[dict[str, np.ndarray], dict]:
+    """Drive one episode with the expert; returns ``(arrays, info)`` (see the dataset format)."""
+    from clients.sim.env import SimEnv
+    from clients.sim.expert import Expert
+    from services.core.types import NormalisedControl
+
+    env = SimEnv(town, route_seed, route_seed, render=images, max_steps=max_steps)
+    obs = env.reset()
+    expert = Expert(env, noise_std=0.0)
+    noise = OrnsteinUhlenbeck(noise_std, noise_tau_s, env.dt_s, 2, np.random.default_rng(route_seed + 7919))
+    rows: dict[str, list] = {
+        k: [] for k in ("images", "ego_states", "ego_z_m", "ego_pitch_rad", "waypoints_xy_m")
+    }
+    rows |= {k: [] for k in ("target_speed_mps", "sim_time_s", "expert_controls", "applied_controls")}
+    info = None
+    while True:
+        clean = expert.act(obs)
+        applied = clean
+        if noise_std > 0:
+            n_steer, n_long = noise()
+            longitudinal = clean.throttle - clean.brake + n_long
+            applied = NormalisedControl(
+                throttle=float(np.clip(longitudinal, 0.0, 1.0)),
+                brake=float(np.clip(-longitudinal, 0.0, 1.0)),
+                steer=float(np.clip(clean.steer + n_steer, -1.0, 1.0)),
+            )
+        if images:
+            rows["images"].append(obs.image)
+        rows["ego_states"].append(obs.ego.as_array())
+        rows["ego_z_m"].append(obs.ego_z_m)
+        rows["ego_pitch_rad"].append(obs.ego_pitch_rad)
+        rows["waypoints_xy_m"].append(obs.waypoints_xy_m)
+        rows["target_speed_mps"].append(obs.target_speed_mps)
+        rows["sim_time_s"].append(obs.sim_time_s)
+        rows["expert_controls"].append((clean.throttle, clean.brake, clean.steer))
+        rows["applied_controls"].append((applied.throttle, applied.brake, applied.steer))
+        obs, info = env.step(applied)
+        if info.done:
+            break
+    dtypes = {"images": np.uint8, "ego_states": np.float64, "sim_time_s": np.float64}
+    arrays = {k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items() if v}
+    meta = {
+        "termination": info.reason,
+        "steps": len(rows["ego_states"]),
+        "distance_m": float(info.distance_m),
+        "collisions": int(info.collisions),
+        "lane_invasions": int(info.lane_invasions),
+        "camera": asdict(env.camera),
+        "dt_s": env.dt_s,
+    }
+    return arrays, meta
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="dgp collect",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--town", default="town01", help="training town (default town01)")
+    p.add_argument("--episodes", type=int, required=True, help="number of episodes (sampled routes)")
+    p.add_argument("--out", type=Path, required=True, help="data set folder")
+    p.add_argument(
+        "--seed-start", type=int, default=0, help="seed of the first route (route i uses seed start+i)"
+    )
+    p.add_argument(
+        "--noise-std", type=float, default=0.1, help="action-noise std on the applied command (0: none)"
+    )
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default 1500)")
+    p.add_argument("--no-images", action="store_true", help="skip the camera (state-only data, much faster)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be >= 1")
+    if args.noise_std < 0:
+        p.error("--noise-std must be >= 0")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    from tqdm import tqdm
+
+    from clients.sim.suites import SUITES
+
+    if args.town not in SUITES:
+        print(f"dgp collect: unknown town {args.town!r}", file=sys.stderr)
+        return 2
+    out: Path = args.out
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else None
+    if manifest is not None and manifest.get("format_version") != FORMAT_VERSION:
+        print(
+            f"dgp collect: {out} holds format {manifest.get('format_version')}, not {FORMAT_VERSION}",
+            file=sys.stderr,
+        )
+        return 2
+    manifest = manifest or {"format_version": FORMAT_VERSION, "town": args.town, "episodes": []}
+    done = {e["name"] for e in manifest["episodes"]}
+    seeds = range(args.seed_start, args.seed_start + args.episodes)
+    bar = tqdm(seeds, unit="ep", disable=args.quiet, dynamic_ncols=True)
+    for seed in bar:
+        name = f"{args.town}_{seed:05d}"
+        if name in done and (out / "episodes" / f"{name}.npz").exists():
+            continue
+        bar.set_description(name)
+        arrays, meta = collect_episode(
+            args.town, seed, images=not args.no_images, noise_std=args.noise_std, max_steps=args.max_steps
+        )
+        write_episode(out / "episodes" / f"{name}.npz", arrays)
+        manifest["episodes"] = [e for e in manifest["episodes"] if e["name"] != name]
+        manifest["episodes"].append(
+            {
+                "name": name,
+                "route_seed": seed,
+                "noise_std": args.noise_std,
+                "images": not args.no_images,
+                **meta,
+            }
+        )
+        manifest["episodes"].sort(key=lambda e: e["name"])
+        write_manifest(out, manifest)
+        bar.set_postfix(steps=meta["steps"], end=meta["termination"])
+    frames = sum(e["steps"] for e in manifest["episodes"])
+    print(f"dgp collect: {len(manifest['episodes'])} episodes, {frames} frames in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,213 @@
+"""Expert demonstrations on disk, and a loader that training streams from.
+
+Layout of a data set folder (written by ``dgp collect``)::
+
+    DIR/manifest.json            format version, simulator settings, camera, one entry per episode
+    DIR/episodes/<name>.npz      one compressed archive per episode (written atomically)
+
+Arrays of an episode archive, ``T`` steps at ``dt_s`` (0.05 s), index ``t`` = what the agent saw
+at step ``t`` and what was done then:
+
+==================  ==============  ===================================================
+key                 shape, dtype    meaning
+==================  ==============  ===================================================
+``images``          (T,H,W,3) u8    front camera RGB (absent with ``--no-images``)
+``ego_states``      (T,4) f64       ``[x_m, y_m, speed_mps, yaw_rad]`` (rear axle, world)
+``ego_z_m``         (T,) f32        ground height under the rear axle [m]
+``ego_pitch_rad``   (T,) f32        body pitch, positive nose down [rad]
+``waypoints_xy_m``  (T,P,2) f32     route points ahead (P=20, 2 m apart), world frame
+``target_speed_mps`` (T,) f32       speed the route asks for [m/s]
+``sim_time_s``      (T,) f64        simulation time [s]
+``expert_controls`` (T,3) f32       the clean expert command ``[throttle, brake, steer]`` (labels)
+``applied_controls`` (T,3) f32      the command applied (expert + action noise)
+==================  ==============  ===================================================
+
+Future trajectories are the episode's own later states: :func:`iter_samples` slices
+``ego_states[t + 1 : t + 1 + horizon]`` rather than storing them twice. The goal of step ``t``
+for goal-flow training is ``ego_states[t + horizon]``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "FORMAT_VERSION",
+    "EPISODE_KEYS",
+    "write_episode",
+    "read_manifest",
+    "write_manifest",
+    "load_episode",
+    "split_episodes",
+    "Sample",
+    "iter_samples",
+]
+
+FORMAT_VERSION = 1
+EPISODE_KEYS = (
+    "ego_states",
+    "ego_z_m",
+    "ego_pitch_rad",
+    "waypoints_xy_m",
+    "target_speed_mps",
+    "sim_time_s",
+    "expert_controls",
+    "applied_controls",
+)
+"""Arrays every episode archive has (``images`` too unless collected without images)."""
+
+
+def write_episode(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Write one episode archive atomically (temp file in the same folder, then rename)."""
+    missing = [k for k in EPISODE_KEYS if k not in arrays]
+    if missing:
+        raise ValueError(f"episode lacks arrays {missing}")
+    lengths = {k: len(v) for k, v in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"episode arrays differ in length: {lengths}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_manifest(root: Path, manifest: dict) -> None:
+    from clients.harness.metrics import atomic_write_json
+
+    atomic_write_json(Path(root) / "manifest.json", manifest)
+
+
+def read_manifest(root: Path | str) -> dict:
+    """The manifest of a data set; ``ValueError`` if absent or of another format version."""
+    path = Path(root) / "manifest.json"
+    if not path.exists():
+        raise ValueError(f"{root} is not a data set (no manifest.json; create one with `dgp collect`)")
+    manifest = json.loads(path.read_text())
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: format version {manifest.get('format_version')} (this build reads {FORMAT_VERSION})"
+        )
+    return manifest
+
+
+def load_episode(root: Path | str, name: str, *, images: bool = True) -> dict[str, np.ndarray]:
+    """All arrays of episode ``name`` (``images`` skipped when ``images=False``)."""
+    with np.load(Path(root) / "episodes" / f"{name}.npz") as archive:
+        return {k: archive[k] for k in archive.files if images or k != "images"}
+
+
+def split_episodes(
+    manifest: dict, holdout_fraction: float = 0.2, seed: int = 0
+) -> tuple[list[str], list[str]]:
+    """Split the episodes (not the frames) into ``(train, held_out)`` names, reproducibly.
+
+    At least one episode is held out when there are two or more."""
+    names = sorted(e["name"] for e in manifest["episodes"])
+    if not names:
+        raise ValueError("data set has no episodes")
+    rng = np.random.default_rng(seed)
+    order = [names[i] for i in rng.permutation(len(names))]
+    n_hold = int(round(holdout_fraction * len(names)))
+    if len(names) >= 2:
+        n_hold = min(max(n_hold, 1), len(names) - 1)
+    else:
+        n_hold = 0
+    return sorted(order[n_hold:]), sorted(order[:n_hold])
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training example at step ``t`` of an episode.
+
+    Attributes:
+        episode, t: where it comes from.
+        image, next_image: camera frames at ``t`` and ``t + 1`` (None without images).
+        ego_state: ``(4,)`` state at ``t``; ``history``: ``(H, 4)`` states ``t - H + 1 .. t``
+            (padded with the first state).
+        waypoints_xy_m: ``(P, 2)`` route ahead at ``t``.
+        target_speed_mps: route speed at ``t``.
+        future_states: ``(horizon, 4)`` states ``t + 1 .. t + horizon``.
+        goal_state: ``(4,)`` the state ``horizon`` steps ahead (= ``future_states[-1]``).
+        expert_control, next_expert_control: ``(3,)`` labels at ``t`` and ``t + 1``.
+        next_speed_mps: speed at ``t + 1``.
+    """
+
+    episode: str
+    t: int
+    image: np.ndarray | None
+    next_image: np.ndarray | None
+    ego_state: np.ndarray
+    history: np.ndarray
+    waypoints_xy_m: np.ndarray
+    target_speed_mps: float
+    future_states: np.ndarray
+    goal_state: np.ndarray
+    expert_control: np.ndarray
+    next_expert_control: np.ndarray
+    next_speed_mps: float
+
+
+def iter_samples(
+    root: Path | str,
+    episodes: list[str] | None = None,
+    *,
+    horizon: int = 40,
+    history: int = 10,
+    images: bool = True,
+    stride: int = 1,
+    shuffle_seed: int | None = None,
+) -> Iterator[Sample]:
+    """Stream samples episode by episode (one archive in memory at a time).
+
+    Steps without ``horizon`` future states are skipped. With ``shuffle_seed`` the episode
+    order and the step order within each episode are shuffled reproducibly.
+    """
+    manifest = read_manifest(root)
+    names = episodes if episodes is not None else sorted(e["name"] for e in manifest["episodes"])
+    rng = np.random.default_rng(shuffle_seed) if shuffle_seed is not None else None
+    if rng is not None:
+        names = [names[i] for i in rng.permutation(len(names))]
+    for name in names:
+        ep = load_episode(root, name, images=images)
+        states = ep["ego_states"]
+        n = len(states)
+        steps = np.arange(0, n - horizon, stride)
+        if rng is not None:
+            steps = rng.permutation(steps)
+        has_images = images and "images" in ep
+        for t in steps:
+            t = int(t)
+            h0 = max(t - history + 1, 0)
+            hist = states[h0 : t + 1]
+            if len(hist) < history:
+                hist = np.concatenate([np.repeat(hist[:1], history - len(hist), axis=0), hist])
+            future = states[t + 1 : t + 1 + horizon]
+            yield Sample(
+                episode=name,
+                t=t,
+                image=ep["images"][t] if has_images else None,
+                next_image=ep["images"][t + 1] if has_images else None,
+                ego_state=states[t],
+                history=hist,
+                waypoints_xy_m=ep["waypoints_xy_m"][t],
+                target_speed_mps=float(ep["target_speed_mps"][t]),
+                future_states=future,
+                goal_state=future[-1],
+                expert_control=ep["expert_controls"][t],
+                next_expert_control=ep["expert_controls"][t + 1],
+                next_speed_mps=float(states[t + 1, 2]),
+            )

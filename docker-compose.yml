@@ -1,0 +1,53 @@
+# The DGP stack in containers: `docker compose up`.
+#
+# router: the official Eclipse Zenoh router image (same 1.10.2 release as the eclipse-zenoh
+#         Python package), REST plugin on :8000 for its health check, multicast scouting off.
+# mpc:    `dgp serve mpc`, a zenoh client of the router; healthy once its liveliness token
+#         dgp/v1/alive/mpc/<instance> is visible on the bus.
+# (perception, goal-flow, gateway and the evaluation harness join here as their services land;
+#  they follow the mpc pattern with their own DGP_<SERVICE>_* variables.)
+
+x-dgp-image: &dgp-image
+  image: dgp-stack:0.1.0
+  build:
+    context: .
+    dockerfile: Dockerfile
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2
+    command: ["--listen", "tcp/0.0.0.0:7447", "--rest-http-port", "8000", "--no-multicast-scouting"]
+    restart: unless-stopped
+    ports:
+      - "127.0.0.1:7447:7447"
+    environment:
+      RUST_LOG: info
+    healthcheck:
+      # Any GET through the REST plugin is a query routed by the router: 200 means it is up.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/dgp/v1/health"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+      start_period: 5s
+
+  mpc:
+    <<: *dgp-image
+    command: ["dgp", "serve", "mpc"]
+    restart: unless-stopped
+    depends_on:
+      router:
+        condition: service_healthy
+    environment:
+      DGP_MPC_ZENOH_CONNECT: tcp/router:7447
+      DGP_MPC_INSTANCE_ID: mpc-1
+      DGP_MPC_METRICS_PORT: "9102"
+      DGP_MPC_METRICS_HOST: 0.0.0.0
+      DGP_MPC_LOG_LEVEL: INFO
+    healthcheck:
+      test:
+        - CMD-SHELL
+        - python -m services.runtime.liveliness mpc --connect "$$DGP_MPC_ZENOH_CONNECT" --instance "$$DGP_MPC_INSTANCE_ID"
+      interval: 10s
+      timeout: 8s
+      retries: 5
+      start_period: 120s
