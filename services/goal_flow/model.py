@@ -370,8 +370,8 @@ class ConditionedGoalFlow:
     """
 
     def __init__(self, model: GoalFlow, encoded_context: Tensor) -> None:
-        self._normaliser_mean = model.normaliser.mean
-        self._normaliser_std = model.normaliser.std
+        self._normaliser_mean = model.normaliser.mean.clone()
+        self._normaliser_std = model.normaliser.std.clone()
         self._normaliser_ladj = model.normaliser.log_abs_det()
         self._dim = model.config.goal_dim
         h = encoded_context.reshape(-1)
@@ -415,7 +415,8 @@ class _Stage:
         self.rest: list[Callable[[Tensor], Tensor]] = []
         for layer in layers[1:]:
             if isinstance(layer, MaskedLinear):
-                self.rest.append(_masked_linear(layer.weight * layer.mask, layer.bias))
+                bias = None if layer.bias is None else layer.bias.clone()
+                self.rest.append(_masked_linear(layer.weight * layer.mask, bias))
             else:
                 self.rest.append(layer)
 

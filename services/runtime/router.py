@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     prefix = env_prefix("router")
     parser = argparse.ArgumentParser(
         prog="dgp serve router",
-        description=__doc__.split("\n\n")[0],
+        description=__doc__.split("\n\n")[0].replace("``", ""),
         epilog=(
             f"Environment: {prefix}ZENOH_LISTEN (comma-separated endpoints, default "
             f"{DEFAULT_ROUTER_ENDPOINT}), {prefix}ZENOH_CONNECT (other routers to peer with, default "

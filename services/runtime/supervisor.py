@@ -265,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     """``dgp up``: returns 0 after a clean stop, 1 if the router cannot start, 2 on bad options."""
     parser = argparse.ArgumentParser(
         prog="dgp up",
-        description=__doc__.split("\n\n")[1].replace("\n", " "),
+        description=__doc__.split("\n\n")[1].replace("\n", " ").replace("``", "").replace("*", ""),
     )
     parser.add_argument(
         "--services",

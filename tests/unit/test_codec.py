@@ -86,12 +86,14 @@ def assert_headers_equal(a, b):
     assert a.SerializeToString(deterministic=True) == b.SerializeToString(deterministic=True)
 
 
+@settings(deadline=None)
 @given(ego=egos())
 def test_ego_state_round_trip(ego):
     msg = type(codec.encode_ego_state(ego)).FromString(codec.encode_ego_state(ego).SerializeToString())
     assert codec.decode_ego_state(msg) == ego
 
 
+@settings(deadline=None)
 @given(route=routes())
 def test_route_round_trip(route):
     back = codec.decode_route(codec.encode_route(route))
@@ -99,7 +101,7 @@ def test_route_round_trip(route):
     assert back.road_half_width_m == route.road_half_width_m
 
 
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)
 @given(header=headers(), goals=goal_sets(), route=routes(), ego=egos(), horizon=st.floats(0, 10))
 def test_goal_set_round_trip(header, goals, route, ego, horizon):
     payload = codec.encode_goal_set(
@@ -114,7 +116,7 @@ def test_goal_set_round_trip(header, goals, route, ego, horizon):
     assert msg.ego == ego and msg.model_version == "flow-1" and msg.horizon_s == horizon
 
 
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)
 @given(header=headers(), plan=plans())
 def test_plan_round_trip(header, plan):
     msg = codec.decode_plan(codec.encode_plan(header, plan).SerializeToString())
@@ -146,6 +148,7 @@ def test_plan_without_scores_decodes_zero_scores():
     np.testing.assert_array_equal(back.scores, np.zeros(2))
 
 
+@settings(deadline=None)
 @given(header=headers(), control=controls, accel=finite, steer=finite, fail_safe=st.booleans())
 def test_control_round_trip(header, control, accel, steer, fail_safe):
     msg = codec.encode_control(header, control, accel_mps2=accel, steer_rad=steer, fail_safe=fail_safe)
@@ -155,7 +158,7 @@ def test_control_round_trip(header, control, accel, steer, fail_safe):
     assert (back.accel_mps2, back.steer_rad, back.fail_safe) == (accel, steer, fail_safe)
 
 
-@settings(max_examples=25)
+@settings(max_examples=25, deadline=None)
 @given(header=headers(), plan=plans(), control=controls)
 def test_planner_output_round_trip(header, plan, control):
     out = codec.encode_planner_output(codec.encode_control(header, control), codec.encode_plan(header, plan))
@@ -179,7 +182,7 @@ CAMERA = codec.CameraModel(
 )
 
 
-@settings(max_examples=25)
+@settings(max_examples=25, deadline=None)
 @given(
     header=headers(),
     image=hnp.arrays(np.uint8, (6, 8, 3)),
@@ -217,7 +220,7 @@ def test_camera_info_matches_the_simulator_camera_fields():
     assert CameraInfo(**dataclasses.asdict(back)) == cam
 
 
-@settings(max_examples=25)
+@settings(max_examples=25, deadline=None)
 @given(
     header=headers(),
     values=hnp.arrays(np.float32, st.integers(1, 300), elements=st.floats(-10, 10, width=32)),

@@ -197,7 +197,7 @@ def test_save_load_round_trip(tmp_path, monkeypatch, flow: str) -> None:
     half = tmp_path / "half.safetensors"
     half_version = model.save(half, half=True)
     assert half_version != version
-    assert half.stat().st_size < 0.6 * path.stat().st_size
+    assert half.stat().st_size < 0.7 * path.stat().st_size  # bool masks stay 1 byte
     small = GoalFlow.load(half)
     assert small.normaliser.mean.dtype == torch.float32
     torch.testing.assert_close(small.normaliser.std, model.normaliser.std, atol=0, rtol=0)

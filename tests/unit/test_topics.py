@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import zenoh
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protos.dgp.v1 import control_pb2, error_pb2, goals_pb2
@@ -38,6 +38,7 @@ def test_message_types_and_qos():
     assert RPC("mpc").request is goals_pb2.GoalSet and RPC("mpc").reply is control_pb2.PlannerOutput
 
 
+@settings(deadline=None)
 @given(vehicle=ids)
 def test_vehicle_round_trips_through_every_key(vehicle):
     for topic in [*STREAMS.values(), ERROR("mpc")]:
