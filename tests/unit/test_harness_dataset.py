@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from clients.harness.collect import OrnsteinUhlenbeck, collect_episode, main
+from clients.harness.dataset import iter_samples, load_episode, read_manifest, split_episodes, write_episode
+
+
+def test_ou_noise_has_the_stationary_std():
+    ou = OrnsteinUhlenbeck(sigma=0.2, tau_s=0.5, dt_s=0.05, dims=2, rng=np.random.default_rng(0))
+    draws = np.array([ou() for _ in range(20000)])
+    assert draws.std(axis=0) == pytest.approx([0.2, 0.2], rel=0.1)
+    lag1 = np.corrcoef(draws[:-1, 0], draws[1:, 0])[0, 1]
+    assert lag1 == pytest.approx(np.exp(-0.05 / 0.5), abs=0.02)
+
+
+def test_collect_writes_a_loadable_data_set_and_resumes(tmp_path):
+    out = tmp_path / "data"
+    assert (
+        main(["--episodes", "2", "--max-steps", "50", "--out", str(out), "--quiet", "--noise-std", "0.1"])
+        == 0
+    )
+    manifest = read_manifest(out)
+    names = [e["name"] for e in manifest["episodes"]]
+    assert names == ["town01_00000", "town01_00001"]
+    ep = load_episode(out, names[0])
+    assert ep["images"].shape == (50, 144, 256, 3) and ep["images"].dtype == np.uint8
+    assert ep["ego_states"].shape == (50, 4)
+    assert ep["waypoints_xy_m"].shape == (50, 20, 2)
+    # noise changes what is applied, not the labels
+    assert not np.allclose(ep["applied_controls"], ep["expert_controls"])
+    mtime = (out / "episodes" / f"{names[0]}.npz").stat().st_mtime_ns
+    assert main(["--episodes", "2", "--max-steps", "50", "--out", str(out), "--quiet"]) == 0
+    assert (out / "episodes" / f"{names[0]}.npz").stat().st_mtime_ns == mtime  # resumed, not rewritten
+
+    samples = list(iter_samples(out, [names[0]], horizon=10, history=4))
+    assert len(samples) == 40
+    s = samples[5]
+    np.testing.assert_array_equal(s.goal_state, ep["ego_states"][s.t + 10])
+    np.testing.assert_array_equal(s.future_states, ep["ego_states"][s.t + 1 : s.t + 11])
+    np.testing.assert_array_equal(s.next_image, ep["images"][s.t + 1])
+    assert s.history.shape == (4, 4)
+    np.testing.assert_array_equal(s.history[-1], s.ego_state)
+
+
+def test_state_only_collection_is_deterministic():
+    a, meta = collect_episode("town01", 3, images=False, max_steps=40)
+    b, _ = collect_episode("town01", 3, images=False, max_steps=40)
+    assert "images" not in a and meta["steps"] == 40
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_split_is_by_episode_and_reproducible():
+    manifest = {"episodes": [{"name": f"e{i}"} for i in range(10)]}
+    train, held = split_episodes(manifest, 0.2, seed=1)
+    assert len(held) == 2 and not set(train) & set(held) and len(train) + len(held) == 10
+    assert split_episodes(manifest, 0.2, seed=1) == (train, held)
+
+
+def test_bad_data_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="no manifest"):
+        read_manifest(tmp_path)
+    with pytest.raises(ValueError, match="lacks arrays"):
+        write_episode(tmp_path / "x.npz", {"ego_states": np.zeros((3, 4))})
