@@ -14,7 +14,8 @@ within 0.15 rad of the road's.
 
 Reference: ``mpc.MPC`` with the same explicit-Euler bicycle as a torch ``nn.Module`` (analytic
 Jacobians, ``GradMethods.ANALYTIC``), float64, ``lqr_iter=50``, ``exit_unconverged=False``,
-``verbose=0`` and otherwise its defaults. mpc.pytorch's horizon ``T`` counts states ``x_0..x_{T-1}``
+``verbose=0`` and otherwise its defaults, timed with torch's default thread count (reported) and,
+as a second figure that is robust to CPU contention from other processes, with one thread. mpc.pytorch's horizon ``T`` counts states ``x_0..x_{T-1}``
 and gives every step a control, so it runs with ``T = N + 1``: ``u_N`` only carries its own cost
 and is discarded. Its cost ``sum_t 0.5 tau_t^T C_t tau_t + c_t^T tau_t`` over ``tau_t = [x_t, u_t]``
 matches ``J`` up to the constant ``g^T Q g`` with ``C_t = blockdiag(0, 2R)`` for ``t < N``,
@@ -216,6 +217,16 @@ def run_case(
         ref_u, ms, w = solve_reference(x0, sol.goals, cfg)
         ref_times.append(ms)
         warnings += w
+    # Extra figure: torch's many small ops synchronise its threads, which collapses under CPU
+    # contention; one thread is the load-robust comparison. (The main figure keeps torch's default.)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        ref1_times = [solve_reference(x0, sol.goals, cfg)[1] for _ in range(ref_repeats)]
+    finally:
+        torch.set_num_threads(threads)
     # The other kernel (threads vs serial) last, so its worker threads cannot disturb the others.
     other_cfg = replace(cfg, parallel=not cfg.parallel)
     ilqr.warmup(other_cfg)
@@ -235,6 +246,8 @@ def run_case(
         "ours_parallel_ms" if not cfg.parallel else "ours_serial_ms": float(np.median(other_times)),
         "reference_ms": ref_ms,
         "speedup": ref_ms / ours_ms,
+        "reference_1thread_ms": float(np.median(ref1_times)),
+        "speedup_vs_1thread": float(np.median(ref1_times)) / ours_ms,
         "cost_ratio_median": float(np.median(ratio)),
         "cost_ratio_max": float(np.max(ratio)),
         "cost_ratio_min": float(np.min(ratio)),
@@ -267,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     print(
         f"{'K':>4} {'N':>3} {'ours ms':>9} {'threads ms':>10} {'ref ms':>10} {'speedup':>8} "
-        f"{'ratio med':>10} {'ratio max':>10}"
+        f"{'ref 1thr ms':>11} {'speedup':>8} {'ratio med':>10} {'ratio max':>10}"
     )
     for k, n in cases:
         row = run_case(k, n, base, rng, repeats, ref_repeats)
@@ -275,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
         other = row.get("ours_parallel_ms", row.get("ours_serial_ms"))
         print(
             f"{k:>4} {n:>3} {row['ours_ms']:>9.3f} {other:>10.3f} {row['reference_ms']:>10.1f} "
-            f"{row['speedup']:>8.0f} {row['cost_ratio_median']:>10.6f} {row['cost_ratio_max']:>10.6f}",
+            f"{row['speedup']:>8.0f} {row['reference_1thread_ms']:>11.1f} {row['speedup_vs_1thread']:>8.0f} "
+            f"{row['cost_ratio_median']:>10.6f} {row['cost_ratio_max']:>10.6f}",
             flush=True,
         )
     machine = _machine(base)

@@ -7,7 +7,7 @@ lane each way, right-hand traffic). Each road's centre line is the polygon
 centre line offset by ``-w/2`` (to the right of each driving direction).
 
 * Junction node (T, X, corners, any angles): trim radius
-  ``r = max(r_min, (w + 2) / tan(beta / 2) + 6)`` over the angular gaps ``beta < 180 deg``
+  ``r = max(10, (w + 2) / tan(beta / 2) + 4.5)`` over the angular gaps ``beta < 180 deg``
   between neighbouring roads, so acute junctions get bigger boxes. Every incoming lane is
   linked to every outgoing lane of another road whose turn angle is at most 150 deg by a
   cubic Bezier whose handles approximate a circular arc (handle
@@ -246,10 +246,10 @@ class _Builder:
             return node.radius_m + self.w / 2.0 + 10.0
         ang = sorted(a % (2 * math.pi) for _, _, a in arms)
         gaps = [(ang[(i + 1) % len(ang)] - ang[i]) % (2 * math.pi) for i in range(len(ang))]
-        r = 11.5
+        r = 10.0
         for g in gaps:
             if 1e-3 < g < math.pi - 1e-3:
-                r = max(r, (self.w + 2.0) / math.tan(g / 2.0) + 6.0)
+                r = max(r, (self.w + 2.0) / math.tan(g / 2.0) + 4.5)
         return r
 
     # ---------------------------------------------------------------- build
@@ -378,15 +378,15 @@ class _Builder:
                 by_group.setdefault(ln.group, []).append(ln)
         for members in by_group.values():
             for a in members:
-                until: dict[int, float] = {}
+                span: dict[int, tuple[float, float]] = {}
                 for b in members:
                     if b.id != a.id:
                         dist = np.min(np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2), axis=1)
                         close = dist < CONFLICT_DISTANCE_M
                         if close.any():
-                            until[b.id] = float(a.s[close].max())
-                a.conflicts = frozenset(until)
-                a.conflict_until = until
+                            span[b.id] = (float(a.s[close].min()), float(a.s[close].max()))
+                a.conflicts = frozenset(span)
+                a.conflict_span = span
         network = RoadNetwork(lanes)
         sidewalks, crosswalks = self.pedestrian_paths(roads, network, inc)
         allpts = np.concatenate([ln.points for ln in lanes])

@@ -100,8 +100,8 @@ class StepInfo:
 class Privileged:
     """Ground truth for the expert autopilot (live objects: read, never modify).
 
-    ``ego_holds`` are the junction lanes reserved for the ego: the expert enters a junction lane
-    only once it holds it (it is granted in turn, like an NPC's request)."""
+    ``ego_tickets`` are the junction lanes the ego holds a ticket for (issued in arrival order,
+    like an NPC's); ``traffic.ego_stop_on(lane)`` says where on such a lane it must yield."""
 
     town: Town
     network: RoadNetwork
@@ -112,7 +112,7 @@ class Privileged:
     pedestrians: Pedestrians
     ego: EgoVehicle
     actuation: ActuationParams
-    ego_holds: frozenset[int]
+    ego_tickets: frozenset[int]
 
     @property
     def route_lanes(self) -> list[int]:
@@ -193,7 +193,7 @@ class SimEnv:
         """Ground truth for the expert."""
         w = self._world()
         return Privileged(w.town, w.net, w.route, w.route_s, w.route_d, w.traffic, w.pedestrians, w.ego, w.params,
-                          frozenset(w.traffic.ego_holds))
+                          frozenset(w.traffic.ego_tickets))
 
     # ------------------------------------------------------------- helpers
     def _world(self) -> World:

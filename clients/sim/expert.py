@@ -103,16 +103,22 @@ class Expert:
         s = pv.route_s_m
         front = s + ego.front_offset_m()
         best = (math.inf, 0.0, self.s0_vehicle, "")
-        # Junction lanes not granted to the ego.
-        for lane, s0, _s1, _after in route.junctions:
-            if s0 < front - 0.3:
+        tr = pv.traffic
+        # Junction lanes: stop before one without a ticket; yield inside one where an earlier ticket
+        # has not cleared a conflict zone.
+        for lane, s0, s1, _after in route.junctions:
+            if s1 < front:
                 continue
             if s0 - front > 60.0:
                 break
-            if lane not in pv.ego_holds:
-                best = (s0 - front - 1.0, 0.0, self.s0_stop, f"junction {lane}")
-            break
-        tr = pv.traffic
+            if lane not in pv.ego_tickets:
+                if s0 >= front - 0.3:
+                    best = (s0 - front - 1.0, 0.0, self.s0_stop, f"junction {lane}")
+                break
+            stop = s0 + tr.ego_stop_on(lane) - 0.5
+            if math.isfinite(stop) and stop > front - 0.5:
+                best = (stop - front, 0.0, self.s0_stop, f"yield {lane}")
+                break
         if tr.n:
             near = np.flatnonzero(np.hypot(tr.xy[:, 0] - ego.x, tr.xy[:, 1] - ego.y) < 60.0)
             if len(near):

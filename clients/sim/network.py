@@ -25,7 +25,7 @@ from clients.sim.geometry import PolylineSet, arclength, project_to_polyline, ta
 
 __all__ = ["CONFLICT_DISTANCE_M", "Lane", "LaneProjection", "RoadNetwork", "speed_profiles"]
 
-CONFLICT_DISTANCE_M = 3.4
+CONFLICT_DISTANCE_M = 3.0
 """Two junction lanes conflict when their centre lines come closer than this [m]."""
 LATERAL_ACCEL_MPS2 = 2.0
 """Lateral acceleration used to turn curvature into a speed limit ``v = sqrt(a / kappa)``."""
@@ -67,9 +67,8 @@ class Lane:
         edge: index of the road edge this lane belongs to (-1 for junction lanes).
         successors, predecessors: lane ids.
         conflicts: ids of junction lanes whose centre lines come within ``CONFLICT_DISTANCE_M``.
-        conflict_until: for each conflicting lane, the last arc length on *this* lane [m] that is
-            within ``CONFLICT_DISTANCE_M`` of it (a vehicle here stops blocking that lane once its
-            rear has passed this point).
+        conflict_span: for each conflicting lane, the arc-length interval ``(s_in, s_out)`` [m] of
+            *this* lane that lies within ``CONFLICT_DISTANCE_M`` of it (the conflict zone).
     """
 
     id: int
@@ -86,7 +85,7 @@ class Lane:
     successors: list[int] = field(default_factory=list)
     predecessors: list[int] = field(default_factory=list)
     conflicts: frozenset[int] = frozenset()
-    conflict_until: dict[int, float] = field(default_factory=dict)
+    conflict_span: dict[int, tuple[float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.s = arclength(self.points)

@@ -107,17 +107,17 @@ SUITES: dict[str, SuiteSpec] = {
         "busy_town",
         "busy_town",
         (
-            _r(("n01", "n11", 0.3), ("n31", "n32", 0.6)),
-            _r(("n50", "n40", 0.4), ("n21", "n22", 0.5)),
-            _r(("n14", "n13", 0.5), ("n32", "n42", 0.5)),
-            _r(("n53", "n43", 0.5), ("n31", "n30", 0.5)),
-            _r(("n20", "n21", 0.2), ("n13", "n03", 0.5)),
-            _r(("n44", "n34", 0.5), ("n12", "n11", 0.5)),
-            _r(("n02", "n12", 0.5), ("n43", "n44", 0.5)),
+            _r(("n01", "n11", 0.4), ("n31", "n32", 0.3)),
+            _r(("n50", "n40", 0.4), ("n31", "n21", 0.5)),
+            _r(("n14", "n13", 0.5), ("n22", "n32", 0.5)),
+            _r(("n53", "n43", 0.5), ("n32", "n31", 0.5)),
+            _r(("n20", "n21", 0.3), ("n12", "n02", 0.5)),
+            _r(("n44", "n34", 0.5), ("n23", "n22", 0.5)),
+            _r(("n02", "n12", 0.5), ("n23", "n33", 0.5)),
             _r(("n33", "n32", 0.5), ("n41", "n51", 0.5)),
-            _r(("n10", "n20", 0.5), ("n24", "n34", 0.5)),
-            _r(("n51", "n52", 0.5), ("n23", "n13", 0.5)),
-            _r(("n22", "n23", 0.5), ("n40", "n30", 0.5)),
+            _r(("n10", "n20", 0.5), ("n22", "n32", 0.5)),
+            _r(("n51", "n52", 0.5), ("n43", "n33", 0.5)),
+            _r(("n22", "n23", 0.5), ("n32", "n31", 0.5)),
         ),
         (95, 105),
         (80, 100),
@@ -167,7 +167,7 @@ def _end(town_name: str, spec: tuple) -> tuple[int, float]:
     return lane, float(frac * town.network.length[lane])
 
 
-def sample_route(seed: int, town: str = "town01", min_length_m: float = 150.0, max_length_m: float = 320.0) -> RouteEnds:
+def sample_route(seed: int, town: str = "town01", min_length_m: float = 120.0, max_length_m: float = 260.0) -> RouteEnds:
     """A random route on ``town`` whose length is in ``[min_length_m, max_length_m]`` (deterministic in ``seed``)."""
     net = get_town(town).network
     planner = RoutePlanner(net)

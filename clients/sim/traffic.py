@@ -15,54 +15,25 @@ desired speed, the lane's curvature-aware limit and ``sqrt(v_entry(k)^2 + 2 b D[
 the lanes ahead. Positions are also clamped so a vehicle never passes its leader's rear or
 an active stop point.
 
-Junction reservation (why NPCs never collide with each other): a junction lane may be
-entered only with a reservation. The first vehicle of a queue requests its next junction
-lane when within ``max(20, v^2 / 4 + 10)`` m of it (30 m for roundabout circulating lanes).
-Requests are granted in order of lane priority (circulating first), then waiting time, when
-no *conflicting* lane (centre lines closer than 3.4 m) is held by an NPC or claimed by the
-ego and there is room on the lane after the junction for everyone heading there. A
-reservation is released once the vehicle's rear has left the junction lane.
+Junctions: see :mod:`clients.sim.junctions` (tickets in arrival order, yielding at conflict
+zones to earlier tickets), which supplies each NPC's stop gap there.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from clients.sim.junctions import EGO_ID, EgoInput, JunctionManager
 from clients.sim.network import RoadNetwork
 
-__all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]
+__all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]  # EGO_ID, EgoInput re-exported
 
 PATH_LANES = 4
 """Lanes of look-ahead kept per NPC."""
-EGO_ID = -1
-"""Holder id of the ego in the reservation table."""
 _KEY = 10_000.0  # lane stride in the sorted (lane, s) keys; lanes are shorter than this
-
-
-@dataclass(frozen=True)
-class EgoInput:
-    """What the traffic needs to know about the ego in one step.
-
-    Attributes:
-        objects: ``(lane, s, speed along the lane, length)`` for every lane whose centre line passes
-            within 2.1 m of the ego's centre (NPCs on those lanes treat the ego as an obstacle).
-        window: route junction lanes the ego is approaching or in (grants outside it lapse).
-        rear_on: arc length of the ego's rear on each ``window`` lane [m] (negative before it).
-        request: the next route junction lane the ego asks for (-1: none), ``exit_lane`` the lane after it.
-        stationary_s: how long the ego has been standing still [s].
-        length_m: ego body length [m].
-    """
-
-    objects: list[tuple[int, float, float, float]]
-    window: set[int]
-    rear_on: dict[int, float] = field(default_factory=dict)
-    request: int = -1
-    exit_lane: int = -1
-    stationary_s: float = 0.0
-    length_m: float = 4.6
 
 
 @dataclass(frozen=True)
@@ -109,11 +80,7 @@ class Traffic:
         self.path[:, 0] = self.lane
         for k in range(1, PATH_LANES):
             self.path[:, k] = [self._choose(int(j)) for j in self.path[:, k - 1]]
-        self.hold = np.full((n, 3), -1, dtype=np.int64)  # junction lanes each NPC holds (-1: none)
-        self.hold_exit = np.full((n, 3), -1, dtype=np.int64)  # the lane after each held one
-        self.wait_since: dict[int, tuple[int, int]] = {}  # requester -> (requested lane, first step)
-        self.ego_grants: dict[int, int] = {}  # lane -> step of the grant
-        self.ego_holds: set[int] = set()
+        self.junctions = JunctionManager(network, n)
         self.last_gaps = (np.zeros(n), np.zeros(n), np.zeros(n))
         self.step_count = 0
         self.xy = np.zeros((n, 2))
@@ -223,7 +190,7 @@ class Traffic:
             thr[:, 0] = self.s + half - 0.3
             sh = self._first_ahead(s_key, self.path, thr)
             stop_gap = np.min(np.where(sh >= 0, D + s_s[np.maximum(sh, 0)], np.inf), axis=1) - half
-        junction_gap = self._reservations(D, lead_dist - lead_len / 2.0, half, ego)
+        junction_gap = self.junctions.update(self, D, lead_dist - lead_len / 2.0, ego)
         self.last_gaps = (lead_gap, stop_gap, junction_gap)  # for diagnostics
         stop_gap = np.minimum(stop_gap, junction_gap)
         # Free-road speed: own limit, then the limits of the lanes ahead.
@@ -248,124 +215,6 @@ class Traffic:
         self._advance_lanes()
         self._update_pose()
 
-    def _reservations(self, D: np.ndarray, lead_rear: np.ndarray, half: np.ndarray, ego: EgoInput) -> np.ndarray:
-        """Update the reservation table; return each NPC's gap to its next unreserved junction lane."""
-        net, n = self.net, self.n
-        hold = self.hold
-        # Release what the vehicle has left (rear out of the lane); hold a junction lane it is on.
-        keep = (hold == self.lane[:, None]) | ((hold == self.prev[:, None]) & (self.s < half + 1.0)[:, None])
-        keep |= (hold[:, :, None] == self.path[:, None, 1:]).any(axis=2)
-        hold[~keep] = -1
-        self.hold_exit[~keep] = -1
-        cur_j = net.is_junction[self.lane] & ~(hold == self.lane[:, None]).any(axis=1)
-        for i in np.flatnonzero(cur_j):
-            self._add_hold(i, int(self.lane[i]), int(self.path[i, 1]))
-        rows_h, cols_h = np.nonzero(hold >= 0)
-        holders: dict[int, list[int]] = {}
-        for i, c in zip(rows_h.tolist(), cols_h.tolist(), strict=True):
-            holders.setdefault(int(hold[i, c]), []).append(i)
-        self._ego_reservation(ego)
-        # First unreserved junction lane ahead of each NPC.
-        need = net.is_junction[self.path] & ~(self.path[:, :, None] == hold[:, None, :]).any(axis=2)
-        need[:, 0] = False
-        has = need.any(axis=1)
-        k_need = np.argmax(need, axis=1)
-        rows = np.arange(n)
-        d_need = np.where(has, D[rows, k_need], np.inf)
-        gap = d_need - half - 0.5
-        # Requests from the front vehicle of each queue, granted in order of priority then waiting time.
-        lane_need = self.path[rows, k_need]
-        prio = net.priority[lane_need]
-        req_dist = np.maximum(15.0, self.v**2 / 3.0 + 10.0)
-        req_dist = np.where(prio > 0, np.maximum(req_dist, 25.0), req_dist)
-        want = np.flatnonzero(has & (gap < req_dist) & (lead_rear > d_need - 0.5))
-        requests = [(-int(prio[i]), self._wait(int(i), int(lane_need[i])), int(i)) for i in want]
-        if ego.request >= 0 and ego.request not in self.ego_holds:
-            requests.append((-int(net.priority[ego.request]), self._wait(EGO_ID, ego.request), EGO_ID))
-        blocked: set[int] = set()
-        for _, _, i in sorted(requests):
-            if i == EGO_ID:
-                lane, exit_lane, length = ego.request, ego.exit_lane, ego.length_m
-            else:
-                k = int(k_need[i])
-                lane = int(lane_need[i])
-                exit_lane = int(self.path[i, k + 1]) if k + 1 < PATH_LANES else -1
-                length = float(self.length[i])
-            conf = net.conflict_ids[lane]
-            if any(c in blocked or self._still_conflicting(c, lane, holders, ego) for c in conf.tolist()):
-                blocked.add(lane)
-                continue
-            if not self._room(i, exit_lane, length):
-                continue
-            self.wait_since.pop(i, None)
-            holders.setdefault(lane, []).append(i)
-            if i == EGO_ID:
-                self.ego_grants[lane] = self.step_count
-                self.ego_holds.add(lane)
-            else:
-                self._add_hold(i, lane, exit_lane)
-                gap[i] = np.inf
-        return gap
-
-    def _still_conflicting(self, other: int, lane: int, holders: dict[int, list[int]], ego: EgoInput) -> bool:
-        """Whether a holder of junction lane ``other`` has not yet left the part of ``other`` that
-        conflicts with ``lane`` (its rear before ``conflict_until`` + 1 m)."""
-        until = self.net.lanes[other].conflict_until[lane] + 1.0
-        for h in holders.get(other, ()):
-            if h == EGO_ID:
-                continue
-            if self.lane[h] == other:
-                rear = self.s[h] - self.length[h] / 2.0
-            elif self.prev[h] == other:
-                rear = self.net.length[other] + self.s[h] - self.length[h] / 2.0
-            else:
-                return True  # not there yet
-            if rear < until:
-                return True
-        if other in self.ego_holds:
-            return ego.rear_on.get(other, -np.inf) < until
-        return False
-
-    def _ego_reservation(self, ego: EgoInput) -> None:
-        """The ego holds the junction lanes it physically overlaps and the grants it has not yet used up.
-        A grant lapses when the lane leaves the ego's route window, or when the ego has not entered it
-        3 s after the grant and has been standing still for 1 s."""
-        phys = {lane for lane, *_ in ego.objects if self.net.is_junction[lane]}
-        for lane in list(self.ego_grants):
-            idle = ego.stationary_s > 1.0 and self.step_count - self.ego_grants[lane] > 60 and lane not in phys
-            if lane not in ego.window or idle:
-                del self.ego_grants[lane]
-        self.ego_holds = set(self.ego_grants) | phys
-
-    def _add_hold(self, i: int, lane: int, exit_lane: int) -> None:
-        free = np.flatnonzero(self.hold[i] < 0)
-        if len(free) == 0:  # path lanes are few; drop the oldest
-            self.hold[i, :-1] = self.hold[i, 1:]
-            self.hold_exit[i, :-1] = self.hold_exit[i, 1:]
-            free = [self.hold.shape[1] - 1]
-        self.hold[i, free[0]] = lane
-        self.hold_exit[i, free[0]] = exit_lane
-
-    def _wait(self, i: int, lane: int) -> int:
-        rec = self.wait_since.get(i)
-        if rec is None or rec[0] != lane:
-            self.wait_since[i] = (lane, self.step_count)
-            return self.step_count
-        return rec[1]
-
-    def _room(self, i: int, exit_lane: int, length: float) -> bool:
-        """Room on the lane after the junction: the rear of the last vehicle on it, minus the space the
-        other holders heading there will take, must leave ``length + 2.5`` m."""
-        if exit_lane < 0 or self.net.is_junction[exit_lane]:
-            return True
-        on_exit = self.lane == exit_lane
-        rear = float(np.min(self.s[on_exit] - self.length[on_exit] / 2.0)) if on_exit.any() else np.inf
-        heading = (self.hold_exit == exit_lane).any(axis=1) & (self.lane != exit_lane)
-        if i >= 0:
-            heading[i] = False
-        demand = float(np.sum(self.length[heading] + 2.5))
-        return rear - demand >= length + 2.5
-
     def _advance_lanes(self) -> None:
         over = np.flatnonzero(self.s >= self.net.length[self.lane])
         for i in over:
@@ -377,6 +226,11 @@ class Traffic:
                 self.lane[i] = self.path[i, 0]
 
     # ------------------------------------------------------------- queries
-    def holders_of(self, lanes: np.ndarray | list[int]) -> np.ndarray:
-        """NPC ids holding a reservation of any of ``lanes``."""
-        return np.flatnonzero(np.isin(self.hold, np.asarray(list(lanes), dtype=np.int64)).any(axis=1))
+    @property
+    def ego_tickets(self) -> set[int]:
+        """Junction lanes the ego holds a ticket for."""
+        return set(self.junctions.ego)
+
+    def ego_stop_on(self, lane: int) -> float:
+        """Arc length on ``lane`` where the ego must stop to yield (inf when it may go)."""
+        return self.junctions.ego_stop.get(lane, np.inf)

@@ -126,7 +126,7 @@ class World:
         self.stationary_s = self.stationary_s + DT_S if ego.v < 0.1 else 0.0
         window: set[int] = set()
         rear_on: dict[int, float] = {}
-        request, exit_lane = -1, -1
+        request, exit_lane, request_dist = -1, -1, 0.0
         if abs(self.route_d) < 4.0:
             front = self.route_s + ego.front_offset_m()
             rear = self.route_s - (ego.length_m - ego.front_offset_m())
@@ -135,11 +135,11 @@ class World:
                 if s0 - front < reach and s1 > rear - 1.0:
                     window.add(lane)
                     rear_on[lane] = rear - s0
-                    if request < 0 and front < s0 + 0.5 and lane not in self.traffic.ego_holds:
+                    if request < 0 and front < s0 + 0.5 and lane not in self.traffic.junctions.ego:
                         if (ego.v > 0.2 or s0 - front < 3.0) and self._first_in_queue(front, s0):
-                            request = lane
-                            exit_lane = after
-        self.ego_input = EgoInput(self.ego_objects, window, rear_on, request, exit_lane, self.stationary_s, ego.length_m)
+                            request, exit_lane, request_dist = lane, after, s0 - front
+        self.ego_input = EgoInput(self.ego_objects, window, rear_on, request, exit_lane, request_dist, self.stationary_s,
+                                  ego.length_m, ego.v)
 
     def _first_in_queue(self, front_s: float, stop_s: float) -> bool:
         """No NPC on the route between the ego's front and the junction start."""

@@ -1,0 +1,258 @@
+"""Fast batch-1 CPU inference of the perception model: :class:`PerceptionRuntime`.
+
+Two paths, chosen automatically (``precision="auto"``) or by argument:
+
+* ``"bf16"`` — where the CPU has native bfloat16 arithmetic (``amx_bf16`` / ``avx512_bf16`` in
+  ``/proc/cpuinfo``, or an ``AMX``/``AVX512_BF16`` capability reported by torch): the image front
+  end and the BEV encoder run under ``torch.autocast("cpu", torch.bfloat16)``, compiled with
+  ``torch.compile`` (Inductor, weights frozen as constants so convolution + batch-norm are
+  folded and pre-packed for oneDNN).
+* ``"fp32"`` — everywhere else: the same compiled stages in float32.
+
+The OFT between them (integral images + one ``embedding_bag`` over a cached per-camera plan)
+always runs eagerly in float32: its gather depends on the camera, and a bfloat16 integral image
+would lose the small differences the box sums need. If compilation (or the first compiled
+call) fails the runtime falls back to eager float32 and records why in
+:attr:`PerceptionRuntime.fallback_reason`; :meth:`PerceptionRuntime.describe` gives the choice
+for a service's startup log.
+
+Example:
+    >>> runtime = PerceptionRuntime(precision="fp32", compile=False)
+    >>> import numpy as np
+    >>> m = runtime.embed_one(np.zeros((144, 256, 3), np.uint8), runtime.default_camera(),
+    ...                       np.array([[2.0 * k, 0.0] for k in range(20)]))
+    >>> m.shape, m.dtype
+    ((256,), dtype('float32'))
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from services.perception.model import PerceptionConfig, PerceptionNet, VaeParams
+from services.perception.oft import CameraBatch, as_camera_batch
+
+__all__ = ["PRECISIONS", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
+
+PRECISIONS = ("auto", "bf16", "fp32")
+"""Accepted values of the ``precision`` argument."""
+
+_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_bf16_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> tuple[bool, str]:
+    """Whether this CPU does bfloat16 arithmetic natively, and the evidence.
+
+    Reads the ``flags`` line of ``cpuinfo_path`` for ``amx_bf16`` / ``avx512_bf16``; where that
+    file does not exist, asks ``torch.backends.cpu.get_cpu_capability()`` (``"AMX"``/``"BF16"``).
+    """
+    try:
+        text = Path(cpuinfo_path).read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[-1].split())
+            found = [f for f in _BF16_FLAGS if f in flags]
+            if found:
+                return True, f"cpu flags: {' '.join(found)}"
+            return False, "cpu flags lack amx_bf16/avx512_bf16"
+    capability = str(torch.backends.cpu.get_cpu_capability())
+    if "AMX" in capability.upper() or "BF16" in capability.upper():
+        return True, f"torch cpu capability {capability}"
+    return False, f"no cpuinfo flags; torch cpu capability {capability}"
+
+
+def resolve_precision(requested: str) -> tuple[str, str]:
+    """``("bf16" | "fp32", reason)`` for ``requested`` in :data:`PRECISIONS`. ``"auto"`` picks
+    bf16 where :func:`cpu_bf16_support` says so; an explicit ``"bf16"`` is honoured even without
+    native support (it then runs emulated and slowly)."""
+    if requested not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {requested!r}")
+    if requested != "auto":
+        return requested, "requested"
+    supported, why = cpu_bf16_support()
+    return ("bf16" if supported else "fp32"), f"auto: {why}"
+
+
+class PerceptionRuntime:
+    """A :class:`~services.perception.model.PerceptionNet` prepared for fast inference.
+
+    Args:
+        model: the network (put in eval mode and owned by the runtime: do not train it
+            afterwards, compiled stages hold its weights as constants). ``None`` builds an
+            untrained model from ``config``.
+        config: used when ``model`` is ``None``.
+        precision: ``"auto"``, ``"bf16"`` or ``"fp32"`` (``"auto"`` defers to
+            ``model.config.precision`` when that is not ``"auto"``).
+        compile: compile the front end and encoder with ``torch.compile``.
+        num_threads: if given, ``torch.set_num_threads(num_threads)``.
+
+    Attributes:
+        precision: the precision in use, ``"bf16"`` or ``"fp32"``.
+        compiled: whether compiled stages are in use (``False`` after a fallback).
+        precision_reason: why that precision was chosen.
+        fallback_reason: ``None``, or the error that made the runtime fall back to eager fp32.
+    """
+
+    def __init__(
+        self,
+        model: PerceptionNet | None = None,
+        *,
+        config: PerceptionConfig | None = None,
+        precision: str = "auto",
+        compile: bool = True,
+        num_threads: int | None = None,
+    ) -> None:
+        if num_threads is not None:
+            torch.set_num_threads(int(num_threads))
+        self.model = (model if model is not None else PerceptionNet(config or PerceptionConfig())).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        if precision == "auto" and self.model.config.precision != "auto":
+            precision = self.model.config.precision
+        self.requested_precision = precision
+        self.precision, self.precision_reason = resolve_precision(precision)
+        self.compile_requested = bool(compile)
+        self.compiled = False
+        self.fallback_reason: str | None = None
+        self._front: Callable[[Tensor], Tensor] = self.model.front
+        self._head: Callable[[Tensor, Tensor], VaeParams] = self.model.head
+        if compile:
+            self._build_compiled()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike[str], **kwargs: Any) -> PerceptionRuntime:
+        """A runtime over :meth:`PerceptionNet.load(path) <PerceptionNet.load>` (safetensors)."""
+        return cls(PerceptionNet.load(path), **kwargs)
+
+    @property
+    def config(self) -> PerceptionConfig:
+        """The model's configuration."""
+        return self.model.config
+
+    @property
+    def model_version(self) -> str:
+        """The model's content hash (see :attr:`PerceptionNet.model_version`)."""
+        return self.model.model_version
+
+    def describe(self) -> dict[str, Any]:
+        """What a service logs at startup: precision, compilation, threads, model version."""
+        return {
+            "precision": self.precision,
+            "precision_reason": self.precision_reason,
+            "compiled": self.compiled,
+            "fallback_reason": self.fallback_reason,
+            "threads": torch.get_num_threads(),
+            "image": f"{self.config.image_height_px}x{self.config.image_width_px}",
+            "model_version": self.model_version,
+        }
+
+    def default_camera(self) -> CameraBatch:
+        """A 90 deg horizontal-FOV pinhole of the config's image size at the simulator's default
+        mount (1.5 m ahead of the rear axle, 1.4 m high, level)."""
+        w, h = self.config.image_width_px, self.config.image_height_px
+        f = (w / 2.0) / math.tan(math.radians(90.0) / 2.0)
+        return CameraBatch.from_infos(
+            [
+                dict(
+                    width_px=w,
+                    height_px=h,
+                    fx_px=f,
+                    fy_px=f,
+                    cx_px=(w - 1) / 2.0,
+                    cy_px=(h - 1) / 2.0,
+                    mount_x_m=1.5,
+                    mount_z_m=1.4,
+                )
+            ]
+        )
+
+    # ---------------------------------------------------------------------------- inference
+    def embed(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> Tensor:
+        """Embeddings ``(B, embedding_dim)`` float32 for ``image (B, 3, H, W)`` (uint8 or [0, 1]),
+        a camera (see :meth:`PerceptionNet.encode`) and ``waypoints_vehicle (B, P, 2)`` [m]."""
+        model = self.model
+        B = model._check_image(image)
+        cams = as_camera_batch(camera, B)
+        wp = torch.as_tensor(waypoints_vehicle)
+        if wp.ndim != 3 or wp.shape[0] != B or wp.shape[-1] != 2:
+            raise ValueError(f"waypoints_vehicle must be (B={B}, P, 2), got {tuple(wp.shape)}")
+        with torch.inference_mode():
+            route = model.route_grid(wp)
+            try:
+                return self._run(image, cams, route)
+            except Exception as exc:
+                if not self.compiled:
+                    raise
+                self._fall_back(exc)
+                return self._run(image, cams, route)
+
+    def embed_one(
+        self, image_rgb: np.ndarray | Tensor, camera: Any, waypoints_vehicle: np.ndarray | Tensor
+    ) -> np.ndarray:
+        """One frame: ``image_rgb (H, W, 3)`` uint8 (as decoded from the wire), one camera,
+        ``waypoints_vehicle (P, 2)`` [m] -> embedding ``(embedding_dim,)`` float32 numpy."""
+        img = torch.as_tensor(np.asarray(image_rgb))
+        if img.ndim != 3 or img.shape[-1] != 3:
+            raise ValueError(f"image_rgb must be (H, W, 3), got {tuple(img.shape)}")
+        batch = img.permute(2, 0, 1).unsqueeze(0)
+        wp = torch.as_tensor(np.asarray(waypoints_vehicle, dtype=np.float32)).unsqueeze(0)
+        return self.embed(batch, camera, wp)[0].numpy()
+
+    def warmup(self, iterations: int = 3, camera: Any = None) -> float:
+        """Run ``iterations`` embeddings of a synthetic frame (compiling on the first); returns the
+        seconds taken. ``camera`` defaults to :meth:`default_camera`; the OFT plan of the camera
+        used is cached, so warm up with the camera the service will see."""
+        cfg = self.config
+        cam = self.default_camera() if camera is None else camera
+        gen = torch.Generator().manual_seed(0)
+        image = torch.randint(
+            0, 256, (1, 3, cfg.image_height_px, cfg.image_width_px), dtype=torch.uint8, generator=gen
+        )
+        route = torch.stack([torch.arange(20, dtype=torch.float32) * 2.0, torch.zeros(20)], dim=-1)[None]
+        t0 = time.perf_counter()
+        for _ in range(max(1, int(iterations))):
+            self.embed(image, cam, route)
+        return time.perf_counter() - t0
+
+    # ------------------------------------------------------------------------------ internals
+    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor) -> Tensor:
+        with self._autocast():
+            layers = self._front(image)
+        bev = self.model.bev_features(layers, cams)
+        with self._autocast():
+            params = self._head(bev, route)
+        return params.mean.float()
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.precision == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _build_compiled(self) -> None:
+        try:
+            options = {"freezing": True}
+            self._front = torch.compile(self.model.front, dynamic=False, options=options)
+            self._head = torch.compile(self.model.head, dynamic=False, options=options)
+            self.compiled = True
+        except Exception as exc:  # torch.compile itself failing (unsupported platform)
+            self._fall_back(exc)
+
+    def _fall_back(self, exc: BaseException) -> None:
+        self.fallback_reason = f"{type(exc).__name__}: {exc}"[:500]
+        self.compiled = False
+        self.precision = "fp32"
+        self.precision_reason = "fallback after compilation failure"
+        self._front = self.model.front
+        self._head = self.model.head

@@ -1,0 +1,603 @@
+r"""Obstacle-aware perception (DESIGN.md §1.1): front camera + route -> embedding m in R^256.
+
+Pipeline (shapes for the default :class:`PerceptionConfig`, batch ``B``):
+
+1. **Front end.** ImageNet-normalised RGB ``(B, 3, 144, 256)`` -> torchvision ResNet-18 ->
+   ``layer2/3/4`` (strides 8/16/32) -> FPN-style lateral 1x1 convolutions to ``C_resnet``
+   channels, upsampled and summed at stride 8, 3x3 smoothing -> ``F (B, C_resnet, 18, 32)``.
+2. **Self-attention maps.** ``C_attn`` maps ``A = W_a F`` (1x1 conv) gate values ``V = W_v F``:
+   ``sigmoid(A) * V`` (or ``H W softmax_{u,v}(A) * V``); ``f = [gated V, F]`` has
+   ``C_f = C_attn + C_resnet`` channels.
+3. **OFT** (:mod:`.oft`). Voxels of a ``80 x 80`` BEV grid (x forward 0..40 m, y lateral
+   -20..20 m, 0.5 m cells) in ``N_z`` height layers over 0..3 m average ``f`` over their
+   projected rectangles (integral images), using each sample's camera intrinsics and mount; the
+   learned height collapse ``h = ReLU(BN(sum_k W_k g_k))`` is applied, exactly, as a 1x1
+   convolution ``W_k f`` before the transform (the box average is linear) ->
+   ``h (B, C_f, 80, 80)``.
+4. **Route channel** (:mod:`.waypoints`): one-hot grid of the interpolated vehicle-frame
+   waypoints, stacked: ``(B, C_f + 1, 80, 80)``.
+5. **Encoder.** Four stride-2 3x3 conv/BN/ReLU blocks (80 -> 5), flatten, MLP -> VAE mean and
+   log-variance in ``R^256``; the embedding is the mean.
+6. **VAE heads** (pre-training only). The decoder maps a latent ``z`` to the *next* frame at
+   reduced resolution ``(B, 3, 36, 64)`` in [0, 1], the next speed [m/s] and the next steering
+   (the dataset's steering units). :meth:`PerceptionNet.vae_loss` is
+
+   .. math::
+       L = \mathrm{MSE}(\hat I, I') + w_v \mathrm{MSE}(\hat v / s_v, v' / s_v)
+         + w_\delta \mathrm{MSE}(\hat\delta / s_\delta, \delta' / s_\delta)
+         + \beta \frac{1}{B} \sum_b \sum_d \tfrac12 (\mu^2 + \sigma^2 - 1 - \log \sigma^2)
+
+   with ``z = mu + sigma * eps`` (reparameterisation).
+
+Checkpoints are one safetensors file with the config (JSON) and a content hash in its
+metadata; loading never unpickles. ImageNet weights for the ResNet can be read from a local
+file (``PerceptionConfig.pretrained_path``: safetensors, or a torchvision ``.pth`` state dict
+read with ``weights_only=True``); nothing is ever downloaded.
+
+Example:
+    >>> import torch
+    >>> net = PerceptionNet(PerceptionConfig()).eval()
+    >>> image = torch.zeros(1, 3, 144, 256, dtype=torch.uint8)
+    >>> camera = dict(width_px=256, height_px=144, fx_px=128.0, fy_px=128.0, cx_px=127.5,
+    ...               cy_px=71.5, mount_x_m=1.5, mount_y_m=0.0, mount_z_m=1.4)
+    >>> route = torch.tensor([[[2.0 * k, 0.0] for k in range(20)]])
+    >>> with torch.inference_mode():
+    ...     m = net(image, camera, route)
+    >>> m.shape
+    torch.Size([1, 256])
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from services.perception.oft import BevGrid, OrthographicFeatureTransform, as_camera_batch
+from services.perception.waypoints import rasterize_waypoints
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_FORMAT_VERSION",
+    "VAE_BATCH_KEYS",
+    "PerceptionConfig",
+    "VaeParams",
+    "VaeDecoding",
+    "PerceptionNet",
+    "read_checkpoint_info",
+]
+
+CHECKPOINT_FORMAT = "dgp.perception"
+"""Value of the ``format`` metadata key of a perception checkpoint."""
+CHECKPOINT_FORMAT_VERSION = "1"
+"""Version of the checkpoint layout; bump when tensor names or metadata change."""
+VAE_BATCH_KEYS = ("image", "camera", "waypoints_vehicle", "next_image", "next_speed_mps", "next_steer")
+"""Keys of the mapping :meth:`PerceptionNet.vae_loss` takes."""
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+_ATTENTION = ("sigmoid", "softmax")
+_PRECISIONS = ("auto", "bf16", "fp32")
+_LOG_VAR_RANGE = (-10.0, 10.0)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Architecture and loss weights of a :class:`PerceptionNet`; saved in every checkpoint.
+
+    Attributes:
+        image_height_px, image_width_px: input image size [px] (the camera info may describe a
+            camera of another resolution; its intrinsics are rescaled to the feature map).
+        bev_x_min_m, bev_x_max_m: BEV extent forward of the rear axle [m].
+        bev_y_min_m, bev_y_max_m: BEV extent to the left (+) and right (-) [m].
+        bev_resolution_m: BEV cell side [m].
+        voxel_z_min_m, voxel_z_max_m, voxel_layers: height range [m] above the ground and the
+            number ``N_z`` of equal voxel layers over it.
+        resnet_channels: ``C_resnet``, channels of the fused stride-8 ResNet map.
+        attention_channels: ``C_attn``, number of learned self-attention maps.
+        attention: ``"sigmoid"`` (per-pixel gates) or ``"softmax"`` (normalised over the image).
+        encoder_channels: output channels of the stride-2 BEV encoder blocks.
+        encoder_hidden: width of the encoder MLP after flattening.
+        embedding_dim: length of the embedding m (and of the VAE latent).
+        decoder_height_px, decoder_width_px: size of the reconstructed next frame (multiples of 4).
+        decoder_channels: channels of the decoder's first feature map.
+        speed_scale_mps, steer_scale: speed [m/s] and steering units that the dynamics head's
+            outputs and MSE terms are normalised by.
+        kl_beta: weight of the KL term (KL summed over latent dimensions, image MSE averaged
+            over pixels).
+        speed_weight, steer_weight: weights of the speed and steering MSE terms.
+        min_depth_m: voxels nearer than this to the camera plane are invisible [m].
+        precision: preferred inference precision, ``"auto"``, ``"bf16"`` or ``"fp32"``.
+        pretrained_path: optional local file with ImageNet ResNet-18 weights (used when a model
+            is built from this config, not when a checkpoint is loaded).
+    """
+
+    image_height_px: int = 144
+    image_width_px: int = 256
+    bev_x_min_m: float = 0.0
+    bev_x_max_m: float = 40.0
+    bev_y_min_m: float = -20.0
+    bev_y_max_m: float = 20.0
+    bev_resolution_m: float = 0.5
+    voxel_z_min_m: float = 0.0
+    voxel_z_max_m: float = 3.0
+    voxel_layers: int = 4
+    resnet_channels: int = 64
+    attention_channels: int = 32
+    attention: str = "sigmoid"
+    encoder_channels: tuple[int, ...] = (64, 128, 128, 256)
+    encoder_hidden: int = 512
+    embedding_dim: int = 256
+    decoder_height_px: int = 36
+    decoder_width_px: int = 64
+    decoder_channels: int = 64
+    speed_scale_mps: float = 10.0
+    steer_scale: float = 1.0
+    kl_beta: float = 1e-4
+    speed_weight: float = 1.0
+    steer_weight: float = 1.0
+    min_depth_m: float = 0.1
+    precision: str = "auto"
+    pretrained_path: str | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "encoder_channels", tuple(int(c) for c in self.encoder_channels))
+        if self.attention not in _ATTENTION:
+            raise ValueError(f"attention must be one of {_ATTENTION}, got {self.attention!r}")
+        if self.precision not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {_PRECISIONS}, got {self.precision!r}")
+        if self.image_height_px < 32 or self.image_width_px < 32:
+            raise ValueError(
+                f"image must be at least 32x32, got {self.image_height_px}x{self.image_width_px}"
+            )
+        if self.voxel_layers < 1 or not self.voxel_z_max_m > self.voxel_z_min_m:
+            raise ValueError("need voxel_layers >= 1 and voxel_z_max_m > voxel_z_min_m")
+        if min(self.resnet_channels, self.attention_channels, self.embedding_dim, self.encoder_hidden) < 1:
+            raise ValueError("channel counts and embedding_dim must be >= 1")
+        if not self.encoder_channels or min(self.encoder_channels) < 1:
+            raise ValueError(f"encoder_channels must be positive sizes, got {self.encoder_channels}")
+        if self.decoder_height_px % 4 or self.decoder_width_px % 4 or self.decoder_height_px < 4:
+            raise ValueError("decoder size must be positive multiples of 4")
+        if not (self.speed_scale_mps > 0 and self.steer_scale > 0 and self.kl_beta >= 0):
+            raise ValueError("speed_scale_mps and steer_scale must be > 0 and kl_beta >= 0")
+        self.grid  # noqa: B018 - validates the BEV extent
+
+    @property
+    def grid(self) -> BevGrid:
+        """The BEV grid (``X x Y`` cells)."""
+        return BevGrid(
+            self.bev_x_min_m, self.bev_x_max_m, self.bev_y_min_m, self.bev_y_max_m, self.bev_resolution_m
+        )
+
+    @property
+    def z_edges_m(self) -> tuple[float, ...]:
+        """``N_z + 1`` voxel layer boundaries [m]."""
+        dz = (self.voxel_z_max_m - self.voxel_z_min_m) / self.voxel_layers
+        return tuple(self.voxel_z_min_m + k * dz for k in range(self.voxel_layers + 1))
+
+    @property
+    def feature_channels(self) -> int:
+        """``C_f = C_attn + C_resnet``: channels of the front-view map and of the BEV features."""
+        return self.attention_channels + self.resnet_channels
+
+    @property
+    def bev_channels(self) -> int:
+        """``C = C_attn + C_resnet + 1``: BEV channels with the route grid."""
+        return self.feature_channels + 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PerceptionConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown PerceptionConfig keys: {sorted(unknown)}")
+        return cls(**data)
+
+
+class VaeParams(NamedTuple):
+    """Gaussian posterior ``q(z | observation)``: ``mean`` and ``log_var`` (natural log of the
+    variance), each ``(B, embedding_dim)``."""
+
+    mean: Tensor
+    log_var: Tensor
+
+
+class VaeDecoding(NamedTuple):
+    """Decoder output: ``image (B, 3, h, w)`` in [0, 1], ``speed_mps (B,)``, ``steer (B,)``."""
+
+    image: Tensor
+    speed_mps: Tensor
+    steer: Tensor
+
+
+# ------------------------------------------------------------------------------------ blocks
+def _conv_bn_relu(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class _ResNetFPN(nn.Module):
+    """ResNet-18 trunk; ``layer2/3/4`` fused top-down into one stride-8 map of ``channels``."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        from torchvision.models import resnet18
+
+        self.resnet = resnet18(weights=None)
+        self.resnet.fc = nn.Identity()  # type: ignore[assignment]
+        self.resnet.avgpool = nn.Identity()  # type: ignore[assignment]
+        self.lateral2 = nn.Conv2d(128, channels, 1)
+        self.lateral3 = nn.Conv2d(256, channels, 1)
+        self.lateral4 = nn.Conv2d(512, channels, 1)
+        self.smooth = _conv_bn_relu(channels, channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        r = self.resnet
+        x = r.maxpool(r.relu(r.bn1(r.conv1(x))))
+        c2 = r.layer2(r.layer1(x))
+        c3 = r.layer3(c2)
+        c4 = r.layer4(c3)
+        p = self.lateral4(c4)
+        p = self.lateral3(c3) + F.interpolate(p, size=c3.shape[-2:], mode="bilinear", align_corners=False)
+        p = self.lateral2(c2) + F.interpolate(p, size=c2.shape[-2:], mode="bilinear", align_corners=False)
+        return self.smooth(p)
+
+
+class _SelfAttentionMaps(nn.Module):
+    """``C_attn`` learned attention maps over the front view gating as many value channels."""
+
+    def __init__(self, c_in: int, maps: int, kind: str) -> None:
+        super().__init__()
+        self.logits = nn.Conv2d(c_in, maps, 1)
+        self.values = nn.Conv2d(c_in, maps, 1)
+        self.kind = kind
+
+    def maps(self, x: Tensor) -> Tensor:
+        """``(B, C_attn, H, W)`` attention weights: sigmoid gates, or softmax over the image x H W."""
+        a = self.logits(x)
+        if self.kind == "sigmoid":
+            return torch.sigmoid(a)
+        h, w = a.shape[-2:]
+        return torch.softmax(a.flatten(2), dim=-1).reshape(a.shape) * (h * w)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.maps(x) * self.values(x)
+
+
+class _BevEncoder(nn.Module):
+    """Stride-2 conv blocks, flatten, MLP -> ``(mean, log_var)``."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        super().__init__()
+        blocks, c, nx, ny = [], config.bev_channels, config.grid.nx, config.grid.ny
+        for c_out in config.encoder_channels:
+            blocks.append(_conv_bn_relu(c, c_out, stride=2))
+            c, nx, ny = c_out, (nx - 1) // 2 + 1, (ny - 1) // 2 + 1
+        self.blocks = nn.Sequential(*blocks)
+        self.hidden = nn.Sequential(nn.Linear(c * nx * ny, config.encoder_hidden), nn.ReLU(inplace=True))
+        self.mean = nn.Linear(config.encoder_hidden, config.embedding_dim)
+        self.log_var = nn.Linear(config.encoder_hidden, config.embedding_dim)
+
+    def forward(self, bev: Tensor) -> VaeParams:
+        h = self.hidden(self.blocks(bev).flatten(1))
+        return VaeParams(self.mean(h), self.log_var(h).clamp(*_LOG_VAR_RANGE))
+
+
+class _Decoder(nn.Module):
+    """Latent -> next frame (reduced resolution), next speed and steering (normalised units)."""
+
+    def __init__(self, config: PerceptionConfig) -> None:
+        super().__init__()
+        c, self.h0, self.w0 = (
+            config.decoder_channels,
+            config.decoder_height_px // 4,
+            config.decoder_width_px // 4,
+        )
+        self.c0 = c
+        self.project = nn.Sequential(
+            nn.Linear(config.embedding_dim, c * self.h0 * self.w0), nn.ReLU(inplace=True)
+        )
+        self.frame = nn.Sequential(
+            nn.Upsample(scale_factor=2.0, mode="nearest"),
+            nn.Conv2d(c, c // 2, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Upsample(scale_factor=2.0, mode="nearest"),
+            nn.Conv2d(c // 2, c // 2, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c // 2, 3, 3, padding=1),
+        )
+        self.dynamics = nn.Sequential(
+            nn.Linear(config.embedding_dim, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
+        )
+
+    def forward(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        x = self.project(z).reshape(-1, self.c0, self.h0, self.w0)
+        return torch.sigmoid(self.frame(x)), self.dynamics(z)
+
+
+# ------------------------------------------------------------------------------------- model
+class PerceptionNet(nn.Module):
+    """ResNet-18 + self-attention + OFT + route channel + encoder (+ VAE decoder).
+
+    Args:
+        config: architecture (defaults: :class:`PerceptionConfig`).
+        load_pretrained: read ``config.pretrained_path`` (if set) into the ResNet.
+
+    The stages are public so that a runtime can compile the image and BEV parts and keep the
+    data-dependent OFT gather eager: ``encode = head(oft(front(image), camera), route_grid)``.
+    """
+
+    mean_rgb: Tensor
+    std_rgb: Tensor
+
+    def __init__(self, config: PerceptionConfig | None = None, load_pretrained: bool = True) -> None:
+        super().__init__()
+        self.config = config = config or PerceptionConfig()
+        self.grid = config.grid
+        self.backbone = _ResNetFPN(config.resnet_channels)
+        self.attention = _SelfAttentionMaps(
+            config.resnet_channels, config.attention_channels, config.attention
+        )
+        c_f = config.feature_channels
+        self.height_collapse = nn.Conv2d(c_f, config.voxel_layers * c_f, 1, bias=False)
+        self.oft = OrthographicFeatureTransform(self.grid, config.z_edges_m, min_depth_m=config.min_depth_m)
+        self.bev_norm = nn.BatchNorm2d(c_f)
+        self.encoder = _BevEncoder(config)
+        self.decoder = _Decoder(config)
+        self.register_buffer("mean_rgb", torch.tensor(_IMAGENET_MEAN).reshape(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std_rgb", torch.tensor(_IMAGENET_STD).reshape(1, 3, 1, 1), persistent=False)
+        self._model_version: str | None = None
+        if load_pretrained and config.pretrained_path:
+            _load_resnet_weights(self.backbone.resnet, config.pretrained_path)
+
+    # ------------------------------------------------------------------------------ stages
+    def front(self, image: Tensor) -> Tensor:
+        """Image ``(B, 3, H, W)`` (uint8, or float in [0, 1]) -> per-layer features
+        ``(B, N_z, C_f, H/8, W/8)`` (the height-collapse weights ``W_k f`` already applied)."""
+        x = self._normalise(image)
+        feat = self.backbone(x)
+        f = torch.cat([self.attention(feat), feat], dim=1)
+        g = self.height_collapse(f)
+        return g.unflatten(1, (self.config.voxel_layers, self.config.feature_channels))
+
+    def front_view_features(self, image: Tensor) -> Tensor:
+        """The front-view map ``f(u, v)``: ``(B, C_attn + C_resnet, H/8, W/8)``."""
+        feat = self.backbone(self._normalise(image))
+        return torch.cat([self.attention(feat), feat], dim=1)
+
+    def bev_features(self, layer_features: Tensor, camera: Any) -> Tensor:
+        """Per-layer features ``(B, N_z, C_f, H_f, W_f)`` -> raw top-down sum ``(B, C_f, X, Y)``
+        (float32, before the BEV batch norm and ReLU)."""
+        return self.oft(layer_features, camera)
+
+    def route_grid(self, waypoints_vehicle: Tensor) -> Tensor:
+        """Vehicle-frame waypoints ``(B, P, 2)`` [m] -> one-hot grid ``(B, 1, X, Y)``."""
+        return rasterize_waypoints(waypoints_vehicle, self.grid)
+
+    def head(self, bev: Tensor, route: Tensor) -> VaeParams:
+        """Raw BEV ``(B, C_f, X, Y)`` and route grid ``(B, 1, X, Y)`` -> ``VaeParams``."""
+        h = F.relu(self.bev_norm(bev))
+        return self.encoder(torch.cat([h, route.to(h.dtype)], dim=1))
+
+    # ------------------------------------------------------------------------------- API
+    def encode(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> VaeParams:
+        """Posterior parameters ``(mean, log_var)``, each ``(B, embedding_dim)``.
+
+        Args:
+            image: ``(B, 3, H, W)`` RGB, uint8 or float in [0, 1], ``H x W`` the config's size.
+            camera: a :class:`~services.perception.oft.CameraBatch`, a dict of ``(B,)`` tensors
+                with its fields, or one camera object (``width_px``, ``fx_px``, ..., ``mount_*``).
+            waypoints_vehicle: ``(B, P, 2)`` route points in the vehicle frame [m] (NaN rows ignored).
+        """
+        B = self._check_image(image)
+        cams = as_camera_batch(camera, B)
+        wp = torch.as_tensor(waypoints_vehicle, device=image.device)
+        if wp.ndim != 3 or wp.shape[0] != B or wp.shape[-1] != 2:
+            raise ValueError(f"waypoints_vehicle must be (B={B}, P, 2), got {tuple(wp.shape)}")
+        return self.head(self.bev_features(self.front(image), cams), self.route_grid(wp))
+
+    def forward(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> Tensor:
+        """The embedding m = posterior mean, ``(B, embedding_dim)`` (see :meth:`encode`)."""
+        return self.encode(image, camera, waypoints_vehicle).mean
+
+    def decode(self, z: Tensor) -> VaeDecoding:
+        """Latent ``(B, embedding_dim)`` -> next frame ``(B, 3, h, w)`` in [0, 1], next speed
+        [m/s] ``(B,)`` and next steering ``(B,)``."""
+        frame, dyn = self.decoder(z)
+        return VaeDecoding(
+            frame, dyn[:, 0] * self.config.speed_scale_mps, dyn[:, 1] * self.config.steer_scale
+        )
+
+    def vae_loss(
+        self, batch: Mapping[str, Any], beta: float | None = None, generator: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        """VAE objective on a batch with :data:`VAE_BATCH_KEYS` (``next_image`` ``(B, 3, H', W')``
+        uint8 or [0, 1], resized by area averaging to the decoder size; ``next_speed_mps`` and
+        ``next_steer`` ``(B,)``).
+
+        Returns scalars ``{"loss", "recon", "speed", "steer", "kl"}`` (see the module docstring;
+        ``beta`` overrides ``config.kl_beta``).
+        """
+        missing = [k for k in VAE_BATCH_KEYS if k not in batch]
+        if missing:
+            raise ValueError(f"vae_loss batch is missing {missing}")
+        cfg = self.config
+        params = self.encode(batch["image"], batch["camera"], batch["waypoints_vehicle"])
+        eps = torch.randn(params.mean.shape, generator=generator, device=params.mean.device)
+        z = params.mean + torch.exp(0.5 * params.log_var) * eps
+        out = self.decode(z)
+        target = _as_unit_float(torch.as_tensor(batch["next_image"], device=z.device))
+        if target.shape[-2:] != out.image.shape[-2:]:
+            target = F.interpolate(target, size=out.image.shape[-2:], mode="area")
+        speed = torch.as_tensor(batch["next_speed_mps"], dtype=z.dtype, device=z.device).reshape(-1)
+        steer = torch.as_tensor(batch["next_steer"], dtype=z.dtype, device=z.device).reshape(-1)
+        recon = F.mse_loss(out.image.float(), target.float())
+        speed_mse = F.mse_loss(out.speed_mps / cfg.speed_scale_mps, speed / cfg.speed_scale_mps)
+        steer_mse = F.mse_loss(out.steer / cfg.steer_scale, steer / cfg.steer_scale)
+        lv = params.log_var
+        kl = (0.5 * (params.mean.square() + lv.exp() - 1.0 - lv)).sum(-1).mean()
+        b = cfg.kl_beta if beta is None else float(beta)
+        loss = recon + cfg.speed_weight * speed_mse + cfg.steer_weight * steer_mse + b * kl
+        return {"loss": loss, "recon": recon, "speed": speed_mse, "steer": steer_mse, "kl": kl}
+
+    # ---------------------------------------------------------------------------- checkpoint
+    @property
+    def model_version(self) -> str:
+        """``perception-<sha256[:12]>`` of the checkpoint this model was saved to / loaded from;
+        for a model never saved, of its current weights."""
+        if self._model_version is not None:
+            return self._model_version
+        return _version(self.config, _state_tensors(self))
+
+    def save(self, path: str | os.PathLike[str]) -> str:
+        """Write a float32 safetensors checkpoint atomically (config JSON and content hash in the
+        metadata); returns the model version."""
+        from safetensors.torch import save_file
+
+        tensors = _state_tensors(self)
+        version = _version(self.config, tensors)
+        metadata = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_FORMAT_VERSION,
+            "config": json.dumps(self.config.to_dict(), sort_keys=True),
+            "model_version": version,
+        }
+        target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
+        os.close(fd)
+        try:
+            save_file(tensors, tmp, metadata=metadata)
+            os.replace(tmp, target)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        self._model_version = version
+        return version
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> PerceptionNet:
+        """Load a checkpoint written by :meth:`save` (eval mode); verifies its content hash."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        info = read_checkpoint_info(path)
+        config = PerceptionConfig.from_dict(info["config"])
+        try:
+            tensors = load_file(str(path), device="cpu")
+        except (OSError, SafetensorError) as exc:
+            raise ValueError(f"{path}: unreadable checkpoint tensors ({exc})") from exc
+        if _version(config, tensors) != info["model_version"]:
+            raise ValueError(f"{path}: content hash does not match model_version {info['model_version']}")
+        model = cls(config, load_pretrained=False)
+        expected = model.state_dict()
+        if set(tensors) != set(expected):
+            missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+            raise ValueError(
+                f"{path}: tensors do not match the config (missing {missing}, unexpected {extra})"
+            )
+        model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
+        model._model_version = info["model_version"]
+        return model.eval()
+
+    # ------------------------------------------------------------------------------ helpers
+    def _check_image(self, image: Tensor) -> int:
+        cfg = self.config
+        if not torch.is_tensor(image) or image.ndim != 4 or image.shape[1] != 3:
+            shape = tuple(image.shape) if torch.is_tensor(image) else type(image).__name__
+            raise ValueError(f"image must be a (B, 3, H, W) tensor, got {shape}")
+        if tuple(image.shape[-2:]) != (cfg.image_height_px, cfg.image_width_px):
+            raise ValueError(
+                f"image is {image.shape[-2]}x{image.shape[-1]}, the model expects "
+                f"{cfg.image_height_px}x{cfg.image_width_px} (HxW)"
+            )
+        return int(image.shape[0])
+
+    def _normalise(self, image: Tensor) -> Tensor:
+        x = _as_unit_float(image)
+        return (x - self.mean_rgb.to(x.dtype)) / self.std_rgb.to(x.dtype)
+
+
+def read_checkpoint_info(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Metadata of a perception checkpoint without loading its weights:
+    ``{"format", "format_version", "config" (dict), "model_version"}``; ``ValueError`` if the
+    file is not a perception checkpoint of a known version."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+    except (OSError, SafetensorError) as exc:
+        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from exc
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a perception checkpoint (format={meta.get('format')!r})")
+    if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise ValueError(f"{path}: unsupported perception checkpoint version {meta.get('format_version')!r}")
+    try:
+        meta["config"] = json.loads(meta["config"])
+        meta["model_version"] = str(meta["model_version"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: malformed checkpoint metadata ({exc})") from exc
+    return meta
+
+
+def _as_unit_float(image: Tensor) -> Tensor:
+    """uint8 ``[0, 255]`` -> float32 ``[0, 1]``; floating images pass through."""
+    if image.dtype == torch.uint8:
+        return image.float() / 255.0
+    if not image.is_floating_point():
+        raise ValueError(f"image must be uint8 or floating, got {image.dtype}")
+    return image
+
+
+def _load_resnet_weights(resnet: nn.Module, path: str) -> None:
+    """ImageNet weights from a local safetensors or torchvision ``.pth`` file (``weights_only``)."""
+    file = Path(path)
+    if not file.is_file():
+        raise FileNotFoundError(f"pretrained ResNet-18 weights not found: {file}")
+    if file.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state = load_file(str(file), device="cpu")
+    else:
+        state = torch.load(str(file), map_location="cpu", weights_only=True)
+    if not isinstance(state, Mapping):
+        raise ValueError(f"{file}: expected a state dict")
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    result = resnet.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(
+            f"{file}: not ResNet-18 weights (missing {result.missing_keys[:5]}, "
+            f"unexpected {result.unexpected_keys[:5]})"
+        )
+
+
+def _state_tensors(model: nn.Module) -> dict[str, Tensor]:
+    return {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
+
+
+def _version(config: PerceptionConfig, tensors: Mapping[str, Tensor]) -> str:
+    """``perception-<sha12>`` over the config JSON and every tensor's name, dtype, shape and bytes."""
+    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        t = t.reshape(-1)
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return f"perception-{digest.hexdigest()[:12]}"

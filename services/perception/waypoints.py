@@ -1,0 +1,105 @@
+r"""The route as one more BEV channel: a one-hot top-down grid of the interpolated waypoints.
+
+The route arrives in the world frame (x east, y north [m]) with the ego pose
+``[x_m, y_m, yaw_rad]`` of the rear-axle centre. In the vehicle frame (x forward, y left) a
+world point ``p`` is
+
+.. math:: p_v = R(-\psi) (p - (x, y)), \qquad
+          R(-\psi) = \begin{bmatrix} \cos\psi & \sin\psi \\ -\sin\psi & \cos\psi \end{bmatrix}.
+
+The polyline through the waypoints is densified by linear interpolation with a spacing of at
+most ``max_step_m`` (default half a BEV cell, so no cell the route crosses is skipped by more
+than a corner), and every point that falls inside the :class:`~services.perception.oft.BevGrid`
+sets its cell to 1 (points outside the grid are ignored). Waypoint arrays may be padded with NaN
+rows; a segment with a NaN end is skipped.
+
+Example:
+    >>> import torch
+    >>> from services.perception.oft import BevGrid
+    >>> route = torch.tensor([[[0.0, 0.0], [10.0, 0.0]]])  # straight ahead, vehicle frame
+    >>> grid = rasterize_waypoints(route, BevGrid())
+    >>> grid.shape, int(grid.sum()), grid[0, 0, :20, 40].tolist() == [1.0] * 20
+    (torch.Size([1, 1, 80, 80]), 20, True)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from services.perception.oft import BevGrid
+
+__all__ = ["waypoints_to_vehicle", "densify_waypoints", "rasterize_waypoints"]
+
+
+def waypoints_to_vehicle(
+    waypoints_world: Tensor | np.ndarray,
+    ego_xy_m: Tensor | np.ndarray,
+    ego_yaw_rad: Tensor | np.ndarray | float,
+) -> Tensor:
+    """World-frame waypoints ``(..., P, 2)`` -> vehicle frame ``(..., P, 2)`` [m], for ego positions
+    ``(..., 2)`` and headings ``(...)`` (broadcast over the leading axes); keeps a floating dtype
+    (float64 input stays float64)."""
+    pts = torch.as_tensor(waypoints_world)
+    if not pts.is_floating_point():
+        pts = pts.double()
+    xy = torch.as_tensor(ego_xy_m, dtype=pts.dtype)
+    yaw = torch.as_tensor(ego_yaw_rad, dtype=pts.dtype)
+    d = pts - xy[..., None, :]
+    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
+    return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
+
+
+def densify_waypoints(waypoints: Tensor, max_step_m: float) -> tuple[Tensor, Tensor]:
+    """Points along the polylines ``(B, P, 2)`` spaced at most ``max_step_m`` apart.
+
+    Segment ``p_k -> p_{k+1}`` of length ``L`` contributes ``n = max(1, ceil(L / max_step_m))``
+    points ``p_k + (t / n)(p_{k+1} - p_k)``, ``t = 0..n-1``; every finite waypoint is included too
+    (so the last one is). Returns ``points (Q, 2)`` and ``batch (Q,)`` int64, the polyline each
+    point belongs to.
+    """
+    if not max_step_m > 0.0:
+        raise ValueError(f"max_step_m must be > 0, got {max_step_m}")
+    if waypoints.ndim != 3 or waypoints.shape[-1] != 2:
+        raise ValueError(f"waypoints must be (B, P, 2), got {tuple(waypoints.shape)}")
+    B, P, _ = waypoints.shape
+    finite = torch.isfinite(waypoints).all(-1)  # (B, P)
+    b_idx = torch.arange(B, device=waypoints.device)[:, None].expand(B, P)
+    point_xy, point_b = waypoints[finite], b_idx[finite]
+    if P < 2:
+        return point_xy, point_b
+    start, delta = waypoints[:, :-1], waypoints[:, 1:] - waypoints[:, :-1]
+    ok = (finite[:, :-1] & finite[:, 1:]).reshape(-1)
+    start, delta = start.reshape(-1, 2)[ok], delta.reshape(-1, 2)[ok]
+    seg_b = b_idx[:, :-1].reshape(-1)[ok]
+    length = torch.linalg.vector_norm(delta, dim=-1)
+    n = torch.clamp(torch.ceil(length / max_step_m), min=1).long()
+    seg = torch.repeat_interleave(torch.arange(n.shape[0], device=waypoints.device), n)
+    first = torch.cumsum(n, 0) - n
+    t = (torch.arange(seg.shape[0], device=waypoints.device) - first[seg]).to(waypoints.dtype) / n[seg].to(
+        waypoints.dtype
+    )
+    inner = start[seg] + t[:, None] * delta[seg]
+    return torch.cat([inner, point_xy]), torch.cat([seg_b[seg], point_b])
+
+
+def rasterize_waypoints(waypoints_vehicle: Tensor, grid: BevGrid, max_step_m: float | None = None) -> Tensor:
+    """One-hot BEV grid ``(B, 1, X, Y)`` (float32, 1 where the interpolated route passes) of
+    vehicle-frame waypoints ``(B, P, 2)`` [m]; ``max_step_m`` defaults to half a cell."""
+    wp = torch.as_tensor(waypoints_vehicle)
+    if not wp.is_floating_point():
+        wp = wp.float()
+    step = grid.resolution_m / 2.0 if max_step_m is None else float(max_step_m)
+    if not math.isfinite(step) or step <= 0.0:
+        raise ValueError(f"max_step_m must be a positive number, got {max_step_m}")
+    B = wp.shape[0] if wp.ndim == 3 else 0
+    points, batch = densify_waypoints(wp, step)
+    i, j, inside = grid.cell_of(points[:, 0], points[:, 1])
+    X, Y = grid.nx, grid.ny
+    out = torch.zeros(B * X * Y, dtype=torch.float32, device=wp.device)
+    flat = (batch * X + i) * Y + j
+    out[flat[inside]] = 1.0
+    return out.reshape(B, 1, X, Y)

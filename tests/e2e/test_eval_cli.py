@@ -1,0 +1,73 @@
+"""``dgp eval`` end to end: episodes, results.json, resume, plots and the GIF."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from clients.harness.eval import episode_plan, main
+
+
+def test_episode_plan_covers_routes_and_seeds():
+    plan = episode_plan(["hills", "roundabouts"], seeds=2, seed_start=5, routes=None)
+    assert len(plan) == 2 * (4 + 5)
+    assert ("hills", 3, 6) in plan and ("roundabouts", 4, 5) in plan
+    assert all(seed in (5, 6) for _, _, seed in plan)
+
+
+def test_eval_expert_writes_results_and_resumes(tmp_path, capsys):
+    out = tmp_path / "ev"
+    args = [
+        "--suite",
+        "hills",
+        "--agent",
+        "expert",
+        "--seeds",
+        "1",
+        "--routes",
+        "0",
+        "1",
+        "--max-steps",
+        "120",
+    ]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["agent"] == "expert"
+    hills = results["suites"]["hills"]
+    assert hills["episodes"] == 2
+    assert 0.0 <= hills["success_rate"] <= 1.0
+    assert hills["distance_m"] > 10.0
+    assert {"infractions_per_km", "distance_m", "episodes", "success_rate"} <= set(hills)
+    assert (out / "summary.png").stat().st_size > 0
+    assert (out / "videos" / "hills.gif").stat().st_size > 0
+    episodes = sorted((out / "episodes").glob("*.json"))
+    assert len(episodes) == 2
+    stamps = [p.stat().st_mtime_ns for p in episodes]
+    table = capsys.readouterr().out
+    assert "hills" in table and "Success" in table
+
+    assert main([*args, "--out", str(out), "--quiet", "--no-video"]) == 0
+    assert "2 already done" in capsys.readouterr().out
+    assert [p.stat().st_mtime_ns for p in episodes] == stamps
+
+
+@pytest.mark.slow
+def test_expert_drives_every_suite():
+    """The acceptance bar of the simulator: the privileged expert succeeds on >= 95 % of the
+    episodes of every suite (routes x 3 seeds). A suite it cannot drive is broken."""
+    from clients.harness.agents import ExpertAgent
+    from clients.harness.episode import run_episode
+    from clients.harness.eval import CARNOVEL_LITE
+    from clients.harness.metrics import summarise
+
+    agent = ExpertAgent()
+    records = [
+        run_episode(s, r, seed, agent, render=False)
+        for s, r, seed in episode_plan(list(CARNOVEL_LITE), 3, 0, None)
+    ]
+    for suite, summary in summarise(records).items():
+        failed = [
+            (r.route_index, r.seed, r.termination) for r in records if r.suite == suite and not r.success
+        ]
+        assert summary.success_rate >= 0.95, f"{suite}: {summary.success_rate:.0%} success, failed {failed}"
