@@ -3,8 +3,9 @@
 #   docker build -t dgp-stack:0.1.0 .
 #   docker compose up            # router (eclipse/zenoh) + services, see docker-compose.yml
 #
-# Versions are pinned in pyproject.toml; torch/torchvision come from the CPU-only wheel index
-# with the same version numbers (no CUDA libraries in the image).
+# Versions are pinned in pyproject.toml. By default torch comes from the package index pip is
+# configured with; pass `--build-arg TORCH_INDEX_URL=<a CPU-only wheel index>` to get the same
+# version numbers without CUDA libraries (a much smaller image).
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -15,7 +16,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 
 # Heavy, rarely changing layer first.
-RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.14.1 torchvision==0.29.1
+ARG TORCH_INDEX_URL=""
+RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} torch==2.14.1 torchvision==0.29.1
 
 # The project, installed in place (editable) so repository-relative files such as
 # models/actuation_default.json and the numba cache live under /app.

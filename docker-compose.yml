@@ -4,8 +4,10 @@
 #         Python package), REST plugin on :8000 for its health check, multicast scouting off.
 # mpc:    `dgp serve mpc`, a zenoh client of the router; healthy once its liveliness token
 #         dgp/v1/alive/mpc/<instance> is visible on the bus.
-# (perception, goal-flow, gateway and the evaluation harness join here as their services land;
-#  they follow the mpc pattern with their own DGP_<SERVICE>_* variables.)
+# eval:   `dgp eval` against the services above (route-mpc agent until perception and
+#         goal-flow land); results in ./results/ on the host. `docker compose up eval`.
+# (perception, goal-flow and gateway join here as their services land; they follow the mpc
+#  pattern with their own DGP_<SERVICE>_* variables.)
 
 x-dgp-image: &dgp-image
   image: dgp-stack:0.1.0
@@ -51,3 +53,29 @@ services:
       timeout: 8s
       retries: 5
       start_period: 120s
+
+  eval:
+    <<: *dgp-image
+    command:
+      - dgp
+      - eval
+      - --suite
+      - carnovel-lite
+      - --agent
+      - route-mpc
+      - --seeds
+      - "1"
+      - --router
+      - tcp/router:7447
+      - --out
+      - /results/route-mpc
+      - --quiet
+    restart: "no"
+    user: "${DGP_UID:-10001}"
+    depends_on:
+      router:
+        condition: service_healthy
+      mpc:
+        condition: service_healthy
+    volumes:
+      - ./results:/results
