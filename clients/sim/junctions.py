@@ -94,6 +94,8 @@ class JunctionManager:
         self.exit = np.full((n, _SLOTS), -1, dtype=np.int64)
         self.ego: dict[int, tuple[int, int]] = {}  # lane -> (ticket, step issued)
         self.ego_stop: dict[int, float] = {}  # lane -> arc length where the ego must stop yielding
+        self._rear: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> rear arc length on the lane
+        self._front: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> front distance to the lane start
         self.precede: set[tuple[int, int, int, int]] = set()  # (first, second, lane of first, lane of second)
         self.counter = 0
         self.step = 0
@@ -171,30 +173,41 @@ class JunctionManager:
         # Yield to earlier tickets inside conflict zones (or overtake far-away ones).
         regs = self.registrants()
         self.precede = {p for p in self.precede if self._has(regs, p[0], p[2]) and self._has(regs, p[1], p[3])}
-        plans: dict[int, list[tuple[int, int, float]]] = {}  # id -> [(lane, ticket, front distance to its start)]
         rows_t, cols_t = np.nonzero(self.lane >= 0)
-        for i, c in zip(rows_t.tolist(), cols_t.tolist(), strict=True):
-            lane = int(self.lane[i, c])
-            ks = np.flatnonzero(tr.path[i] == lane)
-            if len(ks) == 0 or (has[i] and ks[0] > k_need[i]):
-                continue  # lane behind (rear still on it), or beyond an unticketed junction lane
-            plans.setdefault(i, []).append((lane, int(self.ticket[i, c]), float(D[i, ks[0]] - half[i])))
+        t_lane = self.lane[rows_t, cols_t]
+        match = tr.path[rows_t] == t_lane[:, None]
+        on_path = match.any(axis=1)
+        k = np.argmax(match, axis=1)
+        front = D[rows_t, k] - half[rows_t]  # front bumper's distance to the lane start (< 0 once on it)
+        leaving = tr.prev[rows_t] == t_lane
+        rear = np.where(on_path, -(front + tr.length[rows_t]),
+                        np.where(leaving, net.length[t_lane] + tr.s[rows_t] - half[rows_t], -np.inf))
+        self._rear = {(i, ln): r for i, ln, r in zip(rows_t.tolist(), t_lane.tolist(), rear.tolist(), strict=True)}
+        self._front = {}
+        plans: dict[int, list[tuple[int, int, float]]] = {}  # id -> [(lane, ticket, front distance to its start)]
+        usable = on_path & ~(has[rows_t] & (k > k_need[rows_t]))  # not beyond an unticketed junction lane
+        for i, ln, c, f, ok in zip(rows_t.tolist(), t_lane.tolist(), cols_t.tolist(), front.tolist(), usable.tolist(), strict=True):
+            if ok:
+                self._front[(i, ln)] = f
+                plans.setdefault(i, []).append((ln, int(self.ticket[i, c]), f))
         for lane, (tk, _) in self.ego.items():
-            front = ego.rear_on[lane] + ego.length_m if lane in ego.rear_on else self._ego_phys_rear(lane, ego) + ego.length_m
-            plans.setdefault(EGO_ID, []).append((lane, tk, -front))
+            r = ego.rear_on[lane] if lane in ego.rear_on else self._ego_phys_rear(lane, ego)
+            self._rear[(EGO_ID, lane)] = r
+            self._front[(EGO_ID, lane)] = -(r + ego.length_m)
+            plans.setdefault(EGO_ID, []).append((lane, tk, -(r + ego.length_m)))
         self.ego_stop = {}
         for vid, lanes in plans.items():
-            blockers = self._blockers(vid, lanes, regs, tr, ego)
+            blockers = self._blockers(vid, lanes, regs)
             if not blockers:
                 continue
-            if self._can_overtake(vid, blockers, tr, D, ego):
+            if (self.step + vid) % 4 == 0 and self._can_overtake(vid, blockers, tr, ego):
                 for b in blockers:
                     self.precede.add((vid, b[1], b[2], b[3]))
                 continue
             first = min(blockers)
             if vid == EGO_ID:
                 self.ego_stop[first[2]] = first[4]
-            elif first[0] - 0.5 > -0.5:
+            elif first[0] > 0.0:
                 gap[vid] = min(gap[vid], max(first[0] - 0.5, 0.0))
         return gap
 
@@ -211,27 +224,24 @@ class JunctionManager:
             return True
         return (tj, j) < (ti, i)
 
-    def _blockers(self, vid: int, lanes: list, regs: dict, tr: Traffic, ego: EgoInput) -> list[tuple]:
+    def _blockers(self, vid: int, lanes: list, regs: dict) -> list[tuple]:
         """``(front distance to the zone, other vehicle, lane, other lane, a_in)`` for every conflict zone
         ahead of ``vid`` that a vehicle passing first has not cleared yet."""
         out = []
+        rear = self._rear
+        swapped = bool(self.precede)
         for lane, tk, dist in lanes:
+            me = (tk, vid)
             for other, a_in, b_out in self.zones[lane]:
                 for t2, j in regs.get(other, ()):
-                    if j != vid and self._first(j, t2, other, vid, tk, lane) and self._rear_on(tr, j, other, ego) < b_out + 1.0:
+                    if j == vid or rear.get((j, other), -np.inf) >= b_out + 1.0:
+                        continue
+                    first = self._first(j, t2, other, vid, tk, lane) if swapped else (t2, j) < me
+                    if first:
                         out.append((dist + a_in, j, lane, other, a_in))
         return out
 
-    def _front_to(self, tr: Traffic, j: int, lane: int, D: np.ndarray, ego: EgoInput) -> float:
-        """Path distance from ``j``'s front bumper to the start of ``lane`` (-inf once on or past it)."""
-        if j == EGO_ID:
-            return -(ego.rear_on[lane] + ego.length_m) if lane in ego.rear_on else -np.inf
-        ks = np.flatnonzero(tr.path[j, 1:] == lane)
-        if tr.lane[j] == lane or tr.prev[j] == lane or len(ks) == 0:
-            return -np.inf
-        return float(D[j, ks[0] + 1] - tr.length[j] / 2.0)
-
-    def _can_overtake(self, vid: int, blockers: list, tr: Traffic, D: np.ndarray, ego: EgoInput) -> bool:
+    def _can_overtake(self, vid: int, blockers: list, tr: Traffic, ego: EgoInput) -> bool:
         """``vid`` may go first if every blocker is an NPC still approaching that cannot reach its zone
         until 1.5 s after ``vid`` has cleared all of them (optimistic 2.5 m/s^2 for the blocker,
         cautious 1 m/s^2 for ``vid``) and can stop comfortably (3 m/s^2) before it."""
@@ -245,9 +255,9 @@ class JunctionManager:
         for _dist, j, lane, other, _a in blockers:
             if j == EGO_ID:
                 return False
-            d_j = self._front_to(tr, j, other, D, ego) + self.net.lanes[other].conflict_span[lane][0]
+            d_j = self._front.get((j, other), -np.inf) + self.net.lanes[other].conflict_span[lane][0]
             v_j = float(tr.v[j])
-            if not np.isfinite(d_j) or d_j - v_j * v_j / 6.0 < 2.0:
+            if not d_j > 0.0 or d_j - v_j * v_j / 6.0 < 2.0:
                 return False
             if _time_to_cover(d_j, v_j, 2.5, 12.0) < t_clear + 1.5:
                 return False
@@ -264,32 +274,12 @@ class JunctionManager:
             for lane in phys:
                 self.ego[lane] = (_FORCED - 1, self.step)
 
-    def _rear_on(self, tr: Traffic, i: int, lane: int, ego: EgoInput) -> float:
-        if i == EGO_ID:
-            return ego.rear_on.get(lane, -np.inf) if lane in ego.rear_on else self._ego_phys_rear(lane, ego)
-        if tr.lane[i] == lane:
-            return float(tr.s[i] - tr.length[i] / 2.0)
-        if tr.prev[i] == lane:
-            return float(self.net.length[lane] + tr.s[i] - tr.length[i] / 2.0)
-        return -np.inf
-
     @staticmethod
     def _ego_phys_rear(lane: int, ego: EgoInput) -> float:
         for ln, s, _v, length in ego.objects:
             if ln == lane:
                 return s - length / 2.0
         return -np.inf
-
-    def _blocked_at(self, lane: int, me: tuple[int, int], regs: dict, tr: Traffic, ego: EgoInput) -> float | None:
-        """Smallest ``a_in`` on ``lane`` of a conflict zone an earlier ticket has not cleared, or None."""
-        best = None
-        for other, a_in, b_out in self.zones[lane]:
-            for t, j in regs.get(other, ()):
-                if (t, j) < me and self._rear_on(tr, j, other, ego) < b_out + 1.0:
-                    if best is None or a_in < best:
-                        best = a_in
-                    break
-        return best
 
     def _room(self, tr: Traffic, i: int, exit_lane: int, length: float) -> bool:
         """Room after the junction: the rear of the last vehicle on the exit lane, minus the space the

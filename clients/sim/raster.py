@@ -3,10 +3,10 @@
 Both are drawn once per town with PIL into label images (row index grows with +y, cell
 ``(i, j)`` covers ``x in [x0 + j r, x0 + (j+1) r)``, ``y in [y0 + i r, y0 + (i+1) r)``):
 
-1. *sidewalk* — every lane centre line stroked ``w + 2 (kerb + sidewalk)`` wide, junction
-   polygons outlined ``2 (kerb + sidewalk)`` wide;
-2. *kerb* — the same with ``w + 2 kerb``;
-3. *asphalt* — lanes stroked ``w`` wide and junction polygons filled;
+1. *sidewalk* — the band ``|d| <= w / 2 + kerb + sidewalk`` around every lane centre line (a
+   filled polygon), junction polygons outlined ``2 (kerb + sidewalk)`` wide;
+2. *kerb* — the same with ``w / 2 + kerb``;
+3. *asphalt* — the bands ``|d| <= w / 2`` and the junction polygons filled;
 4. everything else is grass (roundabout islands included).
 
 The ground texture then adds markings (solid centre lines yellow, dashed white 3 m on / 3 m
@@ -25,7 +25,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from clients.sim.builder import CROSSWALK_WIDTH_M, KERB_M, SIDEWALK_M, Town
-from clients.sim.geometry import arclength
+from clients.sim.geometry import arclength, offset_polyline, tangents
 from clients.sim.scene import GroundTexture
 from clients.sim.towns import get_town
 
@@ -47,6 +47,15 @@ def _to_px(points: np.ndarray, origin: tuple[float, float], res: float) -> list[
     return [(float(x), float(y)) for x, y in p]
 
 
+def _strip(points: np.ndarray, half_width_m: float, extend_m: float = 0.3) -> np.ndarray:
+    """Polygon of the band ``|d| <= half_width_m`` around a polyline, extended at both ends."""
+    t = tangents(points)
+    p = points.copy()
+    p[0] -= extend_m * t[0]
+    p[-1] += extend_m * t[-1]
+    return np.vstack([offset_polyline(p, half_width_m), offset_polyline(p, -half_width_m)[::-1]])
+
+
 def _size(town: Town, res: float) -> tuple[int, int]:
     x0, y0, x1, y1 = town.bounds
     return int(math.ceil((x1 - x0) / res)), int(math.ceil((y1 - y0) / res))
@@ -60,8 +69,7 @@ def _labels(town: Town, res: float) -> np.ndarray:
     lanes = town.network.lanes
     for label, extra in ((SIDEWALK, KERB_M + SIDEWALK_M), (KERB, KERB_M), (ASPHALT, 0.0)):
         for ln in lanes:
-            width = max(int(round((ln.width_m + 2 * extra) / res)), 1)
-            draw.line(_to_px(ln.points, origin, res), fill=label, width=width, joint="curve")
+            draw.polygon(_to_px(_strip(ln.points, ln.width_m / 2 + extra), origin, res), fill=label)
         for poly in town.junction_polygons:
             px = _to_px(poly, origin, res)
             if extra > 0:

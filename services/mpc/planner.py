@@ -18,7 +18,11 @@ Warm start. The planner keeps the chosen control sequence of its last plan (one 
 vehicle). The next ``plan`` shifts it by one step (drops ``u_0``, repeats the last control)
 and hands it to iLQR as the initial guess for all K problems, so a steady scene converges in
 a few iterations. Without a previous plan (first call, after :meth:`Planner.reset`, or when
-the horizon changed) the solve is cold (iLQR's zero and pure-pursuit starts).
+the horizon changed) the solve is cold (iLQR's zero and pure-pursuit starts). The warm solve
+is a single start: about a third fewer iterations than a cold one and it keeps the chosen plan
+continuous, but goals far from the previous choice can settle in a worse local minimum than a
+cold solve would find (a few percent of candidates on S-bends; set ``warm_start=False`` to
+always solve cold).
 
 ``Planner.act`` maps the chosen trajectory's first control ``[accel_mps2, steer_rad]`` to a
 normalised throttle/brake/steer command with the actuation map.

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from services.perception.model import PerceptionConfig, PerceptionNet, VaeParams
+from services.perception.model import PerceptionConfig, PerceptionNet
 from services.perception.oft import CameraBatch, as_camera_batch
 
 __all__ = ["PRECISIONS", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
@@ -127,7 +127,7 @@ class PerceptionRuntime:
         self.compiled = False
         self.fallback_reason: str | None = None
         self._front: Callable[[Tensor], Tensor] = self.model.front
-        self._head: Callable[[Tensor, Tensor], VaeParams] = self.model.head
+        self._head: Callable[[Tensor, Tensor], Tensor] = self.model.head_mean
         if compile:
             self._build_compiled()
 
@@ -232,19 +232,25 @@ class PerceptionRuntime:
             layers = self._front(image)
         bev = self.model.bev_features(layers, cams)
         with self._autocast():
-            params = self._head(bev, route)
-        return params.mean.float()
+            mean = self._head(bev, route)
+        return mean.float()
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """bf16 autocast on the bf16 path; Inductor weight freezing while compiled (it is read when
+        a graph compiles, i.e. on a first or guard-failing call, so it is set around every call)."""
+        stack = contextlib.ExitStack()
+        if self.compiled:
+            import torch._inductor.config as inductor_config
+
+            stack.enter_context(inductor_config.patch(freezing=True))
         if self.precision == "bf16":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+            stack.enter_context(torch.autocast("cpu", dtype=torch.bfloat16))
+        return stack
 
     def _build_compiled(self) -> None:
         try:
-            options = {"freezing": True}
-            self._front = torch.compile(self.model.front, dynamic=False, options=options)
-            self._head = torch.compile(self.model.head, dynamic=False, options=options)
+            self._front = torch.compile(self.model.front, dynamic=False)
+            self._head = torch.compile(self.model.head_mean, dynamic=False)
             self.compiled = True
         except Exception as exc:  # torch.compile itself failing (unsupported platform)
             self._fall_back(exc)
@@ -255,4 +261,4 @@ class PerceptionRuntime:
         self.precision = "fp32"
         self.precision_reason = "fallback after compilation failure"
         self._front = self.model.front
-        self._head = self.model.head
+        self._head = self.model.head_mean

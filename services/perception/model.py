@@ -298,6 +298,10 @@ class _BevEncoder(nn.Module):
         h = self.hidden(self.blocks(bev).flatten(1))
         return VaeParams(self.mean(h), self.log_var(h).clamp(*_LOG_VAR_RANGE))
 
+    def embed(self, bev: Tensor) -> Tensor:
+        """The mean only (skips the log-variance head)."""
+        return self.mean(self.hidden(self.blocks(bev).flatten(1)))
+
 
 class _Decoder(nn.Module):
     """Latent -> next frame (reduced resolution), next speed and steering (normalised units)."""
@@ -394,6 +398,11 @@ class PerceptionNet(nn.Module):
         """Raw BEV ``(B, C_f, X, Y)`` and route grid ``(B, 1, X, Y)`` -> ``VaeParams``."""
         h = F.relu(self.bev_norm(bev))
         return self.encoder(torch.cat([h, route.to(h.dtype)], dim=1))
+
+    def head_mean(self, bev: Tensor, route: Tensor) -> Tensor:
+        """Like :meth:`head` but only the embedding (posterior mean) ``(B, embedding_dim)``."""
+        h = F.relu(self.bev_norm(bev))
+        return self.encoder.embed(torch.cat([h, route.to(h.dtype)], dim=1))
 
     # ------------------------------------------------------------------------------- API
     def encode(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> VaeParams:

@@ -1,0 +1,199 @@
+"""Benchmark: perception embedding latency, one 144x256 frame -> m in R^256 (batch 1, CPU).
+
+Times :meth:`~services.perception.inference.PerceptionRuntime.embed` end to end (route
+rasterisation, ResNet-18 front end + attention + height-collapse weights, OFT, BEV encoder) on
+an **untrained** model with the default :class:`~services.perception.model.PerceptionConfig`
+(or ``--checkpoint``; the cost does not depend on the weights' values), after a warm-up that
+compiles the graphs and builds the camera's OFT plan. Each timed call gets a different frame
+from a pool of 8 random images; the stages are also timed on their own. The machine's load
+average is recorded: on a shared 2-core machine a busy neighbour makes 2-thread timings much
+worse than the code.
+
+Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|fp32] [--repeats 200]
+[--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]`` (also ``dgp bench perception``).
+With several thread counts (``--threads 1,2``) each is measured and the fastest is reported at the
+top level. Budget (DESIGN.md §6): p50 <= 12 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "time_calls"]
+
+BUDGET_P50_MS = 12.0
+_POOL = 8
+
+
+def time_calls(fn: Callable[[int], object], repeats: int, warmup: int) -> dict[str, float]:
+    """Wall time of ``fn(i)`` for ``i = 0..repeats-1`` after ``warmup`` calls: p50/p90/p99/mean [ms]."""
+    import numpy as np
+
+    for i in range(warmup):
+        fn(i)
+    times = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn(i)
+        times[i] = time.perf_counter() - t0
+    ms = times * 1e3
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+    }
+
+
+def _measure(
+    precision: str, threads: int, compile_: bool, repeats: int, warmup: int, checkpoint: Path | None
+) -> dict[str, Any]:
+    import torch
+
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionNet
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = PerceptionNet.load(checkpoint) if checkpoint is not None else PerceptionNet()
+    runtime = PerceptionRuntime(model, precision=precision, compile=compile_)
+    cfg = runtime.config
+    camera = runtime.default_camera()
+    gen = torch.Generator().manual_seed(1)
+    images = torch.randint(
+        0, 256, (_POOL, 1, 3, cfg.image_height_px, cfg.image_width_px), dtype=torch.uint8, generator=gen
+    )
+    route = torch.stack([torch.arange(20, dtype=torch.float32) * 2.0, torch.zeros(20)], dim=-1)[None]
+    t0 = time.perf_counter()
+    runtime.warmup(iterations=3, camera=camera)
+    warmup_s = time.perf_counter() - t0
+
+    full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route), repeats, warmup)
+    stages: dict[str, float] = {}
+    with torch.inference_mode():
+        with runtime._autocast():
+            layers = runtime._front(images[0])
+        bev = runtime.model.bev_features(layers, camera)
+        grid = runtime.model.route_grid(route)
+        n, w = max(repeats // 2, 20), max(warmup // 2, 3)
+
+        def front(i: int) -> object:
+            with runtime._autocast():
+                return runtime._front(images[i % _POOL])
+
+        def head(i: int) -> object:
+            with runtime._autocast():
+                return runtime._head(bev, grid)
+
+        stages["front_p50_ms"] = time_calls(front, n, w)["p50_ms"]
+        stages["oft_p50_ms"] = time_calls(lambda i: runtime.model.bev_features(layers, camera), n, w)[
+            "p50_ms"
+        ]
+        stages["route_p50_ms"] = time_calls(lambda i: runtime.model.route_grid(route), n, w)["p50_ms"]
+        stages["head_p50_ms"] = time_calls(head, n, w)["p50_ms"]
+    plan = runtime.model.oft.plan(camera, tuple(layers.shape[-2:]))
+    info = runtime.describe()
+    return {
+        **{key: full[key] for key in ("p50_ms", "p90_ms", "p99_ms", "mean_ms")},
+        **stages,
+        "precision": runtime.precision,
+        "precision_reason": runtime.precision_reason,
+        "compiled": runtime.compiled,
+        "fallback_reason": runtime.fallback_reason,
+        "threads": threads,
+        "image": info["image"],
+        "warmup_s": warmup_s,
+        "visible_voxels": int(plan.visible.sum()),
+        "oft_lookups": int(plan.indices.numel()),
+        "load_average_1min": os.getloadavg()[0],
+        "model_version": info["model_version"],
+    }
+
+
+def _threads(text: str) -> list[int]:
+    values = [int(t) for t in text.split(",") if t.strip()]
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"threads must be positive integers, got {text!r}")
+    return values
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (``dgp bench perception``); returns the process exit status."""
+    parser = argparse.ArgumentParser(prog="dgp bench perception", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this path")
+    parser.add_argument(
+        "--precision",
+        choices=("auto", "bf16", "fp32"),
+        default="auto",
+        help="inference precision (default auto)",
+    )
+    parser.add_argument("--repeats", type=int, default=200, help="timed calls (default 200)")
+    parser.add_argument("--warmup", type=int, default=20, help="untimed calls after compilation (default 20)")
+    parser.add_argument(
+        "--threads", type=_threads, default=[2], help="torch threads, e.g. 2 or 1,2 (default 2)"
+    )
+    parser.add_argument("--no-compile", action="store_true", help="eager mode (no torch.compile)")
+    parser.add_argument(
+        "--checkpoint", type=Path, default=None, help="safetensors checkpoint (default: untrained)"
+    )
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0:
+        parser.error("--repeats must be >= 1 and --warmup >= 0")
+
+    import torch
+
+    previous = torch.get_num_threads()
+    try:
+        runs = [
+            _measure(args.precision, t, not args.no_compile, args.repeats, args.warmup, args.checkpoint)
+            for t in args.threads
+        ]
+    finally:
+        torch.set_num_threads(previous)
+    for r in runs:
+        print(
+            f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
+            f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
+            f"{r['route_p50_ms']:.2f}, head {r['head_p50_ms']:.2f}; load avg {r['load_average_1min']:.2f})",
+            flush=True,
+        )
+    best = min(runs, key=lambda r: r["p50_ms"])
+    report = {
+        "p50_ms": best["p50_ms"],
+        "p99_ms": best["p99_ms"],
+        "precision": best["precision"],
+        "image": best["image"],
+        "compiled": best["compiled"],
+        "threads": best["threads"],
+        "batch": 1,
+        "torch": torch.__version__,
+        "model": str(args.checkpoint) if args.checkpoint else "untrained, default PerceptionConfig",
+        "budget_p50_ms": BUDGET_P50_MS,
+        "within_budget": best["p50_ms"] <= BUDGET_P50_MS,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "runs": runs,
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        },
+    }
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
