@@ -10,12 +10,13 @@ centre line offset by ``-w/2`` (to the right of each driving direction).
   ``r = max(10, (w + 2) / tan(beta / 2) + 4.5)`` over the angular gaps ``beta < 180 deg``
   between neighbouring roads, so acute junctions get bigger boxes. Every incoming lane is
   linked to every outgoing lane of another road whose turn angle is at most 150 deg by a
-  cubic Bezier whose handles approximate a circular arc (handle
-  ``= chord * (4/3) tan(phi/4) / (2 sin(phi/2))`` for turn angle ``phi``).
+  cubic Bezier tangent to both lanes, whose two handle lengths are chosen (on a grid of
+  0.15-0.75 chord) to minimise its peak curvature.
 * Roundabout node: a one-lane ring of centre-line radius ``R`` driven counter-clockwise. For
   an arm at angle ``theta`` the ring is split into a *zone* lane ``theta - alpha .. theta +
-  alpha`` (the exit leaves at its start, the entry joins at its end) and *ring* lanes between
-  neighbouring zones; entry and exit connectors are Bezier curves.
+  alpha`` (the exit leaves at its start, the entry joins at its end; ``alpha = min(37 deg,
+  gap / 2 - 7 deg)`` for the smallest angular gap between arms) and *ring* lanes between
+  neighbouring zones; entry and exit connectors are Bezier curves as above.
 * Junction lanes (junction, zone, entry, exit) of one junction / roundabout arm form a
   conflict group; within a group two lanes conflict when their centre lines come closer than
   :data:`~clients.sim.network.CONFLICT_DISTANCE_M`.
@@ -31,7 +32,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clients.sim.geometry import arc_points, arclength, bezier, fillet_polyline, offset_polyline, project_to_polyline
+from clients.sim.geometry import (
+    arc_points,
+    arclength,
+    bezier,
+    fillet_polyline,
+    offset_polyline,
+    project_to_polyline,
+)
 from clients.sim.network import CONFLICT_DISTANCE_M, Lane, RoadNetwork
 from clients.sim.terrain import Terrain
 
@@ -267,10 +275,26 @@ class _Builder:
                 raise ValueError(f"road {e.a}-{e.b} too short after trimming ({hi - lo:.1f} m)")
             si = np.linspace(lo, hi, int(math.ceil((hi - lo) / LANE_SPACING_M)) + 1)
             cc = np.stack([np.interp(si, s, c[:, 0]), np.interp(si, s, c[:, 1])], axis=1)
-            fwd = self.add_lane(offset_polyline(cc, -w / 2), kind="road", left=e.centre, right="kerb",
-                                limit=e.limit_mps, edge=i, a=e.a, b=e.b)
-            bwd = self.add_lane(offset_polyline(cc[::-1], -w / 2), kind="road", left=e.centre, right="kerb",
-                                limit=e.limit_mps, edge=i, a=e.b, b=e.a)
+            fwd = self.add_lane(
+                offset_polyline(cc, -w / 2),
+                kind="road",
+                left=e.centre,
+                right="kerb",
+                limit=e.limit_mps,
+                edge=i,
+                a=e.a,
+                b=e.b,
+            )
+            bwd = self.add_lane(
+                offset_polyline(cc[::-1], -w / 2),
+                kind="road",
+                left=e.centre,
+                right="kerb",
+                limit=e.limit_mps,
+                edge=i,
+                a=e.b,
+                b=e.a,
+            )
             roads.append(Road(i, cc, fwd, bwd, e.centre, w))
             k = sum(1 for key in edge_lanes if key[:2] == (e.a, e.b))
             edge_lanes[(e.a, e.b, k)] = fwd
@@ -281,7 +305,9 @@ class _Builder:
             ends = []  # (incoming lane, outgoing lane, outward angle, edge)
             for edge, starts_here, ang in arms:
                 r = roads[edge]
-                inc_lane, out_lane = (r.backward_lane, r.forward_lane) if starts_here else (r.forward_lane, r.backward_lane)
+                inc_lane, out_lane = (
+                    (r.backward_lane, r.forward_lane) if starts_here else (r.forward_lane, r.backward_lane)
+                )
                 ends.append((inc_lane, out_lane, ang, edge, starts_here))
             if node.kind == "roundabout":
                 self.build_roundabout(node, ends, succ)
@@ -289,7 +315,9 @@ class _Builder:
                 self.build_junction(node, ends, succ, roads)
         return self.finish(roads, succ, edge_lanes, inc)
 
-    def build_junction(self, node: NodeSpec, ends: list, succ: dict[int, list[int]], roads: list[Road]) -> None:
+    def build_junction(
+        self, node: NodeSpec, ends: list, succ: dict[int, list[int]], roads: list[Road]
+    ) -> None:
         group = self.groups
         self.groups += 1
         corners = []
@@ -335,16 +363,37 @@ class _Builder:
             self.groups += 1
             zone_pts = arc_points(centre, R, th - alpha, th + alpha, LANE_SPACING_M)
             ring_pts = arc_points(centre, R, th + alpha, th_next - alpha, LANE_SPACING_M)
-            zones.append(self.add_lane(zone_pts, kind="zone", left="kerb", right="none", limit=9.0, group=group, priority=1))
+            zones.append(
+                self.add_lane(
+                    zone_pts, kind="zone", left="kerb", right="none", limit=9.0, group=group, priority=1
+                )
+            )
             rings.append(self.add_lane(ring_pts, kind="ring", left="kerb", right="kerb", limit=9.0))
             p_in = self.lanes[inc_lane]["points"]
             q_in = centre + R * _unit(th + alpha)
-            entries.append(self.add_lane(_connector(p_in[-1], _heading(p_in, True), q_in, th + alpha + math.pi / 2),
-                                         kind="entry", left="none", right="none", limit=9.0, group=group))
+            entries.append(
+                self.add_lane(
+                    _connector(p_in[-1], _heading(p_in, True), q_in, th + alpha + math.pi / 2),
+                    kind="entry",
+                    left="none",
+                    right="none",
+                    limit=9.0,
+                    group=group,
+                )
+            )
             p_out = self.lanes[out_lane]["points"]
             q_out = centre + R * _unit(th - alpha)
-            exits.append(self.add_lane(_connector(q_out, th - alpha + math.pi / 2, p_out[0], _heading(p_out, False)),
-                                       kind="exit", left="none", right="none", limit=9.0, group=group, priority=1))
+            exits.append(
+                self.add_lane(
+                    _connector(q_out, th - alpha + math.pi / 2, p_out[0], _heading(p_out, False)),
+                    kind="exit",
+                    left="none",
+                    right="none",
+                    limit=9.0,
+                    group=group,
+                    priority=1,
+                )
+            )
             succ.setdefault(inc_lane, []).append(entries[i])
             succ.setdefault(exits[i], []).append(out_lane)
         n = len(ends)
@@ -360,9 +409,17 @@ class _Builder:
             pts = d["points"]
             lanes.append(
                 Lane(
-                    id=i, points=pts, width_m=self.w, left_marking=d["left"], right_marking=d["right"],
-                    kind=d["kind"], limit_mps=d["limit"], z=terrain.height(pts[:, 0], pts[:, 1]),
-                    group=d.get("group", -1), priority=d.get("priority", 0), edge=d.get("edge", -1),
+                    id=i,
+                    points=pts,
+                    width_m=self.w,
+                    left_marking=d["left"],
+                    right_marking=d["right"],
+                    kind=d["kind"],
+                    limit_mps=d["limit"],
+                    z=terrain.height(pts[:, 0], pts[:, 1]),
+                    group=d.get("group", -1),
+                    priority=d.get("priority", 0),
+                    edge=d.get("edge", -1),
                 )
             )
         for i, nxt in succ.items():
@@ -381,7 +438,9 @@ class _Builder:
                 span: dict[int, tuple[float, float]] = {}
                 for b in members:
                     if b.id != a.id:
-                        dist = np.min(np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2), axis=1)
+                        dist = np.min(
+                            np.linalg.norm(a.points[:, None, :] - b.points[None, :, :], axis=2), axis=1
+                        )
                         close = dist < CONFLICT_DISTANCE_M
                         if close.any():
                             span[b.id] = (float(a.s[close].min()), float(a.s[close].max()))
@@ -391,15 +450,29 @@ class _Builder:
         sidewalks, crosswalks = self.pedestrian_paths(roads, network, inc)
         allpts = np.concatenate([ln.points for ln in lanes])
         m = 20.0
-        bounds = (float(allpts[:, 0].min() - m), float(allpts[:, 1].min() - m),
-                  float(allpts[:, 0].max() + m), float(allpts[:, 1].max() + m))
+        bounds = (
+            float(allpts[:, 0].min() - m),
+            float(allpts[:, 1].min() - m),
+            float(allpts[:, 0].max() + m),
+            float(allpts[:, 1].max() + m),
+        )
         return Town(
-            name=self.layout.name, network=network, terrain=terrain, roads=roads,
-            junction_polygons=self.junction_polygons, islands=self.islands, sidewalks=sidewalks,
-            crosswalks=crosswalks, stop_lines=self.stop_lines, bounds=bounds, edge_lanes=edge_lanes,
+            name=self.layout.name,
+            network=network,
+            terrain=terrain,
+            roads=roads,
+            junction_polygons=self.junction_polygons,
+            islands=self.islands,
+            sidewalks=sidewalks,
+            crosswalks=crosswalks,
+            stop_lines=self.stop_lines,
+            bounds=bounds,
+            edge_lanes=edge_lanes,
         )
 
-    def pedestrian_paths(self, roads: list[Road], network: RoadNetwork, inc: dict) -> tuple[list[Sidewalk], list[Crosswalk]]:
+    def pedestrian_paths(
+        self, roads: list[Road], network: RoadNetwork, inc: dict
+    ) -> tuple[list[Sidewalk], list[Crosswalk]]:
         sidewalks: list[Sidewalk] = []
         crosswalks: list[Crosswalk] = []
         off = self.w + KERB_M + SIDEWALK_M / 2
@@ -428,8 +501,12 @@ class _Builder:
                     lanes.append((lane_id, float(ls)))
                 cw_ids[end] = len(crosswalks)
                 crosswalks.append(Crosswalk(len(crosswalks), pts, lanes, road.edge))
-            left = Sidewalk(len(sidewalks), offset_polyline(cc, off), (cw_ids[0], cw_ids[1]), len(sidewalks) + 1, 0)
-            right = Sidewalk(len(sidewalks) + 1, offset_polyline(cc, -off), (cw_ids[0], cw_ids[1]), len(sidewalks), 1)
+            left = Sidewalk(
+                len(sidewalks), offset_polyline(cc, off), (cw_ids[0], cw_ids[1]), len(sidewalks) + 1, 0
+            )
+            right = Sidewalk(
+                len(sidewalks) + 1, offset_polyline(cc, -off), (cw_ids[0], cw_ids[1]), len(sidewalks), 1
+            )
             sidewalks += [left, right]
         return sidewalks, crosswalks
 

@@ -101,7 +101,8 @@ class Privileged:
     """Ground truth for the expert autopilot (live objects: read, never modify).
 
     ``ego_tickets`` are the junction lanes the ego holds a ticket for (issued in arrival order,
-    like an NPC's); ``traffic.ego_stop_on(lane)`` says where on such a lane it must yield."""
+    like an NPC's); ``traffic.ego_stop_on(lane)`` says where on such a lane it must yield.
+    ``route_crosswalks`` maps the crosswalks the route crosses to their route arc length [m]."""
 
     town: Town
     network: RoadNetwork
@@ -113,6 +114,7 @@ class Privileged:
     ego: EgoVehicle
     actuation: ActuationParams
     ego_tickets: frozenset[int]
+    route_crosswalks: dict[int, float]
 
     @property
     def route_lanes(self) -> list[int]:
@@ -136,8 +138,17 @@ class SimEnv:
 
     dt_s = DT_S
 
-    def __init__(self, suite: str, route_index: int, seed: int, camera: CameraInfo | None = None, render: bool = True,
-                 max_steps: int | None = None, history: int = 10, ground_resolution_m: float = 0.1):
+    def __init__(
+        self,
+        suite: str,
+        route_index: int,
+        seed: int,
+        camera: CameraInfo | None = None,
+        render: bool = True,
+        max_steps: int | None = None,
+        history: int = 10,
+        ground_resolution_m: float = 0.1,
+    ):
         if suite not in SUITES:
             raise KeyError(f"unknown suite {suite!r}; known: {', '.join(SUITES)}")
         self.suite, self.route_index, self.seed = suite, route_index, seed
@@ -192,8 +203,19 @@ class SimEnv:
     def privileged(self) -> Privileged:
         """Ground truth for the expert."""
         w = self._world()
-        return Privileged(w.town, w.net, w.route, w.route_s, w.route_d, w.traffic, w.pedestrians, w.ego, w.params,
-                          frozenset(w.traffic.ego_tickets))
+        return Privileged(
+            w.town,
+            w.net,
+            w.route,
+            w.route_s,
+            w.route_d,
+            w.traffic,
+            w.pedestrians,
+            w.ego,
+            w.params,
+            frozenset(w.traffic.ego_tickets),
+            w.route_crosswalks,
+        )
 
     # ------------------------------------------------------------- helpers
     def _world(self) -> World:

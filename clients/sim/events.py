@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.sim.geometry import box_corners, boxes_overlap
+from clients.sim.geometry import boxes_overlap
 from clients.sim.network import RoadNetwork
 from clients.sim.raster import EventRasters
 
@@ -41,8 +41,14 @@ class CollisionHit:
 
 
 def find_collisions(
-    ego_xy: np.ndarray, ego_yaw: float, ego_len: float, ego_wid: float,
-    xy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray,
+    ego_xy: np.ndarray,
+    ego_yaw: float,
+    ego_len: float,
+    ego_wid: float,
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    length: np.ndarray,
+    width: np.ndarray,
 ) -> np.ndarray:
     """Indices of the boxes ``(xy, yaw, length, width)`` that overlap the ego box."""
     if len(xy) == 0:
@@ -70,20 +76,29 @@ class LaneInvasionDetector:
 
     def check(self, cx: float, cy: float, yaw: float, length: float, width: float) -> str:
         """Why the ego box is invading now (``"off_road"``, ``"wrong_side"``, ``"solid_line"``) or ``""``."""
-        corners = box_corners(np.array(cx), np.array(cy), np.array(yaw), length - 2 * _CORNER_INSET_M, width - 2 * _CORNER_INSET_M)
-        pts = np.vstack([corners, [[cx, cy]]])
-        if not np.all(self.rasters.is_drivable(pts[:4])):
+        ras = self.rasters
+        x0, y0 = ras.origin_xy_m
+        res = ras.resolution_m
+        rows, cols = ras.drivable.shape
+        c, s = math.cos(yaw), math.sin(yaw)
+        hl, hw = length / 2.0 - _CORNER_INSET_M, width / 2.0 - _CORNER_INSET_M
+        cells = []
+        for a, b in ((hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw), (0.0, 0.0)):  # corners, then the centre
+            i = int((cy + a * s + b * c - y0) // res)
+            j = int((cx + a * c - b * s - x0) // res)
+            if not (0 <= i < rows and 0 <= j < cols):
+                return "off_road"
+            cells.append((i, j))
+        if not all(ras.drivable[i, j] for i, j in cells[:4]):
             return "off_road"
-        seg = self.rasters.segment_at(pts)
-        on = seg >= 0
-        if not on.any():
-            return ""
-        opposing = np.zeros(5, dtype=bool)
-        opposing[on] = np.cos(yaw - self.seg_heading[seg[on]]) < -0.2
+        segs = [int(ras.segment[i, j]) for i, j in cells]
+        opposing = [k >= 0 and math.cos(yaw - self.seg_heading[k]) < -0.2 for k in segs]
         if opposing[4]:
             return "wrong_side"
-        lanes = self.net.seg_lane[np.where(on, seg, 0)]
-        if np.any(opposing[:4] & self.solid_left[lanes[:4]]):
+        if any(
+            opp and self.solid_left[self.net.seg_lane[k]]
+            for opp, k in zip(opposing[:4], segs[:4], strict=True)
+        ):
             return "solid_line"
         return ""
 

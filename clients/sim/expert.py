@@ -2,15 +2,18 @@
 
 Per step, from :meth:`SimEnv.privileged`:
 
-* Lateral: pure pursuit about the rear axle on the route's lane centre line,
-  ``delta = atan(2 L sin(alpha) / l_d)`` with look-ahead ``l_d = clip(3 + 0.45 v, 4, 11)`` m and
-  ``alpha`` the bearing of the look-ahead point in the vehicle frame.
+* Lateral: path tracking of the rear axle on the route's lane centre line,
+  ``delta = atan(L kappa)``, ``kappa = kappa_ref cos(e) / (1 - kappa_ref d) - d / l^2 - 2 sin(e) / l``
+  with the route curvature ``kappa_ref`` previewed by ``v (tau_steer + 0.1 s)``, the lateral
+  offset ``d``, the heading error ``e`` and the decay length ``l = 4 + 0.3 v`` m (critically
+  damped error dynamics; unlike pure pursuit it does not cut corners).
 * Longitudinal: the Intelligent Driver Model towards ``v_ref``, the route's speed profile
   (limits and curves ahead, ``a_lat <= 2 m/s^2``), against the nearest obstacle ahead in the
   route corridor: NPC vehicles and pedestrians (current and 1 s-ahead positions) whose route
-  offset ``|d|`` is within their half width + 1.35 m, and a stop point 1 m before the next
-  junction lane the ego has not been granted (see :mod:`clients.sim.traffic`; roundabout
-  entries yield the same way).
+  offset ``|d|`` is within their half width + 1.35 m (pedestrians also when alongside the
+  car), stop points 1 m before occupied crosswalks, before the next junction lane the ego has
+  no ticket for, and before a conflict zone where an earlier ticket has priority (see
+  :mod:`clients.sim.junctions`; roundabout entries yield the same way).
 * Actuation: the physical command ``(a, delta)`` is inverted through the hidden actuation
   model (:meth:`ActuationParams.inverse`, compensating drag, rolling resistance and grade).
 * ``noise_std`` adds Gaussian noise to the normalised steer (``sigma``) and to the
@@ -28,6 +31,7 @@ import math
 
 import numpy as np
 
+from clients.sim.builder import CROSSWALK_WIDTH_M
 from clients.sim.pedestrians import PED_WIDTH_M
 from services.core.types import NormalisedControl
 
@@ -64,13 +68,14 @@ class Expert:
         ego, route = pv.ego, pv.route
         s = pv.route_s_m
         L = pv.actuation.wheelbase_m
-        # Lateral: pure pursuit.
-        ld = min(max(3.0 + 0.45 * ego.v, 4.0), 11.0)
-        tx, ty = route.point_at(s + ld)
-        dx, dy = tx - ego.x, ty - ego.y
-        alpha = math.atan2(dy, dx) - ego.yaw
-        dist = max(math.hypot(dx, dy), 1.0)
-        delta = math.atan2(2.0 * L * math.sin(alpha), dist)
+        # Lateral: curvature feed-forward (previewed over the steering lag) plus feedback on the
+        # rear axle's offset d and heading error e: kappa = kappa_ref cos(e) / (1 - kappa_ref d) - k1 d - k2 sin(e).
+        e = math.remainder(ego.yaw - route.heading_at(s), 2.0 * math.pi)
+        d = pv.route_d_m
+        k_ref = route.curvature_at(s + ego.v * (pv.actuation.steer_tau_s + 0.1))
+        lc = 4.0 + 0.3 * ego.v  # error decay length [m]
+        kappa = k_ref * math.cos(e) / max(1.0 - k_ref * d, 0.5) - d / lc**2 - 2.0 * math.sin(e) / lc
+        delta = math.atan(L * kappa)
         # Longitudinal.
         v_ref = max(route.speed_at(s) * self.speed_scale, 0.5)
         gap, v_lead, s0, self.last_reason = self._nearest_obstacle(pv)
@@ -94,7 +99,9 @@ class Expert:
     def _noisy(self, c: NormalisedControl) -> NormalisedControl:
         steer = float(np.clip(c.steer + self.rng.normal(0.0, self.noise_std), -1.0, 1.0))
         tb = c.throttle - c.brake + self.rng.normal(0.0, self.noise_std / 2.0)
-        return NormalisedControl(throttle=float(np.clip(tb, 0.0, 1.0)), brake=float(np.clip(-tb, 0.0, 1.0)), steer=steer)
+        return NormalisedControl(
+            throttle=float(np.clip(tb, 0.0, 1.0)), brake=float(np.clip(-tb, 0.0, 1.0)), steer=steer
+        )
 
     # ----------------------------------------------------------- obstacles
     def _nearest_obstacle(self, pv) -> tuple[float, float, float, str]:
@@ -123,7 +130,9 @@ class Expert:
             near = np.flatnonzero(np.hypot(tr.xy[:, 0] - ego.x, tr.xy[:, 1] - ego.y) < 60.0)
             if len(near):
                 so, do, _ = route.project_many(tr.xy[near], s - 10.0, s + 70.0)
-                ahead = (so - tr.length[near] / 2.0 > front - 1.0) & (np.abs(do) < tr.width[near] / 2.0 + 1.35)
+                ahead = (so - tr.length[near] / 2.0 > front - 1.0) & (
+                    np.abs(do) < tr.width[near] / 2.0 + 1.35
+                )
                 for k in np.flatnonzero(ahead):
                     i = near[k]
                     gap = so[k] - tr.length[i] / 2.0 - front
@@ -131,18 +140,27 @@ class Expert:
                         v_along = tr.v[i] * math.cos(tr.yaw[i] - route.heading_at(so[k]))
                         best = (gap, max(v_along, 0.0), self.s0_vehicle, f"vehicle {i}")
         pd = pv.pedestrians
+        # Occupied crosswalks on the route: stop before them, as the NPCs do.
+        for cw, s_cw in pv.route_crosswalks.items():
+            stop = s_cw - CROSSWALK_WIDTH_M / 2.0 - 1.0
+            if pd.occupancy[cw] > 0 and front - 0.5 < stop < front + 60.0 and stop - front < best[0]:
+                best = (stop - front, 0.0, self.s0_stop, f"crosswalk {cw}")
         if pd.n:
             near = np.flatnonzero(np.hypot(pd.xy[:, 0] - ego.x, pd.xy[:, 1] - ego.y) < 40.0)
             if len(near):
                 moving = pd.mode[near] != 1
-                vel = np.stack([np.cos(pd.yaw[near]), np.sin(pd.yaw[near])], axis=1) * (pd.speed[near] * moving)[:, None]
+                vel = (
+                    np.stack([np.cos(pd.yaw[near]), np.sin(pd.yaw[near])], axis=1)
+                    * (pd.speed[near] * moving)[:, None]
+                )
                 pts = np.concatenate([pd.xy[near], pd.xy[near] + vel * 1.0])
                 so, do, _ = route.project_many(pts, s - 10.0, s + 50.0)
                 m = len(near)
-                inside = (np.abs(do) < PED_WIDTH_M / 2.0 + 1.35) & (so > front - 1.0)
+                rear = s - (ego.length_m - ego.front_offset_m())
+                inside = (np.abs(do) < PED_WIDTH_M / 2.0 + 1.35) & (so > rear - 0.5)
                 hit = inside[:m] | inside[m:]
                 for k in np.flatnonzero(hit):
-                    gap = min(so[k], so[k + m]) - front - 0.5
+                    gap = max(min(so[k], so[k + m]) - front - 0.5, 0.0)
                     if gap < best[0]:
                         best = (gap, 0.0, 3.0, f"pedestrian {near[k]}")
         return best

@@ -61,14 +61,18 @@ def offset_polyline(points: np.ndarray, offset_m: float) -> np.ndarray:
     return points + offset_m * np.stack([-t[:, 1], t[:, 0]], axis=1)
 
 
-def arc_points(center: np.ndarray, radius_m: float, a0_rad: float, a1_rad: float, spacing_m: float) -> np.ndarray:
+def arc_points(
+    center: np.ndarray, radius_m: float, a0_rad: float, a1_rad: float, spacing_m: float
+) -> np.ndarray:
     """Points on the circle ``center + r [cos a, sin a]`` for ``a`` from ``a0`` to ``a1`` (either sign)."""
     n = max(int(math.ceil(abs(a1_rad - a0_rad) * radius_m / spacing_m)), 2)
     a = np.linspace(a0_rad, a1_rad, n + 1)
     return np.asarray(center, dtype=float) + radius_m * np.stack([np.cos(a), np.sin(a)], axis=1)
 
 
-def fillet_polyline(vertices: np.ndarray, radius_m: float | list[float], spacing_m: float = 1.0) -> np.ndarray:
+def fillet_polyline(
+    vertices: np.ndarray, radius_m: float | list[float], spacing_m: float = 1.0
+) -> np.ndarray:
     """Round every interior corner of a polygonal path with a circular arc of ``radius_m``.
 
     At an interior vertex ``v`` with incoming unit direction ``u0``, outgoing ``u1`` and turn
@@ -109,14 +113,18 @@ def fillet_polyline(vertices: np.ndarray, radius_m: float | list[float], spacing
     return resample(out[keep], spacing_m)
 
 
-def bezier(p0: np.ndarray, h0: np.ndarray, h1: np.ndarray, p1: np.ndarray, spacing_m: float = 1.0) -> np.ndarray:
+def bezier(
+    p0: np.ndarray, h0: np.ndarray, h1: np.ndarray, p1: np.ndarray, spacing_m: float = 1.0
+) -> np.ndarray:
     """Cubic Bezier ``B(t) = (1-t)^3 p0 + 3(1-t)^2 t h0 + 3(1-t) t^2 h1 + t^3 p1``, resampled by arc length."""
     t = np.linspace(0.0, 1.0, 200)[:, None]
     pts = (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * h0 + 3 * (1 - t) * t**2 * h1 + t**3 * p1
     return resample(pts, spacing_m)
 
 
-def project_to_polyline(points: np.ndarray, query_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def project_to_polyline(
+    points: np.ndarray, query_xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest point on a polyline for each query point.
 
     Args:
@@ -200,7 +208,9 @@ class PolylineSet:
         return a[idx] * (1.0 - t) + a[idx + 1] * t
 
 
-def box_corners(cx: np.ndarray, cy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+def box_corners(
+    cx: np.ndarray, cy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray
+) -> np.ndarray:
     """Corners ``(..., 4, 2)`` of oriented rectangles (front-left, front-right, rear-right, rear-left)."""
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
@@ -212,8 +222,14 @@ def box_corners(cx: np.ndarray, cy: np.ndarray, yaw: np.ndarray, length: np.ndar
 
 
 def boxes_overlap(
-    a_xy: np.ndarray, a_yaw: float, a_len: float, a_wid: float, b_xy: np.ndarray, b_yaw: np.ndarray,
-    b_len: np.ndarray, b_wid: np.ndarray,
+    a_xy: np.ndarray,
+    a_yaw: float,
+    a_len: float,
+    a_wid: float,
+    b_xy: np.ndarray,
+    b_yaw: np.ndarray,
+    b_len: np.ndarray,
+    b_wid: np.ndarray,
 ) -> np.ndarray:
     """Separating-axis test between one oriented rectangle ``a`` and ``M`` rectangles ``b``.
 

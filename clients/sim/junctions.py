@@ -1,8 +1,9 @@
 """Junction management: arrival-order tickets and conflict-zone yielding.
 
-Every pair of conflicting junction lanes ``(A, B)`` (centre lines closer than 3.4 m) has a
-*conflict zone*: the arc-length interval ``[a_in, a_out]`` of ``A`` within 3.4 m of ``B``
-(and ``[b_in, b_out]`` on ``B``). A vehicle must hold a *ticket* for a junction lane before
+Every pair of conflicting junction lanes ``(A, B)`` (centre lines closer than
+:data:`~clients.sim.network.CONFLICT_DISTANCE_M` = 3 m, which with NPC widths below 1.95 m
+keeps bodies apart) has a *conflict zone*: the arc-length interval ``[a_in, a_out]`` of ``A``
+within that distance of ``B`` (and ``[b_in, b_out]`` on ``B``). A vehicle must hold a *ticket* for a junction lane before
 entering it; tickets are issued in arrival order (a global counter) to the front vehicle of
 each approach when it is within ``max(15, v^2 / 3 + 10)`` m of the lane (25 m for roundabout
 circulating lanes, so circulating traffic is registered first and entering traffic yields),
@@ -16,8 +17,8 @@ waiting relation has no cycles (no deadlock) and two vehicles are never inside t
 conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
 its blockers are NPCs still approaching that cannot reach their zones until 1.5 s after it has
 cleared them and can stop comfortably before them; the order of those pairs is then swapped
-(the overtaker never waits again, so no cycle can form). A vehicle already on a junction lane without a ticket
-(the ego barging in) is given the earliest ticket, so everyone else yields to it. Tickets
+(the overtaker never waits again, so no cycle can form). A vehicle found on a junction lane
+without a ticket (the ego barging in) gets the earliest ticket, so everyone else yields to it. Tickets
 are dropped once the vehicle's rear has left the lane; the ego's also lapse when the lane
 leaves its route window, or after 3 s unused while it stands still.
 """
@@ -68,6 +69,16 @@ class EgoInput:
     speed_mps: float = 0.0
 
 
+def _expand(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For ranges ``[starts[i], starts[i] + counts[i])``: owner index and element index of every member."""
+    counts = np.asarray(counts, dtype=np.int64)
+    owner = np.repeat(np.arange(len(counts)), counts)
+    offset = np.repeat(np.cumsum(counts) - counts, counts)
+    return owner, np.arange(int(counts.sum())) - offset + np.repeat(
+        np.asarray(starts, dtype=np.int64), counts
+    )
+
+
 def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
     """Time [s] to travel ``d`` m from speed ``v`` accelerating at ``a`` up to ``v_max``."""
     if d <= 0.0:
@@ -86,37 +97,29 @@ class JunctionManager:
         self.net = network
         # zones[A] = [(B, a_in, b_out)] for every lane B conflicting with A.
         self.zones: list[list[tuple[int, float, float]]] = [
-            [(b, ln.conflict_span[b][0], network.lanes[b].conflict_span[ln.id][1]) for b in sorted(ln.conflicts)]
+            [
+                (b, ln.conflict_span[b][0], network.lanes[b].conflict_span[ln.id][1])
+                for b in sorted(ln.conflicts)
+            ]
             for ln in network.lanes
         ]
+        self.last_entry = np.array([max((z[1] for z in zs), default=-np.inf) for zs in self.zones])
+        flat = [z for zs in self.zones for z in zs]  # the same zones as flat arrays, grouped by lane
+        self.zone_ptr = np.concatenate([[0], np.cumsum([len(zs) for zs in self.zones])]).astype(np.int64)
+        self.zone_b = np.array([z[0] for z in flat], dtype=np.int64)
+        self.zone_ain = np.array([z[1] for z in flat], dtype=float)
+        self.zone_bout = np.array([z[2] for z in flat], dtype=float)
         self.lane = np.full((n, _SLOTS), -1, dtype=np.int64)
         self.ticket = np.full((n, _SLOTS), -1, dtype=np.int64)
         self.exit = np.full((n, _SLOTS), -1, dtype=np.int64)
         self.ego: dict[int, tuple[int, int]] = {}  # lane -> (ticket, step issued)
         self.ego_stop: dict[int, float] = {}  # lane -> arc length where the ego must stop yielding
-        self._rear: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> rear arc length on the lane
         self._front: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> front distance to the lane start
         self.precede: set[tuple[int, int, int, int]] = set()  # (first, second, lane of first, lane of second)
         self.counter = 0
         self.step = 0
 
     # ------------------------------------------------------------- tables
-    def registrants(self) -> dict[int, list[tuple[int, int]]]:
-        """lane -> [(ticket, vehicle id)] (ego id -1)."""
-        regs: dict[int, list[tuple[int, int]]] = {}
-        rows, cols = np.nonzero(self.lane >= 0)
-        for i, c in zip(rows.tolist(), cols.tolist(), strict=True):
-            regs.setdefault(int(self.lane[i, c]), []).append((int(self.ticket[i, c]), i))
-        for lane, (t, _) in self.ego.items():
-            regs.setdefault(lane, []).append((t, EGO_ID))
-        return regs
-
-    def holds(self, i: int, lane: int) -> bool:
-        """Whether NPC ``i`` (or the ego, ``EGO_ID``) has a ticket for ``lane``."""
-        if i == EGO_ID:
-            return lane in self.ego
-        return bool(np.any(self.lane[i] == lane))
-
     def _add(self, i: int, lane: int, ticket: int, exit_lane: int) -> None:
         free = np.flatnonzero(self.lane[i] < 0)
         k = int(free[0]) if len(free) else int(np.argmin(self.ticket[i]))
@@ -129,7 +132,9 @@ class JunctionManager:
         net, n = self.net, tr.n
         half = tr.length / 2.0
         # Drop tickets of lanes the vehicle has left; give one to a vehicle on a junction lane without.
-        keep = (self.lane == tr.lane[:, None]) | ((self.lane == tr.prev[:, None]) & (tr.s < half + 1.0)[:, None])
+        keep = (self.lane == tr.lane[:, None]) | (
+            (self.lane == tr.prev[:, None]) & (tr.s < half + 1.0)[:, None]
+        )
         keep |= (self.lane[:, :, None] == tr.path[:, None, 1:]).any(axis=2)
         keep &= self.lane >= 0
         self.lane[~keep] = -1
@@ -154,6 +159,8 @@ class JunctionManager:
         requests = [(-int(prio[i]), float(gap[i]), int(i)) for i in np.flatnonzero(want)]
         if ego.request >= 0 and ego.request not in self.ego:
             requests.append((-int(net.priority[ego.request]), ego.request_dist_m, EGO_ID))
+        if requests:
+            self._room_tables(tr)
         for _, _, i in sorted(requests):
             if i == EGO_ID:
                 lane, exit_lane, length = ego.request, ego.exit_lane, ego.length_m
@@ -165,14 +172,21 @@ class JunctionManager:
             if not self._room(tr, i, exit_lane, length):
                 continue
             self.counter += 1
+            if exit_lane >= 0:
+                self._demand[exit_lane] += length + 2.5
             if i == EGO_ID:
                 self.ego[lane] = (self.counter, self.step)
             else:
                 self._add(i, lane, self.counter, exit_lane)
                 gap[i] = np.inf
-        # Yield to earlier tickets inside conflict zones (or overtake far-away ones).
-        regs = self.registrants()
-        self.precede = {p for p in self.precede if self._has(regs, p[0], p[2]) and self._has(regs, p[1], p[3])}
+        self._yield(tr, D, half, has, k_need, gap, ego)
+        return gap
+
+    def _yield(self, tr: Traffic, D, half, has, k_need, gap: np.ndarray, ego: EgoInput) -> None:
+        """Stop gaps (written into ``gap``) and ``ego_stop`` from the conflict zones, vectorised over
+        every (ticket, zone, other ticket) triple; overtakes are tried for a quarter of the waiting
+        vehicles each step."""
+        net = self.net
         rows_t, cols_t = np.nonzero(self.lane >= 0)
         t_lane = self.lane[rows_t, cols_t]
         match = tr.path[rows_t] == t_lane[:, None]
@@ -180,67 +194,85 @@ class JunctionManager:
         k = np.argmax(match, axis=1)
         front = D[rows_t, k] - half[rows_t]  # front bumper's distance to the lane start (< 0 once on it)
         leaving = tr.prev[rows_t] == t_lane
-        rear = np.where(on_path, -(front + tr.length[rows_t]),
-                        np.where(leaving, net.length[t_lane] + tr.s[rows_t] - half[rows_t], -np.inf))
-        self._rear = {(i, ln): r for i, ln, r in zip(rows_t.tolist(), t_lane.tolist(), rear.tolist(), strict=True)}
-        self._front = {}
-        plans: dict[int, list[tuple[int, int, float]]] = {}  # id -> [(lane, ticket, front distance to its start)]
-        usable = on_path & ~(has[rows_t] & (k > k_need[rows_t]))  # not beyond an unticketed junction lane
-        for i, ln, c, f, ok in zip(rows_t.tolist(), t_lane.tolist(), cols_t.tolist(), front.tolist(), usable.tolist(), strict=True):
-            if ok:
-                self._front[(i, ln)] = f
-                plans.setdefault(i, []).append((ln, int(self.ticket[i, c]), f))
-        for lane, (tk, _) in self.ego.items():
-            r = ego.rear_on[lane] if lane in ego.rear_on else self._ego_phys_rear(lane, ego)
-            self._rear[(EGO_ID, lane)] = r
-            self._front[(EGO_ID, lane)] = -(r + ego.length_m)
-            plans.setdefault(EGO_ID, []).append((lane, tk, -(r + ego.length_m)))
+        rear = np.where(
+            on_path,
+            -(front + tr.length[rows_t]),
+            np.where(leaving, net.length[t_lane] + tr.s[rows_t] - half[rows_t], -np.inf),
+        )
+        # Lanes whose zone entries are all behind the front (it can no longer stop), or that lie
+        # beyond an unticketed junction lane, need no yielding.
+        usable = on_path & ~(has[rows_t] & (k > k_need[rows_t])) & (-front < self.last_entry[t_lane] + 0.5)
+        ids = rows_t.astype(np.int64)
+        tickets = self.ticket[rows_t, cols_t]
+        if self.ego:
+            e_lane = np.array(list(self.ego), dtype=np.int64)
+            e_rear = np.array([ego.rear_on.get(ln, self._ego_phys_rear(ln, ego)) for ln in e_lane.tolist()])
+            ids = np.concatenate([ids, np.full(len(e_lane), EGO_ID)])
+            t_lane = np.concatenate([t_lane, e_lane])
+            tickets = np.concatenate([tickets, [self.ego[ln][0] for ln in e_lane.tolist()]])
+            rear = np.concatenate([rear, e_rear])
+            front = np.concatenate([front, -(e_rear + ego.length_m)])
+            usable = np.concatenate([usable, np.ones(len(e_lane), dtype=bool)])
+        self._front = {
+            (i, ln): f for i, ln, f in zip(ids.tolist(), t_lane.tolist(), front.tolist(), strict=True)
+        }
+        live = {(i, ln) for i, ln in self._front}
+        self.precede = {p for p in self.precede if (p[0], p[2]) in live and (p[1], p[3]) in live}
         self.ego_stop = {}
-        for vid, lanes in plans.items():
-            blockers = self._blockers(vid, lanes, regs)
-            if not blockers:
-                continue
-            if (self.step + vid) % 4 == 0 and self._can_overtake(vid, blockers, tr, ego):
-                for b in blockers:
-                    self.precede.add((vid, b[1], b[2], b[3]))
-                continue
-            first = min(blockers)
+        m = np.flatnonzero(usable)
+        if len(m) == 0 or len(ids) < 2:
+            return
+        # (plan entry, zone) pairs, then (plan entry, zone, ticket on the zone's other lane) triples.
+        pm, z = _expand(self.zone_ptr[t_lane[m]], self.zone_ptr[t_lane[m] + 1] - self.zone_ptr[t_lane[m]])
+        pm = m[pm]
+        by_lane = np.argsort(t_lane, kind="stable")
+        lane_sorted = t_lane[by_lane]
+        other = self.zone_b[z]
+        lo = np.searchsorted(lane_sorted, other, side="left")
+        hi = np.searchsorted(lane_sorted, other, side="right")
+        q, r = _expand(lo, hi - lo)
+        r = by_lane[r]
+        pm, z = pm[q], z[q]
+        t_me, t_it = tickets[pm], tickets[r]
+        first = (t_it < t_me) | ((t_it == t_me) & (ids[r] < ids[pm]))
+        if self.precede:
+            for n_ in range(len(pm)):
+                a, b, la, lb = int(ids[pm[n_]]), int(ids[r[n_]]), int(t_lane[pm[n_]]), int(t_lane[r[n_]])
+                if (a, b, la, lb) in self.precede:
+                    first[n_] = False
+                elif (b, a, lb, la) in self.precede:
+                    first[n_] = True
+        block = first & (ids[r] != ids[pm]) & (rear[r] < self.zone_bout[z] + 1.0)
+        if not block.any():
+            return
+        pm, z, r = pm[block], z[block], r[block]
+        dist = front[pm] + self.zone_ain[z]
+        order = np.lexsort((dist, ids[pm]))
+        pm, z, r, dist = pm[order], z[order], r[order], dist[order]
+        starts = np.flatnonzero(np.concatenate([[True], ids[pm][1:] != ids[pm][:-1]]))
+        ends = np.append(starts[1:], len(pm))
+        for s0, s1 in zip(starts.tolist(), ends.tolist(), strict=True):
+            vid = int(ids[pm[s0]])
+            if (self.step + vid) % 4 == 0:
+                blockers = [
+                    (
+                        float(dist[x]),
+                        int(ids[r[x]]),
+                        int(t_lane[pm[x]]),
+                        int(t_lane[r[x]]),
+                        float(self.zone_ain[z[x]]),
+                    )
+                    for x in range(s0, s1)
+                ]
+                if self._can_overtake(vid, blockers, tr, ego):
+                    self.precede.update((vid, b[1], b[2], b[3]) for b in blockers)
+                    continue
             if vid == EGO_ID:
-                self.ego_stop[first[2]] = first[4]
-            elif first[0] > 0.0:
-                gap[vid] = min(gap[vid], max(first[0] - 0.5, 0.0))
-        return gap
+                self.ego_stop[int(t_lane[pm[s0]])] = float(self.zone_ain[z[s0]])
+            elif dist[s0] > 0.0:
+                gap[vid] = min(gap[vid], max(float(dist[s0]) - 0.5, 0.0))
 
     # --------------------------------------------------------- yielding
-    @staticmethod
-    def _has(regs: dict, vid: int, lane: int) -> bool:
-        return any(j == vid for _, j in regs.get(lane, ()))
-
-    def _first(self, j: int, tj: int, lane_j: int, i: int, ti: int, lane_i: int) -> bool:
-        """Whether ``j`` (ticket ``tj`` on ``lane_j``) passes the shared zone before ``i``."""
-        if (i, j, lane_i, lane_j) in self.precede:
-            return False
-        if (j, i, lane_j, lane_i) in self.precede:
-            return True
-        return (tj, j) < (ti, i)
-
-    def _blockers(self, vid: int, lanes: list, regs: dict) -> list[tuple]:
-        """``(front distance to the zone, other vehicle, lane, other lane, a_in)`` for every conflict zone
-        ahead of ``vid`` that a vehicle passing first has not cleared yet."""
-        out = []
-        rear = self._rear
-        swapped = bool(self.precede)
-        for lane, tk, dist in lanes:
-            me = (tk, vid)
-            for other, a_in, b_out in self.zones[lane]:
-                for t2, j in regs.get(other, ()):
-                    if j == vid or rear.get((j, other), -np.inf) >= b_out + 1.0:
-                        continue
-                    first = self._first(j, t2, other, vid, tk, lane) if swapped else (t2, j) < me
-                    if first:
-                        out.append((dist + a_in, j, lane, other, a_in))
-        return out
-
     def _can_overtake(self, vid: int, blockers: list, tr: Traffic, ego: EgoInput) -> bool:
         """``vid`` may go first if every blocker is an NPC still approaching that cannot reach its zone
         until 1.5 s after ``vid`` has cleared all of them (optimistic 2.5 m/s^2 for the blocker,
@@ -281,15 +313,24 @@ class JunctionManager:
                 return s - length / 2.0
         return -np.inf
 
+    def _room_tables(self, tr: Traffic) -> None:
+        """Per lane: the rear of the last NPC on it, and the length the ticket holders heading there
+        (not yet on it) will take, ``sum(length + 2.5)``."""
+        n_lanes = len(self.net.lanes)
+        self._rear_min = np.full(n_lanes, np.inf)
+        np.minimum.at(self._rear_min, tr.lane, tr.s - tr.length / 2.0)
+        rows, cols = np.nonzero(self.exit >= 0)
+        e = self.exit[rows, cols]
+        heading = tr.lane[rows] != e
+        self._demand = np.zeros(n_lanes)
+        np.add.at(self._demand, e[heading], tr.length[rows[heading]] + 2.5)
+
     def _room(self, tr: Traffic, i: int, exit_lane: int, length: float) -> bool:
         """Room after the junction: the rear of the last vehicle on the exit lane, minus the space the
         other ticket holders heading there will take, must leave ``length + 2.5`` m."""
         if exit_lane < 0 or self.net.is_junction[exit_lane]:
             return True
-        on_exit = tr.lane == exit_lane
-        rear = float(np.min(tr.s[on_exit] - tr.length[on_exit] / 2.0)) if on_exit.any() else np.inf
-        heading = (self.exit == exit_lane).any(axis=1) & (tr.lane != exit_lane)
-        if i >= 0:
-            heading[i] = False
-        demand = float(np.sum(tr.length[heading] + 2.5))
-        return rear - demand >= length + 2.5
+        demand = self._demand[exit_lane]
+        if i >= 0 and tr.lane[i] != exit_lane and np.any(self.exit[i] == exit_lane):
+            demand -= tr.length[i] + 2.5
+        return bool(self._rear_min[exit_lane] - demand >= length + 2.5)

@@ -167,7 +167,11 @@ class RoadNetwork:
                 raise ValueError(f"lane at index {i} has id {lane.id}")
         self.polys = PolylineSet(
             [ln.points for ln in lanes],
-            {"z": [ln.z for ln in lanes], "v_lim": [ln.v_lim for ln in lanes], "v_safe": [ln.v_safe for ln in lanes]},
+            {
+                "z": [ln.z for ln in lanes],
+                "v_lim": [ln.v_lim for ln in lanes],
+                "v_safe": [ln.v_safe for ln in lanes],
+            },
         )
         self.length = self.polys.length
         self.is_junction = np.array([ln.is_junction for ln in lanes])
@@ -221,7 +225,9 @@ class RoadNetwork:
         c = i * ny + j
         return self._grid_segs[self._grid_start[c] : self._grid_start[c + 1]]
 
-    def _project_segments(self, xy: np.ndarray, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _project_segments(
+        self, xy: np.ndarray, segs: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rel = xy - self.seg_a[segs]
         u = self.seg_u[segs]
         t = np.clip(rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1], 0.0, self.seg_len[segs])
@@ -232,7 +238,9 @@ class RoadNetwork:
         return self.seg_s0[segs] + t, d, dist
 
     # ---------------------------------------------------------------- queries
-    def lanes_near(self, xy: np.ndarray, radius_m: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def lanes_near(
+        self, xy: np.ndarray, radius_m: float = 3.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every lane whose centre line passes within ``radius_m`` (<= 4 m) of ``xy``.
 
         Returns ``(lane_ids, s_m, d_m, dist_m)`` arrays, one entry per lane (its closest point).
@@ -252,7 +260,11 @@ class RoadNetwork:
         return lanes[first], s[first], d[first], dist[first]
 
     def nearest_lane(
-        self, xy: np.ndarray, yaw_rad: float | None = None, max_dyaw_rad: float = math.pi / 2, junctions: bool = True
+        self,
+        xy: np.ndarray,
+        yaw_rad: float | None = None,
+        max_dyaw_rad: float = math.pi / 2,
+        junctions: bool = True,
     ) -> LaneProjection:
         """The lane whose centre line is closest to ``xy``; with ``yaw_rad`` only lanes whose heading
         at the closest point is within ``max_dyaw_rad`` of it; ``junctions=False`` skips junction lanes."""
@@ -272,7 +284,9 @@ class RoadNetwork:
                 ok &= ~self.is_junction[self.seg_lane[segs]]
             if np.any(ok):
                 k = int(np.argmin(np.where(ok, dist, np.inf)))
-                return LaneProjection(int(self.seg_lane[segs[k]]), float(s[k]), float(d[k]), float(dist[k]), float(dyaw[k]))
+                return LaneProjection(
+                    int(self.seg_lane[segs[k]]), float(s[k]), float(d[k]), float(dist[k]), float(dyaw[k])
+                )
         raise ValueError("no lane matches the query")
 
     def lane_at(self, xy: np.ndarray, yaw_rad: float | None = None) -> int:

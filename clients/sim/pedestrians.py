@@ -24,6 +24,8 @@ WALK, WAIT, CROSS = 0, 1, 2
 PED_LENGTH_M = 0.5
 PED_WIDTH_M = 0.6
 MAX_WAIT_S = 30.0
+CHECK_EVERY = 4
+"""Waiting pedestrians look for a safe gap every this many steps (5 Hz at 20 Hz)."""
 
 
 class Pedestrians:
@@ -47,7 +49,9 @@ class Pedestrians:
         self.dir = rng.choice([-1.0, 1.0], size=n)
         self.speed = rng.uniform(1.0, 1.5, n)
         self.height = rng.uniform(1.6, 1.85, n)
-        palette = np.array([[180, 40, 40], [40, 80, 170], [60, 60, 60], [200, 200, 190], [40, 130, 70], [230, 160, 40]])
+        palette = np.array(
+            [[180, 40, 40], [40, 80, 170], [60, 60, 60], [200, 200, 190], [40, 130, 70], [230, 160, 40]]
+        )
         self.color = palette[rng.integers(0, len(palette), n)].astype(np.uint8)
         self.mode = np.full(n, WALK, dtype=np.int64)
         self.wait_s = np.zeros(n)
@@ -61,18 +65,21 @@ class Pedestrians:
         self.cw_s = [np.array([s for _, s in c.lanes]) for c in cw]
         self.xy = np.zeros((n, 2))
         self.yaw = np.zeros(n)
-        self._update_pose()
+        self.step_count = 0
+        self._update_pose(np.ones(n, dtype=bool))
 
-    def _update_pose(self) -> None:
-        on_walk = self.mode != CROSS
+    def _update_pose(self, changed: np.ndarray) -> None:
+        """Positions and headings of the pedestrians flagged in ``changed``."""
+        on_walk = (self.mode != CROSS) & changed
         if on_walk.any():
             xy, h = self.walks.sample(self.path[on_walk], self.s[on_walk])
             self.xy[on_walk] = xy
             self.yaw[on_walk] = np.where(self.dir[on_walk] > 0, h, h + np.pi)
-        if (~on_walk).any() and self.cross is not None:
-            xy, h = self.cross.sample(self.path[~on_walk], self.s[~on_walk])
-            self.xy[~on_walk] = xy
-            self.yaw[~on_walk] = np.where(self.dir[~on_walk] > 0, h, h + np.pi)
+        crossing = (self.mode == CROSS) & changed
+        if crossing.any() and self.cross is not None:
+            xy, h = self.cross.sample(self.path[crossing], self.s[crossing])
+            self.xy[crossing] = xy
+            self.yaw[crossing] = np.where(self.dir[crossing] > 0, h, h + np.pi)
 
     def stop_points(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lanes, s)`` where vehicles must stop (front bumper) for occupied crosswalks."""
@@ -88,6 +95,7 @@ class Pedestrians:
         if self.n == 0:
             return
         moving = self.mode != WAIT
+        changed = moving.copy()
         self.s = np.where(moving, self.s + self.dir * self.speed * dt_s, self.s)
         length = np.where(self.mode == CROSS, self._cross_len(), self.walks.length[self.path])
         done = moving & ((self.s <= 0.0) | (self.s >= length))
@@ -97,9 +105,10 @@ class Pedestrians:
                 self._finish_crossing(i)
             else:
                 self._at_sidewalk_end(i)
+        self.step_count += 1
         waiting = np.flatnonzero(self.mode == WAIT)
         self.wait_s[waiting] += dt_s
-        if len(waiting):
+        if len(waiting) and self.step_count % CHECK_EVERY == 0:
             ends = (self.s[waiting] > 0.0).astype(np.int64)
             cws = self.sidewalk_cw[self.path[waiting], ends]
             uniq, inv = np.unique(cws, return_inverse=True)
@@ -110,7 +119,7 @@ class Pedestrians:
                 elif self.wait_s[i] > MAX_WAIT_S:
                     self.mode[i] = WALK
                     self.dir[i] = -self.dir[i]
-        self._update_pose()
+        self._update_pose(changed | (self.mode != WAIT))
 
     def _cross_len(self) -> np.ndarray:
         if self.cross is None:

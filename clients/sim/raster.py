@@ -93,7 +93,9 @@ def _dashes(points: np.ndarray, on_m: float = 3.0, off_m: float = 3.0) -> list[n
 
 
 @functools.lru_cache(maxsize=8)
-def ground_texture(town_name: str, resolution_m: float = 0.1, elevation_resolution_m: float = 1.0) -> GroundTexture:
+def ground_texture(
+    town_name: str, resolution_m: float = 0.1, elevation_resolution_m: float = 1.0
+) -> GroundTexture:
     """The renderer's ground raster of a built-in town (drawn once, cached)."""
     town = get_town(town_name)
     res = resolution_m
@@ -119,7 +121,10 @@ def ground_texture(town_name: str, resolution_m: float = 0.1, elevation_resoluti
         mid = 0.5 * (p + q)
         for off in np.arange(-w + 0.25, w, 1.0):
             c = mid + off * across
-            corners = [c + sa * along * CROSSWALK_WIDTH_M / 2 + sb * across * 0.25 for sa, sb in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+            corners = [
+                c + sa * along * CROSSWALK_WIDTH_M / 2 + sb * across * 0.25
+                for sa, sb in ((1, 1), (1, -1), (-1, -1), (-1, 1))
+            ]
             draw.polygon(_to_px(np.array(corners), origin, res), fill=_WHITE)
     rgb = np.asarray(img).astype(np.int16)
     noise = np.random.default_rng(12345).integers(-6, 7, size=rgb.shape[:2], dtype=np.int16)
@@ -131,8 +136,13 @@ def ground_texture(town_name: str, resolution_m: float = 0.1, elevation_resoluti
         xs = x0 + (np.arange(int(math.ceil((x1 - x0) / er))) + 0.5) * er
         ys = y0 + (np.arange(int(math.ceil((y1 - y0) / er))) + 0.5) * er
         elevation = town.terrain.height(xs[None, :], ys[:, None]).astype(np.float32)
-    return GroundTexture(rgb=rgb, origin_xy_m=(float(origin[0]), float(origin[1])), resolution_m=res,
-                         elevation_m=elevation, elevation_resolution_m=elevation_resolution_m)
+    return GroundTexture(
+        rgb=rgb,
+        origin_xy_m=(float(origin[0]), float(origin[1])),
+        resolution_m=res,
+        elevation_m=elevation,
+        elevation_resolution_m=elevation_resolution_m,
+    )
 
 
 @dataclass(frozen=True)

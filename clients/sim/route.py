@@ -52,7 +52,9 @@ class PlannedRoute:
     kappa: np.ndarray
     junctions: list[tuple[int, float, float, int]]
 
-    def project(self, xy: np.ndarray, hint_s: float | None = None, window_m: tuple[float, float] = (-10.0, 40.0)) -> tuple[float, float, float]:
+    def project(
+        self, xy: np.ndarray, hint_s: float | None = None, window_m: tuple[float, float] = (-10.0, 40.0)
+    ) -> tuple[float, float, float]:
         """Route Frenet ``(s, d, distance)`` of a point, searching ``hint_s + window`` first (so a
         route that passes near itself is tracked continuously), globally when that is far."""
         xy = np.asarray(xy, dtype=float)
@@ -66,7 +68,9 @@ class PlannedRoute:
         s, d, dist = project_to_polyline(self.points, xy)
         return float(s), float(d), float(dist)
 
-    def project_many(self, xy: np.ndarray, s_lo: float, s_hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project_many(
+        self, xy: np.ndarray, s_lo: float, s_hi: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Route Frenet ``(s, d, distance)`` of ``(M, 2)`` points against the route piece ``[s_lo, s_hi]``."""
         lo = max(int(np.searchsorted(self.s, s_lo)) - 1, 0)
         hi = min(int(np.searchsorted(self.s, s_hi)) + 1, len(self.s))
@@ -76,13 +80,19 @@ class PlannedRoute:
     def point_at(self, s_m: np.ndarray | float) -> np.ndarray:
         """Route points at arc lengths ``s_m`` (clamped), shape ``(..., 2)``."""
         s = np.clip(np.asarray(s_m, dtype=float), 0.0, self.s[-1])
-        return np.stack([np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], axis=-1)
+        return np.stack(
+            [np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])], axis=-1
+        )
 
     def heading_at(self, s_m: float) -> float:
         """Route heading [rad] at ``s_m``."""
         i = int(np.clip(np.searchsorted(self.s, s_m) - 1, 0, len(self.s) - 2))
         d = self.points[i + 1] - self.points[i]
         return math.atan2(d[1], d[0])
+
+    def curvature_at(self, s_m: float) -> float:
+        """Signed curvature [1/m] at ``s_m`` (left turns positive)."""
+        return float(np.interp(s_m, self.s, self.kappa))
 
     def speed_at(self, s_m: float) -> float:
         """Anticipating speed limit [m/s] at ``s_m``."""
@@ -92,7 +102,9 @@ class PlannedRoute:
         """Index into :attr:`lanes` of the lane containing route ``s_m``."""
         return int(np.clip(np.searchsorted(self.lane_start_s, s_m, side="right") - 1, 0, len(self.lanes) - 1))
 
-    def waypoints_ahead(self, position: np.ndarray, n: int = 20, spacing_m: float = 2.0, hint_s: float | None = None) -> np.ndarray:
+    def waypoints_ahead(
+        self, position: np.ndarray, n: int = 20, spacing_m: float = 2.0, hint_s: float | None = None
+    ) -> np.ndarray:
         """``(n, 2)`` route points at ``s0 + k * spacing_m``, ``k = 0..n-1``, where ``s0`` is the route
         arc length of ``position``'s projection (world frame)."""
         s0, _, _ = self.project(position, hint_s)
@@ -178,11 +190,18 @@ class RoutePlanner:
         v_lim[:] = net.polys.attribute("v_lim", ids, s - lane_start[k_idx])
         v_safe = v_lim.copy()
         for i in range(len(s) - 2, -1, -1):
-            v_safe[i] = min(v_lim[i], math.sqrt(v_safe[i + 1] ** 2 + 2 * COMFORT_DECEL_MPS2 * (s[i + 1] - s[i])))
+            v_safe[i] = min(
+                v_lim[i], math.sqrt(v_safe[i + 1] ** 2 + 2 * COMFORT_DECEL_MPS2 * (s[i + 1] - s[i]))
+            )
         hdg = np.unwrap(np.arctan2(np.gradient(points[:, 1]), np.gradient(points[:, 0])))
-        kappa = np.gradient(hdg, s)
+        kappa = np.convolve(np.gradient(hdg, s), np.ones(3) / 3.0, mode="same")  # 3-point smoothing
         junctions = [
-            (lane_id, float(lane_start[k]), float(lane_start[k] + net.length[lane_id]), lanes[k + 1] if k + 1 < len(lanes) else -1)
+            (
+                lane_id,
+                float(lane_start[k]),
+                float(lane_start[k] + net.length[lane_id]),
+                lanes[k + 1] if k + 1 < len(lanes) else -1,
+            )
             for k, lane_id in enumerate(lanes)
             if net.is_junction[lane_id]
         ]

@@ -167,7 +167,9 @@ def _end(town_name: str, spec: tuple) -> tuple[int, float]:
     return lane, float(frac * town.network.length[lane])
 
 
-def sample_route(seed: int, town: str = "town01", min_length_m: float = 120.0, max_length_m: float = 260.0) -> RouteEnds:
+def sample_route(
+    seed: int, town: str = "town01", min_length_m: float = 120.0, max_length_m: float = 260.0
+) -> RouteEnds:
     """A random route on ``town`` whose length is in ``[min_length_m, max_length_m]`` (deterministic in ``seed``)."""
     net = get_town(town).network
     planner = RoutePlanner(net)

@@ -65,11 +65,23 @@ def _abnormal_turns() -> Layout:
         EdgeSpec("D", "E", centre="dashed"),
         EdgeSpec("E", "F", centre="dashed"),
         # Hairpin up the hill behind D and back down to E (a 180 deg bend of radius 12 m).
-        EdgeSpec("D", "E", via=((55.0, 210.0), (79.0, 210.0), (84.0, 165.0)), radius_m=12.0, limit_mps=8.0,
-                 centre="solid"),
+        EdgeSpec(
+            "D",
+            "E",
+            via=((55.0, 210.0), (79.0, 210.0), (84.0, 165.0)),
+            radius_m=12.0,
+            limit_mps=8.0,
+            centre="solid",
+        ),
         # Hairpin loop from F out east and back to C (radius 14 m).
-        EdgeSpec("F", "C", via=((400.0, 110.0), (400.0, 82.0), (330.0, -40.0)), radius_m=14.0, limit_mps=8.0,
-                 centre="solid"),
+        EdgeSpec(
+            "F",
+            "C",
+            via=((400.0, 110.0), (400.0, 82.0), (330.0, -40.0)),
+            radius_m=14.0,
+            limit_mps=8.0,
+            centre="solid",
+        ),
     )
     return Layout("abnormal_turns", nodes, edges)
 
@@ -141,7 +153,7 @@ def layout(name: str) -> Layout:
     return _LAYOUTS[name]()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def get_town(name: str) -> Town:
     """The built town ``name`` (built on first use, then cached for the process)."""
     return build_town(layout(name))

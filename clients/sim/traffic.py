@@ -1,4 +1,4 @@
-"""NPC vehicles: lane following with IDM car following and junction reservations.
+"""NPC vehicles: lane following with IDM car following; junction rules in :mod:`~clients.sim.junctions`.
 
 Every NPC ``i`` is a point ``(lane_i, s_i)`` on a lane centre line (its box centre) with
 speed ``v_i`` and a *path* of the next :data:`PATH_LANES` lanes (random successors, drawn
@@ -9,14 +9,14 @@ with ``lane = path[i, k]`` lies ``D[i, k] + s`` ahead.
 Longitudinal model: the Intelligent Driver Model
 ``a = a_max [1 - (v / v0)^4 - (s* / gap)^2]``, ``s* = s0 + v T + v (v - v_lead) / (2 sqrt(a_max b))``,
 applied to the nearest object ahead on the path (other NPCs, the ego, and the rear of a
-vehicle that has just turned into another lane) and to *stop points* (an unreserved junction
-lane, an occupied crosswalk), taking the minimum. ``v0`` is the lowest of the driver's
+vehicle that has just turned into another lane) and to *stop points* (a junction lane without
+a ticket, a conflict zone to yield at, an occupied crosswalk), taking the minimum. ``v0`` is the lowest of the driver's
 desired speed, the lane's curvature-aware limit and ``sqrt(v_entry(k)^2 + 2 b D[i, k])`` for
 the lanes ahead. Positions are also clamped so a vehicle never passes its leader's rear or
 an active stop point.
 
-Junctions: see :mod:`clients.sim.junctions` (tickets in arrival order, yielding at conflict
-zones to earlier tickets), which supplies each NPC's stop gap there.
+Junctions: :class:`~clients.sim.junctions.JunctionManager` (tickets in arrival order,
+yielding at conflict zones to earlier tickets) supplies each NPC's stop gap there.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from clients.sim.junctions import EGO_ID, EgoInput, JunctionManager
 from clients.sim.network import RoadNetwork
 
-__all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]  # EGO_ID, EgoInput re-exported
+__all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]
 
 PATH_LANES = 4
 """Lanes of look-ahead kept per NPC."""
@@ -61,7 +61,14 @@ class Traffic:
         params: IDM parameters.
     """
 
-    def __init__(self, network: RoadNetwork, n: int, rng: np.random.Generator, keep_clear: np.ndarray, params: IDMParams | None = None):
+    def __init__(
+        self,
+        network: RoadNetwork,
+        n: int,
+        rng: np.random.Generator,
+        keep_clear: np.ndarray,
+        params: IDMParams | None = None,
+    ):
         self.net = network
         self.p = params or IDMParams()
         self.rng = rng
@@ -70,8 +77,20 @@ class Traffic:
         self.length = rng.uniform(3.9, 4.9, n)
         self.width = rng.uniform(1.7, 1.95, n)
         self.height = rng.uniform(1.4, 1.8, n)
-        palette = np.array([[200, 30, 30], [30, 60, 180], [230, 230, 230], [40, 40, 40], [150, 150, 160],
-                            [20, 120, 60], [220, 180, 30], [120, 60, 20], [90, 20, 110], [240, 120, 30]])
+        palette = np.array(
+            [
+                [200, 30, 30],
+                [30, 60, 180],
+                [230, 230, 230],
+                [40, 40, 40],
+                [150, 150, 160],
+                [20, 120, 60],
+                [220, 180, 30],
+                [120, 60, 20],
+                [90, 20, 110],
+                [240, 120, 30],
+            ]
+        )
         self.color = palette[rng.integers(0, len(palette), n)].astype(np.uint8)
         self.speed_factor = rng.uniform(0.8, 1.0, n)  # fraction of the speed limit each driver keeps
         self.v = rng.uniform(0.0, 0.6, n) * self.net.polys.attribute("v_safe", self.lane, self.s)
@@ -143,7 +162,11 @@ class Traffic:
         """Index into sorted ``keys`` of the first entry on ``lanes_q`` with ``s > s_q`` (or -1)."""
         idx = np.searchsorted(keys, lanes_q * _KEY + s_q, side="right")
         idx_c = np.minimum(idx, len(keys) - 1)
-        ok = (idx < len(keys)) & (np.floor(keys[idx_c] / _KEY + 1e-9) == lanes_q) if len(keys) else np.zeros(idx.shape, bool)
+        ok = (
+            (idx < len(keys)) & (np.floor(keys[idx_c] / _KEY + 1e-9) == lanes_q)
+            if len(keys)
+            else np.zeros(idx.shape, bool)
+        )
         return np.where(ok, idx_c, -1)
 
     # ------------------------------------------------------------------ step
@@ -195,14 +218,18 @@ class Traffic:
         stop_gap = np.minimum(stop_gap, junction_gap)
         # Free-road speed: own limit, then the limits of the lanes ahead.
         v0 = self.speed_factor * net.polys.attribute("v_safe", self.lane, self.s)
-        ahead = np.sqrt(net.entry_v_safe[self.path[:, 1:]] ** 2 + 2 * p.b * np.maximum(D[:, 1:] - half[:, None], 0.0))
+        ahead = np.sqrt(
+            net.entry_v_safe[self.path[:, 1:]] ** 2 + 2 * p.b * np.maximum(D[:, 1:] - half[:, None], 0.0)
+        )
         v0 = np.maximum(np.minimum(v0, ahead.min(axis=1)), 0.5)
         v = self.v
         sqrt_ab = 2.0 * math.sqrt(p.a_max * p.b)
         free = 1.0 - (v / v0) ** 4
         s_lead = p.s0 + np.maximum(0.0, v * p.T + v * (v - lead_v) / sqrt_ab)
         s_stop = p.s0_stop + np.maximum(0.0, v * 0.8 + v * v / sqrt_ab)
-        inter = np.maximum((s_lead / np.maximum(lead_gap, 0.05)) ** 2, (s_stop / np.maximum(stop_gap, 0.05)) ** 2)
+        inter = np.maximum(
+            (s_lead / np.maximum(lead_gap, 0.05)) ** 2, (s_stop / np.maximum(stop_gap, 0.05)) ** 2
+        )
         a = np.clip(p.a_max * (free - inter), -p.max_decel, p.a_max)
         v_new = np.maximum(v + a * dt_s, 0.0)
         ds = 0.5 * (v + v_new) * dt_s

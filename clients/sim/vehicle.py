@@ -20,9 +20,9 @@ Hidden model (per step ``dt``, default parameters in brackets):
   rolls backwards).
 * Steering: ``delta_cmd = delta_max * steer`` [delta_max = 0.62 rad], then a first-order lag
   ``tau_delta = 0.16 s`` and a rate limit of 1.6 rad/s.
-* Kinematics (rear axle, wheelbase L = 2.7 m), integrated at the step midpoint:
-  ``v_m = v + a_net dt / 2``, ``yaw += v_m tan(delta) / L dt``, ``x += v_m cos(yaw_m) dt``,
-  ``y += v_m sin(yaw_m) dt`` with ``yaw_m`` the mid-step yaw.
+* Kinematics: the project's kinematic bicycle about the rear axle
+  (:func:`services.core.bicycle.step_into`, explicit Euler, wheelbase L = 2.7 m) driven by
+  ``[a_net, delta]``; the new speed is clipped at zero.
 
 The body is a 4.6 m x 1.9 m x 1.5 m box whose rear overhang is 0.95 m (its centre lies
 1.35 m ahead of the rear axle).
@@ -33,7 +33,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from clients.sim.terrain import Terrain
+from services.core import bicycle
 from services.core.types import EgoState, NormalisedControl
 
 __all__ = ["EGO_HEIGHT_M", "EGO_LENGTH_M", "EGO_WIDTH_M", "ActuationParams", "EgoVehicle", "GRAVITY_MPS2"]
@@ -64,16 +67,26 @@ class ActuationParams:
 
     def commanded_accel(self, throttle: float, brake: float, speed_mps: float) -> float:
         """``a_cmd = a_drive(throttle, v) - a_brake(brake)`` before the lag [m/s^2]."""
-        drive = self.throttle_accel_mps2 * throttle**self.throttle_exponent * max(0.0, 1.0 - speed_mps / self.top_speed_mps)
+        drive = (
+            self.throttle_accel_mps2
+            * throttle**self.throttle_exponent
+            * max(0.0, 1.0 - speed_mps / self.top_speed_mps)
+        )
         b = max(0.0, brake - self.brake_deadzone) / (1.0 - self.brake_deadzone)
         return drive - self.brake_decel_mps2 * b
 
     def resistance(self, speed_mps: float, grade: float) -> float:
         """``c_d v^2 + c_rr + g sin(atan(grade))`` [m/s^2] (rolling resistance only when moving)."""
         roll = self.rolling_mps2 if speed_mps > 0.05 else 0.0
-        return self.drag_per_m * speed_mps * speed_mps + roll + GRAVITY_MPS2 * grade / math.sqrt(1.0 + grade * grade)
+        return (
+            self.drag_per_m * speed_mps * speed_mps
+            + roll
+            + GRAVITY_MPS2 * grade / math.sqrt(1.0 + grade * grade)
+        )
 
-    def inverse(self, accel_mps2: float, steer_rad: float, speed_mps: float, grade: float) -> NormalisedControl:
+    def inverse(
+        self, accel_mps2: float, steer_rad: float, speed_mps: float, grade: float
+    ) -> NormalisedControl:
         """Normalised command whose steady state gives wheel acceleration ``accel_mps2 + resistance``
         and steering angle ``steer_rad`` (the exact inverse of the static part of the model)."""
         need = accel_mps2 + self.resistance(max(speed_mps, 0.06), grade)
@@ -82,7 +95,9 @@ class ActuationParams:
             gain = self.throttle_accel_mps2 * max(1e-3, 1.0 - speed_mps / self.top_speed_mps)
             throttle = min(1.0, (need / gain) ** (1.0 / self.throttle_exponent))
         else:
-            brake = min(1.0, self.brake_deadzone + (-need / self.brake_decel_mps2) * (1.0 - self.brake_deadzone))
+            brake = min(
+                1.0, self.brake_deadzone + (-need / self.brake_decel_mps2) * (1.0 - self.brake_deadzone)
+            )
         steer = max(-1.0, min(1.0, steer_rad / self.max_steer_rad))
         return NormalisedControl(throttle=float(throttle), brake=float(brake), steer=float(steer))
 
@@ -96,13 +111,22 @@ class EgoVehicle:
         terrain: road surface (for the grade).
     """
 
-    def __init__(self, x_m: float, y_m: float, yaw_rad: float, speed_mps: float, params: ActuationParams, terrain: Terrain):
+    def __init__(
+        self,
+        x_m: float,
+        y_m: float,
+        yaw_rad: float,
+        speed_mps: float,
+        params: ActuationParams,
+        terrain: Terrain,
+    ):
         self.params = params
         self.terrain = terrain
         self.x, self.y, self.yaw, self.v = float(x_m), float(y_m), float(yaw_rad), float(speed_mps)
         self.accel = 0.0  # lagged wheel acceleration [m/s^2]
         self.steer = 0.0  # lagged steering angle [rad]
         self.net_accel = 0.0  # last net longitudinal acceleration [m/s^2]
+        self._state, self._control, self._next = np.zeros(4), np.zeros(2), np.zeros(4)
 
     @property
     def length_m(self) -> float:
@@ -153,12 +177,9 @@ class EgoVehicle:
         a_net = self.accel - p.resistance(self.v, self.grade())
         if self.v <= 0.0 and a_net < 0.0:
             a_net = 0.0
-        v_new = max(0.0, self.v + a_net * dt_s)
+        self._state[:] = (self.x, self.y, self.v, self.yaw)
+        self._control[:] = (a_net, self.steer)
+        bicycle.step_into(self._state, self._control, p.wheelbase_m, dt_s, self._next)
+        v_new = max(0.0, float(self._next[2]))
         self.net_accel = (v_new - self.v) / dt_s
-        v_mid = 0.5 * (self.v + v_new)
-        dyaw = v_mid * math.tan(self.steer) / p.wheelbase_m * dt_s
-        yaw_mid = self.yaw + 0.5 * dyaw
-        self.x += v_mid * math.cos(yaw_mid) * dt_s
-        self.y += v_mid * math.sin(yaw_mid) * dt_s
-        self.yaw += dyaw
-        self.v = v_new
+        self.x, self.y, self.v, self.yaw = float(self._next[0]), float(self._next[1]), v_new, float(self._next[3])

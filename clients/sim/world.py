@@ -1,7 +1,8 @@
 """One episode's world: town, route, ego, NPC vehicles, pedestrians and event detection.
 
 Step order (``dt = 0.05 s``): ego actuation and kinematics; ego route tracking; the ego's
-lane occupancy and junction claims; NPC vehicles; pedestrians; events.
+lane occupancy and junction ticket request; NPC vehicles (and junction tickets); pedestrians;
+events.
 
 Randomness: the generator streams are derived from ``(seed, route_index, suite)``
 (``numpy.random.default_rng([seed, route_index, crc32(suite), stream])``), so the same
@@ -71,10 +72,14 @@ class World:
         self.net = net
 
         def rng(stream: int) -> np.random.Generator:
-            return np.random.default_rng([self.seed, self.route_index, zlib.crc32(self.suite.encode()), stream])
+            return np.random.default_rng(
+                [self.seed, self.route_index, zlib.crc32(self.suite.encode()), stream]
+            )
 
         ends = resolve_route(self.suite, self.route_index)
-        self.route = RoutePlanner(net).plan_lanes(ends.origin_lane, ends.origin_s_m, ends.dest_lane, ends.dest_s_m)
+        self.route = RoutePlanner(net).plan_lanes(
+            ends.origin_lane, ends.origin_s_m, ends.dest_lane, ends.dest_s_m
+        )
         r0 = rng(0)
         self.weather: Weather = WEATHERS[spec.weathers[int(r0.integers(len(spec.weathers)))]]
         n_veh = int(r0.integers(spec.vehicles[0], spec.vehicles[1] + 1))
@@ -103,7 +108,9 @@ class World:
         lane_pos = {lane: k for k, lane in enumerate(self.route.lanes)}
         self.route_crosswalks: dict[int, float] = {}
         cws = self.town.crosswalks
-        self.cw_lanes = np.array([[ln for ln, _ in c.lanes] for c in cws], dtype=np.int64).reshape(len(cws), 2)
+        self.cw_lanes = np.array([[ln for ln, _ in c.lanes] for c in cws], dtype=np.int64).reshape(
+            len(cws), 2
+        )
         self.cw_s = np.array([[s for _, s in c.lanes] for c in cws], dtype=float).reshape(len(cws), 2)
         self.cw_centre = np.array([c.points.mean(axis=0) for c in cws]).reshape(len(cws), 2)
         for cw in self.town.crosswalks:
@@ -114,32 +121,45 @@ class World:
 
     # ------------------------------------------------------------ the ego
     def _update_ego_context(self) -> None:
+        """Route tracking, the lanes the ego body blocks, and its junction window/ticket request."""
         ego = self.ego
-        self.route_s, self.route_d, _ = self.route.project((ego.x, ego.y), self.route_s)
+        self.route_s, self.route_d, _ = self.route.project((ego.x, ego.y), self.route_s, (-3.0, 12.0))
         cx, cy = ego.center()
-        lanes, s, _, dist = self.net.lanes_near((cx, cy), EGO_LANE_RADIUS_M)
+        lanes, s, _, _ = self.net.lanes_near((cx, cy), EGO_LANE_RADIUS_M)
         self.ego_objects = []
         if len(lanes):
             _, hdg = self.net.polys.sample(lanes, s)
             v_along = ego.v * np.cos(ego.yaw - hdg)
-            self.ego_objects = [(int(a), float(b), float(c), ego.length_m) for a, b, c in zip(lanes, s, v_along, strict=True)]
+            self.ego_objects = [
+                (int(a), float(b), float(c), ego.length_m) for a, b, c in zip(lanes, s, v_along, strict=True)
+            ]
         self.stationary_s = self.stationary_s + DT_S if ego.v < 0.1 else 0.0
         window: set[int] = set()
         rear_on: dict[int, float] = {}
         request, exit_lane, request_dist = -1, -1, 0.0
-        if abs(self.route_d) < 4.0:
+        if abs(self.route_d) < 4.0:  # junction lanes within reach ahead, or under the body
             front = self.route_s + ego.front_offset_m()
             rear = self.route_s - (ego.length_m - ego.front_offset_m())
             reach = max(15.0, ego.v**2 / 3.0 + 12.0)
             for lane, s0, s1, after in self.route.junctions:
-                if s0 - front < reach and s1 > rear - 1.0:
-                    window.add(lane)
-                    rear_on[lane] = rear - s0
-                    if request < 0 and front < s0 + 0.5 and lane not in self.traffic.junctions.ego:
-                        if (ego.v > 0.2 or s0 - front < 3.0) and self._first_in_queue(front, s0):
-                            request, exit_lane, request_dist = lane, after, s0 - front
-        self.ego_input = EgoInput(self.ego_objects, window, rear_on, request, exit_lane, request_dist, self.stationary_s,
-                                  ego.length_m, ego.v)
+                if not (s0 - front < reach and s1 > rear - 1.0):
+                    continue
+                window.add(lane)
+                rear_on[lane] = rear - s0
+                wants = request < 0 and front < s0 + 0.5 and lane not in self.traffic.junctions.ego
+                if wants and (ego.v > 0.2 or s0 - front < 3.0) and self._first_in_queue(front, s0):
+                    request, exit_lane, request_dist = lane, after, s0 - front
+        self.ego_input = EgoInput(
+            self.ego_objects,
+            window,
+            rear_on,
+            request,
+            exit_lane,
+            request_dist,
+            self.stationary_s,
+            ego.length_m,
+            ego.v,
+        )
 
     def _first_in_queue(self, front_s: float, stop_s: float) -> bool:
         """No NPC on the route between the ego's front and the junction start."""
@@ -189,11 +209,21 @@ class World:
         cx, cy = ego.center()
         hits: list[CollisionHit] = []
         tr, pd = self.traffic, self.pedestrians
-        for i in find_collisions((cx, cy), ego.yaw, ego.length_m, ego.width_m, tr.xy, tr.yaw, tr.length, tr.width):
+        for i in find_collisions(
+            (cx, cy), ego.yaw, ego.length_m, ego.width_m, tr.xy, tr.yaw, tr.length, tr.width
+        ):
             hits.append(CollisionHit("vehicle", int(i)))
         n = pd.n
-        for i in find_collisions((cx, cy), ego.yaw, ego.length_m, ego.width_m, pd.xy, pd.yaw,
-                                 np.full(n, PED_LENGTH_M), np.full(n, PED_WIDTH_M)):
+        for i in find_collisions(
+            (cx, cy),
+            ego.yaw,
+            ego.length_m,
+            ego.width_m,
+            pd.xy,
+            pd.yaw,
+            np.full(n, PED_LENGTH_M),
+            np.full(n, PED_WIDTH_M),
+        ):
             hits.append(CollisionHit("pedestrian", int(i)))
         self.collisions += len(hits) > 0
         invasion = self.invasions.update(cx, cy, ego.yaw, ego.length_m, ego.width_m)
@@ -218,16 +248,21 @@ class World:
         z = terrain.height(xy[:, 0], xy[:, 1]) + h / 2.0 if len(xy) else np.zeros(0)
         boxes = Boxes(
             centers_xyz_m=np.column_stack([xy, z]) if len(xy) else np.zeros((0, 3)),
-            sizes_lwh_m=np.column_stack([
-                np.concatenate([tr.length, np.full(pd.n, PED_LENGTH_M)]),
-                np.concatenate([tr.width, np.full(pd.n, PED_WIDTH_M)]),
-                h,
-            ]) if len(xy) else np.zeros((0, 3)),
+            sizes_lwh_m=np.column_stack(
+                [
+                    np.concatenate([tr.length, np.full(pd.n, PED_LENGTH_M)]),
+                    np.concatenate([tr.width, np.full(pd.n, PED_WIDTH_M)]),
+                    h,
+                ]
+            )
+            if len(xy)
+            else np.zeros((0, 3)),
             yaws_rad=np.concatenate([tr.yaw, pd.yaw]),
             colors_rgb=np.concatenate([tr.color.reshape(-1, 3), pd.color.reshape(-1, 3)]).astype(np.uint8),
         )
         ego = self.ego
         z_ground = float(terrain.height(ego.x, ego.y))
         pose = camera_pose_from_vehicle(ego.x, ego.y, z_ground, ego.yaw, ego.pitch(), camera)
-        return SceneDescription(ground=ground, boxes=boxes, camera=camera, camera_pose=pose, weather=self.weather)
-
+        return SceneDescription(
+            ground=ground, boxes=boxes, camera=camera, camera_pose=pose, weather=self.weather
+        )

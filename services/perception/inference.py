@@ -119,6 +119,7 @@ class PerceptionRuntime:
         self.model = (model if model is not None else PerceptionNet(config or PerceptionConfig())).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
+        self.model.to(memory_format=torch.channels_last)  # oneDNN's preferred layout on CPU
         if precision == "auto" and self.model.config.precision != "auto":
             precision = self.model.config.precision
         self.requested_precision = precision
@@ -126,6 +127,7 @@ class PerceptionRuntime:
         self.compile_requested = bool(compile)
         self.compiled = False
         self.fallback_reason: str | None = None
+        self._model_version: str | None = None
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor], Tensor] = self.model.head_mean
         if compile:
@@ -143,8 +145,11 @@ class PerceptionRuntime:
 
     @property
     def model_version(self) -> str:
-        """The model's content hash (see :attr:`PerceptionNet.model_version`)."""
-        return self.model.model_version
+        """The model's content hash (see :attr:`PerceptionNet.model_version`), computed once: the
+        runtime's weights do not change."""
+        if self._model_version is None:
+            self._model_version = self.model.model_version
+        return self._model_version
 
     def describe(self) -> dict[str, Any]:
         """What a service logs at startup: precision, compilation, threads, model version."""
@@ -195,8 +200,15 @@ class PerceptionRuntime:
             except Exception as exc:
                 if not self.compiled:
                     raise
+                # compiled call failed: if eager fp32 handles the same input, compilation is at fault
+                compiled = (self.precision, self.precision_reason, self._front, self._head)
                 self._fall_back(exc)
-                return self._run(image, cams, route)
+                try:
+                    return self._run(image, cams, route)
+                except Exception:
+                    self.precision, self.precision_reason, self._front, self._head = compiled
+                    self.compiled, self.fallback_reason = True, None
+                    raise
 
     def embed_one(
         self, image_rgb: np.ndarray | Tensor, camera: Any, waypoints_vehicle: np.ndarray | Tensor

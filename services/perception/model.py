@@ -294,13 +294,28 @@ class _BevEncoder(nn.Module):
         self.mean = nn.Linear(config.encoder_hidden, config.embedding_dim)
         self.log_var = nn.Linear(config.encoder_hidden, config.embedding_dim)
 
-    def forward(self, bev: Tensor) -> VaeParams:
-        h = self.hidden(self.blocks(bev).flatten(1))
-        return VaeParams(self.mean(h), self.log_var(h).clamp(*_LOG_VAR_RANGE))
+    def features(self, h: Tensor, route: Tensor) -> Tensor:
+        """Hidden features ``(B, encoder_hidden)`` of the BEV ``[h, route]`` (``C_f + 1`` channels).
 
-    def embed(self, bev: Tensor) -> Tensor:
+        The first convolution is applied as ``W_h * h + W_r * route`` (its weight split by input
+        channel), the same value as ``W * [h; route]`` without materialising the concatenation.
+        """
+        conv, norm, act = self.blocks[0]
+        w = conv.weight
+        x = F.conv2d(h, w[:, :-1], None, conv.stride, conv.padding)
+        x = x + F.conv2d(route.to(x.dtype), w[:, -1:].to(x.dtype), None, conv.stride, conv.padding)
+        x = act(norm(x))
+        for block in self.blocks[1:]:
+            x = block(x)
+        return self.hidden(x.flatten(1))
+
+    def forward(self, h: Tensor, route: Tensor) -> VaeParams:
+        z = self.features(h, route)
+        return VaeParams(self.mean(z), self.log_var(z).clamp(*_LOG_VAR_RANGE))
+
+    def embed(self, h: Tensor, route: Tensor) -> Tensor:
         """The mean only (skips the log-variance head)."""
-        return self.mean(self.hidden(self.blocks(bev).flatten(1)))
+        return self.mean(self.features(h, route))
 
 
 class _Decoder(nn.Module):
@@ -396,13 +411,11 @@ class PerceptionNet(nn.Module):
 
     def head(self, bev: Tensor, route: Tensor) -> VaeParams:
         """Raw BEV ``(B, C_f, X, Y)`` and route grid ``(B, 1, X, Y)`` -> ``VaeParams``."""
-        h = F.relu(self.bev_norm(bev))
-        return self.encoder(torch.cat([h, route.to(h.dtype)], dim=1))
+        return self.encoder(F.relu(self.bev_norm(bev)), route)
 
     def head_mean(self, bev: Tensor, route: Tensor) -> Tensor:
         """Like :meth:`head` but only the embedding (posterior mean) ``(B, embedding_dim)``."""
-        h = F.relu(self.bev_norm(bev))
-        return self.encoder.embed(torch.cat([h, route.to(h.dtype)], dim=1))
+        return self.encoder.embed(F.relu(self.bev_norm(bev)), route)
 
     # ------------------------------------------------------------------------------- API
     def encode(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> VaeParams:

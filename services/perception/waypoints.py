@@ -18,8 +18,8 @@ Example:
     >>> from services.perception.oft import BevGrid
     >>> route = torch.tensor([[[0.0, 0.0], [10.0, 0.0]]])  # straight ahead, vehicle frame
     >>> grid = rasterize_waypoints(route, BevGrid())
-    >>> grid.shape, int(grid.sum()), grid[0, 0, :20, 40].tolist() == [1.0] * 20
-    (torch.Size([1, 1, 80, 80]), 20, True)
+    >>> grid.shape, int(grid.sum()), grid[0, 0, :21, 40].tolist() == [1.0] * 21  # x = 0 .. 10 m
+    (torch.Size([1, 1, 80, 80]), 21, True)
 """
 
 from __future__ import annotations

@@ -1,0 +1,123 @@
+"""Traffic rules: car following, junction tickets, crosswalks, pedestrians."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from clients.sim.env import SimEnv
+from clients.sim.geometry import boxes_overlap
+from clients.sim.pedestrians import CROSS, PED_LENGTH_M, PED_WIDTH_M
+from clients.sim.world import World
+from services.core.types import NormalisedControl
+
+BRAKE = NormalisedControl(0.0, 1.0, 0.0)
+
+
+def overlaps(xy_a, yaw_a, len_a, wid_a, xy_b, yaw_b, len_b, wid_b, same: bool) -> set[tuple[int, int]]:
+    """All overlapping (a, b) box pairs: bounding-circle prefilter, then the SAT test."""
+    d = np.hypot(xy_a[:, None, 0] - xy_b[None, :, 0], xy_a[:, None, 1] - xy_b[None, :, 1])
+    reach = 0.5 * (np.hypot(len_a, wid_a)[:, None] + np.hypot(len_b, wid_b)[None, :])
+    cand = d <= reach
+    if same:
+        cand &= np.triu(np.ones_like(cand), 1).astype(bool)
+    out = set()
+    for i, j in zip(*np.nonzero(cand), strict=True):
+        if boxes_overlap(
+            xy_a[i],
+            yaw_a[i],
+            len_a[i],
+            wid_a[i],
+            xy_b[j : j + 1],
+            yaw_b[j : j + 1],
+            len_b[j : j + 1],
+            wid_b[j : j + 1],
+        )[0]:
+            out.add((int(i), int(j)))
+    return out
+
+
+def _run_busy_town(steps: int, min_travel_m: float) -> None:
+    w = World("busy_town", 3, 0)
+    tr, pd = w.traffic, w.pedestrians
+    assert tr.n >= 95 and pd.n >= 80
+    start = tr.xy.copy()
+    travelled = np.zeros(tr.n)
+    bad: set[tuple[int, int]] = set()
+    ped_hits: set[tuple[int, int]] = set()
+    pl, pw = np.full(pd.n, PED_LENGTH_M), np.full(pd.n, PED_WIDTH_M)
+    for k in range(steps):
+        prev = tr.xy.copy()
+        w.step(BRAKE)  # the ego stays parked at its origin
+        travelled += np.hypot(*(tr.xy - prev).T)
+        if k % 2 == 0:
+            box = (tr.xy, tr.yaw, tr.length, tr.width)
+            bad |= overlaps(*box, *box, same=True)
+            ped_hits |= overlaps(*box, pd.xy, pd.yaw, pl, pw, same=False)
+    assert not bad
+    assert not ped_hits
+    assert np.mean(travelled > min_travel_m) > 0.9, "traffic should keep flowing (no gridlock)"
+    assert not np.allclose(start, tr.xy)
+
+
+def test_no_npc_collisions_in_busy_town_short_run():
+    _run_busy_town(400, 20.0)
+
+
+@pytest.mark.slow
+def test_no_npc_collisions_and_no_gridlock_in_busy_town_2000_steps():
+    _run_busy_town(2000, 100.0)
+
+
+def test_npc_follows_and_stops_behind_the_parked_ego():
+    env = SimEnv("town01", 0, 0, render=False)
+    env.reset()
+    w = env.world
+    tr = w.traffic
+    lane = w.route.lanes[0]
+    s_ego = w.route_s - w.route.lane_start_s[0]
+    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_ego - 25.0, 0.5), 8.0, -1
+    nxt = tr.net.lanes[lane].successors[0]
+    tr.path[0, 1:] = [
+        nxt,
+        tr.net.lanes[nxt].successors[0],
+        tr.net.lanes[tr.net.lanes[nxt].successors[0]].successors[0],
+    ]
+    for _ in range(300):
+        _, info = env.step(BRAKE)
+        assert not info.done
+    gap = (s_ego + 1.35 - 2.3) - (tr.s[0] + tr.length[0] / 2.0)
+    assert tr.lane[0] == lane and tr.v[0] < 0.05
+    assert 1.0 < gap < 4.0
+
+
+def test_vehicles_stop_for_an_occupied_crosswalk_and_pedestrians_stay_off_the_road():
+    w = World("town01", 1, 2)
+    tr, pd = w.traffic, w.pedestrians
+    cw = w.town.crosswalks[5]
+    lane, s_cw = cw.lanes[0]
+    # Pin pedestrian 0 in the middle of the crosswalk.
+    pd.mode[0], pd.path[0], pd.s[0], pd.dir[0], pd.speed[0] = (
+        CROSS,
+        cw.id,
+        pd.cross.length[cw.id] / 2,
+        1.0,
+        0.0,
+    )
+    pd.occupancy[cw.id] += 1
+    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_cw - 35.0, 0.0), 7.0, -1
+    nxt = tr.net.lanes[lane].successors[0]
+    tr.path[0, 1:] = [
+        nxt,
+        tr.net.lanes[nxt].successors[0],
+        tr.net.lanes[tr.net.lanes[nxt].successors[0]].successors[0],
+    ]
+    stop = s_cw - 1.5 - 1.0
+    on_road = w.invasions.rasters.is_drivable
+    for _ in range(300):
+        w.step(BRAKE)
+        if tr.lane[0] == lane:
+            assert tr.s[0] + tr.length[0] / 2.0 <= stop + 1e-6
+        walking = pd.mode != CROSS
+        assert not np.any(on_road(pd.xy[walking]))
+    assert tr.lane[0] == lane and tr.v[0] < 0.05
