@@ -7,7 +7,9 @@ an **untrained** model with the default :class:`~services.perception.model.Perce
 compiles the graphs and builds the camera's OFT plan. Each timed call gets a different frame
 from a pool of 8 random images; the stages are also timed on their own. The machine's load
 average is recorded: on a shared 2-core machine a busy neighbour makes 2-thread timings much
-worse than the code.
+worse than the code: with GNU OpenMP's default active waiting, 2 threads next to a busy
+process can take ~400 ms a call; ``OMP_WAIT_POLICY=PASSIVE`` (set before torch is imported)
+avoids that, and its value is recorded.
 
 Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|fp32] [--repeats 200]
 [--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]`` (also ``dgp bench perception``).
@@ -186,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(),
             "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         },
     }
     if args.json is not None:

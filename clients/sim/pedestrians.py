@@ -7,7 +7,8 @@ it within 4 s (plus 6 m) — then walks across and continues on the opposite sid
 the junction. While a crosswalk is occupied, vehicles treat it as a stop point.
 
 State is vectorised: per pedestrian a mode (walk / wait / cross), the path it is on (a
-sidewalk or a crosswalk), arc length ``s`` along it, direction ``+-1`` and speed. Only the few
+sidewalk, or crosswalk ``c`` as path ``n_sidewalks + c``), arc length ``s`` along it,
+direction ``+-1`` and speed. Only the few
 pedestrians that reach a path end in a step are handled one by one.
 """
 
@@ -40,12 +41,13 @@ class Pedestrians:
     def __init__(self, town: Town, n: int, rng: np.random.Generator):
         self.town = town
         self.rng = rng
-        self.walks = PolylineSet([sw.points for sw in town.sidewalks])
-        self.cross = PolylineSet([cw.points for cw in town.crosswalks]) if town.crosswalks else None
-        w = self.walks.length / self.walks.length.sum()
+        # One packed set: sidewalks first, then crosswalks (crosswalk c is path n_sidewalks + c).
+        self.n_sidewalks = len(town.sidewalks)
+        self.paths = PolylineSet([sw.points for sw in town.sidewalks] + [cw.points for cw in town.crosswalks])
+        walk_len = self.paths.length[: self.n_sidewalks]
         self.n = n
-        self.path = rng.choice(len(town.sidewalks), size=n, p=w).astype(np.int64)
-        self.s = rng.uniform(0.0, 1.0, n) * self.walks.length[self.path]
+        self.path = rng.choice(self.n_sidewalks, size=n, p=walk_len / walk_len.sum()).astype(np.int64)
+        self.s = rng.uniform(0.0, 1.0, n) * self.paths.length[self.path]
         self.dir = rng.choice([-1.0, 1.0], size=n)
         self.speed = rng.uniform(1.0, 1.5, n)
         self.height = rng.uniform(1.6, 1.85, n)
@@ -70,16 +72,10 @@ class Pedestrians:
 
     def _update_pose(self, changed: np.ndarray) -> None:
         """Positions and headings of the pedestrians flagged in ``changed``."""
-        on_walk = (self.mode != CROSS) & changed
-        if on_walk.any():
-            xy, h = self.walks.sample(self.path[on_walk], self.s[on_walk])
-            self.xy[on_walk] = xy
-            self.yaw[on_walk] = np.where(self.dir[on_walk] > 0, h, h + np.pi)
-        crossing = (self.mode == CROSS) & changed
-        if crossing.any() and self.cross is not None:
-            xy, h = self.cross.sample(self.path[crossing], self.s[crossing])
-            self.xy[crossing] = xy
-            self.yaw[crossing] = np.where(self.dir[crossing] > 0, h, h + np.pi)
+        if changed.any():
+            xy, h = self.paths.sample(self.path[changed], self.s[changed])
+            self.xy[changed] = xy
+            self.yaw[changed] = np.where(self.dir[changed] > 0, h, h + np.pi)
 
     def stop_points(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lanes, s)`` where vehicles must stop (front bumper) for occupied crosswalks."""
@@ -97,7 +93,7 @@ class Pedestrians:
         moving = self.mode != WAIT
         changed = moving.copy()
         self.s = np.where(moving, self.s + self.dir * self.speed * dt_s, self.s)
-        length = np.where(self.mode == CROSS, self._cross_len(), self.walks.length[self.path])
+        length = self.paths.length[self.path]
         done = moving & ((self.s <= 0.0) | (self.s >= length))
         for i in np.flatnonzero(done):
             self.s[i] = min(max(self.s[i], 0.0), length[i])
@@ -121,14 +117,6 @@ class Pedestrians:
                     self.dir[i] = -self.dir[i]
         self._update_pose(changed | (self.mode != WAIT))
 
-    def _cross_len(self) -> np.ndarray:
-        if self.cross is None:
-            return np.zeros(self.n)
-        out = np.zeros(self.n)
-        c = self.mode == CROSS
-        out[c] = self.cross.length[self.path[c]]
-        return out
-
     def _at_sidewalk_end(self, i: int) -> None:
         end = 0 if self.s[i] <= 0.0 else 1
         cw = self.town.sidewalks[self.path[i]].crosswalk_at[end]
@@ -143,16 +131,16 @@ class Pedestrians:
         self.target[i] = sw.opposite
         self.target_end[i] = end
         self.mode[i] = CROSS
-        self.path[i] = cw
-        L = self.cross.length[cw]
+        self.path[i] = self.n_sidewalks + cw
+        L = self.paths.length[self.path[i]]
         self.s[i], self.dir[i] = (0.0, 1.0) if sw.side == 0 else (L, -1.0)
         self.occupancy[cw] += 1
 
     def _finish_crossing(self, i: int) -> None:
-        self.occupancy[self.path[i]] -= 1
+        self.occupancy[self.path[i] - self.n_sidewalks] -= 1
         self.mode[i] = WALK
         self.path[i] = self.target[i]
         if self.target_end[i] == 0:
             self.s[i], self.dir[i] = 0.0, 1.0
         else:
-            self.s[i], self.dir[i] = self.walks.length[self.path[i]], -1.0
+            self.s[i], self.dir[i] = self.paths.length[self.path[i]], -1.0

@@ -7,7 +7,8 @@ Both are drawn once per town with PIL into label images (row index grows with +y
    filled polygon), junction polygons outlined ``2 (kerb + sidewalk)`` wide;
 2. *kerb* — the same with ``w / 2 + kerb``;
 3. *asphalt* — the bands ``|d| <= w / 2`` and the junction polygons filled;
-4. everything else is grass (roundabout islands included).
+4. everything else is grass (roundabout islands included); enclosed non-road slivers smaller
+   than :data:`MIN_ISLAND_M2` are paved over.
 
 The ground texture then adds markings (solid centre lines yellow, dashed white 3 m on / 3 m
 off), stop lines, zebra crossings, and a fixed per-town texture noise. The event rasters are
@@ -23,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from PIL import Image, ImageDraw
+from scipy import ndimage
 
 from clients.sim.builder import CROSSWALK_WIDTH_M, KERB_M, SIDEWALK_M, Town
 from clients.sim.geometry import arclength, offset_polyline, tangents
@@ -32,6 +34,8 @@ from clients.sim.towns import get_town
 __all__ = ["EventRasters", "event_rasters", "ground_texture"]
 
 GRASS, SIDEWALK, KERB, ASPHALT = 0, 1, 2, 3
+MIN_ISLAND_M2 = 8.0
+"""Non-road areas enclosed by asphalt and smaller than this [m^2] are paved over."""
 _COLOURS = {
     GRASS: (72, 110, 52),
     SIDEWALK: (150, 148, 140),
@@ -75,7 +79,14 @@ def _labels(town: Town, res: float) -> np.ndarray:
             if extra > 0:
                 draw.line([*px, px[0]], fill=label, width=max(int(round(2 * extra / res)), 1), joint="curve")
             draw.polygon(px, fill=label)
-    return np.asarray(img)
+    labels = np.array(img)
+    # Slivers of non-road enclosed by asphalt (e.g. between a roundabout's entry and exit lanes)
+    # smaller than MIN_ISLAND_M2 are paved over: they are drawing artefacts, not islands.
+    holes, _ = ndimage.label(labels != ASPHALT)
+    small = np.bincount(holes.ravel()) < MIN_ISLAND_M2 / (res * res)
+    small[0] = False
+    labels[small[holes]] = ASPHALT
+    return labels
 
 
 def _dashes(points: np.ndarray, on_m: float = 3.0, off_m: float = 3.0) -> list[np.ndarray]:

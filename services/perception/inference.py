@@ -248,13 +248,14 @@ class PerceptionRuntime:
         return mean.float()
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """bf16 autocast on the bf16 path; Inductor weight freezing while compiled (it is read when
-        a graph compiles, i.e. on a first or guard-failing call, so it is set around every call)."""
+        """bf16 autocast on the bf16 path; while compiled, Inductor weight freezing and in-process
+        compilation (no worker pool competing for the cores). Inductor reads its config when a
+        graph compiles (a first or guard-failing call), so it is set around every call."""
         stack = contextlib.ExitStack()
         if self.compiled:
             import torch._inductor.config as inductor_config
 
-            stack.enter_context(inductor_config.patch(freezing=True))
+            stack.enter_context(inductor_config.patch(freezing=True, compile_threads=1))
         if self.precision == "bf16":
             stack.enter_context(torch.autocast("cpu", dtype=torch.bfloat16))
         return stack

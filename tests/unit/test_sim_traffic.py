@@ -97,13 +97,8 @@ def test_vehicles_stop_for_an_occupied_crosswalk_and_pedestrians_stay_off_the_ro
     cw = w.town.crosswalks[5]
     lane, s_cw = cw.lanes[0]
     # Pin pedestrian 0 in the middle of the crosswalk.
-    pd.mode[0], pd.path[0], pd.s[0], pd.dir[0], pd.speed[0] = (
-        CROSS,
-        cw.id,
-        pd.cross.length[cw.id] / 2,
-        1.0,
-        0.0,
-    )
+    path = pd.n_sidewalks + cw.id
+    pd.mode[0], pd.path[0], pd.s[0], pd.dir[0], pd.speed[0] = CROSS, path, pd.paths.length[path] / 2, 1.0, 0.0
     pd.occupancy[cw.id] += 1
     tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_cw - 35.0, 0.0), 7.0, -1
     nxt = tr.net.lanes[lane].successors[0]
