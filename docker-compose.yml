@@ -54,6 +54,32 @@ services:
       retries: 5
       start_period: 120s
 
+  goal-flow:
+    <<: *dgp-image
+    command: ["dgp", "serve", "goal-flow"]
+    restart: unless-stopped
+    depends_on:
+      router:
+        condition: service_healthy
+    environment:
+      DGP_GOAL_FLOW_ZENOH_CONNECT: tcp/router:7447
+      DGP_GOAL_FLOW_INSTANCE_ID: goal-flow-1
+      DGP_GOAL_FLOW_METRICS_PORT: "9103"
+      DGP_GOAL_FLOW_METRICS_HOST: 0.0.0.0
+      DGP_GOAL_FLOW_LOG_LEVEL: INFO
+      DGP_GOAL_FLOW_NUM_GOALS: "64"
+      DGP_GOAL_FLOW_TORCH_THREADS: "1"
+      # DGP_GOAL_FLOW_CHECKPOINT unset: /app/models/goal_flow.safetensors if the image has it,
+      # else an UNTRAINED flow (loud warning, model_version "untrained").
+    healthcheck:
+      test:
+        - CMD-SHELL
+        - python -m services.runtime.liveliness goal-flow --connect "$$DGP_GOAL_FLOW_ZENOH_CONNECT" --instance "$$DGP_GOAL_FLOW_INSTANCE_ID"
+      interval: 10s
+      timeout: 8s
+      retries: 5
+      start_period: 60s
+
   eval:
     <<: *dgp-image
     command:

@@ -1,0 +1,309 @@
+"""``dgp serve goal-flow``: the conditional goal flow as a service (DESIGN.md §1.2).
+
+Subscribes to ``EMBEDDING`` (every vehicle, or ``DGP_GOAL_FLOW_VEHICLE``). For each scene
+embedding ``m`` it conditions the flow once (:meth:`GoalFlow.condition`), draws ``K`` Frenet
+goals ``[s_m, d_m, speed_mps, dyaw_rad]`` with their log-densities, converts them to world
+states ``[x_m, y_m, speed_mps, yaw_rad]`` on the message's own route
+(``CubicSplinePath(route.waypoints_xy_m)`` + :func:`~services.core.frenet.frenet_to_states`) and
+publishes ``GOALS`` with the embedding's sequence number, route and ego state, the flow's
+``model_version`` and ``horizon_s = horizon_steps * 0.05 s``. ``RPC("goal-flow")`` takes a
+``SceneEmbedding`` and replies the ``GoalSet`` without publishing.
+
+Checkpoint: ``DGP_GOAL_FLOW_CHECKPOINT``, else ``models/goal_flow.safetensors`` if it exists,
+else an **untrained** (randomly initialised) flow, announced by a loud warning and
+``model_version = "untrained"``. ``horizon_steps`` comes from the checkpoint metadata key
+``horizon_steps`` (written by ``dgp train goal-flow``), default 40.
+
+Bad input (undecodable, non-finite values, an embedding whose length is not the model's
+``context_dim``) becomes an ``Error`` on ``ERROR("goal-flow")``; the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from google.protobuf.message import Message
+from pydantic import Field
+
+from services.core.types import EgoState, GoalSet, Route
+from services.runtime import codec
+from services.runtime.errors import DecodeError
+from services.runtime.loop import ServiceSpec, run_service
+from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.topics import EMBEDDING, GOALS, Topic
+
+if TYPE_CHECKING:
+    import torch
+
+    from services.goal_flow.model import GoalFlow
+
+__all__ = [
+    "SERVICE",
+    "DT_S",
+    "DEFAULT_HORIZON_STEPS",
+    "DEFAULT_CHECKPOINT",
+    "UNTRAINED_VERSION",
+    "GoalFlowSettings",
+    "GoalSampler",
+    "load_sampler",
+    "warmup_embedding",
+    "build_spec",
+    "main",
+]
+
+SERVICE = "goal-flow"
+"""Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_GOAL_FLOW_`` env prefix)."""
+DT_S = 0.05
+"""Simulator step [s]; a goal ``horizon_steps`` ahead lies ``horizon_steps * DT_S`` seconds ahead."""
+DEFAULT_HORIZON_STEPS = 40
+"""Horizon [steps] assumed when the checkpoint does not say (2 s at 20 Hz)."""
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "goal_flow.safetensors"
+"""Where ``dgp train goal-flow`` writes its checkpoint by default."""
+UNTRAINED_VERSION = "untrained"
+"""``model_version`` reported when no checkpoint was found."""
+
+log = logging.getLogger("dgp.goal_flow")
+
+
+class GoalFlowSettings(ServiceSettings):
+    """Shared service settings plus the goal-flow ones (``DGP_GOAL_FLOW_*``).
+
+    Attributes:
+        num_goals: goals ``K`` sampled per embedding.
+        checkpoint: safetensors checkpoint path; empty = ``models/goal_flow.safetensors`` if present.
+        torch_threads: intra-op threads torch may use (1: the other services share the cores).
+        seed: seed of the sampling generator; ``None`` = nondeterministic.
+    """
+
+    num_goals: int = Field(default=64, ge=1, le=codec.MAX_GOALS)
+    checkpoint: str = ""
+    torch_threads: int = Field(default=1, ge=1, le=256)
+    seed: int | None = None
+
+
+@dataclass
+class GoalSampler:
+    """A goal flow plus what the service needs around it.
+
+    Attributes:
+        flow: the model (eval mode).
+        model_version: reported in every ``GoalSet`` (``"untrained"`` without a checkpoint).
+        horizon_steps: steps between the embedding's time and the goal's.
+        num_goals: ``K``.
+        generator: torch generator used for sampling (``None``: torch's global one).
+    """
+
+    flow: GoalFlow
+    model_version: str
+    horizon_steps: int = DEFAULT_HORIZON_STEPS
+    num_goals: int = 64
+    generator: torch.Generator | None = None
+
+    @property
+    def horizon_s(self) -> float:
+        """Goal horizon [s] = ``horizon_steps * DT_S``."""
+        return self.horizon_steps * DT_S
+
+    @property
+    def context_dim(self) -> int:
+        """Length of the embedding the flow expects."""
+        return int(self.flow.config.context_dim)
+
+    def sample_goals(self, msg: codec.EmbeddingMessage) -> GoalSet:
+        """``K`` goals for one decoded embedding: Frenet samples, their world states, log-densities.
+
+        Raises ``DecodeError`` (``CODE_INVALID_ARGUMENT``) if the embedding length is not
+        :attr:`context_dim`, ``ValueError`` if the route cannot carry a spline or the flow
+        produced non-finite goals.
+        """
+        from services.core.frenet import frenet_to_states
+        from services.core.spline import CubicSplinePath
+
+        values = np.asarray(msg.values, dtype=np.float32).reshape(-1)
+        if values.shape[0] != self.context_dim:
+            raise DecodeError(
+                f"SceneEmbedding.values: dim {values.shape[0]}, the goal-flow model expects {self.context_dim}"
+            )
+        goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
+        frenet = goals.double().numpy()
+        lp = log_prob.double().numpy()
+        if not (np.all(np.isfinite(frenet)) and np.all(np.isfinite(lp))):
+            raise ValueError("the goal flow produced non-finite goals or log-densities")
+        try:
+            path = CubicSplinePath(msg.route.waypoints_xy_m)
+        except ValueError as exc:
+            raise DecodeError(f"SceneEmbedding.route: {exc}") from exc
+        return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=lp)
+
+    def encode(self, msg: codec.EmbeddingMessage, goals: GoalSet) -> dict[Topic, Message]:
+        """The ``GOALS`` message answering ``msg``."""
+        return {
+            GOALS: codec.encode_goal_set(
+                msg.header,
+                goals,
+                msg.route,
+                msg.ego,
+                model_version=self.model_version,
+                horizon_s=self.horizon_s,
+            )
+        }
+
+
+def load_sampler(
+    checkpoint: str | Path | None = None, *, num_goals: int = 64, seed: int | None = None
+) -> GoalSampler:
+    """The sampler for ``checkpoint`` (or the default one, or an untrained flow with a warning).
+
+    An explicitly named checkpoint that does not exist or does not load raises ``ValueError``;
+    only the *default* path may be absent.
+    """
+    import torch
+
+    from services.goal_flow.model import GoalFlow, GoalFlowConfig, read_checkpoint_info
+
+    generator = torch.Generator().manual_seed(seed) if seed is not None else None
+    path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+    if not path.exists():
+        if checkpoint:
+            raise ValueError(f"goal-flow checkpoint {path} does not exist")
+        log.warning(
+            "!!! NO GOAL-FLOW CHECKPOINT (%s absent, DGP_GOAL_FLOW_CHECKPOINT unset): serving an UNTRAINED, "
+            "randomly initialised flow; its goals are meaningless. Train one with `dgp train goal-flow`. !!!",
+            path,
+        )
+        flow = GoalFlow(GoalFlowConfig()).eval()
+        return GoalSampler(flow, UNTRAINED_VERSION, DEFAULT_HORIZON_STEPS, num_goals, generator)
+    info = read_checkpoint_info(path)
+    flow = GoalFlow.load(path)
+    try:
+        horizon = int(info.get("horizon_steps", DEFAULT_HORIZON_STEPS))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: bad horizon_steps metadata {info.get('horizon_steps')!r}") from exc
+    if horizon < 1:
+        raise ValueError(f"{path}: horizon_steps must be >= 1, got {horizon}")
+    if info.get("context") == "state":
+        log.warning(
+            "%s was trained on the stand-in *state* context (--context state), not on perception "
+            "embeddings; its goals do not follow the SceneEmbedding it is given",
+            path,
+        )
+    log.info("loaded %s (%s, horizon %d steps)", path, flow.model_version, horizon)
+    return GoalSampler(flow, flow.model_version, horizon, num_goals, generator)
+
+
+def warmup_embedding(dim: int = 256, vehicle: str = "warmup") -> bytes:
+    """A valid serialized ``SceneEmbedding``: zeros of length ``dim``, a straight 40 m route along
+    +x, ego at the origin at 5 m/s."""
+    route = Route(np.column_stack([np.arange(0.0, 40.0, 2.0), np.zeros(20)]), road_half_width_m=3.5)
+    header = codec.make_header(vehicle, episode_id="warmup")
+    msg = codec.encode_embedding(header, np.zeros(dim, np.float32), route, EgoState(0.0, 0.0, 5.0, 0.0))
+    return msg.SerializeToString()
+
+
+def build_spec(sampler: GoalSampler) -> ServiceSpec:
+    """The goal-flow :class:`~services.runtime.loop.ServiceSpec` (EMBEDDING -> GOALS, RPC -> GoalSet)."""
+
+    def warmup() -> None:
+        # First torch call, spline fit and projection kernels, end to end through the codec.
+        msg = codec.decode_embedding(warmup_embedding(sampler.context_dim))
+        for _ in range(2):
+            sampler.encode(msg, sampler.sample_goals(msg))
+
+    return ServiceSpec(
+        name=SERVICE,
+        input=EMBEDDING,
+        outputs=(GOALS,),
+        decode=codec.decode_embedding,
+        compute=sampler.sample_goals,
+        encode=sampler.encode,
+        warmup=warmup,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the goal-flow service until SIGINT/SIGTERM; returns the exit status."""
+    p = env_prefix(SERVICE)
+    parser = argparse.ArgumentParser(
+        prog="dgp serve goal-flow",
+        description=(
+            "The goal-prediction service. Subscribes to dgp/v1/<vehicle>/embedding, samples K Frenet\n"
+            "goals from the conditional flow, converts them to world states on the message's route,\n"
+            "publishes dgp/v1/<vehicle>/goals (same sequence number), serves request/reply on\n"
+            "dgp/v1/rpc/goal-flow (SceneEmbedding -> GoalSet), reports bad input on\n"
+            "dgp/v1/<vehicle>/error/goal-flow and declares dgp/v1/alive/goal-flow/<instance> once warm."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "environment (flags win):\n"
+            f"  {p}CHECKPOINT      safetensors checkpoint (default models/goal_flow.safetensors if present,\n"
+            "                             else an UNTRAINED flow)\n"
+            f"  {p}NUM_GOALS       goals K per embedding (default 64)\n"
+            f"  {p}TORCH_THREADS   torch intra-op threads (default 1)\n"
+            f"  {p}SEED            sampling seed (default: nondeterministic)\n"
+            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
+            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
+            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
+            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
+            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
+            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
+            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
+            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
+        ),
+    )
+    parser.add_argument("--checkpoint", help="goal-flow checkpoint (.safetensors)")
+    parser.add_argument("--num-goals", type=int, help="goals K per embedding")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
+    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
+    parser.add_argument("--instance-id", help="liveliness instance name")
+    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
+    parser.add_argument("--log-level", help="logging level")
+    args = parser.parse_args(argv)
+    overrides = {
+        key: value
+        for key, value in (
+            ("checkpoint", args.checkpoint),
+            ("num_goals", args.num_goals),
+            ("zenoh_connect", args.connect),
+            ("vehicle", args.vehicle),
+            ("instance_id", args.instance_id),
+            ("metrics_port", args.metrics_port),
+            ("log_level", args.log_level),
+        )
+        if value is not None
+    }
+    try:
+        settings = load_settings(SERVICE, GoalFlowSettings, **overrides)
+    except ValueError as exc:
+        print(f"dgp serve goal-flow: bad settings: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
+    try:
+        sampler = load_sampler(settings.checkpoint or None, num_goals=settings.num_goals, seed=settings.seed)
+    except ValueError as exc:
+        log.error("goal-flow: cannot load the model: %s", exc)
+        return 1
+    log.info(
+        "goal-flow starting: connect %s, vehicle %r, instance %r, model %s, K=%d, horizon %.2f s, "
+        "torch threads %d",
+        ",".join(settings.zenoh_connect),
+        settings.vehicle,
+        settings.instance_id,
+        sampler.model_version,
+        sampler.num_goals,
+        sampler.horizon_s,
+        settings.torch_threads,
+    )
+    return run_service(build_spec(sampler), settings)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

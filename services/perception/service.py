@@ -1,0 +1,272 @@
+"""``dgp serve perception``: front camera + route -> scene embedding m, as a service.
+
+Subscribes to ``OBS`` (every vehicle, or ``DGP_PERCEPTION_VEHICLE``). For each observation the
+route is moved into the vehicle frame of the ego's rear axle,
+
+.. math:: p_v = R(-\\psi) (p - (x, y)),
+
+and :class:`~services.perception.inference.PerceptionRuntime` embeds image + camera + route into
+``m in R^256``; the service publishes ``EMBEDDING`` for that vehicle with the observation's
+sequence number, carrying the route, ego state and history the goal-flow and mpc stages need.
+``RPC("perception")`` takes an ``Observation`` and replies the ``SceneEmbedding`` without
+publishing. Bad input (image size other than the model's, broken camera info, non-finite route)
+becomes an ``Error`` on ``ERROR("perception")``; the service keeps serving.
+
+The model comes from ``DGP_PERCEPTION_CHECKPOINT``, else ``models/perception.safetensors`` when
+that file exists, else an **untrained** network (a loud warning; ``model_version`` "untrained").
+The runtime is warmed up with the default camera before the liveliness token is declared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from google.protobuf.message import Message
+
+from services.runtime import codec
+from services.runtime.loop import ServiceSpec, run_service
+from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.topics import EMBEDDING, OBS, Topic
+
+if TYPE_CHECKING:
+    from services.perception.inference import PerceptionRuntime
+
+__all__ = [
+    "SERVICE",
+    "DEFAULT_CHECKPOINT",
+    "UNTRAINED_VERSION",
+    "PerceptionSettings",
+    "Perceiver",
+    "load_runtime",
+    "build_spec",
+    "main",
+]
+
+SERVICE = "perception"
+"""Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_PERCEPTION_`` env prefix)."""
+
+DEFAULT_CHECKPOINT = Path("models/perception.safetensors")
+"""Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (relative to the working dir)."""
+
+UNTRAINED_VERSION = "untrained"
+"""``model_version`` published when no checkpoint was found."""
+
+log = logging.getLogger("dgp.perception")
+
+
+class PerceptionSettings(ServiceSettings):
+    """:class:`ServiceSettings` plus the perception runtime's (``DGP_PERCEPTION_*``).
+
+    Attributes:
+        checkpoint: safetensors checkpoint path; empty = ``models/perception.safetensors`` if present.
+        precision: ``auto`` (bf16 where the CPU has it natively), ``bf16`` or ``fp32``.
+        compile: compile the image front end and BEV encoder with ``torch.compile``.
+        threads: torch intra-op threads (1: other services share the CPU).
+    """
+
+    checkpoint: str = ""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    compile: bool = True
+    threads: int = 1
+
+
+def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
+    """``(runtime, model_version, source)`` for the settings. ``source`` is the checkpoint path or
+    ``"untrained"``. A configured checkpoint that cannot be read raises (no silent fallback)."""
+    from services.perception.inference import PerceptionRuntime
+
+    kwargs = dict(precision=settings.precision, compile=settings.compile, num_threads=settings.threads)
+    path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
+    if settings.checkpoint or path.is_file():
+        runtime = PerceptionRuntime.from_checkpoint(path, **kwargs)
+        return runtime, runtime.model_version, str(path)
+    log.warning(
+        "!!! NO PERCEPTION CHECKPOINT (%s absent, %sCHECKPOINT unset): serving an UNTRAINED model; "
+        "its embeddings carry no scene information. Train one with `dgp train perception`. !!!",
+        DEFAULT_CHECKPOINT,
+        env_prefix(SERVICE),
+    )
+    return PerceptionRuntime(**kwargs), UNTRAINED_VERSION, UNTRAINED_VERSION
+
+
+@dataclass
+class Perceiver:
+    """Decode, check and embed observations with one runtime (shared by every vehicle; stateless).
+
+    Args:
+        runtime: the prepared model.
+        model_version: published in every ``SceneEmbedding``.
+    """
+
+    runtime: PerceptionRuntime
+    model_version: str
+
+    def decode(self, payload: bytes) -> codec.ObservationMessage:
+        """``codec.decode_observation`` plus the model's contract: the image must be the model's
+        ``H x W`` (``DecodeError`` otherwise)."""
+        msg = codec.decode_observation(payload)
+        cfg = self.runtime.config
+        h, w = msg.image_rgb.shape[:2]
+        if (h, w) != (cfg.image_height_px, cfg.image_width_px):
+            raise codec.DecodeError(
+                f"Observation.camera.image: {w}x{h} px, the perception model expects "
+                f"{cfg.image_width_px}x{cfg.image_height_px} (WxH)"
+            )
+        return msg
+
+    def compute(self, msg: codec.ObservationMessage) -> np.ndarray:
+        """Embedding ``(embedding_dim,)`` float32 of one decoded observation: route waypoints
+        rotated into the ego's vehicle frame, then :meth:`PerceptionRuntime.embed_one`."""
+        from services.perception.waypoints import waypoints_to_vehicle
+
+        ego = msg.ego
+        wp = np.asarray(msg.route.waypoints_xy_m, dtype=np.float64)
+        if wp.ndim != 2 or wp.shape[-1] != 2 or not np.isfinite(wp).all():
+            raise codec.DecodeError("Observation.route: waypoints must be finite (P, 2) values")
+        local = waypoints_to_vehicle(wp, np.array([ego.x_m, ego.y_m]), ego.yaw_rad).float().numpy()
+        m = self.runtime.embed_one(msg.image_rgb, msg.camera, local)
+        if not np.isfinite(m).all():
+            raise ValueError("perception produced a non-finite embedding")
+        return m
+
+    def encode(self, msg: codec.ObservationMessage, values: np.ndarray) -> dict[Topic, Message]:
+        """``{EMBEDDING: SceneEmbedding}`` with the observation's route, ego and history."""
+        return {
+            EMBEDDING: codec.encode_embedding(
+                msg.header, values, msg.route, msg.ego, msg.history, model_version=self.model_version
+            )
+        }
+
+    def warmup(self) -> None:
+        """Compile (if enabled) and run the model a few times on a synthetic default-camera frame."""
+        seconds = self.runtime.warmup(iterations=3)
+        info = self.runtime.describe()
+        log.info(
+            "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",
+            seconds,
+            info["precision"],
+            info["compiled"],
+            f" (fell back: {info['fallback_reason']})" if info["fallback_reason"] else "",
+        )
+
+
+def build_spec(perceiver: Perceiver) -> ServiceSpec:
+    """The perception :class:`~services.runtime.loop.ServiceSpec` (OBS -> EMBEDDING, RPC -> SceneEmbedding)."""
+    return ServiceSpec(
+        name=SERVICE,
+        input=OBS,
+        outputs=(EMBEDDING,),
+        decode=perceiver.decode,
+        compute=perceiver.compute,
+        encode=perceiver.encode,
+        warmup=perceiver.warmup,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the perception service until SIGINT/SIGTERM; returns the exit status."""
+    p = env_prefix(SERVICE)
+    parser = argparse.ArgumentParser(
+        prog="dgp serve perception",
+        description=(
+            "The perception service. Subscribes to dgp/v1/<vehicle>/obs, embeds the front camera\n"
+            "image and the route (vehicle frame) into m in R^256, publishes dgp/v1/<vehicle>/embedding\n"
+            "(same sequence number, with the route, ego state and history), serves request/reply on\n"
+            "dgp/v1/rpc/perception (Observation -> SceneEmbedding), reports bad input on\n"
+            "dgp/v1/<vehicle>/error/perception and declares dgp/v1/alive/perception/<instance> once\n"
+            "warmed up."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "environment (flags win):\n"
+            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
+            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
+            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
+            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
+            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
+            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
+            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
+            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
+            f"  {p}CHECKPOINT      model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained)\n"
+            f"  {p}PRECISION       auto | bf16 | fp32 (default auto: bf16 where the CPU has it)\n"
+            f"  {p}COMPILE         1 | 0: torch.compile the model (default 1)\n"
+            f"  {p}THREADS         torch threads (default 1)\n"
+        ),
+    )
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
+    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
+    parser.add_argument("--instance-id", help="liveliness instance name")
+    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
+    parser.add_argument("--log-level", help="logging level")
+    parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
+    parser.add_argument("--precision", choices=("auto", "bf16", "fp32"), help="inference precision")
+    parser.add_argument(
+        "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
+    )
+    parser.add_argument("--threads", type=int, help="torch threads")
+    args = parser.parse_args(argv)
+    overrides = {
+        key: value
+        for key, value in (
+            ("zenoh_connect", args.connect),
+            ("vehicle", args.vehicle),
+            ("instance_id", args.instance_id),
+            ("metrics_port", args.metrics_port),
+            ("log_level", args.log_level),
+            ("checkpoint", args.checkpoint),
+            ("precision", args.precision),
+            ("compile", args.compile),
+            ("threads", args.threads),
+        )
+        if value is not None
+    }
+    try:
+        settings = load_settings(SERVICE, PerceptionSettings, **overrides)
+    except ValueError as exc:
+        print(f"dgp serve perception: bad settings: {exc}", file=sys.stderr)
+        return 2
+    if settings.threads < 1:
+        print(
+            f"dgp serve perception: bad settings: threads must be >= 1, got {settings.threads}",
+            file=sys.stderr,
+        )
+        return 2
+    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        runtime, version, source = load_runtime(settings)
+    except (OSError, ValueError) as exc:
+        log.error("cannot load the perception checkpoint: %s", exc)
+        return 2
+    info = runtime.describe()
+    if runtime.compiled:
+        compiled = "compiled (torch.compile, Inductor)"
+    elif settings.compile:
+        compiled = f"NOT compiled (fell back: {runtime.fallback_reason})"
+    else:
+        compiled = f"NOT compiled ({p}COMPILE=0)"
+    log.info(
+        "perception starting: model %s from %s, precision %s (%s), %s, %d thread(s), image %s; "
+        "connect %s, vehicle %r, instance %r, metrics port %d",
+        version,
+        source,
+        info["precision"],
+        info["precision_reason"],
+        compiled,
+        info["threads"],
+        info["image"],
+        ",".join(settings.zenoh_connect),
+        settings.vehicle,
+        settings.instance_id,
+        settings.metrics_port,
+    )
+    return run_service(build_spec(Perceiver(runtime, version)), settings)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
