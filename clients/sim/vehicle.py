@@ -182,4 +182,9 @@ class EgoVehicle:
         bicycle.step_into(self._state, self._control, p.wheelbase_m, dt_s, self._next)
         v_new = max(0.0, float(self._next[2]))
         self.net_accel = (v_new - self.v) / dt_s
-        self.x, self.y, self.v, self.yaw = float(self._next[0]), float(self._next[1]), v_new, float(self._next[3])
+        self.x, self.y, self.v, self.yaw = (
+            float(self._next[0]),
+            float(self._next[1]),
+            v_new,
+            float(self._next[3]),
+        )
