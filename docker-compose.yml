@@ -4,6 +4,8 @@
 #         Python package), REST plugin on :8000 for its health check, multicast scouting off.
 # mpc:    `dgp serve mpc`, a zenoh client of the router; healthy once its liveliness token
 #         dgp/v1/alive/mpc/<instance> is visible on the bus.
+# perception: `dgp serve perception` (camera + route -> embedding), same pattern; loads
+#         models/perception.safetensors if the image has it, else serves an untrained model.
 # eval:   `dgp eval` against the services above (route-mpc agent until perception and
 #         goal-flow land); results in ./results/ on the host. `docker compose up eval`.
 # (perception, goal-flow and gateway join here as their services land; they follow the mpc
@@ -79,6 +81,33 @@ services:
       timeout: 8s
       retries: 5
       start_period: 60s
+
+  perception:
+    <<: *dgp-image
+    command: ["dgp", "serve", "perception"]
+    restart: unless-stopped
+    depends_on:
+      router:
+        condition: service_healthy
+    environment:
+      DGP_PERCEPTION_ZENOH_CONNECT: tcp/router:7447
+      DGP_PERCEPTION_INSTANCE_ID: perception-1
+      DGP_PERCEPTION_METRICS_PORT: "9101"
+      DGP_PERCEPTION_METRICS_HOST: 0.0.0.0
+      DGP_PERCEPTION_LOG_LEVEL: INFO
+      # models/perception.safetensors (baked into the image) if present, else an untrained model
+      DGP_PERCEPTION_CHECKPOINT: ""
+      DGP_PERCEPTION_PRECISION: auto  # bf16 where the CPU has amx_bf16/avx512_bf16, else fp32
+      DGP_PERCEPTION_COMPILE: "1"
+      DGP_PERCEPTION_THREADS: "1"
+    healthcheck:
+      test:
+        - CMD-SHELL
+        - python -m services.runtime.liveliness perception --connect "$$DGP_PERCEPTION_ZENOH_CONNECT" --instance "$$DGP_PERCEPTION_INSTANCE_ID"
+      interval: 10s
+      timeout: 8s
+      retries: 5
+      start_period: 240s  # torch.compile of the model on first start
 
   eval:
     <<: *dgp-image

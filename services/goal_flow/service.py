@@ -242,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         epilog=(
             "environment (flags win):\n"
             f"  {p}CHECKPOINT      safetensors checkpoint (default models/goal_flow.safetensors if present,\n"
-            "                             else an UNTRAINED flow)\n"
+            "                                else an UNTRAINED flow)\n"
             f"  {p}NUM_GOALS       goals K per embedding (default 64)\n"
             f"  {p}TORCH_THREADS   torch intra-op threads (default 1)\n"
             f"  {p}SEED            sampling seed (default: nondeterministic)\n"

@@ -107,10 +107,14 @@ class Perceiver:
     runtime: PerceptionRuntime
     model_version: str
 
-    def decode(self, payload: bytes) -> codec.ObservationMessage:
-        """``codec.decode_observation`` plus the model's contract: the image must be the model's
-        ``H x W`` (``DecodeError`` otherwise)."""
-        msg = codec.decode_observation(payload)
+    def compute(self, msg: codec.ObservationMessage) -> np.ndarray:
+        """Embedding ``(embedding_dim,)`` float32 of one decoded observation: route waypoints
+        rotated into the ego's vehicle frame, then :meth:`PerceptionRuntime.embed_one`.
+
+        Raises ``DecodeError`` (reported with the observation's header) when the image is not the
+        model's ``H x W`` or the route is not finite."""
+        from services.perception.waypoints import waypoints_to_vehicle
+
         cfg = self.runtime.config
         h, w = msg.image_rgb.shape[:2]
         if (h, w) != (cfg.image_height_px, cfg.image_width_px):
@@ -118,13 +122,6 @@ class Perceiver:
                 f"Observation.camera.image: {w}x{h} px, the perception model expects "
                 f"{cfg.image_width_px}x{cfg.image_height_px} (WxH)"
             )
-        return msg
-
-    def compute(self, msg: codec.ObservationMessage) -> np.ndarray:
-        """Embedding ``(embedding_dim,)`` float32 of one decoded observation: route waypoints
-        rotated into the ego's vehicle frame, then :meth:`PerceptionRuntime.embed_one`."""
-        from services.perception.waypoints import waypoints_to_vehicle
-
         ego = msg.ego
         wp = np.asarray(msg.route.waypoints_xy_m, dtype=np.float64)
         if wp.ndim != 2 or wp.shape[-1] != 2 or not np.isfinite(wp).all():
@@ -162,7 +159,7 @@ def build_spec(perceiver: Perceiver) -> ServiceSpec:
         name=SERVICE,
         input=OBS,
         outputs=(EMBEDDING,),
-        decode=perceiver.decode,
+        decode=codec.decode_observation,
         compute=perceiver.compute,
         encode=perceiver.encode,
         warmup=perceiver.warmup,

@@ -1,0 +1,83 @@
+"""``dgp train perception`` on a tiny data set made with ``dgp collect``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clients.harness import collect
+from clients.harness.dataset import iter_samples, read_manifest
+from training import perception as tp
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("percdata")
+    rc = collect.main(["--town", "town01", "--episodes", "2", "--max-steps", "60", "--out", str(root)])
+    assert rc == 0
+    return root
+
+
+def test_make_batch_builds_the_vae_batch_in_the_vehicle_frame(dataset: Path):
+    manifest = read_manifest(dataset)
+    cameras = {e["name"]: e["camera"] for e in manifest["episodes"]}
+    samples = [s for _, s in zip(range(3), iter_samples(dataset, horizon=1, history=1), strict=False)]
+    batch = tp.make_batch(samples, cameras, (36, 64))
+    assert batch["image"].shape == (3, 3, 144, 256) and batch["image"].dtype == torch.float32
+    assert float(batch["image"].min()) >= 0.0 and float(batch["image"].max()) <= 1.0
+    assert batch["next_image"].shape == (3, 3, 36, 64)
+    assert len(batch["camera"]) == 3
+    s = samples[1]
+    x, y, _, yaw = s.ego_state
+    d = s.waypoints_xy_m[-1] - np.array([x, y])
+    expected = [np.cos(yaw) * d[0] + np.sin(yaw) * d[1], -np.sin(yaw) * d[0] + np.cos(yaw) * d[1]]
+    np.testing.assert_allclose(batch["waypoints_vehicle"][1, -1].numpy(), expected, atol=1e-3)
+    # the route lies ahead of the vehicle: positive forward coordinate
+    assert float(batch["waypoints_vehicle"][:, -1, 0].min()) > 10.0
+    assert batch["next_speed_mps"][1] == pytest.approx(s.next_speed_mps)
+    assert batch["next_steer"][1] == pytest.approx(float(s.next_expert_control[2]))
+
+
+def test_tiny_run_lowers_the_loss_and_writes_a_loadable_checkpoint(dataset: Path, tmp_path: Path):
+    out = tmp_path / "perception.safetensors"
+    argv = ["--data", str(dataset), "--out", str(out), "--steps", "4", "--batch-size", "4"]
+    argv += ["--lr", "3e-4", "--shuffle-buffer", "16", "--checkpoint-every", "2", "--eval-max-samples", "8"]
+    argv += ["--recon-examples", "3", "--quiet"]
+    assert tp.main(argv) == 0
+    paths = tp.output_paths(out)
+    for key in ("checkpoint", "args", "metrics", "recon", "state"):
+        assert paths[key].is_file(), key
+    metrics = json.loads(paths["metrics"].read_text())
+    before, after = metrics["probe_initial"], metrics["probe_final"]
+    assert after["loss"] < before["loss"] and after["recon"] < before["recon"], (before, after)
+    assert metrics["held_out_samples"] == 8 and len(metrics["held_out_episodes"]) == 1
+    for key in ("speed_mae_mps", "speed_mae_repeat_mps", "steer_mae", "steer_mae_repeat", "recon_mse"):
+        assert np.isfinite(metrics[key]) and metrics[key] >= 0.0, key
+    assert json.loads(paths["args"].read_text())["steps"] == 4
+
+    from PIL import Image
+
+    with Image.open(paths["recon"]) as png:
+        assert png.size == (3 * 64 + 2 * 2, 3 * 36 + 2 * 2)
+
+    from services.perception.inference import PerceptionRuntime
+
+    runtime = PerceptionRuntime.from_checkpoint(out, precision="fp32", compile=False)
+    assert runtime.model_version == metrics["model_version"]
+    sample = next(iter_samples(dataset, horizon=1, history=1))
+    cam = read_manifest(dataset)["episodes"][0]["camera"]
+    m = runtime.embed_one(sample.image, [cam], np.array([[2.0 * k, 0.0] for k in range(20)]))
+    assert m.shape == (256,) and np.isfinite(m).all()
+
+    # resume: continue from the saved state for two more steps
+    assert tp.main([*argv[:5], "6", *argv[6:], "--resume"]) == 0
+    assert json.loads(paths["metrics"].read_text())["steps"] == 6
+    assert torch.load(paths["state"], weights_only=True)["step"] == 6
+
+
+def test_rejects_a_missing_data_folder(tmp_path: Path):
+    assert tp.main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path / "p.safetensors")]) == 1

@@ -1,0 +1,741 @@
+r"""``dgp train goal-flow``: maximum-likelihood training of the conditional goal flow (DESIGN.md §1.2).
+
+One readable file, CleanRL style: the arguments are the :class:`Args` dataclass (argparse
+flags of the same names), saved as JSON beside the checkpoint.
+
+**Data.** Expert demonstrations written by ``dgp collect`` (:mod:`clients.harness.dataset`),
+split into training and held-out sets **by episode** (:func:`split_episodes`). For step ``t``
+the target is the expert's state ``horizon`` steps later, expressed in the Frenet frame of the
+route the agent saw at ``t``:
+
+.. math::
+    x_{goal} = \mathrm{states\_to\_frenet}(\mathrm{CubicSplinePath}(w_t), s_{t+H})
+             = [s_m, d_m, speed_mps, dyaw_rad].
+
+**Context** ``m`` (256-d), one of
+
+* ``--context perception`` (DGP's context): the frozen perception encoder's embedding,
+  ``PerceptionNet.load(--perception)(image_t, camera, waypoints_t in the vehicle frame)``;
+  computed once per frame (``torch.inference_mode``). Needs a data set with images.
+* ``--context state`` — a **stand-in, not DGP's context**, so that the flow can be trained and
+  evaluated before a perception checkpoint exists: non-visual features only, zero-padded to
+  256: ``speed/10``, ``target_speed/10``, the route waypoints in the vehicle frame ``/20 m``
+  (2P values), the route heading at each waypoint relative to the ego yaw (P), the route
+  curvature ``x10`` at 2 m steps ahead of the ego's projection (20), and the ego's Frenet
+  offset ``d/2`` and heading error ``dyaw`` (2). It sees no obstacles or traffic.
+
+**Objective.** Minimise the negative log-likelihood
+:math:`-\frac1B\sum_b \log p_\theta(x_{goal,b} \mid m_b)` (nats, original units, see
+:mod:`services.goal_flow.model`) with Adam; the goal normaliser is fitted on the *training* goals
+before the first step. A **single-mode baseline** — an MLP ``m -> x_goal`` (normalised units,
+mean-squared error) with the same hidden sizes — is trained on the same minibatches for the same
+number of steps, so the two can be compared on the same held-out frames.
+
+**Held-out metrics** (``metrics.json``), for ``K = --num-goals`` samples per frame:
+
+* ``nll``: mean :math:`-\log p(x_{goal} \mid m)` over held-out frames (nats).
+* ``min_fde_at_k``: mean over frames of :math:`\min_k \lVert xy_k - xy_{goal} \rVert` [m], where
+  ``xy_k`` are the sampled Frenet goals placed on the frame's route (``frenet_to_states``) and
+  ``xy_goal`` the expert's position ``horizon`` steps ahead. ``min_ade_at_k`` is reported with the
+  same value: the flow predicts a single goal *state* (not a trajectory), so the average over the
+  trajectory's points degenerates to that one point — ADE = FDE here by definition.
+* ``fde_at_1``: the same error for one sample (the first of the ``K``).
+* ``junction_coverage``: among frames **near a junction** (the route ahead, from the ego's
+  projection to ``--junction-lookahead-m`` further, has ``max |curvature| >
+  --junction-curvature`` 1/m — an approximation: the data set has no junction labels), the share
+  where at least one of the ``K`` samples lies within ``--coverage-radius-m`` of the expert's
+  goal. ``coverage`` is the same over all held-out frames.
+* ``baseline_fde``: the baseline MLP's error [m] on the same frames (its one prediction), and
+  ``baseline_junction_coverage`` (its one prediction within the radius).
+
+Outputs (paths from ``--out``, default ``models/goal_flow.safetensors``): the checkpoint (with
+metadata ``horizon_steps``, ``context`` and ``perception_model_version`` added), ``<stem>.args.json``,
+``<stem>.metrics.json``, ``<stem>.junction.png`` (samples over a top-down view of the route at
+the held-out frame with the largest route curvature) and ``<stem>.train.pt`` (resumable training
+state: weights, optimiser, step; ``--resume``; read with ``weights_only=True``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Args",
+    "GoalData",
+    "STATE_CONTEXT_FEATURES",
+    "parse_args",
+    "output_paths",
+    "state_context",
+    "load_goal_data",
+    "evaluate",
+    "train",
+    "main",
+]
+
+CONTEXT_DIM = 256
+STATE_CONTEXT_FEATURES = "speed,target_speed,waypoints_vehicle,route_heading,curvature_ahead,frenet_d_dyaw"
+"""What the ``--context state`` stand-in vector holds (in this order, then zeros)."""
+_CURVATURE_STEPS = 20
+_CURVATURE_SPACING_M = 2.0
+
+
+@dataclass
+class Args:
+    """Arguments of ``dgp train goal-flow`` (each is a ``--flag`` of the same name, ``_`` -> ``-``)."""
+
+    data: str = "data/town01"
+    """data set folder written by ``dgp collect``"""
+    out: str = "models/goal_flow.safetensors"
+    """checkpoint path; args, metrics, figure and training state are written beside it"""
+    context: str = "perception"
+    """``perception`` (DGP's context, needs --perception) or ``state`` (non-visual stand-in)"""
+    perception: str = ""
+    """perception checkpoint (.safetensors) whose frozen embedding is the context"""
+    finetune_perception: bool = False
+    """fine-tune the perception encoder jointly (not implemented)"""
+    horizon: int = 40
+    """goal = expert state this many 0.05 s steps ahead"""
+    stride: int = 1
+    """use every stride-th frame"""
+    holdout_fraction: float = 0.2
+    """share of episodes held out"""
+    split_seed: int = 0
+    """seed of the episode split"""
+    steps: int = 5000
+    """optimiser steps"""
+    batch_size: int = 256
+    """minibatch size"""
+    lr: float = 1e-3
+    """Adam learning rate (cosine-decayed to lr/10)"""
+    weight_decay: float = 0.0
+    """Adam weight decay"""
+    grad_clip: float = 5.0
+    """gradient-norm clip"""
+    flow: str = "maf"
+    """``maf`` or ``nsf``"""
+    transforms: int = 3
+    """autoregressive transforms"""
+    hidden: str = "128,128"
+    """hidden sizes of each transform's hyper-network (and of the baseline MLP)"""
+    context_encoder: str = "128"
+    """hidden sizes of the context encoder MLP ("" = none)"""
+    num_goals: int = 64
+    """K samples per held-out frame"""
+    junction_curvature: float = 0.05
+    """|curvature| [1/m] above which the route ahead counts as a junction turn"""
+    junction_lookahead_m: float = 20.0
+    """how far ahead of the ego's projection the curvature is checked [m]"""
+    coverage_radius_m: float = 2.0
+    """a sample covers the expert's goal within this distance [m]"""
+    eval_every: int = 500
+    """held-out NLL every this many steps (0 = only at the end)"""
+    eval_max: int = 2000
+    """at most this many held-out frames for the sampling metrics"""
+    checkpoint_every: int = 1000
+    """save the training state every this many steps"""
+    resume: bool = False
+    """continue from <stem>.train.pt"""
+    seed: int = 0
+    """torch / numpy seed"""
+    threads: int = 0
+    """torch intra-op threads (0 = torch's default)"""
+    device: str = "cpu"
+    """torch device for training"""
+    figure: bool = True
+    """write the junction figure"""
+    quiet: bool = False
+    """no progress bar"""
+
+
+def _hidden(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(",") if v.strip())
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """:class:`Args` from the command line (one flag per field, help from the field docs)."""
+    parser = argparse.ArgumentParser(
+        prog="dgp train goal-flow",
+        description="Maximum-likelihood training of the conditional goal flow on expert demonstrations.",
+    )
+    docs = _field_docs()
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(
+                flag, action=argparse.BooleanOptionalAction, default=f.default, help=docs.get(f.name)
+            )
+        else:
+            kind = {"int": int, "float": float, "str": str}[str(f.type)]
+            parser.add_argument(flag, type=kind, default=f.default, help=docs.get(f.name))
+    args = Args(**vars(parser.parse_args(argv)))
+    if args.context not in ("perception", "state"):
+        parser.error(f"--context must be perception or state, got {args.context!r}")
+    if args.context == "perception" and not args.perception:
+        parser.error(
+            "--context perception needs --perception CHECKPOINT (a trained perception model); "
+            "to train before perception exists use the non-visual stand-in --context state"
+        )
+    if args.horizon < 1 or args.stride < 1 or args.steps < 0 or args.batch_size < 1 or args.num_goals < 1:
+        parser.error("horizon, stride, batch-size and num-goals must be >= 1, steps >= 0")
+    return args
+
+
+def _field_docs() -> dict[str, str]:
+    """The string under each field of :class:`Args` (read from the source, for ``--help``)."""
+    import ast
+    import inspect
+
+    try:
+        tree = ast.parse(inspect.getsource(Args))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+        ):
+            docs[node.target.id] = str(nxt.value.value).replace("%", "%%")  # type: ignore[union-attr]
+    return docs
+
+
+def output_paths(out: str | Path) -> dict[str, Path]:
+    """``checkpoint``, ``args``, ``metrics``, ``figure`` and ``state`` paths for ``--out``."""
+    ckpt = Path(out)
+    stem = ckpt.with_suffix("") if ckpt.suffix == ".safetensors" else ckpt
+    return {
+        "checkpoint": ckpt,
+        "args": Path(f"{stem}.args.json"),
+        "metrics": Path(f"{stem}.metrics.json"),
+        "figure": Path(f"{stem}.junction.png"),
+        "state": Path(f"{stem}.train.pt"),
+    }
+
+
+# ----------------------------------------------------------------------------- data
+
+
+@dataclass
+class GoalData:
+    """Frames of one split as arrays.
+
+    Attributes:
+        goals: ``(N, 4)`` expert goals ``[s_m, d_m, speed_mps, dyaw_rad]`` on the route at ``t``.
+        goal_xy: ``(N, 2)`` the expert's world position ``horizon`` steps ahead [m].
+        context: ``(N, 256)`` float32 contexts m.
+        waypoints: ``(N, P, 2)`` the route at ``t`` (world frame) [m].
+        ego: ``(N, 4)`` ego states at ``t``.
+        junction: ``(N,)`` bool, route curvature ahead above the threshold.
+        max_curvature: ``(N,)`` the max |curvature| ahead [1/m].
+        frames: ``[(episode, t)]``.
+    """
+
+    goals: np.ndarray
+    goal_xy: np.ndarray
+    context: np.ndarray
+    waypoints: np.ndarray
+    ego: np.ndarray
+    junction: np.ndarray
+    max_curvature: np.ndarray
+    frames: list[tuple[str, int]]
+
+    def __len__(self) -> int:
+        return int(self.goals.shape[0])
+
+
+def state_context(
+    ego: np.ndarray, waypoints: np.ndarray, target_speed_mps: float, path: Any, ego_frenet: np.ndarray
+) -> np.ndarray:
+    """The ``--context state`` stand-in vector ``(256,)`` float32 (see the module docstring).
+
+    Args:
+        ego: ``[x_m, y_m, speed_mps, yaw_rad]``.
+        waypoints: ``(P, 2)`` world-frame route points.
+        target_speed_mps: the route's speed [m/s].
+        path: ``CubicSplinePath`` through ``waypoints``.
+        ego_frenet: the ego's ``[s_m, d_m, speed_mps, dyaw_rad]`` on ``path``.
+    """
+    x, y, v, yaw = (float(a) for a in ego)
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = np.asarray(waypoints, dtype=np.float64) - [x, y]
+    local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    s_wp, _ = path.to_frenet(np.asarray(waypoints, dtype=np.float64))
+    rel_heading = np.angle(np.exp(1j * (path.heading(s_wp) - yaw)))
+    s_ahead = ego_frenet[0] + _CURVATURE_SPACING_M * np.arange(_CURVATURE_STEPS)
+    curvature = path.curvature(s_ahead)
+    parts = [
+        [v / 10.0, target_speed_mps / 10.0],
+        (local / 20.0).ravel(),
+        rel_heading,
+        10.0 * curvature,
+        [ego_frenet[1] / 2.0, ego_frenet[3]],
+    ]
+    vec = np.concatenate([np.asarray(p, dtype=np.float64).ravel() for p in parts])
+    if vec.size > CONTEXT_DIM:
+        raise ValueError(f"state context has {vec.size} features, more than {CONTEXT_DIM}")
+    out = np.zeros(CONTEXT_DIM, dtype=np.float32)
+    out[: vec.size] = vec
+    return out
+
+
+def load_goal_data(
+    args: Args, episodes: list[str], perception: Any | None = None, progress: bool = True
+) -> GoalData:
+    """Read the frames of ``episodes``: Frenet goals, contexts, junction flags (module docstring)."""
+    from tqdm import tqdm
+
+    from clients.harness.dataset import iter_samples, read_manifest
+    from services.core.frenet import states_to_frenet
+    from services.core.spline import CubicSplinePath
+
+    manifest = read_manifest(args.data)
+    cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
+    images = args.context == "perception"
+    rows: dict[str, list[Any]] = {k: [] for k in ("goals", "xy", "ctx", "wp", "ego", "kmax", "frames")}
+    pending: list[tuple[np.ndarray, np.ndarray, str]] = []  # (image, waypoints_vehicle, episode)
+
+    def flush() -> None:
+        if pending:
+            rows["ctx"].extend(_embed(perception, pending, cameras))
+            pending.clear()
+
+    samples = iter_samples(args.data, episodes, horizon=args.horizon, images=images, stride=args.stride)
+    for sample in tqdm(samples, desc="frames", unit="fr", disable=not progress, leave=False):
+        wp = np.asarray(sample.waypoints_xy_m, dtype=np.float64)
+        path = CubicSplinePath(wp)
+        goal = states_to_frenet(path, np.asarray(sample.goal_state, dtype=np.float64))
+        ego_f = states_to_frenet(path, np.asarray(sample.ego_state, dtype=np.float64))
+        if not (np.all(np.isfinite(goal)) and np.all(np.isfinite(ego_f))):
+            continue
+        s_check = ego_f[0] + np.linspace(0.0, args.junction_lookahead_m, 41)
+        rows["kmax"].append(float(np.max(np.abs(path.curvature(s_check)))))
+        rows["goals"].append(goal)
+        rows["xy"].append(np.asarray(sample.goal_state[:2], dtype=np.float64))
+        rows["wp"].append(wp)
+        rows["ego"].append(np.asarray(sample.ego_state, dtype=np.float64))
+        rows["frames"].append((sample.episode, sample.t))
+        if images:
+            if sample.image is None:
+                raise ValueError(
+                    f"{args.data}: episode {sample.episode} has no images; --context perception needs a "
+                    "data set collected with images (or use the stand-in --context state)"
+                )
+            from services.perception.waypoints import waypoints_to_vehicle
+
+            local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
+            pending.append((sample.image, local.astype(np.float32), sample.episode))
+            if len(pending) >= 32:
+                flush()
+        else:
+            rows["ctx"].append(state_context(sample.ego_state, wp, sample.target_speed_mps, path, ego_f))
+    flush()
+    if not rows["goals"]:
+        raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
+    kmax = np.asarray(rows["kmax"])
+    return GoalData(
+        goals=np.stack(rows["goals"]),
+        goal_xy=np.stack(rows["xy"]),
+        context=np.stack(rows["ctx"]).astype(np.float32),
+        waypoints=np.stack(rows["wp"]),
+        ego=np.stack(rows["ego"]),
+        junction=kmax > args.junction_curvature,
+        max_curvature=kmax,
+        frames=rows["frames"],
+    )
+
+
+def _embed(
+    net: Any, batch: list[tuple[np.ndarray, np.ndarray, str]], cameras: dict[str, Any]
+) -> list[np.ndarray]:
+    """Frozen perception embeddings of ``(image HxWx3 uint8, waypoints_vehicle, episode)`` frames."""
+    import torch
+
+    by_episode: dict[str, list[int]] = {}
+    for i, (_, _, ep) in enumerate(batch):
+        by_episode.setdefault(ep, []).append(i)
+    result: dict[int, np.ndarray] = {}
+    for ep, idx in by_episode.items():
+        camera = cameras.get(ep)
+        if camera is None:
+            raise ValueError(f"episode {ep}: no camera in the manifest")
+        image = torch.from_numpy(np.stack([batch[i][0] for i in idx])).permute(0, 3, 1, 2).contiguous()
+        route = torch.from_numpy(np.stack([batch[i][1] for i in idx]))
+        with torch.inference_mode():
+            m = net(image, camera, route).float().cpu().numpy()
+        for j, i in enumerate(idx):
+            result[i] = m[j]
+    return [result[i] for i in range(len(batch))]
+
+
+# ------------------------------------------------------------------------ models
+
+
+def _baseline(hidden: tuple[int, ...], context_dim: int = CONTEXT_DIM, goal_dim: int = 4) -> Any:
+    """The single-mode baseline: MLP ``m -> normalised goal``."""
+    from torch import nn
+
+    layers: list[nn.Module] = []
+    width = context_dim
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, goal_dim))
+    return nn.Sequential(*layers)
+
+
+def _lr_at(args: Args, step: int) -> float:
+    """Cosine decay from ``lr`` to ``lr / 10`` over ``steps``."""
+    if args.steps <= 0:
+        return args.lr
+    frac = min(step / args.steps, 1.0)
+    return args.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
+def _mean_nll(flow: Any, data: GoalData, batch: int = 4096) -> float:
+    """Mean ``-log p(goal | m)`` over ``data`` (nats)."""
+    import torch
+
+    total = 0.0
+    with torch.no_grad():
+        for i in range(0, len(data), batch):
+            g = torch.as_tensor(data.goals[i : i + batch], dtype=torch.float32)
+            c = torch.as_tensor(data.context[i : i + batch], dtype=torch.float32)
+            total += float(-flow.log_prob(g, c).sum())
+    return total / max(len(data), 1)
+
+
+def evaluate(
+    flow: Any, baseline: Any, data: GoalData, args: Args, seed: int = 0
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Held-out metrics (module docstring) and, for the figure, the frame with the largest curvature.
+
+    Returns ``(metrics, figure_data)``.
+    """
+    import torch
+
+    from services.core.frenet import frenet_to_states
+    from services.core.spline import CubicSplinePath
+
+    flow.eval()
+    baseline.eval()
+    rng = np.random.default_rng(seed)
+    n = len(data)
+    idx = np.arange(n) if n <= args.eval_max else np.sort(rng.choice(n, args.eval_max, replace=False))
+    gen = torch.Generator().manual_seed(seed)
+    min_fde, fde1, covered, base_fde, base_cov = [], [], [], [], []
+    best = int(idx[np.argmax(data.max_curvature[idx])])
+    figure: dict[str, Any] = {}
+    with torch.no_grad():
+        ctx = torch.as_tensor(data.context[idx], dtype=torch.float32)
+        base_u = baseline(ctx)
+        base_goals = flow.normaliser.inverse(base_u).double().numpy()
+    for j, i in enumerate(idx):
+        path = CubicSplinePath(data.waypoints[i])
+        goals, log_prob = flow.sample(torch.as_tensor(data.context[i]), args.num_goals, gen)
+        xy = frenet_to_states(path, goals.double().numpy())[:, :2]
+        dist = np.linalg.norm(xy - data.goal_xy[i], axis=1)
+        min_fde.append(float(dist.min()))
+        fde1.append(float(dist[0]))
+        covered.append(bool(dist.min() <= args.coverage_radius_m))
+        b_xy = frenet_to_states(path, base_goals[j])[:2]
+        b_dist = float(np.linalg.norm(b_xy - data.goal_xy[i]))
+        base_fde.append(b_dist)
+        base_cov.append(b_dist <= args.coverage_radius_m)
+        if i == best:
+            figure = {
+                "path": path,
+                "waypoints": data.waypoints[i],
+                "ego": data.ego[i],
+                "samples_xy": xy,
+                "log_prob": log_prob.double().numpy(),
+                "goal_xy": data.goal_xy[i],
+                "baseline_xy": b_xy,
+                "frame": data.frames[i],
+                "max_curvature": float(data.max_curvature[i]),
+                "junction": bool(data.junction[i]),
+            }
+    junction = data.junction[idx]
+    cov = np.asarray(covered)
+    bcov = np.asarray(base_cov)
+    metrics = {
+        "frames": int(n),
+        "frames_sampled": int(idx.size),
+        "junction_frames": int(junction.sum()),
+        "nll": _mean_nll(flow, data),
+        "min_ade_at_k": float(np.mean(min_fde)),
+        "min_fde_at_k": float(np.mean(min_fde)),
+        "fde_at_1": float(np.mean(fde1)),
+        "coverage": float(cov.mean()),
+        "junction_coverage": float(cov[junction].mean()) if junction.any() else None,
+        "baseline_fde": float(np.mean(base_fde)),
+        "baseline_coverage": float(bcov.mean()),
+        "baseline_junction_coverage": float(bcov[junction].mean()) if junction.any() else None,
+        "k": int(args.num_goals),
+        "coverage_radius_m": float(args.coverage_radius_m),
+    }
+    return metrics, figure
+
+
+def _figure(path: Path, fig_data: dict[str, Any], args: Args) -> None:
+    """Samples over a top-down view of the route at one frame (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    route = fig_data["path"]
+    s = np.linspace(-5.0, route.length_m + 10.0, 200)
+    centre = route.position(s)
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    ax.plot(centre[:, 0], centre[:, 1], "-", color="0.6", lw=1, label="route centre line")
+    wp = fig_data["waypoints"]
+    ax.plot(wp[:, 0], wp[:, 1], ".", color="0.4", ms=3)
+    sc = ax.scatter(
+        fig_data["samples_xy"][:, 0],
+        fig_data["samples_xy"][:, 1],
+        c=fig_data["log_prob"],
+        s=12,
+        cmap="viridis",
+        label=f"{args.num_goals} flow samples",
+    )
+    fig.colorbar(sc, ax=ax, label="log p(goal | m)")
+    ego = fig_data["ego"]
+    ax.plot(ego[0], ego[1], "ks", ms=7, label="ego at t")
+    ax.arrow(ego[0], ego[1], 3 * math.cos(ego[3]), 3 * math.sin(ego[3]), color="k", width=0.15)
+    ax.plot(*fig_data["goal_xy"], "r*", ms=14, label=f"expert goal (t + {args.horizon} steps)")
+    ax.plot(*fig_data["baseline_xy"], "bx", ms=10, mew=2, label="single-mode baseline")
+    ax.add_patch(plt.Circle(fig_data["goal_xy"], args.coverage_radius_m, color="r", fill=False, ls="--"))
+    ep, t = fig_data["frame"]
+    kind = "junction" if fig_data["junction"] else "no junction in held-out set; max curvature"
+    ax.set_title(f"{ep} t={t}: {kind}, max |kappa| {fig_data['max_curvature']:.3f} 1/m", fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _add_metadata(path: Path, extra: dict[str, str]) -> None:
+    """Rewrite a safetensors file with ``extra`` metadata keys (tensors and hash unchanged)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata() or {})
+    tensors = load_file(str(path))
+    tmp = path.with_name(path.name + ".meta.tmp")
+    save_file(tensors, str(tmp), metadata={**meta, **extra})
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------- train
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Run the whole job (module docstring); returns the metrics written to ``metrics.json``."""
+    import torch
+    from tqdm import tqdm
+
+    from clients.harness.dataset import read_manifest, split_episodes
+    from services.goal_flow.model import GoalFlow, GoalFlowConfig
+
+    if args.finetune_perception:
+        raise NotImplementedError(
+            "--finetune-perception (joint fine-tuning of the perception encoder with the flow) is not "
+            "implemented yet; train with the frozen encoder (the default)"
+        )
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    paths = output_paths(args.out)
+    progress = not args.quiet
+    t0 = time.monotonic()
+
+    perception, perception_version = None, ""
+    if args.context == "perception":
+        from services.perception.model import PerceptionNet
+
+        perception = PerceptionNet.load(args.perception).eval()
+        version = perception.model_version
+        perception_version = str(version() if callable(version) else version)
+        for p in perception.parameters():
+            p.requires_grad_(False)
+
+    manifest = read_manifest(args.data)
+    train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
+    if not held_eps:
+        raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
+    train_data = load_goal_data(args, train_eps, perception, progress)
+    held_data = load_goal_data(args, held_eps, perception, progress)
+    if len(train_data) < 2:
+        raise ValueError(f"only {len(train_data)} training frames")
+
+    config = GoalFlowConfig(
+        context_dim=CONTEXT_DIM,
+        flow=args.flow,
+        transforms=args.transforms,
+        hidden_features=_hidden(args.hidden),
+        context_encoder=_hidden(args.context_encoder),
+    )
+    flow = GoalFlow(config)
+    flow.fit_normaliser(train_data.goals)
+    baseline = _baseline(_hidden(args.hidden))
+    device = torch.device(args.device)
+    flow.to(device)
+    baseline.to(device)
+    opt = torch.optim.Adam(flow.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    opt_base = torch.optim.Adam(baseline.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    step = 0
+    history: list[dict[str, float]] = []
+    if args.resume:
+        if not paths["state"].exists():
+            raise FileNotFoundError(f"--resume: no training state at {paths['state']}")
+        state = torch.load(paths["state"], map_location=device, weights_only=True)
+        flow.load_state_dict(state["flow"])
+        baseline.load_state_dict(state["baseline"])
+        opt.load_state_dict(state["opt"])
+        opt_base.load_state_dict(state["opt_base"])
+        step = int(state["step"])
+        history = json.loads(state["history"])
+        torch.set_rng_state(state["rng"])
+
+    goals_t = torch.as_tensor(train_data.goals, dtype=torch.float32, device=device)
+    ctx_t = torch.as_tensor(train_data.context, dtype=torch.float32, device=device)
+    initial_train_nll = _mean_nll(flow.cpu(), train_data) if step == 0 else None
+    flow.to(device)
+
+    def save_state() -> None:
+        paths["state"].parent.mkdir(parents=True, exist_ok=True)
+        tmp = paths["state"].with_name(paths["state"].name + ".tmp")
+        torch.save(
+            {
+                "flow": flow.state_dict(),
+                "baseline": baseline.state_dict(),
+                "opt": opt.state_dict(),
+                "opt_base": opt_base.state_dict(),
+                "step": step,
+                "history": json.dumps(history),
+                "rng": torch.get_rng_state(),
+            },
+            tmp,
+        )
+        os.replace(tmp, paths["state"])
+
+    bar = tqdm(total=args.steps, initial=step, desc="goal-flow", unit="step", disable=not progress)
+    n = goals_t.shape[0]
+    while step < args.steps:
+        flow.train()
+        baseline.train()
+        batch = torch.randint(0, n, (min(args.batch_size, n),), device=device)
+        g, c = goals_t[batch], ctx_t[batch]
+        for group in (*opt.param_groups, *opt_base.param_groups):
+            group["lr"] = _lr_at(args, step)
+        loss = -flow.log_prob(g, c).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(flow.parameters(), args.grad_clip)
+        opt.step()
+        base_loss = (baseline(c) - flow.normaliser(g)).square().mean()
+        opt_base.zero_grad(set_to_none=True)
+        base_loss.backward()
+        torch.nn.utils.clip_grad_norm_(baseline.parameters(), args.grad_clip)
+        opt_base.step()
+        step += 1
+        bar.update(1)
+        if step % 25 == 0:
+            bar.set_postfix(nll=f"{float(loss.detach()):.3f}", base_mse=f"{float(base_loss.detach()):.3f}")
+        if args.eval_every > 0 and step % args.eval_every == 0 and step < args.steps:
+            flow.eval()
+            entry = {
+                "step": step,
+                "train_nll_batch": float(loss.detach()),
+                "held_out_nll": _mean_nll(flow.cpu(), held_data),
+            }
+            flow.to(device)
+            history.append(entry)
+            bar.write(f"step {step}: held-out NLL {entry['held_out_nll']:.3f}")
+        if args.checkpoint_every > 0 and step % args.checkpoint_every == 0:
+            save_state()
+    bar.close()
+    save_state()
+
+    flow.cpu().eval()
+    baseline.cpu().eval()
+    version = flow.save(paths["checkpoint"])
+    _add_metadata(
+        paths["checkpoint"],
+        {
+            "horizon_steps": str(args.horizon),
+            "dt_s": "0.05",
+            "context": args.context,
+            "perception_model_version": perception_version,
+        },
+    )
+    metrics, fig_data = evaluate(flow, baseline, held_data, args, seed=args.seed)
+    metrics = {
+        "model_version": version,
+        "context": args.context,
+        "context_is_stand_in": args.context == "state",
+        "perception_model_version": perception_version,
+        "horizon_steps": args.horizon,
+        "steps": step,
+        "train_episodes": train_eps,
+        "held_out_episodes": held_eps,
+        "train_frames": len(train_data),
+        "train_nll_initial": initial_train_nll,
+        "train_nll_final": _mean_nll(flow, train_data),
+        "held_out": metrics,
+        "history": history,
+        "wall_s": time.monotonic() - t0,
+    }
+    _write_json(paths["args"], dataclasses.asdict(args))
+    _write_json(paths["metrics"], metrics)
+    if args.figure and fig_data:
+        _figure(paths["figure"], fig_data, args)
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``dgp train goal-flow``; returns the exit status."""
+    args = parse_args(argv)
+    try:
+        metrics = train(args)
+    except (ValueError, FileNotFoundError, NotImplementedError) as exc:
+        print(f"dgp train goal-flow: {exc}", file=sys.stderr)
+        return 2
+    h = metrics["held_out"]
+    print(
+        f"goal-flow {metrics['model_version']} ({metrics['context']} context): held-out NLL {h['nll']:.3f}, "
+        f"minFDE@{h['k']} {h['min_fde_at_k']:.2f} m, FDE@1 {h['fde_at_1']:.2f} m, "
+        f"baseline FDE {h['baseline_fde']:.2f} m, junction coverage {h['junction_coverage']} "
+        f"({h['junction_frames']} junction frames) -> {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
