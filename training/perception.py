@@ -231,7 +231,7 @@ def train(args: Args) -> dict[str, Any]:
     import torch
 
     from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.model import PerceptionConfig, PerceptionNet
+    from services.perception.model import VAE_BATCH_KEYS, PerceptionConfig, PerceptionNet
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -251,7 +251,12 @@ def train(args: Args) -> dict[str, Any]:
     if args.resume and paths["state"].exists():
         state = torch.load(paths["state"], map_location="cpu", weights_only=True)
         config = PerceptionConfig.from_dict(json.loads(state["config"]))
+        print(
+            f"dgp train perception: resuming {paths['state']} at step {int(state['step'])}", file=sys.stderr
+        )
     else:
+        if args.resume:
+            print(f"dgp train perception: no {paths['state']}; starting from scratch", file=sys.stderr)
         config = PerceptionConfig(**overrides)
     torch.manual_seed(args.seed)
     model = PerceptionNet(config, load_pretrained=state is None)
@@ -268,7 +273,7 @@ def train(args: Args) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(args.seed + start_step)
     batches = _training_batches(args, train_eps, rng)
     decoder_hw = (config.decoder_height_px, config.decoder_width_px)
-    keys = ("image", "camera", "waypoints_vehicle", "next_image", "next_speed_mps", "next_steer")
+    keys = VAE_BATCH_KEYS
     probe = make_batch(next(batches), cameras, decoder_hw)
     probe = {k: probe[k] for k in keys}
     probe_initial = _probe_loss(model, probe, args.seed)
@@ -369,8 +374,9 @@ def _save_state(path: Path, model: Any, opt: Any, config: Any, step: int, losses
 def evaluate(
     model: Any, args: Args, episodes: list[str], cameras: dict[str, dict], recon_png: Path | None = None
 ) -> dict[str, Any]:
-    """Held-out metrics (see the module docstring) over ``episodes``, in batches of
-    ``args.batch_size``; writes the reconstruction grid to ``recon_png`` if given."""
+    """Held-out metrics (see the module docstring) over ``episodes`` (at most
+    ``args.eval_max_samples``), in batches of ``args.batch_size``; writes the reconstruction grid
+    (examples spread over the evaluated samples) to ``recon_png`` if given."""
     import torch
 
     from clients.harness.dataset import iter_samples
@@ -396,12 +402,13 @@ def evaluate(
         sums["recon"] += float((out.image.float() - target).square().mean(dim=(1, 2, 3)).sum())
         sums["recon_repeat"] += float((batch["image_small"] - target).square().mean(dim=(1, 2, 3)).sum())
         for i in range(len(pending)):
-            if len(examples) < args.recon_examples:
+            if len(examples) < args.recon_examples and (n + i) % spacing == 0:
                 examples.append((batch["image_small"][i], target[i], out.image[i].float()))
         n += len(pending)
         pending.clear()
 
     limit = args.eval_max_samples if args.eval_max_samples > 0 else None
+    spacing = max(1, (limit or 600) // max(1, args.recon_examples))  # spread the PNG's examples
     for s in iter_samples(args.data, episodes, horizon=1, history=1, stride=args.stride):
         pending.append(s)
         if len(pending) == args.batch_size:

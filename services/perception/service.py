@@ -97,7 +97,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
 
 @dataclass
 class Perceiver:
-    """Decode, check and embed observations with one runtime (shared by every vehicle; stateless).
+    """Check and embed decoded observations with one runtime (shared by every vehicle; stateless).
 
     Args:
         runtime: the prepared model.
@@ -127,7 +127,8 @@ class Perceiver:
         if wp.ndim != 2 or wp.shape[-1] != 2 or not np.isfinite(wp).all():
             raise codec.DecodeError("Observation.route: waypoints must be finite (P, 2) values")
         local = waypoints_to_vehicle(wp, np.array([ego.x_m, ego.y_m]), ego.yaw_rad).float().numpy()
-        m = self.runtime.embed_one(msg.image_rgb, msg.camera, local)
+        image = np.array(msg.image_rgb)  # the decoded RGB8 view is read-only; torch wants writable
+        m = self.runtime.embed_one(image, msg.camera, local)
         if not np.isfinite(m).all():
             raise ValueError("perception produced a non-finite embedding")
         return m
@@ -141,8 +142,17 @@ class Perceiver:
         }
 
     def warmup(self) -> None:
-        """Compile (if enabled) and run the model a few times on a synthetic default-camera frame."""
+        """Compile (if enabled) and run the model on synthetic default-camera frames: batched
+        (``runtime.warmup``), then twice through :meth:`compute`'s own path (an ``(H, W, 3)``
+        frame, so the compiled graphs are specialised for the input layout the service sees)."""
         seconds = self.runtime.warmup(iterations=3)
+        cfg = self.runtime.config
+        frame = np.random.default_rng(0).integers(
+            0, 256, (cfg.image_height_px, cfg.image_width_px, 3), np.uint8
+        )
+        route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
+        for _ in range(2):
+            self.runtime.embed_one(frame, self.runtime.default_camera(), route)
         info = self.runtime.describe()
         log.info(
             "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",

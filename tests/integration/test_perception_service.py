@@ -113,9 +113,21 @@ def test_bad_observation_yields_an_error_and_the_service_keeps_serving(perceptio
         )
         assert err.code == error_pb2.Error.CODE_INVALID_ARGUMENT and "not finite" in err.message
         assert err.service == "perception" and err.key_expr == OBS.key(vehicle)
+        # so is an observation without camera info
+        no_cam = observation(sim_obs, vehicle, 8)
+        no_cam.camera.ClearField("info")
+        err = publish_until(
+            zclient,
+            OBS.key(vehicle),
+            no_cam.SerializeToString(),
+            errors,
+            lambda e: "camera.info" in e.message,
+        )
+        assert err.code == error_pb2.Error.CODE_INVALID_ARGUMENT
         good = observation(sim_obs, vehicle, 7).SerializeToString()
         out = publish_until(zclient, OBS.key(vehicle), good, embeddings, lambda m: m.header.sequence == 7)
         assert np.isfinite(out.values).all()
+        assert perception_service[0].poll() is None
     finally:
         err_sub.undeclare()
         emb_sub.undeclare()
@@ -127,3 +139,42 @@ def test_rpc_answers_with_a_scene_embedding(perception_service, zclient, sim_obs
     assert len(replies) == 1 and replies[0].ok is not None
     out = codec.decode_embedding(replies[0].ok.payload.to_bytes())
     assert out.header.sequence == 9 and out.values.shape == (256,) and np.isfinite(out.values).all()
+
+
+def test_checkpointed_service_matches_local_inference_in_the_vehicle_frame(
+    router_endpoint, zclient, sim_obs, tmp_path
+):
+    import torch
+
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionConfig, PerceptionNet
+    from services.perception.waypoints import waypoints_to_vehicle
+
+    torch.manual_seed(3)
+    ckpt = tmp_path / "perception.safetensors"
+    version = PerceptionNet(PerceptionConfig()).save(ckpt)
+    log_path = tmp_path / "perception-ckpt.log"
+    env = {**ENV, "DGP_PERCEPTION_CHECKPOINT": str(ckpt)}
+    proc = start_service(
+        "perception", router_endpoint, log_path, instance=f"it-ckpt-{os.getpid()}", extra_env=env
+    )
+    try:
+        payload = observation(sim_obs, "it-perc-4", 12).SerializeToString()
+        replies = list(zclient.get(RPC("perception").key, payload=payload, timeout=30.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        out = codec.decode_embedding(replies[0].ok.payload.to_bytes())
+    finally:
+        stop_process(proc)
+    assert out.model_version == version and version in log_path.read_text()
+
+    local = PerceptionRuntime.from_checkpoint(ckpt, precision="fp32", compile=False)
+    ego = sim_obs.ego
+    wp_vehicle = waypoints_to_vehicle(
+        sim_obs.waypoints_xy_m, np.array([ego.x_m, ego.y_m]), ego.yaw_rad
+    ).numpy()
+    expected = local.embed_one(np.array(sim_obs.image), sim_obs.camera, wp_vehicle)
+    np.testing.assert_allclose(out.values, expected, rtol=1e-5, atol=1e-6)
+    # the world-frame route gives another embedding (an untrained net is only weakly sensitive to
+    # the route channel, so compare with the service-vs-local difference): the frame matters
+    world = local.embed_one(np.array(sim_obs.image), sim_obs.camera, sim_obs.waypoints_xy_m)
+    assert np.abs(world - expected).max() > 20.0 * max(np.abs(out.values - expected).max(), 1e-7)
