@@ -92,6 +92,8 @@ class Args:
     """JSON object of PerceptionConfig overrides, e.g. '{"kl_beta": 1e-3}'"""
     threads: int = 0
     """torch threads (0 = torch's default)"""
+    half: bool = True
+    """store the inference checkpoint's weights as float16 (half the size; loaded as float32)"""
     quiet: bool = False
     """no progress bar"""
 
@@ -315,7 +317,7 @@ def train(args: Args) -> dict[str, Any]:
         probe_final=probe_final,
         train_seconds_this_run=train_seconds,
     )
-    version = model.save(paths["checkpoint"])
+    version = model.save(paths["checkpoint"], half=args.half)
     metrics["model_version"] = version
     metrics["checkpoint"] = str(paths["checkpoint"])
     paths["metrics"].write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")

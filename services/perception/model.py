@@ -487,12 +487,15 @@ class PerceptionNet(nn.Module):
             return self._model_version
         return _version(self.config, _state_tensors(self))
 
-    def save(self, path: str | os.PathLike[str]) -> str:
-        """Write a float32 safetensors checkpoint atomically (config JSON and content hash in the
-        metadata); returns the model version."""
+    def save(self, path: str | os.PathLike[str], *, half: bool = False) -> str:
+        """Write a safetensors checkpoint atomically (config JSON and content hash in the
+        metadata); returns the model version. ``half`` stores floating-point tensors as float16
+        (half the size; :meth:`load` casts them back to the model's float32)."""
         from safetensors.torch import save_file
 
         tensors = _state_tensors(self)
+        if half:
+            tensors = {k: v.half() if v.is_floating_point() else v for k, v in tensors.items()}
         version = _version(self.config, tensors)
         metadata = {
             "format": CHECKPOINT_FORMAT,
