@@ -20,7 +20,6 @@ Bad input (undecodable, non-finite values, an embedding whose length is not the 
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 from dataclasses import dataclass
@@ -33,9 +32,10 @@ from pydantic import Field
 
 from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
+from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.errors import DecodeError
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.settings import ServiceSettings
 from services.runtime.topics import EMBEDDING, GOALS, Topic
 
 if TYPE_CHECKING:
@@ -228,61 +228,29 @@ def build_spec(sampler: GoalSampler) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the goal-flow service until SIGINT/SIGTERM; returns the exit status."""
-    p = env_prefix(SERVICE)
-    parser = argparse.ArgumentParser(
-        prog="dgp serve goal-flow",
-        description=(
-            "The goal-prediction service. Subscribes to dgp/v1/<vehicle>/embedding, samples K Frenet\n"
-            "goals from the conditional flow, converts them to world states on the message's route,\n"
-            "publishes dgp/v1/<vehicle>/goals (same sequence number), serves request/reply on\n"
-            "dgp/v1/rpc/goal-flow (SceneEmbedding -> GoalSet), reports bad input on\n"
-            "dgp/v1/<vehicle>/error/goal-flow and declares dgp/v1/alive/goal-flow/<instance> once warm."
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=(
-            "environment (flags win):\n"
-            f"  {p}CHECKPOINT      safetensors checkpoint (default models/goal_flow.safetensors if present,\n"
-            "                                else an UNTRAINED flow)\n"
-            f"  {p}NUM_GOALS       goals K per embedding (default 64)\n"
-            f"  {p}TORCH_THREADS   torch intra-op threads (default 1)\n"
-            f"  {p}SEED            sampling seed (default: nondeterministic)\n"
-            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
-            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
-            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
-            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
-            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
-            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
-            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
-            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
+    parser = service_parser(
+        SERVICE,
+        "The goal-prediction service. Subscribes to dgp/v1/<vehicle>/embedding, samples K Frenet\n"
+        "goals from the conditional flow, converts them to world states on the message's route,\n"
+        "publishes dgp/v1/<vehicle>/goals (same sequence number), serves request/reply on\n"
+        "dgp/v1/rpc/goal-flow (SceneEmbedding -> GoalSet), reports bad input on\n"
+        "dgp/v1/<vehicle>/error/goal-flow and declares dgp/v1/alive/goal-flow/<instance> once warm.",
+        extra_env=(
+            (
+                "CHECKPOINT",
+                "safetensors checkpoint (default models/goal_flow.safetensors if present, else UNTRAINED)",
+            ),
+            ("NUM_GOALS", "goals K per embedding (default 64)"),
+            ("TORCH_THREADS", "torch intra-op threads (default 1)"),
+            ("SEED", "sampling seed (default: nondeterministic)"),
         ),
     )
     parser.add_argument("--checkpoint", help="goal-flow checkpoint (.safetensors)")
-    parser.add_argument("--num-goals", type=int, help="goals K per embedding")
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
-    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
-    parser.add_argument("--instance-id", help="liveliness instance name")
-    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
-    parser.add_argument("--log-level", help="logging level")
-    args = parser.parse_args(argv)
-    overrides = {
-        key: value
-        for key, value in (
-            ("checkpoint", args.checkpoint),
-            ("num_goals", args.num_goals),
-            ("zenoh_connect", args.connect),
-            ("vehicle", args.vehicle),
-            ("instance_id", args.instance_id),
-            ("metrics_port", args.metrics_port),
-            ("log_level", args.log_level),
-        )
-        if value is not None
-    }
-    try:
-        settings = load_settings(SERVICE, GoalFlowSettings, **overrides)
-    except ValueError as exc:
-        print(f"dgp serve goal-flow: bad settings: {exc}", file=sys.stderr)
+    parser.add_argument("--num-goals", dest="num_goals", type=int, help="goals K per embedding")
+    settings = settings_from_args(SERVICE, GoalFlowSettings, parser.parse_args(argv))
+    if settings is None:
         return 2
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings)
     import torch
 
     torch.set_num_threads(settings.torch_threads)

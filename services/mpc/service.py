@@ -12,7 +12,6 @@ is declared.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import logging
 import sys
@@ -26,8 +25,9 @@ from google.protobuf.message import Message
 
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime import codec
+from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.settings import ServiceSettings
 from services.runtime.topics import CONTROL, GOALS, PLAN, Topic
 
 if TYPE_CHECKING:
@@ -177,52 +177,18 @@ def build_spec(planners: VehiclePlanners | None = None) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the mpc service until SIGINT/SIGTERM; returns the exit status."""
-    p = env_prefix(SERVICE)
-    parser = argparse.ArgumentParser(
-        prog="dgp serve mpc",
-        description=(
-            "The conformant planner service. Subscribes to dgp/v1/<vehicle>/goals, plans with one\n"
-            "warm-started iLQR planner per vehicle, publishes dgp/v1/<vehicle>/control and .../plan\n"
-            "(same sequence number as the goal set), serves request/reply on dgp/v1/rpc/mpc\n"
-            "(GoalSet -> PlannerOutput), reports bad input on dgp/v1/<vehicle>/error/mpc and declares\n"
-            "dgp/v1/alive/mpc/<instance> once warmed up."
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=(
-            "environment (flags win):\n"
-            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
-            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
-            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
-            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
-            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
-            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
-            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
-            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
-        ),
+    parser = service_parser(
+        SERVICE,
+        "The conformant planner service. Subscribes to dgp/v1/<vehicle>/goals, plans with one\n"
+        "warm-started iLQR planner per vehicle, publishes dgp/v1/<vehicle>/control and .../plan\n"
+        "(same sequence number as the goal set), serves request/reply on dgp/v1/rpc/mpc\n"
+        "(GoalSet -> PlannerOutput), reports bad input on dgp/v1/<vehicle>/error/mpc and declares\n"
+        "dgp/v1/alive/mpc/<instance> once warmed up.",
     )
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
-    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
-    parser.add_argument("--instance-id", help="liveliness instance name")
-    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
-    parser.add_argument("--log-level", help="logging level")
-    args = parser.parse_args(argv)
-    overrides = {
-        key: value
-        for key, value in (
-            ("zenoh_connect", args.connect),
-            ("vehicle", args.vehicle),
-            ("instance_id", args.instance_id),
-            ("metrics_port", args.metrics_port),
-            ("log_level", args.log_level),
-        )
-        if value is not None
-    }
-    try:
-        settings = load_settings(SERVICE, ServiceSettings, **overrides)
-    except ValueError as exc:
-        print(f"dgp serve mpc: bad settings: {exc}", file=sys.stderr)
+    settings = settings_from_args(SERVICE, ServiceSettings, parser.parse_args(argv))
+    if settings is None:
         return 2
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings)
     log.info(
         "mpc starting: connect %s, vehicle %r, instance %r, metrics port %d",
         ",".join(settings.zenoh_connect),

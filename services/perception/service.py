@@ -30,8 +30,9 @@ import numpy as np
 from google.protobuf.message import Message
 
 from services.runtime import codec
+from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings, env_prefix, load_settings
+from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import EMBEDDING, OBS, Topic
 
 if TYPE_CHECKING:
@@ -179,64 +180,29 @@ def build_spec(perceiver: Perceiver) -> ServiceSpec:
 def main(argv: list[str] | None = None) -> int:
     """Run the perception service until SIGINT/SIGTERM; returns the exit status."""
     p = env_prefix(SERVICE)
-    parser = argparse.ArgumentParser(
-        prog="dgp serve perception",
-        description=(
-            "The perception service. Subscribes to dgp/v1/<vehicle>/obs, embeds the front camera\n"
-            "image and the route (vehicle frame) into m in R^256, publishes dgp/v1/<vehicle>/embedding\n"
-            "(same sequence number, with the route, ego state and history), serves request/reply on\n"
-            "dgp/v1/rpc/perception (Observation -> SceneEmbedding), reports bad input on\n"
-            "dgp/v1/<vehicle>/error/perception and declares dgp/v1/alive/perception/<instance> once\n"
-            "warmed up."
-        ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=(
-            "environment (flags win):\n"
-            f"  {p}ZENOH_MODE      client | peer | router (default client)\n"
-            f"  {p}ZENOH_CONNECT   comma-separated router endpoints (default tcp/127.0.0.1:7447)\n"
-            f"  {p}ZENOH_LISTEN    comma-separated endpoints to listen on (default none)\n"
-            f"  {p}VEHICLE         vehicle id to serve, or * for all (default *)\n"
-            f"  {p}INSTANCE_ID     liveliness instance name (default <hostname>-<pid>)\n"
-            f"  {p}METRICS_PORT    Prometheus exporter port, 0 = off (default 0)\n"
-            f"  {p}METRICS_HOST    exporter bind address (default 127.0.0.1)\n"
-            f"  {p}LOG_LEVEL       DEBUG | INFO | WARNING | ERROR (default INFO)\n"
-            f"  {p}CHECKPOINT      model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained)\n"
-            f"  {p}PRECISION       auto | bf16 | fp32 (default auto: bf16 where the CPU has it)\n"
-            f"  {p}COMPILE         1 | 0: torch.compile the model (default 1)\n"
-            f"  {p}THREADS         torch threads (default 1)\n"
+    parser = service_parser(
+        SERVICE,
+        "The perception service. Subscribes to dgp/v1/<vehicle>/obs, embeds the front camera\n"
+        "image and the route (vehicle frame) into m in R^256, publishes dgp/v1/<vehicle>/embedding\n"
+        "(same sequence number, with the route, ego state and history), serves request/reply on\n"
+        "dgp/v1/rpc/perception (Observation -> SceneEmbedding), reports bad input on\n"
+        "dgp/v1/<vehicle>/error/perception and declares dgp/v1/alive/perception/<instance> once\n"
+        "warmed up.",
+        extra_env=(
+            ("CHECKPOINT", f"model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained)"),
+            ("PRECISION", "auto | bf16 | fp32 (default auto: bf16 where the CPU has it)"),
+            ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
+            ("THREADS", "torch threads (default 1)"),
         ),
     )
-    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, repeatable")
-    parser.add_argument("--vehicle", help="vehicle id to serve, or * for all")
-    parser.add_argument("--instance-id", help="liveliness instance name")
-    parser.add_argument("--metrics-port", type=int, help="Prometheus exporter port (0 = off)")
-    parser.add_argument("--log-level", help="logging level")
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
     parser.add_argument("--precision", choices=("auto", "bf16", "fp32"), help="inference precision")
     parser.add_argument(
         "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
     )
     parser.add_argument("--threads", type=int, help="torch threads")
-    args = parser.parse_args(argv)
-    overrides = {
-        key: value
-        for key, value in (
-            ("zenoh_connect", args.connect),
-            ("vehicle", args.vehicle),
-            ("instance_id", args.instance_id),
-            ("metrics_port", args.metrics_port),
-            ("log_level", args.log_level),
-            ("checkpoint", args.checkpoint),
-            ("precision", args.precision),
-            ("compile", args.compile),
-            ("threads", args.threads),
-        )
-        if value is not None
-    }
-    try:
-        settings = load_settings(SERVICE, PerceptionSettings, **overrides)
-    except ValueError as exc:
-        print(f"dgp serve perception: bad settings: {exc}", file=sys.stderr)
+    settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
+    if settings is None:
         return 2
     if settings.threads < 1:
         print(
@@ -244,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    logging.basicConfig(level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure_logging(settings)
     try:
         runtime, version, source = load_runtime(settings)
     except (OSError, ValueError) as exc:
