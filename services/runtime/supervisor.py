@@ -146,6 +146,9 @@ class Supervisor:
         self.stop_event = threading.Event()
         python = sys.executable
         base_env = dict(os.environ)
+        # Several services share few cores: OpenMP threads that busy-wait between torch ops
+        # starve the other processes (measured ~30x slower perception on 2 busy cores).
+        base_env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         self.router: Child | None = None
         if router is None:
             env = dict(base_env)
