@@ -55,6 +55,9 @@ class RemoteAgent:
         self._sequence = 0
         self._episode_id = ""
         self._context: EpisodeContext | None = None
+        self.last_control: codec.ControlMessage | None = None
+        """The control that answered the last step (None after a miss); its header's timings
+        show where the pipeline's latency went."""
         self._subs = [
             session.declare_subscriber(topics.CONTROL.key(self.vehicle_id), self._on_control),
             session.declare_subscriber(topics.PLAN.key(self.vehicle_id), self._on_plan),
@@ -115,6 +118,7 @@ class RemoteAgent:
                     break
             control, plan = self._control, self._plan
             self._waiting_for = -1
+        self.last_control = control
         latency_ms = (time.perf_counter() - start) * 1000.0
         drawn = self._drawn(plan)
         if control is None:

@@ -30,8 +30,10 @@ def test_route_mpc_closes_the_loop_through_the_mpc_service(zclient, mpc_service)
     agent = RouteMpcAgent(zclient, vehicle_id="it-route-mpc", deadline_ms=1000.0)
     try:
         record = run_episode("hills", 0, 0, agent, max_steps=120)
+        stages = {t.stage for t in agent.last_control.header.timings}
     finally:
         agent.close()
+    assert {"mpc/transport", "mpc/decode", "mpc/compute", "mpc/encode"} <= stages
     assert record.termination == "timeout"
     assert record.deadline_misses == 0
     assert record.collisions == 0 and record.lane_invasions == 0
