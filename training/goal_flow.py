@@ -57,9 +57,7 @@ state: weights, optimiser, step; ``--resume``; read with ``weights_only=True``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import itertools
 import json
 import math
 import os
@@ -70,6 +68,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from training.cli import dataclass_parser
 
 __all__ = [
     "Args",
@@ -165,20 +165,11 @@ def _hidden(text: str) -> tuple[int, ...]:
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """:class:`Args` from the command line (one flag per field, help from the field docs)."""
-    parser = argparse.ArgumentParser(
-        prog="dgp train goal-flow",
-        description="Maximum-likelihood training of the conditional goal flow on expert demonstrations.",
+    parser = dataclass_parser(
+        Args,
+        "dgp train goal-flow",
+        "Maximum-likelihood training of the conditional goal flow on expert demonstrations.",
     )
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(
-                flag, action=argparse.BooleanOptionalAction, default=f.default, help=docs.get(f.name)
-            )
-        else:
-            kind = {"int": int, "float": float, "str": str}[str(f.type)]
-            parser.add_argument(flag, type=kind, default=f.default, help=docs.get(f.name))
     args = Args(**vars(parser.parse_args(argv)))
     if args.context not in ("perception", "state"):
         parser.error(f"--context must be perception or state, got {args.context!r}")
@@ -190,27 +181,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if args.horizon < 1 or args.stride < 1 or args.steps < 0 or args.batch_size < 1 or args.num_goals < 1:
         parser.error("horizon, stride, batch-size and num-goals must be >= 1, steps >= 0")
     return args
-
-
-def _field_docs() -> dict[str, str]:
-    """The string under each field of :class:`Args` (read from the source, for ``--help``)."""
-    import ast
-    import inspect
-
-    try:
-        tree = ast.parse(inspect.getsource(Args))
-    except (OSError, TypeError):
-        return {}
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, nxt in itertools.pairwise(body):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-        ):
-            docs[node.target.id] = str(nxt.value.value).replace("%", "%%")  # type: ignore[union-attr]
-    return docs
 
 
 def output_paths(out: str | Path) -> dict[str, Path]:

@@ -35,9 +35,7 @@ Outputs (``--out`` default ``models/perception.safetensors``): the inference che
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import itertools
 import json
 import math
 import sys
@@ -48,6 +46,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from training.cli import dataclass_parser
 
 __all__ = ["Args", "parse_args", "make_batch", "output_paths", "train", "main"]
 
@@ -100,20 +100,11 @@ class Args:
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
     """:class:`Args` from the command line: one ``--flag`` per field (booleans take ``--no-``)."""
-    parser = argparse.ArgumentParser(
-        prog="dgp train perception",
-        description="VAE pre-training of the perception network on a `dgp collect` data set.",
+    parser = dataclass_parser(
+        Args,
+        "dgp train perception",
+        "VAE pre-training of the perception network on a `dgp collect` data set.",
     )
-    docs = _field_docs()
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        help_text = f"{docs.get(f.name, '')} (default {f.default!r})"
-        if isinstance(f.default, bool):
-            parser.add_argument(
-                flag, action=argparse.BooleanOptionalAction, default=f.default, help=help_text
-            )
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default, help=help_text)
     ns = parser.parse_args(argv)
     args = Args(**vars(ns))
     if not args.data:
@@ -123,21 +114,6 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     if not 0.0 <= args.holdout_fraction < 1.0:
         parser.error("--holdout-fraction must be in [0, 1)")
     return args
-
-
-def _field_docs() -> dict[str, str]:
-    """Attribute docstrings of :class:`Args` (the string literal after each field)."""
-    import ast
-    import inspect
-
-    tree = ast.parse(inspect.getsource(Args))
-    body = tree.body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for node, nxt in itertools.pairwise(body):
-        named = isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-        if named and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            docs[node.target.id] = str(nxt.value.value)  # type: ignore[union-attr]
-    return docs
 
 
 def output_paths(out: str | Path) -> dict[str, Path]:
