@@ -59,13 +59,14 @@ def _measure(
     runtime.warmup(iterations=3, camera=camera)
     warmup_s = time.perf_counter() - t0
 
-    full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route), repeats, warmup)
+    full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route, 5.0, 9.0), repeats, warmup)
     stages: dict[str, float] = {}
     with torch.inference_mode():
         with runtime._autocast():
             layers = runtime._front(images[0])
         bev = runtime.model.bev_features(layers, camera)
         grid = runtime.model.route_grid(route)
+        state = runtime.model.state_vector(route, runtime.model.ego_vector(5.0, 9.0, 1))
         n, w = max(repeats // 2, 20), max(warmup // 2, 3)
 
         def front(i: int) -> object:
@@ -74,7 +75,7 @@ def _measure(
 
         def head(i: int) -> object:
             with runtime._autocast():
-                return runtime._head(bev, grid)
+                return runtime._head(bev, grid, state)
 
         stages["front_p50_ms"] = time_calls(front, n, w)["p50_ms"]
         stages["oft_p50_ms"] = time_calls(lambda i: runtime.model.bev_features(layers, camera), n, w)[

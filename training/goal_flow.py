@@ -15,7 +15,7 @@ route the agent saw at ``t``:
 **Context** ``m`` (256-d), one of
 
 * ``--context perception`` (DGP's context): the frozen perception encoder's embedding,
-  ``PerceptionNet.load(--perception)(image_t, camera, waypoints_t in the vehicle frame)``;
+  ``PerceptionNet.load(--perception)(image_t, camera, waypoints_t in the vehicle frame, v_t, v_ref_t)``;
   computed once per frame (``torch.inference_mode``). Needs a data set with images.
 * ``--context state`` — a **stand-in, not DGP's context**, so that the flow can be trained and
   evaluated before a perception checkpoint exists: non-visual features only, zero-padded to
@@ -276,7 +276,8 @@ def load_goal_data(
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
     images = args.context == "perception"
     rows: dict[str, list[Any]] = {k: [] for k in ("goals", "xy", "ctx", "wp", "ego", "kmax", "frames")}
-    pending: list[tuple[np.ndarray, np.ndarray, str]] = []  # (image, waypoints_vehicle, episode)
+    # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps))
+    pending: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]] = []
 
     def flush() -> None:
         if pending:
@@ -307,7 +308,8 @@ def load_goal_data(
             from services.perception.waypoints import waypoints_to_vehicle
 
             local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
-            pending.append((sample.image, local.astype(np.float32), sample.episode))
+            speeds = (float(sample.ego_state[2]), float(sample.target_speed_mps))
+            pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
             if len(pending) >= 32:
                 flush()
         else:
@@ -329,13 +331,14 @@ def load_goal_data(
 
 
 def _embed(
-    net: Any, batch: list[tuple[np.ndarray, np.ndarray, str]], cameras: dict[str, Any]
+    net: Any, batch: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]], cameras: dict[str, Any]
 ) -> list[np.ndarray]:
-    """Frozen perception embeddings of ``(image HxWx3 uint8, waypoints_vehicle, episode)`` frames."""
+    """Frozen perception embeddings of ``(image HxWx3 uint8, waypoints_vehicle, episode,
+    (speed_mps, target_speed_mps))`` frames."""
     import torch
 
     by_episode: dict[str, list[int]] = {}
-    for i, (_, _, ep) in enumerate(batch):
+    for i, (_, _, ep, _) in enumerate(batch):
         by_episode.setdefault(ep, []).append(i)
     result: dict[int, np.ndarray] = {}
     for ep, idx in by_episode.items():
@@ -344,8 +347,9 @@ def _embed(
             raise ValueError(f"episode {ep}: no camera in the manifest")
         image = torch.from_numpy(np.stack([batch[i][0] for i in idx])).permute(0, 3, 1, 2).contiguous()
         route = torch.from_numpy(np.stack([batch[i][1] for i in idx]))
+        speeds = torch.tensor([batch[i][3] for i in idx], dtype=torch.float32)
         with torch.inference_mode():
-            m = net(image, camera, route).float().cpu().numpy()
+            m = net(image, camera, route, speeds[:, 0], speeds[:, 1]).float().cpu().numpy()
         for j, i in enumerate(idx):
             result[i] = m[j]
     return [result[i] for i in range(len(batch))]

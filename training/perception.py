@@ -11,6 +11,7 @@ the VAE batch (:data:`services.perception.model.VAE_BATCH_KEYS`):
 * ``camera``: the episode's camera from the manifest;
 * ``waypoints_vehicle``: the route ahead in the vehicle frame [m],
   ``p_v = R(-psi_t) (p - (x_t, y_t))``;
+* ``speed_mps``, ``target_speed_mps``: the ego speed and the route's target speed at ``t``;
 * ``next_image``: frame ``t + 1`` area-downsampled to the decoder size;
 * ``next_speed_mps``: speed at ``t + 1``; ``next_steer``: ``next_expert_control[2]`` (the
   expert's normalised steering command at ``t + 1``).
@@ -65,7 +66,9 @@ class Args:
     batch_size: int = 16
     """samples per step"""
     lr: float = 3e-4
-    """AdamW learning rate"""
+    """AdamW peak learning rate (linear warm-up over --warmup-steps, then cosine decay to 10 %)"""
+    warmup_steps: int = 100
+    """learning-rate warm-up steps"""
     weight_decay: float = 1e-4
     """AdamW weight decay"""
     grad_clip: float = 5.0
@@ -92,6 +95,10 @@ class Args:
     """JSON object of PerceptionConfig overrides, e.g. '{"kl_beta": 1e-3}'"""
     threads: int = 0
     """torch threads (0 = torch's default)"""
+    precision: str = "auto"
+    """training compute: "bf16" (autocast; OFT stays fp32), "fp32", or "auto" (bf16 where the CPU has AVX512-BF16/AMX or on CUDA)"""
+    device: str = "cpu"
+    """torch device, e.g. cpu or cuda"""
     half: bool = True
     """store the inference checkpoint's weights as float16 (half the size; loaded as float32)"""
     quiet: bool = False
@@ -113,6 +120,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
         parser.error("--steps, --batch-size, --stride and --shuffle-buffer must be >= 1")
     if not 0.0 <= args.holdout_fraction < 1.0:
         parser.error("--holdout-fraction must be in [0, 1)")
+    if args.precision not in ("auto", "bf16", "fp32"):
+        parser.error(f"--precision must be auto, bf16 or fp32, got {args.precision!r}")
     return args
 
 
@@ -135,8 +144,8 @@ def make_batch(
     samples: Sequence[Any], cameras: dict[str, dict], decoder_hw: tuple[int, int]
 ) -> dict[str, Any]:
     """Sample fields -> the VAE batch (:data:`~services.perception.model.VAE_BATCH_KEYS`), plus
-    ``speed_mps`` and ``steer`` (the current values, for the repeat baselines) and
-    ``image_small`` (the current frame at the decoder size).
+    ``steer`` (the current expert steering, for the repeat baseline) and ``image_small`` (the
+    current frame at the decoder size).
 
     Args:
         samples: :class:`clients.harness.dataset.Sample` with images.
@@ -164,6 +173,7 @@ def make_batch(
         "next_speed_mps": torch.tensor([s.next_speed_mps for s in samples], dtype=torch.float32),
         "next_steer": torch.tensor([float(s.next_expert_control[2]) for s in samples], dtype=torch.float32),
         "speed_mps": torch.tensor([float(s.ego_state[2]) for s in samples], dtype=torch.float32),
+        "target_speed_mps": torch.tensor([float(s.target_speed_mps) for s in samples], dtype=torch.float32),
         "steer": torch.tensor([float(s.expert_control[2]) for s in samples], dtype=torch.float32),
         "image_small": F.interpolate(image, size=decoder_hw, mode="area"),
     }
@@ -204,6 +214,31 @@ def _training_batches(args: Args, episodes: list[str], rng: np.random.Generator)
 
 
 # ----------------------------------------------------------------------------------- loop
+def lr_at(args: Args, step: int) -> float:
+    """Learning rate at ``step``: linear warm-up to ``lr`` over ``warmup_steps``, then cosine
+    decay to ``0.1 lr`` at ``steps``."""
+    if step < args.warmup_steps:
+        return args.lr * (step + 1) / args.warmup_steps
+    frac = (step - args.warmup_steps) / max(1, args.steps - args.warmup_steps)
+    return args.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, frac))))
+
+
+def training_precision(requested: str, device: str) -> str:
+    """``"bf16"`` or ``"fp32"`` for ``--precision`` (``auto``: bf16 on CUDA and on CPUs with
+    native bf16 matrix instructions, see :func:`services.perception.inference.cpu_bf16_support`)."""
+    if requested != "auto":
+        return requested
+    if device.startswith("cuda"):
+        return "bf16"
+    from services.perception.inference import cpu_bf16_support
+
+    return "bf16" if cpu_bf16_support()[0] else "fp32"
+
+
+def _to_device(batch: dict[str, Any], device: str) -> dict[str, Any]:
+    return {k: v.to(device) if hasattr(v, "to") and not isinstance(v, str) else v for k, v in batch.items()}
+
+
 def train(args: Args) -> dict[str, Any]:
     """Run the pre-training described in the module docstring; returns the metrics dict."""
     import torch
@@ -237,7 +272,10 @@ def train(args: Args) -> dict[str, Any]:
             print(f"dgp train perception: no {paths['state']}; starting from scratch", file=sys.stderr)
         config = PerceptionConfig(**overrides)
     torch.manual_seed(args.seed)
-    model = PerceptionNet(config, load_pretrained=state is None)
+    model = PerceptionNet(config, load_pretrained=state is None).to(args.device)
+    precision = training_precision(args.precision, args.device)
+    amp_device = "cuda" if args.device.startswith("cuda") else "cpu"
+    print(f"dgp train perception: {precision} on {args.device}", file=sys.stderr)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     start_step, losses = 0, []
     if state is not None:
@@ -253,14 +291,17 @@ def train(args: Args) -> dict[str, Any]:
     decoder_hw = (config.decoder_height_px, config.decoder_width_px)
     keys = VAE_BATCH_KEYS
     probe = make_batch(next(batches), cameras, decoder_hw)
-    probe = {k: probe[k] for k in keys}
+    probe = _to_device({k: probe[k] for k in keys}, args.device)
     probe_initial = _probe_loss(model, probe, args.seed)
     bar = _progress(range(start_step, args.steps), args, start_step)
     t0 = time.perf_counter()
     model.train()
     for step in bar:
-        batch = make_batch(next(batches), cameras, decoder_hw)
-        terms = model.vae_loss({k: batch[k] for k in keys}, generator=gen)
+        batch = _to_device(make_batch(next(batches), cameras, decoder_hw), args.device)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(args, step)
+        with torch.autocast(amp_device, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            terms = model.vae_loss({k: batch[k] for k in keys}, generator=gen)
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         if args.grad_clip > 0:
@@ -280,7 +321,7 @@ def train(args: Args) -> dict[str, Any]:
     _save_state(paths["state"], model, opt, config, args.steps, losses)
 
     model.eval()
-    metrics = evaluate(model, args, held_out, cameras, paths["recon"])
+    metrics = evaluate(model.cpu().float(), args, held_out, cameras, paths["recon"])
     window = max(1, min(20, len(losses) // 5))
     metrics.update(
         steps=args.steps,
@@ -292,6 +333,8 @@ def train(args: Args) -> dict[str, Any]:
         probe_initial=probe_initial,
         probe_final=probe_final,
         train_seconds_this_run=train_seconds,
+        training_precision=precision,
+        device=args.device,
     )
     version = model.save(paths["checkpoint"], half=args.half)
     metrics["model_version"] = version
@@ -370,8 +413,14 @@ def evaluate(
         nonlocal n
         batch = make_batch(pending, cameras, decoder_hw)
         with torch.inference_mode():
-            params = model.encode(batch["image"], batch["camera"], batch["waypoints_vehicle"])
-            out = model.decode(params.mean)
+            params = model.encode(
+                batch["image"],
+                batch["camera"],
+                batch["waypoints_vehicle"],
+                batch["speed_mps"],
+                batch["target_speed_mps"],
+            )
+            out = model.decode(params.mean, batch["speed_mps"], batch["target_speed_mps"])
         target = batch["next_image"]
         sums["speed"] += float((out.speed_mps - batch["next_speed_mps"]).abs().sum())
         sums["speed_repeat"] += float((batch["speed_mps"] - batch["next_speed_mps"]).abs().sum())

@@ -129,7 +129,7 @@ class PerceptionRuntime:
         self.fallback_reason: str | None = None
         self._model_version: str | None = None
         self._front: Callable[[Tensor], Tensor] = self.model.front
-        self._head: Callable[[Tensor, Tensor], Tensor] = self.model.head_mean
+        self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         if compile:
             self._build_compiled()
 
@@ -184,9 +184,12 @@ class PerceptionRuntime:
         )
 
     # ---------------------------------------------------------------------------- inference
-    def embed(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> Tensor:
+    def embed(
+        self, image: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> Tensor:
         """Embeddings ``(B, embedding_dim)`` float32 for ``image (B, 3, H, W)`` (uint8 or [0, 1]),
-        a camera (see :meth:`PerceptionNet.encode`) and ``waypoints_vehicle (B, P, 2)`` [m]."""
+        a camera (see :meth:`PerceptionNet.encode`), ``waypoints_vehicle (B, P, 2)`` [m] and the
+        ego and target speeds [m/s] (floats or ``(B,)``)."""
         model = self.model
         B = model._check_image(image)
         cams = as_camera_batch(camera, B)
@@ -195,8 +198,9 @@ class PerceptionRuntime:
             raise ValueError(f"waypoints_vehicle must be (B={B}, P, 2), got {tuple(wp.shape)}")
         with torch.inference_mode():
             route = model.route_grid(wp)
+            state = model.state_vector(wp, model.ego_vector(speed_mps, target_speed_mps, B))
             try:
-                return self._run(image, cams, route)
+                return self._run(image, cams, route, state)
             except Exception as exc:
                 if not self.compiled:
                     raise
@@ -204,23 +208,29 @@ class PerceptionRuntime:
                 compiled = (self.precision, self.precision_reason, self._front, self._head)
                 self._fall_back(exc)
                 try:
-                    return self._run(image, cams, route)
+                    return self._run(image, cams, route, state)
                 except Exception:
                     self.precision, self.precision_reason, self._front, self._head = compiled
                     self.compiled, self.fallback_reason = True, None
                     raise
 
     def embed_one(
-        self, image_rgb: np.ndarray | Tensor, camera: Any, waypoints_vehicle: np.ndarray | Tensor
+        self,
+        image_rgb: np.ndarray | Tensor,
+        camera: Any,
+        waypoints_vehicle: np.ndarray | Tensor,
+        speed_mps: float,
+        target_speed_mps: float,
     ) -> np.ndarray:
         """One frame: ``image_rgb (H, W, 3)`` uint8 (as decoded from the wire), one camera,
-        ``waypoints_vehicle (P, 2)`` [m] -> embedding ``(embedding_dim,)`` float32 numpy."""
+        ``waypoints_vehicle (P, 2)`` [m], ego and target speed [m/s] -> embedding
+        ``(embedding_dim,)`` float32 numpy."""
         img = torch.as_tensor(np.asarray(image_rgb))
         if img.ndim != 3 or img.shape[-1] != 3:
             raise ValueError(f"image_rgb must be (H, W, 3), got {tuple(img.shape)}")
         batch = img.permute(2, 0, 1).unsqueeze(0)
         wp = torch.as_tensor(np.asarray(waypoints_vehicle, dtype=np.float32)).unsqueeze(0)
-        return self.embed(batch, camera, wp)[0].numpy()
+        return self.embed(batch, camera, wp, speed_mps, target_speed_mps)[0].numpy()
 
     def warmup(self, iterations: int = 3, camera: Any = None) -> float:
         """Run ``iterations`` embeddings of a synthetic frame (compiling on the first); returns the
@@ -235,16 +245,16 @@ class PerceptionRuntime:
         route = torch.stack([torch.arange(20, dtype=torch.float32) * 2.0, torch.zeros(20)], dim=-1)[None]
         t0 = time.perf_counter()
         for _ in range(max(1, int(iterations))):
-            self.embed(image, cam, route)
+            self.embed(image, cam, route, 5.0, 9.0)
         return time.perf_counter() - t0
 
     # ------------------------------------------------------------------------------ internals
-    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor) -> Tensor:
+    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> Tensor:
         with self._autocast():
             layers = self._front(image)
         bev = self.model.bev_features(layers, cams)
         with self._autocast():
-            mean = self._head(bev, route)
+            mean = self._head(bev, route, state)
         return mean.float()
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:

@@ -16,15 +16,28 @@ Pipeline (shapes for the default :class:`PerceptionConfig`, batch ``B``):
    ``h (B, C_f, 80, 80)``.
 4. **Route channel** (:mod:`.waypoints`): one-hot grid of the interpolated vehicle-frame
    waypoints, stacked: ``(B, C_f + 1, 80, 80)``.
-5. **Encoder.** Four stride-2 3x3 conv/BN/ReLU blocks (80 -> 5), flatten, MLP -> VAE mean and
-   log-variance in ``R^256``; the embedding is the mean.
-6. **VAE heads** (pre-training only). The decoder maps a latent ``z`` to the *next* frame at
-   reduced resolution ``(B, 3, 36, 64)`` in [0, 1], the next speed [m/s] and the next steering
-   (the dataset's steering units). :meth:`PerceptionNet.vae_loss` is
+5. **Ego state vector** ``c = [v / s_v, v_ref / s_v]`` (the observation's speed and the route's
+   target speed) and the **route vector** (the first ``P_r = 10`` vehicle-frame waypoints
+   ``/ 20 m``, :func:`.waypoints.route_vector`): ``s = [route vector, c]`` (``2 P_r + 2``
+   values) through a small MLP. The grid places the route to within a cell; the vector carries
+   the lateral offset and heading that the steering depends on, exactly. (An addition to the
+   paper's inputs: a single frame carries no speed, and the next speed and steering the VAE
+   reconstructs depend on it.)
+6. **Encoder.** Four stride-2 3x3 conv/BN/ReLU blocks (80 -> 5), flatten, concatenated with
+   the state MLP's features, MLP -> VAE mean and log-variance in ``R^256``; the embedding is the
+   mean.
+7. **VAE heads** (pre-training only), a conditional VAE decoder ``p(x' | z, c)``: it maps a
+   latent ``z`` to the *next* frame at reduced resolution ``(B, 3, 36, 64)`` in [0, 1], and
+   ``[z, c]`` to the next speed ``v' = v + s_{dv} g_0`` [m/s] (a residual on the current speed)
+   and the next steering ``delta' = s_delta g_1`` (the dataset's steering units). Since the
+   decoder is given ``c``, ``z`` alone must also reconstruct the input state ``c`` (``hat c``):
+   otherwise nothing would make the embedding carry the speed that the goal flow, conditioned
+   on ``m`` only, needs. :meth:`PerceptionNet.vae_loss` is
 
    .. math::
-       L = \mathrm{MSE}(\hat I, I') + w_v \mathrm{MSE}(\hat v / s_v, v' / s_v)
+       L = \mathrm{MSE}(\hat I, I') + w_v \mathrm{MSE}(\hat v / s_{dv}, v' / s_{dv})
          + w_\delta \mathrm{MSE}(\hat\delta / s_\delta, \delta' / s_\delta)
+         + w_c \mathrm{MSE}(s_v (\hat c - c) / s_c)
          + \beta \frac{1}{B} \sum_b \sum_d \tfrac12 (\mu^2 + \sigma^2 - 1 - \log \sigma^2)
 
    with ``z = mu + sigma * eps`` (reparameterisation).
@@ -42,7 +55,7 @@ Example:
     ...               cy_px=71.5, mount_x_m=1.5, mount_y_m=0.0, mount_z_m=1.4)
     >>> route = torch.tensor([[[2.0 * k, 0.0] for k in range(20)]])
     >>> with torch.inference_mode():
-    ...     m = net(image, camera, route)
+    ...     m = net(image, camera, route, speed_mps=5.0, target_speed_mps=9.0)
     >>> m.shape
     torch.Size([1, 256])
 """
@@ -63,7 +76,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from services.perception.oft import BevGrid, OrthographicFeatureTransform, as_camera_batch
-from services.perception.waypoints import rasterize_waypoints
+from services.perception.waypoints import rasterize_waypoints, route_vector
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -78,9 +91,18 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "dgp.perception"
 """Value of the ``format`` metadata key of a perception checkpoint."""
-CHECKPOINT_FORMAT_VERSION = "1"
+CHECKPOINT_FORMAT_VERSION = "2"
 """Version of the checkpoint layout; bump when tensor names or metadata change."""
-VAE_BATCH_KEYS = ("image", "camera", "waypoints_vehicle", "next_image", "next_speed_mps", "next_steer")
+VAE_BATCH_KEYS = (
+    "image",
+    "camera",
+    "waypoints_vehicle",
+    "speed_mps",
+    "target_speed_mps",
+    "next_image",
+    "next_speed_mps",
+    "next_steer",
+)
 """Keys of the mapping :meth:`PerceptionNet.vae_loss` takes."""
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -110,11 +132,16 @@ class PerceptionConfig:
         embedding_dim: length of the embedding m (and of the VAE latent).
         decoder_height_px, decoder_width_px: size of the reconstructed next frame (multiples of 4).
         decoder_channels: channels of the decoder's first feature map.
-        speed_scale_mps, steer_scale: speed [m/s] and steering units that the dynamics head's
-            outputs and MSE terms are normalised by.
+        route_vector_points: waypoints ``P_r`` in the route vector (see the module docstring).
+        state_hidden: width of the state MLP's output.
+        speed_scale_mps: speed [m/s] that the speeds in ``c`` are divided by.
+        speed_delta_scale_mps: scale ``s_dv`` of the next-speed residual and its MSE [m/s].
+        steer_scale: scale ``s_delta`` of the steering output and its MSE.
+        state_recon_scale_mps: scale ``s_c`` of the state-reconstruction MSE [m/s].
         kl_beta: weight of the KL term (KL summed over latent dimensions, image MSE averaged
             over pixels).
-        speed_weight, steer_weight: weights of the speed and steering MSE terms.
+        speed_weight, steer_weight, state_weight: weights of the speed, steering and
+            state-reconstruction MSE terms.
         min_depth_m: voxels nearer than this to the camera plane are invisible [m].
         precision: preferred inference precision, ``"auto"``, ``"bf16"`` or ``"fp32"``.
         pretrained_path: optional local file with ImageNet ResNet-18 weights (used when a model
@@ -140,11 +167,16 @@ class PerceptionConfig:
     decoder_height_px: int = 36
     decoder_width_px: int = 64
     decoder_channels: int = 64
+    route_vector_points: int = 10
+    state_hidden: int = 64
     speed_scale_mps: float = 10.0
-    steer_scale: float = 1.0
+    speed_delta_scale_mps: float = 0.1
+    steer_scale: float = 0.1
+    state_recon_scale_mps: float = 1.0
     kl_beta: float = 1e-4
     speed_weight: float = 1.0
     steer_weight: float = 1.0
+    state_weight: float = 1.0
     min_depth_m: float = 0.1
     precision: str = "auto"
     pretrained_path: str | None = None
@@ -167,8 +199,16 @@ class PerceptionConfig:
             raise ValueError(f"encoder_channels must be positive sizes, got {self.encoder_channels}")
         if self.decoder_height_px % 4 or self.decoder_width_px % 4 or self.decoder_height_px < 4:
             raise ValueError("decoder size must be positive multiples of 4")
-        if not (self.speed_scale_mps > 0 and self.steer_scale > 0 and self.kl_beta >= 0):
-            raise ValueError("speed_scale_mps and steer_scale must be > 0 and kl_beta >= 0")
+        if not (
+            self.speed_scale_mps > 0
+            and self.speed_delta_scale_mps > 0
+            and self.steer_scale > 0
+            and self.state_recon_scale_mps > 0
+            and self.kl_beta >= 0
+        ):
+            raise ValueError("speed, speed-delta and steer scales must be > 0 and kl_beta >= 0")
+        if self.route_vector_points < 1 or self.state_hidden < 1:
+            raise ValueError("route_vector_points and state_hidden must be >= 1")
         self.grid  # noqa: B018 - validates the BEV extent
 
     @property
@@ -188,6 +228,11 @@ class PerceptionConfig:
     def feature_channels(self) -> int:
         """``C_f = C_attn + C_resnet``: channels of the front-view map and of the BEV features."""
         return self.attention_channels + self.resnet_channels
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the state vector ``s``: the route vector (``2 P_r``) and ``c`` (2)."""
+        return 2 * self.route_vector_points + 2
 
     @property
     def bev_channels(self) -> int:
@@ -216,11 +261,14 @@ class VaeParams(NamedTuple):
 
 
 class VaeDecoding(NamedTuple):
-    """Decoder output: ``image (B, 3, h, w)`` in [0, 1], ``speed_mps (B,)``, ``steer (B,)``."""
+    """Decoder output: next ``image (B, 3, h, w)`` in [0, 1], next ``speed_mps (B,)``, next
+    ``steer (B,)``, and ``ego_mps (B, 2)``: the current speed and target speed reconstructed
+    from ``z`` alone [m/s]."""
 
     image: Tensor
     speed_mps: Tensor
     steer: Tensor
+    ego_mps: Tensor
 
 
 # ------------------------------------------------------------------------------------ blocks
@@ -290,12 +338,16 @@ class _BevEncoder(nn.Module):
             blocks.append(_conv_bn_relu(c, c_out, stride=2))
             c, nx, ny = c_out, (nx - 1) // 2 + 1, (ny - 1) // 2 + 1
         self.blocks = nn.Sequential(*blocks)
-        self.hidden = nn.Sequential(nn.Linear(c * nx * ny, config.encoder_hidden), nn.ReLU(inplace=True))
+        self.state = nn.Sequential(nn.Linear(config.state_dim, config.state_hidden), nn.ReLU(inplace=True))
+        self.hidden = nn.Sequential(
+            nn.Linear(c * nx * ny + config.state_hidden, config.encoder_hidden), nn.ReLU(inplace=True)
+        )
         self.mean = nn.Linear(config.encoder_hidden, config.embedding_dim)
         self.log_var = nn.Linear(config.encoder_hidden, config.embedding_dim)
 
-    def features(self, h: Tensor, route: Tensor) -> Tensor:
-        """Hidden features ``(B, encoder_hidden)`` of the BEV ``[h, route]`` (``C_f + 1`` channels).
+    def features(self, h: Tensor, route: Tensor, state: Tensor) -> Tensor:
+        """Hidden features ``(B, encoder_hidden)`` of the BEV ``[h, route]`` (``C_f + 1`` channels)
+        and the state vector ``(B, state_dim)``.
 
         The first convolution is applied as ``W_h * h + W_r * route`` (its weight split by input
         channel), the same value as ``W * [h; route]`` without materialising the concatenation.
@@ -307,19 +359,20 @@ class _BevEncoder(nn.Module):
         x = act(norm(x))
         for block in self.blocks[1:]:
             x = block(x)
-        return self.hidden(x.flatten(1))
+        return self.hidden(torch.cat([x.flatten(1), self.state(state.to(x.dtype))], dim=1))
 
-    def forward(self, h: Tensor, route: Tensor) -> VaeParams:
-        z = self.features(h, route)
+    def forward(self, h: Tensor, route: Tensor, state: Tensor) -> VaeParams:
+        z = self.features(h, route, state)
         return VaeParams(self.mean(z), self.log_var(z).clamp(*_LOG_VAR_RANGE))
 
-    def embed(self, h: Tensor, route: Tensor) -> Tensor:
+    def embed(self, h: Tensor, route: Tensor, state: Tensor) -> Tensor:
         """The mean only (skips the log-variance head)."""
-        return self.mean(self.features(h, route))
+        return self.mean(self.features(h, route, state))
 
 
 class _Decoder(nn.Module):
-    """Latent -> next frame (reduced resolution), next speed and steering (normalised units)."""
+    """Latent ``z`` -> next frame (reduced resolution); ``[z, c]`` -> next-speed residual and
+    steering (normalised units)."""
 
     def __init__(self, config: PerceptionConfig) -> None:
         super().__init__()
@@ -342,12 +395,18 @@ class _Decoder(nn.Module):
             nn.Conv2d(c // 2, 3, 3, padding=1),
         )
         self.dynamics = nn.Sequential(
+            nn.Linear(config.embedding_dim + 2, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
+        )
+
+        self.state = nn.Sequential(
             nn.Linear(config.embedding_dim, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
         )
 
-    def forward(self, z: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, z: Tensor, ego: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(frame, [g_0, g_1], hat c)``."""
         x = self.project(z).reshape(-1, self.c0, self.h0, self.w0)
-        return torch.sigmoid(self.frame(x)), self.dynamics(z)
+        dyn = self.dynamics(torch.cat([z, ego.to(z.dtype)], dim=1))
+        return torch.sigmoid(self.frame(x)), dyn, self.state(z)
 
 
 # ------------------------------------------------------------------------------------- model
@@ -409,16 +468,39 @@ class PerceptionNet(nn.Module):
         """Vehicle-frame waypoints ``(B, P, 2)`` [m] -> one-hot grid ``(B, 1, X, Y)``."""
         return rasterize_waypoints(waypoints_vehicle, self.grid)
 
-    def head(self, bev: Tensor, route: Tensor) -> VaeParams:
-        """Raw BEV ``(B, C_f, X, Y)`` and route grid ``(B, 1, X, Y)`` -> ``VaeParams``."""
-        return self.encoder(F.relu(self.bev_norm(bev)), route)
+    def ego_vector(self, speed_mps: Any, target_speed_mps: Any, batch: int) -> Tensor:
+        """``c = [v / s_v, v_ref / s_v]`` ``(B, 2)`` float32 from speeds [m/s] (floats or ``(B,)``);
+        ``ValueError`` if they are not finite or do not broadcast to the batch."""
+        cols = []
+        for name, value in (("speed_mps", speed_mps), ("target_speed_mps", target_speed_mps)):
+            t = torch.as_tensor(value, dtype=torch.float32).reshape(-1)
+            if t.numel() == 1:
+                t = t.expand(batch)
+            if t.numel() != batch:
+                raise ValueError(f"{name} must be a float or ({batch},), got {t.numel()} values")
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} must be finite")
+            cols.append(t / self.config.speed_scale_mps)
+        return torch.stack(cols, dim=1)
 
-    def head_mean(self, bev: Tensor, route: Tensor) -> Tensor:
+    def state_vector(self, waypoints_vehicle: Tensor, ego: Tensor) -> Tensor:
+        """``s = [route_vector(waypoints), c]`` ``(B, state_dim)`` (see the module docstring)."""
+        rv = route_vector(waypoints_vehicle, self.config.route_vector_points)
+        return torch.cat([rv.to(ego.device), ego], dim=1)
+
+    def head(self, bev: Tensor, route: Tensor, state: Tensor) -> VaeParams:
+        """Raw BEV ``(B, C_f, X, Y)``, route grid ``(B, 1, X, Y)`` and state vector
+        ``(B, state_dim)`` -> ``VaeParams``."""
+        return self.encoder(F.relu(self.bev_norm(bev)), route, state)
+
+    def head_mean(self, bev: Tensor, route: Tensor, state: Tensor) -> Tensor:
         """Like :meth:`head` but only the embedding (posterior mean) ``(B, embedding_dim)``."""
-        return self.encoder.embed(F.relu(self.bev_norm(bev)), route)
+        return self.encoder.embed(F.relu(self.bev_norm(bev)), route, state)
 
     # ------------------------------------------------------------------------------- API
-    def encode(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> VaeParams:
+    def encode(
+        self, image: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> VaeParams:
         """Posterior parameters ``(mean, log_var)``, each ``(B, embedding_dim)``.
 
         Args:
@@ -426,57 +508,89 @@ class PerceptionNet(nn.Module):
             camera: a :class:`~services.perception.oft.CameraBatch`, a dict of ``(B,)`` tensors
                 with its fields, or one camera object (``width_px``, ``fx_px``, ..., ``mount_*``).
             waypoints_vehicle: ``(B, P, 2)`` route points in the vehicle frame [m] (NaN rows ignored).
+            speed_mps, target_speed_mps: ego speed and route target speed [m/s], floats or ``(B,)``.
         """
         B = self._check_image(image)
         cams = as_camera_batch(camera, B)
         wp = torch.as_tensor(waypoints_vehicle, device=image.device)
         if wp.ndim != 3 or wp.shape[0] != B or wp.shape[-1] != 2:
             raise ValueError(f"waypoints_vehicle must be (B={B}, P, 2), got {tuple(wp.shape)}")
-        return self.head(self.bev_features(self.front(image), cams), self.route_grid(wp))
+        state = self.state_vector(wp, self.ego_vector(speed_mps, target_speed_mps, B).to(image.device))
+        return self.head(self.bev_features(self.front(image), cams), self.route_grid(wp), state)
 
-    def forward(self, image: Tensor, camera: Any, waypoints_vehicle: Tensor) -> Tensor:
+    def forward(
+        self, image: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> Tensor:
         """The embedding m = posterior mean, ``(B, embedding_dim)`` (see :meth:`encode`)."""
-        return self.encode(image, camera, waypoints_vehicle).mean
+        return self.encode(image, camera, waypoints_vehicle, speed_mps, target_speed_mps).mean
 
-    def decode(self, z: Tensor) -> VaeDecoding:
-        """Latent ``(B, embedding_dim)`` -> next frame ``(B, 3, h, w)`` in [0, 1], next speed
-        [m/s] ``(B,)`` and next steering ``(B,)``."""
-        frame, dyn = self.decoder(z)
-        return VaeDecoding(
-            frame, dyn[:, 0] * self.config.speed_scale_mps, dyn[:, 1] * self.config.steer_scale
-        )
+    def decode(self, z: Tensor, speed_mps: Any, target_speed_mps: Any) -> VaeDecoding:
+        """Latent ``(B, embedding_dim)`` and the current speeds [m/s] -> next frame
+        ``(B, 3, h, w)`` in [0, 1], next speed [m/s] ``(B,)`` and next steering ``(B,)``."""
+        cfg = self.config
+        ego = self.ego_vector(speed_mps, target_speed_mps, z.shape[0]).to(z.device)
+        frame, dyn, c_hat = self.decoder(z, ego)
+        speed = ego[:, 0].to(dyn.dtype) * cfg.speed_scale_mps + dyn[:, 0] * cfg.speed_delta_scale_mps
+        return VaeDecoding(frame, speed, dyn[:, 1] * cfg.steer_scale, c_hat * cfg.speed_scale_mps)
 
     def vae_loss(
         self, batch: Mapping[str, Any], beta: float | None = None, generator: torch.Generator | None = None
     ) -> dict[str, Tensor]:
         """VAE objective on a batch with :data:`VAE_BATCH_KEYS` (``next_image`` ``(B, 3, H', W')``
-        uint8 or [0, 1], resized by area averaging to the decoder size; ``next_speed_mps`` and
-        ``next_steer`` ``(B,)``).
+        uint8 or [0, 1], resized by area averaging to the decoder size; ``speed_mps``, ``target_speed_mps``
+        (current, the inputs ``c``), ``next_speed_mps`` and ``next_steer`` ``(B,)``).
 
-        Returns scalars ``{"loss", "recon", "speed", "steer", "kl"}`` (see the module docstring;
+        Returns scalars ``{"loss", "recon", "speed", "steer", "state", "kl"}`` (see the module docstring;
         ``beta`` overrides ``config.kl_beta``).
         """
         missing = [k for k in VAE_BATCH_KEYS if k not in batch]
         if missing:
             raise ValueError(f"vae_loss batch is missing {missing}")
         cfg = self.config
-        params = self.encode(batch["image"], batch["camera"], batch["waypoints_vehicle"])
-        eps = torch.randn(params.mean.shape, generator=generator, device=params.mean.device)
+        params = self.encode(
+            batch["image"],
+            batch["camera"],
+            batch["waypoints_vehicle"],
+            batch["speed_mps"],
+            batch["target_speed_mps"],
+        )
+        noise_device = generator.device if generator is not None else params.mean.device
+        eps = torch.randn(params.mean.shape, generator=generator, device=noise_device).to(params.mean.device)
         z = params.mean + torch.exp(0.5 * params.log_var) * eps
-        out = self.decode(z)
+        out = self.decode(z, batch["speed_mps"], batch["target_speed_mps"])
         target = _as_unit_float(torch.as_tensor(batch["next_image"], device=z.device))
         if target.shape[-2:] != out.image.shape[-2:]:
             target = F.interpolate(target, size=out.image.shape[-2:], mode="area")
         speed = torch.as_tensor(batch["next_speed_mps"], dtype=z.dtype, device=z.device).reshape(-1)
         steer = torch.as_tensor(batch["next_steer"], dtype=z.dtype, device=z.device).reshape(-1)
         recon = F.mse_loss(out.image.float(), target.float())
-        speed_mse = F.mse_loss(out.speed_mps / cfg.speed_scale_mps, speed / cfg.speed_scale_mps)
-        steer_mse = F.mse_loss(out.steer / cfg.steer_scale, steer / cfg.steer_scale)
+        speed_mse = F.mse_loss(
+            out.speed_mps.float() / cfg.speed_delta_scale_mps, speed / cfg.speed_delta_scale_mps
+        )
+        steer_mse = F.mse_loss(out.steer.float() / cfg.steer_scale, steer / cfg.steer_scale)
+        ego = self.ego_vector(batch["speed_mps"], batch["target_speed_mps"], z.shape[0]).to(z.device)
+        state_mse = F.mse_loss(
+            out.ego_mps.float() / cfg.state_recon_scale_mps,
+            ego * (cfg.speed_scale_mps / cfg.state_recon_scale_mps),
+        )
         lv = params.log_var
         kl = (0.5 * (params.mean.square() + lv.exp() - 1.0 - lv)).sum(-1).mean()
         b = cfg.kl_beta if beta is None else float(beta)
-        loss = recon + cfg.speed_weight * speed_mse + cfg.steer_weight * steer_mse + b * kl
-        return {"loss": loss, "recon": recon, "speed": speed_mse, "steer": steer_mse, "kl": kl}
+        loss = (
+            recon
+            + cfg.speed_weight * speed_mse
+            + cfg.steer_weight * steer_mse
+            + cfg.state_weight * state_mse
+            + b * kl
+        )
+        return {
+            "loss": loss,
+            "recon": recon,
+            "speed": speed_mse,
+            "steer": steer_mse,
+            "state": state_mse,
+            "kl": kl,
+        }
 
     # ---------------------------------------------------------------------------- checkpoint
     @property

@@ -382,6 +382,11 @@ class OrthographicFeatureTransform(nn.Module):
         return t.reshape(B, H + 1, W + 1, Z, C)
 
     def forward(self, features: Tensor, camera: Any) -> Tensor:
+        """Always in float32 (autocast off): integral images lose precision in bf16."""
+        with torch.autocast(features.device.type, enabled=False):
+            return self._forward(features.float(), camera)
+
+    def _forward(self, features: Tensor, camera: Any) -> Tensor:
         if features.ndim != 5 or features.shape[1] != self.num_layers:
             raise ValueError(
                 f"features must be (B, N_z={self.num_layers}, C, H_f, W_f), got {tuple(features.shape)}"

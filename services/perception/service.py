@@ -110,10 +110,11 @@ class Perceiver:
 
     def compute(self, msg: codec.ObservationMessage) -> np.ndarray:
         """Embedding ``(embedding_dim,)`` float32 of one decoded observation: route waypoints
-        rotated into the ego's vehicle frame, then :meth:`PerceptionRuntime.embed_one`.
+        rotated into the ego's vehicle frame, the ego speed and the route's target speed, then
+        :meth:`PerceptionRuntime.embed_one`.
 
         Raises ``DecodeError`` (reported with the observation's header) when the image is not the
-        model's ``H x W`` or the route is not finite."""
+        model's ``H x W``, the route is not finite or the speeds are not finite."""
         from services.perception.waypoints import waypoints_to_vehicle
 
         cfg = self.runtime.config
@@ -127,9 +128,14 @@ class Perceiver:
         wp = np.asarray(msg.route.waypoints_xy_m, dtype=np.float64)
         if wp.ndim != 2 or wp.shape[-1] != 2 or not np.isfinite(wp).all():
             raise codec.DecodeError("Observation.route: waypoints must be finite (P, 2) values")
+        speeds = (float(ego.speed_mps), float(msg.target_speed_mps))
+        if not np.isfinite(speeds).all():
+            raise codec.DecodeError(
+                f"Observation: ego.speed_mps {speeds[0]} and target_speed_mps {speeds[1]} must be finite"
+            )
         local = waypoints_to_vehicle(wp, np.array([ego.x_m, ego.y_m]), ego.yaw_rad).float().numpy()
         image = np.array(msg.image_rgb)  # the decoded RGB8 view is read-only; torch wants writable
-        m = self.runtime.embed_one(image, msg.camera, local)
+        m = self.runtime.embed_one(image, msg.camera, local, *speeds)
         if not np.isfinite(m).all():
             raise ValueError("perception produced a non-finite embedding")
         return m
@@ -153,7 +159,7 @@ class Perceiver:
         )
         route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
         for _ in range(2):
-            self.runtime.embed_one(frame, self.runtime.default_camera(), route)
+            self.runtime.embed_one(frame, self.runtime.default_camera(), route, 5.0, 9.0)
         info = self.runtime.describe()
         log.info(
             "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",

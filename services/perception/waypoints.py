@@ -32,7 +32,7 @@ from torch import Tensor
 
 from services.perception.oft import BevGrid
 
-__all__ = ["waypoints_to_vehicle", "densify_waypoints", "rasterize_waypoints"]
+__all__ = ["waypoints_to_vehicle", "densify_waypoints", "rasterize_waypoints", "route_vector"]
 
 
 def waypoints_to_vehicle(
@@ -103,3 +103,26 @@ def rasterize_waypoints(waypoints_vehicle: Tensor, grid: BevGrid, max_step_m: fl
     flat = (batch * X + i) * Y + j
     out[flat[inside]] = 1.0
     return out.reshape(B, 1, X, Y)
+
+
+def route_vector(waypoints_vehicle: Tensor, points: int, scale_m: float = 20.0) -> Tensor:
+    """The first ``points`` vehicle-frame waypoints as a flat vector ``(B, 2 * points)``:
+    ``[x_0, y_0, x_1, y_1, ...] / scale_m``.
+
+    The grid channel places the route to within a cell (0.5 m); the steering the expert applies
+    depends on the lateral offset and heading error to a few centimetres, which this vector
+    carries exactly. NaN rows (padding) become 0; a route shorter than ``points`` is padded
+    with zeros.
+
+    >>> route_vector(torch.tensor([[[0.0, 0.0], [2.0, 0.4]]]), points=3, scale_m=2.0).tolist()
+    [[0.0, 0.0, 1.0, 0.20000000298023224, 0.0, 0.0]]
+    """
+    wp = torch.as_tensor(waypoints_vehicle)
+    if wp.ndim != 3 or wp.shape[-1] != 2:
+        raise ValueError(f"waypoints_vehicle must be (B, P, 2), got {tuple(wp.shape)}")
+    if points < 1 or not scale_m > 0:
+        raise ValueError("route_vector needs points >= 1 and scale_m > 0")
+    wp = wp[:, :points].float()
+    if wp.shape[1] < points:
+        wp = torch.cat([wp, wp.new_zeros(wp.shape[0], points - wp.shape[1], 2)], dim=1)
+    return torch.nan_to_num(wp, nan=0.0, posinf=0.0, neginf=0.0).flatten(1) / float(scale_m)

@@ -172,9 +172,10 @@ def test_checkpointed_service_matches_local_inference_in_the_vehicle_frame(
     wp_vehicle = waypoints_to_vehicle(
         sim_obs.waypoints_xy_m, np.array([ego.x_m, ego.y_m]), ego.yaw_rad
     ).numpy()
-    expected = local.embed_one(np.array(sim_obs.image), sim_obs.camera, wp_vehicle)
+    speeds = (ego.speed_mps, sim_obs.target_speed_mps)
+    expected = local.embed_one(np.array(sim_obs.image), sim_obs.camera, wp_vehicle, *speeds)
     np.testing.assert_allclose(out.values, expected, rtol=1e-5, atol=1e-6)
     # the world-frame route gives another embedding (an untrained net is only weakly sensitive to
     # the route channel, so compare with the service-vs-local difference): the frame matters
-    world = local.embed_one(np.array(sim_obs.image), sim_obs.camera, sim_obs.waypoints_xy_m)
+    world = local.embed_one(np.array(sim_obs.image), sim_obs.camera, sim_obs.waypoints_xy_m, *speeds)
     assert np.abs(world - expected).max() > 20.0 * max(np.abs(out.values - expected).max(), 1e-7)

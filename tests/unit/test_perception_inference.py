@@ -56,12 +56,12 @@ def test_cpu_flags_decide_bf16_support(tmp_path) -> None:
 def test_eager_fp32_runtime_equals_the_model(model: PerceptionNet) -> None:
     image, route = _frame(1)
     with torch.inference_mode():
-        expected = model(image, CameraInfo(), route)
+        expected = model(image, CameraInfo(), route, 5.0, 9.0)
     runtime = PerceptionRuntime(model, precision="fp32", compile=False)
     assert (runtime.precision, runtime.compiled, runtime.fallback_reason) == ("fp32", False, None)
-    got = runtime.embed(image, CameraInfo(), route)
+    got = runtime.embed(image, CameraInfo(), route, 5.0, 9.0)
     torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
-    one = runtime.embed_one(image[0].permute(1, 2, 0).numpy(), CameraInfo(), route[0].numpy())
+    one = runtime.embed_one(image[0].permute(1, 2, 0).numpy(), CameraInfo(), route[0].numpy(), 5.0, 9.0)
     assert one.shape == (256,) and one.dtype == np.float32
     np.testing.assert_allclose(one, expected[0].numpy(), atol=1e-4, rtol=1e-4)
     info = runtime.describe()
@@ -72,8 +72,12 @@ def test_eager_fp32_runtime_equals_the_model(model: PerceptionNet) -> None:
 @pytest.mark.skipif(not BF16, reason="CPU without native bfloat16")
 def test_bf16_and_fp32_embeddings_are_close(model: PerceptionNet) -> None:
     image, route = _frame(2)
-    fp32 = PerceptionRuntime(model, precision="fp32", compile=False).embed(image, CameraInfo(), route)
-    bf16 = PerceptionRuntime(model, precision="bf16", compile=False).embed(image, CameraInfo(), route)
+    fp32 = PerceptionRuntime(model, precision="fp32", compile=False).embed(
+        image, CameraInfo(), route, 5.0, 9.0
+    )
+    bf16 = PerceptionRuntime(model, precision="bf16", compile=False).embed(
+        image, CameraInfo(), route, 5.0, 9.0
+    )
     assert bf16.dtype == torch.float32
     cos = torch.nn.functional.cosine_similarity(fp32, bf16).item()
     rel = ((bf16 - fp32).norm() / fp32.norm()).item()
@@ -82,7 +86,9 @@ def test_bf16_and_fp32_embeddings_are_close(model: PerceptionNet) -> None:
 
 def test_compile_failure_falls_back_to_eager_fp32(model: PerceptionNet, monkeypatch) -> None:
     image, route = _frame(3)
-    expected = PerceptionRuntime(model, precision="fp32", compile=False).embed(image, CameraInfo(), route)
+    expected = PerceptionRuntime(model, precision="fp32", compile=False).embed(
+        image, CameraInfo(), route, 5.0, 9.0
+    )
 
     def broken_compile(fn, **kwargs):
         def run(*args, **kw):
@@ -93,7 +99,7 @@ def test_compile_failure_falls_back_to_eager_fp32(model: PerceptionNet, monkeypa
     monkeypatch.setattr(torch, "compile", broken_compile)
     runtime = PerceptionRuntime(model, precision="bf16", compile=True)
     assert runtime.compiled and runtime.precision == "bf16"
-    got = runtime.embed(image, CameraInfo(), route)
+    got = runtime.embed(image, CameraInfo(), route, 5.0, 9.0)
     assert not runtime.compiled and runtime.precision == "fp32"
     assert "inductor exploded" in runtime.fallback_reason
     torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
@@ -106,7 +112,7 @@ def test_compile_failure_falls_back_to_eager_fp32(model: PerceptionNet, monkeypa
 
     monkeypatch.setattr(runtime.model, "bev_features", bad_bev)
     with pytest.raises(ValueError, match="bad input"):
-        runtime.embed(image, CameraInfo(), route)
+        runtime.embed(image, CameraInfo(), route, 5.0, 9.0)
     assert runtime.compiled and runtime.precision == "bf16" and runtime.fallback_reason is None
     monkeypatch.undo()
 
@@ -172,13 +178,15 @@ def test_bench_writes_the_documented_json(tmp_path) -> None:
 def test_compiled_paths_match_eager(model: PerceptionNet) -> None:
     """torch.compile (Inductor, frozen weights): fp32 matches eager, bf16 stays close (slow: compiles)."""
     image, route = _frame(4)
-    eager = PerceptionRuntime(model, precision="fp32", compile=False).embed(image, CameraInfo(), route)
+    eager = PerceptionRuntime(model, precision="fp32", compile=False).embed(
+        image, CameraInfo(), route, 5.0, 9.0
+    )
     fp32 = PerceptionRuntime(model, precision="fp32", compile=True)
-    got = fp32.embed(image, CameraInfo(), route)
+    got = fp32.embed(image, CameraInfo(), route, 5.0, 9.0)
     assert fp32.compiled, fp32.fallback_reason
     torch.testing.assert_close(got, eager, atol=1e-3, rtol=1e-3)
     if BF16:
         bf16 = PerceptionRuntime(model, precision="bf16", compile=True)
-        b = bf16.embed(image, CameraInfo(), route)
+        b = bf16.embed(image, CameraInfo(), route, 5.0, 9.0)
         assert bf16.compiled, bf16.fallback_reason
         assert torch.nn.functional.cosine_similarity(b, eager).item() > 0.995

@@ -85,9 +85,9 @@ def test_stage_shapes_and_dtypes(net: PerceptionNet) -> None:
         layers = net.front(image)
         bev = net.bev_features(layers, CameraInfo())
         grid = net.route_grid(route)
-        params = net.encode(image, CameraInfo(), route)
-        m = net(image, CameraInfo(), route)
-        dec = net.decode(m)
+        params = net.encode(image, CameraInfo(), route, 5.0, 9.0)
+        m = net(image, CameraInfo(), route, 5.0, 9.0)
+        dec = net.decode(m, 5.0, 9.0)
     assert f.shape == (2, cfg.attention_channels + cfg.resnet_channels, 18, 32)
     assert layers.shape == (2, cfg.voxel_layers, cfg.feature_channels, 18, 32)
     assert bev.shape == (2, cfg.feature_channels, 80, 80) and bev.dtype == torch.float32
@@ -97,15 +97,17 @@ def test_stage_shapes_and_dtypes(net: PerceptionNet) -> None:
     assert m.shape == (2, 256) and m.dtype == torch.float32 and torch.isfinite(m).all()
     torch.testing.assert_close(m, params.mean)
     assert dec.image.shape == (2, 3, 36, 64) and dec.image.min() >= 0.0 and dec.image.max() <= 1.0
-    assert dec.speed_mps.shape == dec.steer.shape == (2,)
+    assert dec.speed_mps.shape == dec.steer.shape == (2,) and dec.ego_mps.shape == (2, 2)
+    assert net.encoder.state[0].in_features == cfg.state_dim == 2 * cfg.route_vector_points + 2
 
 
 def test_uint8_and_unit_float_images_agree_and_head_mean_is_the_mean(net: PerceptionNet) -> None:
     image, route = _images(1, seed=3), _route(1)
     with torch.inference_mode():
-        a = net(image, CameraInfo(), route)
-        b = net(image.float() / 255.0, CameraInfo(), route)
-        c = net.head_mean(net.bev_features(net.front(image), CameraInfo()), net.route_grid(route))
+        a = net(image, CameraInfo(), route, 5.0, 9.0)
+        b = net(image.float() / 255.0, CameraInfo(), route, 5.0, 9.0)
+        state = net.state_vector(route, net.ego_vector(5.0, 9.0, 1))
+        c = net.head_mean(net.bev_features(net.front(image), CameraInfo()), net.route_grid(route), state)
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(a, c)
 
@@ -114,11 +116,13 @@ def test_the_embedding_depends_on_route_and_camera(net: PerceptionNet) -> None:
     image = _images(1, seed=4)
     left = torch.tensor([[[2.0 * k, 0.3 * k * k] for k in range(10)]])
     with torch.inference_mode():
-        m0 = net(image, CameraInfo(), _route(1))
-        m_route = net(image, CameraInfo(), left)
-        m_cam = net(image, CameraInfo(mount_pitch_rad=0.2), _route(1))
+        m0 = net(image, CameraInfo(), _route(1), 5.0, 9.0)
+        m_route = net(image, CameraInfo(), left, 5.0, 9.0)
+        m_cam = net(image, CameraInfo(mount_pitch_rad=0.2), _route(1), 5.0, 9.0)
+        m_speed = net(image, CameraInfo(), _route(1), 2.0, 9.0)
     assert (m0 - m_route).abs().max() > 1e-4
     assert (m0 - m_cam).abs().max() > 1e-4
+    assert (m0 - m_speed).abs().max() > 1e-4
 
 
 def test_split_first_convolution_equals_the_concatenated_bev() -> None:
@@ -127,18 +131,20 @@ def test_split_first_convolution_equals_the_concatenated_bev() -> None:
     enc = PerceptionNet(TINY).eval().encoder
     h = torch.rand(2, TINY.feature_channels, 16, 16)
     route = (torch.rand(2, 1, 16, 16) > 0.8).float()
+    state = torch.rand(2, TINY.state_dim)
     with torch.no_grad():
-        expected = enc.hidden(enc.blocks(torch.cat([h, route], dim=1)).flatten(1))
-        torch.testing.assert_close(enc.features(h, route), expected, atol=1e-5, rtol=1e-5)
+        flat = enc.blocks(torch.cat([h, route], dim=1)).flatten(1)
+        expected = enc.hidden(torch.cat([flat, enc.state(state)], dim=1))
+        torch.testing.assert_close(enc.features(h, route, state), expected, atol=1e-5, rtol=1e-5)
 
 
 def test_bad_inputs_raise_value_errors(net: PerceptionNet) -> None:
     with pytest.raises(ValueError, match="expects 144x256"):
-        net(_images(1, 72, 128), CameraInfo(), _route(1))
+        net(_images(1, 72, 128), CameraInfo(), _route(1), 5.0, 9.0)
     with pytest.raises(ValueError, match="waypoints_vehicle"):
-        net(_images(2), CameraInfo(), _route(1))
+        net(_images(2), CameraInfo(), _route(1), 5.0, 9.0)
     with pytest.raises(ValueError, match="camera batch"):
-        net(_images(2), CameraBatch.from_infos([CameraInfo()] * 3), _route(2))
+        net(_images(2), CameraBatch.from_infos([CameraInfo()] * 3), _route(2), 5.0, 9.0)
     with pytest.raises(ValueError, match="missing"):
         net.vae_loss({"image": _images(1)})
 
@@ -157,6 +163,8 @@ def _tiny_batch(batch: int) -> dict[str, object]:
             batch, 10, 2
         ),
         "next_image": image.roll(2, dims=-1),
+        "speed_mps": torch.tensor([4.1, 5.9][:batch]),
+        "target_speed_mps": torch.tensor([9.0, 6.0][:batch]),
         "next_speed_mps": torch.tensor([4.0, 6.0][:batch]),
         "next_steer": torch.tensor([0.1, -0.05][:batch]),
     }
@@ -168,9 +176,9 @@ def test_vae_loss_terms_and_a_short_training_run_lowers_the_loss() -> None:
     batch = _tiny_batch(2)
     assert set(batch) == set(VAE_BATCH_KEYS)
     terms = model.vae_loss(batch, generator=torch.Generator().manual_seed(0))
-    assert set(terms) == {"loss", "recon", "speed", "steer", "kl"}
+    assert set(terms) == {"loss", "recon", "speed", "steer", "state", "kl"}
     assert all(t.ndim == 0 and torch.isfinite(t) for t in terms.values())
-    expected = terms["recon"] + terms["speed"] + terms["steer"] + TINY.kl_beta * terms["kl"]
+    expected = terms["recon"] + terms["speed"] + terms["steer"] + terms["state"] + TINY.kl_beta * terms["kl"]
     torch.testing.assert_close(terms["loss"], expected)
     terms["loss"].backward()
     assert model.backbone.resnet.conv1.weight.grad.abs().sum() > 0  # through OFT into the ResNet
@@ -218,8 +226,8 @@ def test_checkpoint_roundtrip_and_tamper_detection(tmp_path) -> None:
     assert loaded.model_version == version and loaded.config == TINY
     batch = _tiny_batch(1)
     with torch.inference_mode():
-        a = model(batch["image"], TINY_CAMERA, batch["waypoints_vehicle"])
-        b = loaded(batch["image"], TINY_CAMERA, batch["waypoints_vehicle"])
+        a = model(batch["image"], TINY_CAMERA, batch["waypoints_vehicle"], 5.0, 9.0)
+        b = loaded(batch["image"], TINY_CAMERA, batch["waypoints_vehicle"], 5.0, 9.0)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
     from safetensors.torch import load_file, save_file
@@ -259,3 +267,24 @@ def test_imagenet_weights_load_from_a_local_file(tmp_path, suffix: str) -> None:
         PerceptionNet(
             PerceptionConfig(**{**TINY.to_dict(), "pretrained_path": str(tmp_path / "missing.pth")})
         )
+
+
+def test_the_next_speed_is_a_residual_on_the_current_speed(net: PerceptionNet) -> None:
+    """With the dynamics head's last layer zeroed the predicted next speed is the current one."""
+    z = torch.randn(3, net.config.embedding_dim)
+    speeds = torch.tensor([0.0, 4.5, 11.0])
+    last = net.decoder.dynamics[-1]
+    saved = (last.weight.clone(), last.bias.clone())
+    try:
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.zero_()
+            out = net.decode(z, speeds, 9.0)
+    finally:
+        with torch.no_grad():
+            last.weight.copy_(saved[0])
+            last.bias.copy_(saved[1])
+    torch.testing.assert_close(out.speed_mps, speeds)
+    assert out.steer.abs().max() == 0
+    with pytest.raises(ValueError, match="finite"):
+        net.decode(z, float("nan"), 9.0)

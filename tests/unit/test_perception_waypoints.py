@@ -86,3 +86,16 @@ def test_densify_spacing_and_membership() -> None:
         densify_waypoints(torch.zeros(1, 3, 2), 0.0)
     with pytest.raises(ValueError):
         rasterize_waypoints(torch.zeros(3, 2), GRID)
+
+
+def test_route_vector_takes_the_first_points_scales_and_pads() -> None:
+    from services.perception.waypoints import route_vector
+
+    wp = torch.tensor([[[0.0, 0.0], [2.0, 0.4], [float("nan"), float("nan")], [6.0, 1.0]]])
+    v = route_vector(wp, points=3, scale_m=2.0)
+    assert v.shape == (1, 6)
+    assert v[0].tolist() == pytest.approx([0.0, 0.0, 1.0, 0.2, 0.0, 0.0])  # NaN row -> 0
+    padded = route_vector(wp[:, :2], points=4, scale_m=1.0)
+    assert padded.shape == (1, 8) and padded[0, 4:].abs().sum() == 0
+    with pytest.raises(ValueError, match="B, P, 2"):
+        route_vector(wp[0], points=3)

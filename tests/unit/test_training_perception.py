@@ -70,7 +70,7 @@ def test_tiny_run_lowers_the_loss_and_writes_a_loadable_checkpoint(dataset: Path
     assert runtime.model_version == metrics["model_version"]
     sample = next(iter_samples(dataset, horizon=1, history=1))
     cam = read_manifest(dataset)["episodes"][0]["camera"]
-    m = runtime.embed_one(sample.image, [cam], np.array([[2.0 * k, 0.0] for k in range(20)]))
+    m = runtime.embed_one(sample.image, [cam], np.array([[2.0 * k, 0.0] for k in range(20)]), 5.0, 9.0)
     assert m.shape == (256,) and np.isfinite(m).all()
 
     # resume: continue from the saved state for two more steps
