@@ -15,8 +15,9 @@ route the agent saw at ``t``:
 **Context** ``m`` (256-d), one of
 
 * ``--context perception`` (DGP's context): the frozen perception encoder's embedding,
-  ``PerceptionNet.load(--perception)(image_t, camera, waypoints_t in the vehicle frame, v_t, v_ref_t)``;
-  computed once per frame (``torch.inference_mode``). Needs a data set with images.
+  ``PerceptionRuntime.from_checkpoint(--perception).embed(image_t, camera, waypoints_t in the
+  vehicle frame, v_t, v_ref_t)`` — the perception service's own path (bf16 where the CPU
+  supports it, else fp32; uncompiled), once per frame. Needs a data set with images.
 * ``--context state`` — a **stand-in, not DGP's context**, so that the flow can be trained and
   evaluated before a perception checkpoint exists: non-visual features only, zero-padded to
   256: ``speed/10``, ``target_speed/10``, the route waypoints in the vehicle frame ``/20 m``
@@ -348,8 +349,7 @@ def _embed(
         image = torch.from_numpy(np.stack([batch[i][0] for i in idx])).permute(0, 3, 1, 2).contiguous()
         route = torch.from_numpy(np.stack([batch[i][1] for i in idx]))
         speeds = torch.tensor([batch[i][3] for i in idx], dtype=torch.float32)
-        with torch.inference_mode():
-            m = net(image, camera, route, speeds[:, 0], speeds[:, 1]).float().cpu().numpy()
+        m = net.embed(image, camera, route, speeds[:, 0], speeds[:, 1]).float().cpu().numpy()
         for j, i in enumerate(idx):
             result[i] = m[j]
     return [result[i] for i in range(len(batch))]
@@ -551,13 +551,17 @@ def train(args: Args) -> dict[str, Any]:
 
     perception, perception_version = None, ""
     if args.context == "perception":
-        from services.perception.model import PerceptionNet
+        from services.perception.inference import PerceptionRuntime
 
-        perception = PerceptionNet.load(args.perception).eval()
-        version = perception.model_version
-        perception_version = str(version() if callable(version) else version)
-        for p in perception.parameters():
-            p.requires_grad_(False)
+        # the service's own inference path (bf16 where the CPU has it, else fp32), uncompiled:
+        # the context the flow is trained on is the one it is served
+        perception = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
+        perception_version = perception.model_version
+        print(
+            f"dgp train goal-flow: perception {perception_version}, {perception.precision} "
+            f"({perception.precision_reason})",
+            file=sys.stderr,
+        )
 
     manifest = read_manifest(args.data)
     train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
