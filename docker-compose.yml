@@ -6,9 +6,12 @@
 #         dgp/v1/alive/mpc/<instance> is visible on the bus.
 # perception: `dgp serve perception` (camera + route -> embedding), same pattern; loads
 #         models/perception.safetensors if the image has it, else serves an untrained model.
+# gateway: `dgp serve gateway`, the HTTP face (POST /v1/predict-goals, /v2/health/*, /metrics);
+#         binds 0.0.0.0 inside its container, published on the host at 127.0.0.1:8080 only;
+#         set DGP_GATEWAY_API_KEY in the host environment to require an API key.
 # eval:   `dgp eval` against the services above (route-mpc agent until perception and
 #         goal-flow land); results in ./results/ on the host. `docker compose up eval`.
-# (perception, goal-flow and gateway join here as their services land; they follow the mpc
+# (perception and goal-flow join here as their services land; they follow the mpc
 #  pattern with their own DGP_<SERVICE>_* variables.)
 
 x-dgp-image: &dgp-image
@@ -108,6 +111,33 @@ services:
       timeout: 8s
       retries: 5
       start_period: 240s  # torch.compile of the model on first start
+
+  gateway:
+    <<: *dgp-image
+    command: ["dgp", "serve", "gateway"]
+    restart: unless-stopped
+    depends_on:
+      router:
+        condition: service_healthy
+    ports:
+      - "127.0.0.1:8080:8080"
+    environment:
+      DGP_GATEWAY_ZENOH_CONNECT: tcp/router:7447
+      DGP_GATEWAY_INSTANCE_ID: gateway-1
+      DGP_GATEWAY_HOST: 0.0.0.0  # inside the container only; the host side is 127.0.0.1
+      DGP_GATEWAY_PORT: "8080"
+      DGP_GATEWAY_LOG_LEVEL: INFO
+      DGP_GATEWAY_API_KEY: ${DGP_GATEWAY_API_KEY:-}  # empty: no key required
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/v2/health/live', timeout=3)
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
 
   eval:
     <<: *dgp-image

@@ -1,0 +1,90 @@
+"""Gateway settings: :class:`~services.runtime.settings.ServiceSettings` plus the HTTP face's own,
+read from ``DGP_GATEWAY_*`` environment variables (flags of ``dgp serve gateway`` win)::
+
+    DGP_GATEWAY_HOST=127.0.0.1            # bind address (0.0.0.0 only in containers)
+    DGP_GATEWAY_PORT=8080
+    DGP_GATEWAY_API_KEY=                  # empty: no key needed; else X-API-Key / Bearer token
+    DGP_GATEWAY_MAX_BODY_BYTES=2000000    # larger request bodies get 413
+    DGP_GATEWAY_MAX_NUM_GOALS=256         # larger num_goals gets 422
+    DGP_GATEWAY_PERCEPTION_TIMEOUT_S=2.0  # per zenoh query; no answer in time gets 504
+    DGP_GATEWAY_GOAL_FLOW_TIMEOUT_S=2.0
+    DGP_GATEWAY_MPC_TIMEOUT_S=2.0
+
+>>> s = load_settings("gateway", GatewaySettings, api_key="")
+>>> (s.host, s.port, s.api_key)
+('127.0.0.1', 8080, None)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+
+from services.runtime.settings import ServiceSettings, load_settings
+
+__all__ = ["SERVICE", "REQUIRED_SERVICES", "GatewaySettings", "load_settings"]
+
+SERVICE = "gateway"
+"""Service name (``DGP_GATEWAY_`` prefix, liveliness token ``dgp/v1/alive/gateway/<instance>``)."""
+
+REQUIRED_SERVICES = ("perception", "goal-flow", "mpc")
+"""Services the gateway queries; ``/v2/health/ready`` is true only while each has a live instance."""
+
+
+class GatewaySettings(ServiceSettings):
+    """Settings of ``dgp serve gateway``.
+
+    Attributes:
+        host: address uvicorn binds to; localhost unless told otherwise.
+        port: TCP port of the HTTP server.
+        api_key: when set, ``/v1/*`` requires it in ``X-API-Key`` or ``Authorization: Bearer``.
+        max_body_bytes: largest accepted request body [bytes] (413 beyond).
+        max_num_goals: largest ``num_goals`` a request may ask for (422 beyond).
+        default_num_goals: ``num_goals`` when a request does not say.
+        max_waypoints: largest number of route waypoints in a request.
+        max_image_pixels: largest decoded image (width x height) [px].
+        perception_timeout_s, goal_flow_timeout_s, mpc_timeout_s: how long one zenoh query to
+            that service may take [s] before the request fails with 504.
+        ready_timeout_s: how long the readiness check waits for liveliness answers [s].
+        max_concurrency: connections/requests uvicorn serves at once (503 beyond).
+        docs: serve the OpenAPI UI at ``/docs`` (``/openapi.json`` is always served).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8080, ge=0, le=65535)
+    api_key: SecretStr | None = None
+    max_body_bytes: int = Field(default=2_000_000, ge=1024)
+    max_num_goals: int = Field(default=256, ge=1, le=1024)
+    default_num_goals: int = Field(default=16, ge=1, le=1024)
+    max_waypoints: int = Field(default=1000, ge=2, le=10_000)
+    max_image_pixels: int = Field(default=4_194_304, ge=1)
+    perception_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
+    goal_flow_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
+    mpc_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
+    ready_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
+    max_concurrency: int = Field(default=128, ge=1)
+    docs: bool = True
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value: Any) -> Any:
+        if isinstance(value, str) and not value.strip():
+            return None
+        return value
+
+    @model_validator(mode="after")
+    def _default_within_limit(self) -> GatewaySettings:
+        if self.default_num_goals > self.max_num_goals:
+            raise ValueError(
+                f"default_num_goals {self.default_num_goals} exceeds max_num_goals {self.max_num_goals}"
+            )
+        return self
+
+    def timeout_of(self, service: str) -> float:
+        """The query timeout [s] of ``service`` (``"perception"``, ``"goal-flow"`` or ``"mpc"``)."""
+        return {
+            "perception": self.perception_timeout_s,
+            "goal-flow": self.goal_flow_timeout_s,
+            "mpc": self.mpc_timeout_s,
+        }[service]
