@@ -12,12 +12,13 @@ route the agent saw at ``t``:
     x_{goal} = \mathrm{states\_to\_frenet}(\mathrm{CubicSplinePath}(w_t), s_{t+H})
              = [s_m, d_m, speed_mps, dyaw_rad].
 
-**Context** ``m`` (256-d), one of
+**Context** ``m`` (256-d: the perception's embedding size), one of
 
 * ``--context perception`` (DGP's context): the frozen perception encoder's embedding,
   ``PerceptionRuntime.from_checkpoint(--perception).embed(image_t, camera, waypoints_t in the
   vehicle frame, v_t, v_ref_t)`` — the perception service's own path (bf16 where the CPU
-  supports it, else fp32; uncompiled), once per frame. Needs a data set with images.
+  supports it, else fp32; uncompiled), once per frame; or, with ``--finetune-perception``, the
+  jointly fine-tuned encoder's (below). Needs a data set with images.
 * ``--context state`` — a **stand-in, not DGP's context**, so that the flow can be trained and
   evaluated before a perception checkpoint exists: non-visual features only, zero-padded to
   256: ``speed/10``, ``target_speed/10``, the route waypoints in the vehicle frame ``/20 m``
@@ -30,7 +31,42 @@ route the agent saw at ``t``:
 :mod:`services.goal_flow.model`) with Adam; the goal normaliser is fitted on the *training* goals
 before the first step. A **single-mode baseline** — an MLP ``m -> x_goal`` (normalised units,
 mean-squared error) with the same hidden sizes — is trained on the same minibatches for the same
-number of steps, so the two can be compared on the same held-out frames.
+number of steps, so the two can be compared on the same held-out frames. ``train_nll_initial``
+/ ``train_nll_final``: the NLL over all training frames before / after; ``train_loss_first`` /
+``train_loss_last``: the mean minibatch loss over the first / last ``train_loss_window`` steps.
+
+**Joint fine-tuning** (``--finetune-perception``, with ``--context perception``): the encoder
+of ``--perception`` is trained together with the flow instead of being frozen. Each step
+streams ``--finetune-batch-size`` frames *with images* from the training episodes (shuffled
+episode and step order, through a shuffle buffer of ``--finetune-shuffle-buffer`` frames),
+computes their Frenet goals as above (frames with a non-finite goal are skipped), and minimises
+
+.. math::
+    L = -\frac1B\sum_b \log p_\theta(x_{goal,b} \mid m_b)
+        + w_{vae} \, L_{vae}(\text{batch}), \qquad m_b = \mu_\phi(\text{observation}_b),
+
+where :math:`\mu_\phi` is the perception's VAE posterior mean (its embedding) and
+:math:`L_{vae}` its pre-training objective (:meth:`PerceptionNet.vae_loss`: next frame, next
+speed and steering at ``t + 1``, state, KL), weighted by ``--finetune-vae-weight``, which keeps
+the encoder from forgetting what it learnt while the NLL adapts it to the goals. Both terms come
+from one pass through the encoder. One Adam optimiser holds two parameter groups: the flow at
+``--lr`` and the perception at ``--finetune-lr`` (linear warm-up over ``--finetune-warmup-steps``,
+then the same cosine decay to a tenth); each group's gradient norm is clipped to
+``--grad-clip``. The perception runs under bf16 autocast where ``--finetune-precision`` (via
+:func:`training.perception.training_precision`) picks it; the flow's log-density is computed in
+float32 outside autocast. The baseline MLP is trained on the same ``m`` (detached). The held-out
+frames are embedded by the *fine-tuned* encoder: for the final metrics through the saved
+checkpoint and :class:`PerceptionRuntime`, exactly as served; for the periodic held-out NLL with
+the network in eval mode. The training objective is tracked on a **probe**: one fixed training
+minibatch with fixed VAE noise, in training mode with the batch-norm running statistics left
+untouched, before and after training (``finetune.probe_initial`` / ``probe_final``; the whole
+training set's NLL is not measured, since its contexts change with the encoder:
+``train_nll_initial`` / ``train_nll_final`` are ``null``).
+
+The flow trained this way expects the fine-tuned encoder's embeddings: its checkpoint's
+``perception_model_version`` is the fine-tuned perception's version, and that checkpoint
+(``<stem>.perception.safetensors``) must then be the one the perception service serves
+(``DGP_PERCEPTION_CHECKPOINT``).
 
 **Held-out metrics** (``metrics.json``), for ``K = --num-goals`` samples per frame:
 
@@ -53,7 +89,12 @@ Outputs (paths from ``--out``, default ``models/goal_flow.safetensors``): the ch
 metadata ``horizon_steps``, ``context`` and ``perception_model_version`` added), ``<stem>.args.json``,
 ``<stem>.metrics.json``, ``<stem>.junction.png`` (samples over a top-down view of the route at
 the held-out frame with the largest route curvature) and ``<stem>.train.pt`` (resumable training
-state: weights, optimiser, step; ``--resume``; read with ``weights_only=True``).
+state: weights, optimiser, step, per-step losses; with fine-tuning also the perception weights,
+whose optimiser state is the second parameter group; ``--resume``; read with
+``weights_only=True``). With ``--finetune-perception`` also ``<stem>.perception.safetensors``:
+the fine-tuned perception checkpoint (float16 weights), whose model version is recorded as
+``perception_model_version`` (metrics keep the starting one as ``perception_initial_model_version``,
+and ``finetuned_perception: true`` with the ``perception_checkpoint`` path).
 """
 
 from __future__ import annotations
@@ -64,6 +105,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -103,9 +145,21 @@ class Args:
     context: str = "perception"
     """``perception`` (DGP's context, needs --perception) or ``state`` (non-visual stand-in)"""
     perception: str = ""
-    """perception checkpoint (.safetensors) whose frozen embedding is the context"""
+    """perception checkpoint (.safetensors): its embedding is the context (frozen unless fine-tuned)"""
     finetune_perception: bool = False
-    """fine-tune the perception encoder jointly (not implemented)"""
+    """fine-tune the perception encoder jointly: minimise NLL(goal | m) + w * VAE loss on image minibatches"""
+    finetune_batch_size: int = 16
+    """frames with images per fine-tuning step"""
+    finetune_lr: float = 1e-4
+    """Adam learning rate of the perception parameters when fine-tuning (warm-up, then cosine to lr/10)"""
+    finetune_warmup_steps: int = 100
+    """linear warm-up of the perception learning rate from 0 (the flow starts untrained)"""
+    finetune_vae_weight: float = 1.0
+    """weight w of the perception's VAE loss in the fine-tuning objective (keeps the encoder's features)"""
+    finetune_shuffle_buffer: int = 256
+    """frames held in memory to mix episodes within a fine-tuning minibatch"""
+    finetune_precision: str = "auto"
+    """fine-tuning compute: bf16 (autocast), fp32, or auto (bf16 on CUDA or CPUs with AMX/AVX512-BF16)"""
     horizon: int = 40
     """goal = expert state this many 0.05 s steps ahead"""
     stride: int = 1
@@ -119,11 +173,11 @@ class Args:
     batch_size: int = 256
     """minibatch size"""
     lr: float = 1e-3
-    """Adam learning rate (cosine-decayed to lr/10)"""
+    """Adam learning rate of the flow and the baseline (cosine-decayed to lr/10)"""
     weight_decay: float = 0.0
     """Adam weight decay"""
     grad_clip: float = 5.0
-    """gradient-norm clip"""
+    """gradient-norm clip (per model: flow, baseline, perception)"""
     flow: str = "maf"
     """``maf`` or ``nsf``"""
     transforms: int = 3
@@ -169,7 +223,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser = dataclass_parser(
         Args,
         "dgp train goal-flow",
-        "Maximum-likelihood training of the conditional goal flow on expert demonstrations.",
+        "Maximum-likelihood training of the conditional goal flow on expert demonstrations (perception "
+        "encoder frozen, or fine-tuned jointly with --finetune-perception).",
     )
     args = Args(**vars(parser.parse_args(argv)))
     if args.context not in ("perception", "state"):
@@ -181,11 +236,23 @@ def parse_args(argv: list[str] | None = None) -> Args:
         )
     if args.horizon < 1 or args.stride < 1 or args.steps < 0 or args.batch_size < 1 or args.num_goals < 1:
         parser.error("horizon, stride, batch-size and num-goals must be >= 1, steps >= 0")
+    if args.finetune_perception:
+        if args.context != "perception":
+            parser.error(
+                "--finetune-perception fine-tunes the perception encoder: it needs --context perception"
+            )
+        if args.finetune_batch_size < 1 or args.finetune_shuffle_buffer < 1 or args.finetune_warmup_steps < 0:
+            parser.error("--finetune-batch-size and --finetune-shuffle-buffer must be >= 1, warm-up >= 0")
+        if not (args.finetune_lr > 0 and args.finetune_vae_weight >= 0):
+            parser.error("--finetune-lr must be > 0 and --finetune-vae-weight >= 0")
+        if args.finetune_precision not in ("auto", "bf16", "fp32"):
+            parser.error(f"--finetune-precision must be auto, bf16 or fp32, got {args.finetune_precision!r}")
     return args
 
 
 def output_paths(out: str | Path) -> dict[str, Path]:
-    """``checkpoint``, ``args``, ``metrics``, ``figure`` and ``state`` paths for ``--out``."""
+    """``checkpoint``, ``args``, ``metrics``, ``figure``, ``state`` and (written when fine-tuning)
+    ``perception`` paths for ``--out``."""
     ckpt = Path(out)
     stem = ckpt.with_suffix("") if ckpt.suffix == ".safetensors" else ckpt
     return {
@@ -194,6 +261,7 @@ def output_paths(out: str | Path) -> dict[str, Path]:
         "metrics": Path(f"{stem}.metrics.json"),
         "figure": Path(f"{stem}.junction.png"),
         "state": Path(f"{stem}.train.pt"),
+        "perception": Path(f"{stem}.perception.safetensors"),
     }
 
 
@@ -207,7 +275,7 @@ class GoalData:
     Attributes:
         goals: ``(N, 4)`` expert goals ``[s_m, d_m, speed_mps, dyaw_rad]`` on the route at ``t``.
         goal_xy: ``(N, 2)`` the expert's world position ``horizon`` steps ahead [m].
-        context: ``(N, 256)`` float32 contexts m.
+        context: ``(N, C)`` float32 contexts m (``C = 256``, the perception's embedding size).
         waypoints: ``(N, P, 2)`` the route at ``t`` (world frame) [m].
         ego: ``(N, 4)`` ego states at ``t``.
         junction: ``(N,)`` bool, route curvature ahead above the threshold.
@@ -263,19 +331,42 @@ def state_context(
     return out
 
 
-def load_goal_data(
-    args: Args, episodes: list[str], perception: Any | None = None, progress: bool = True
-) -> GoalData:
-    """Read the frames of ``episodes``: Frenet goals, contexts, junction flags (module docstring)."""
-    from tqdm import tqdm
-
-    from clients.harness.dataset import iter_samples, read_manifest
+def _frame_goal(sample: Any) -> tuple[np.ndarray, np.ndarray, Any] | None:
+    """The Frenet goal of one :class:`~clients.harness.dataset.Sample` (module docstring):
+    ``(goal, ego_frenet, path)`` — the expert's state ``horizon`` steps ahead and the ego's state,
+    each ``[s_m, d_m, speed_mps, dyaw_rad]`` on ``path``, the ``CubicSplinePath`` through the
+    route at ``t`` — or ``None`` when either is not finite (the state projects off the route)."""
     from services.core.frenet import states_to_frenet
     from services.core.spline import CubicSplinePath
 
+    path = CubicSplinePath(np.asarray(sample.waypoints_xy_m, dtype=np.float64))
+    goal = states_to_frenet(path, np.asarray(sample.goal_state, dtype=np.float64))
+    ego_f = states_to_frenet(path, np.asarray(sample.ego_state, dtype=np.float64))
+    if not (np.all(np.isfinite(goal)) and np.all(np.isfinite(ego_f))):
+        return None
+    return goal, ego_f, path
+
+
+def load_goal_data(
+    args: Args,
+    episodes: list[str],
+    perception: Any | None = None,
+    progress: bool = True,
+    contexts: bool = True,
+) -> GoalData:
+    """Read the frames of ``episodes``: Frenet goals, contexts, junction flags (module docstring).
+
+    ``perception`` (for ``--context perception``) is anything with the
+    :meth:`PerceptionRuntime.embed` signature. With ``contexts=False`` no images are read and
+    ``context`` is ``(N, 0)`` (the goals alone, e.g. to fit the normaliser before fine-tuning).
+    """
+    from tqdm import tqdm
+
+    from clients.harness.dataset import iter_samples, read_manifest
+
     manifest = read_manifest(args.data)
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
-    images = args.context == "perception"
+    images = contexts and args.context == "perception"
     rows: dict[str, list[Any]] = {k: [] for k in ("goals", "xy", "ctx", "wp", "ego", "kmax", "frames")}
     # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps))
     pending: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]] = []
@@ -287,12 +378,11 @@ def load_goal_data(
 
     samples = iter_samples(args.data, episodes, horizon=args.horizon, images=images, stride=args.stride)
     for sample in tqdm(samples, desc="frames", unit="fr", disable=not progress, leave=False):
-        wp = np.asarray(sample.waypoints_xy_m, dtype=np.float64)
-        path = CubicSplinePath(wp)
-        goal = states_to_frenet(path, np.asarray(sample.goal_state, dtype=np.float64))
-        ego_f = states_to_frenet(path, np.asarray(sample.ego_state, dtype=np.float64))
-        if not (np.all(np.isfinite(goal)) and np.all(np.isfinite(ego_f))):
+        found = _frame_goal(sample)
+        if found is None:
             continue
+        goal, ego_f, path = found
+        wp = np.asarray(sample.waypoints_xy_m, dtype=np.float64)
         s_check = ego_f[0] + np.linspace(0.0, args.junction_lookahead_m, 41)
         rows["kmax"].append(float(np.max(np.abs(path.curvature(s_check)))))
         rows["goals"].append(goal)
@@ -302,10 +392,7 @@ def load_goal_data(
         rows["frames"].append((sample.episode, sample.t))
         if images:
             if sample.image is None:
-                raise ValueError(
-                    f"{args.data}: episode {sample.episode} has no images; --context perception needs a "
-                    "data set collected with images (or use the stand-in --context state)"
-                )
+                raise ValueError(_no_images_message(args, sample.episode))
             from services.perception.waypoints import waypoints_to_vehicle
 
             local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
@@ -313,16 +400,17 @@ def load_goal_data(
             pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
             if len(pending) >= 32:
                 flush()
-        else:
+        elif contexts:
             rows["ctx"].append(state_context(sample.ego_state, wp, sample.target_speed_mps, path, ego_f))
     flush()
     if not rows["goals"]:
         raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
     kmax = np.asarray(rows["kmax"])
+    n = len(rows["goals"])
     return GoalData(
         goals=np.stack(rows["goals"]),
         goal_xy=np.stack(rows["xy"]),
-        context=np.stack(rows["ctx"]).astype(np.float32),
+        context=np.stack(rows["ctx"]).astype(np.float32) if contexts else np.zeros((n, 0), np.float32),
         waypoints=np.stack(rows["wp"]),
         ego=np.stack(rows["ego"]),
         junction=kmax > args.junction_curvature,
@@ -331,11 +419,18 @@ def load_goal_data(
     )
 
 
+def _no_images_message(args: Args, episode: str) -> str:
+    return (
+        f"{args.data}: episode {episode} has no images; --context perception needs a "
+        "data set collected with images (or use the stand-in --context state)"
+    )
+
+
 def _embed(
     net: Any, batch: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]], cameras: dict[str, Any]
 ) -> list[np.ndarray]:
-    """Frozen perception embeddings of ``(image HxWx3 uint8, waypoints_vehicle, episode,
-    (speed_mps, target_speed_mps))`` frames."""
+    """Perception embeddings (``net.embed``, see :meth:`PerceptionRuntime.embed`) of ``(image HxWx3
+    uint8, waypoints_vehicle, episode, (speed_mps, target_speed_mps))`` frames."""
     import torch
 
     by_episode: dict[str, list[int]] = {}
@@ -371,12 +466,165 @@ def _baseline(hidden: tuple[int, ...], context_dim: int = CONTEXT_DIM, goal_dim:
     return nn.Sequential(*layers)
 
 
-def _lr_at(args: Args, step: int) -> float:
-    """Cosine decay from ``lr`` to ``lr / 10`` over ``steps``."""
-    if args.steps <= 0:
-        return args.lr
-    frac = min(step / args.steps, 1.0)
-    return args.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+def _lr_at(peak: float, step: int, steps: int, warmup: int = 0) -> float:
+    """Learning rate at ``step``: linear warm-up from 0 to ``peak`` over ``warmup`` steps, times a
+    cosine decay from ``peak`` to ``peak / 10`` over ``steps``."""
+    ramp = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
+    frac = min(step / steps, 1.0) if steps > 0 else 0.0
+    return peak * ramp * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
+# ------------------------------------------------------------------- fine-tuning
+
+
+def _finetune_batches(
+    args: Args, episodes: list[str], rng: np.random.Generator, epoch_seed: int
+) -> Iterator[tuple[list[Any], np.ndarray]]:
+    """Endless fine-tuning minibatches: ``finetune_batch_size`` samples with images (horizon
+    ``args.horizon``: each has its goal state, and the frame, speed and expert command at
+    ``t + 1`` that the VAE term reconstructs) and their Frenet goals ``(B, 4)``.
+
+    Epochs over the training episodes, each in a new shuffled episode and step order
+    (``shuffle_seed = epoch_seed + epoch``), through a buffer of ``finetune_shuffle_buffer`` frames:
+    an arriving frame swaps with a random resident, which joins the batch (the scheme of
+    :func:`training.perception._training_batches`, which streams horizon-1 samples). If the whole
+    training set fits in the buffer, batches are drawn from it at random. Buffered frames hold
+    copies of their two images, not views that would keep whole episodes' images in memory.
+    """
+    from clients.harness.dataset import iter_samples
+
+    size, batch_size = args.finetune_shuffle_buffer, args.finetune_batch_size
+    buffer: list[tuple[Any, np.ndarray]] = []
+    pending: list[tuple[Any, np.ndarray]] = []
+
+    def unzip(items: list[tuple[Any, np.ndarray]]) -> tuple[list[Any], np.ndarray]:
+        return [sample for sample, _ in items], np.stack([goal for _, goal in items])
+
+    epoch = 0
+    while True:
+        seen = 0
+        samples = iter_samples(
+            args.data,
+            episodes,
+            horizon=args.horizon,
+            history=1,
+            stride=args.stride,
+            shuffle_seed=epoch_seed + epoch,
+        )
+        for sample in samples:
+            found = _frame_goal(sample)
+            if found is None:
+                continue
+            if sample.image is None or sample.next_image is None:
+                raise ValueError(_no_images_message(args, sample.episode))
+            image, next_image = sample.image.copy(), sample.next_image.copy()
+            item = (dataclasses.replace(sample, image=image, next_image=next_image), found[0])
+            seen += 1
+            if len(buffer) < size:
+                buffer.append(item)
+                continue
+            i = int(rng.integers(len(buffer)))
+            buffer[i], item = item, buffer[i]
+            pending.append(item)
+            if len(pending) == batch_size:
+                yield unzip(pending)
+                pending = []
+        if seen == 0:
+            raise ValueError(f"{args.data}: no usable training frames in {episodes} (horizon {args.horizon})")
+        if len(buffer) < size:
+            while True:
+                idx = rng.choice(len(buffer), size=batch_size, replace=len(buffer) < batch_size)
+                yield unzip([buffer[int(i)] for i in idx])
+        epoch += 1
+
+
+def _autocast(precision: str, device: str) -> Any:
+    """bf16 autocast on ``device`` when ``precision == "bf16"`` (else a disabled one)."""
+    import torch
+
+    kind = "cuda" if device.startswith("cuda") else "cpu"
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+class _EvalEncoder:
+    """The network being fine-tuned behind :meth:`PerceptionRuntime.embed`'s signature (what
+    :func:`load_goal_data` takes): eval mode (batch-norm running statistics), no gradients,
+    autocast per the training precision; its training mode is restored afterwards."""
+
+    def __init__(self, net: Any, precision: str, device: str) -> None:
+        self.net, self.precision, self.device = net, precision, device
+
+    def embed(
+        self, image: Any, camera: Any, waypoints_vehicle: Any, speed_mps: Any, target_speed_mps: Any
+    ) -> Any:
+        """Embeddings ``(B, embedding_dim)`` float32 (see :meth:`PerceptionNet.encode`)."""
+        import torch
+
+        was_training = self.net.training
+        self.net.eval()
+        try:
+            with torch.no_grad(), _autocast(self.precision, self.device):
+                m = self.net(
+                    image.to(self.device),
+                    camera,
+                    waypoints_vehicle.to(self.device),
+                    speed_mps,
+                    target_speed_mps,
+                )
+        finally:
+            self.net.train(was_training)
+        return m.float()
+
+
+def _finetune_loss(
+    net: Any, flow: Any, batch: dict[str, Any], goals: Any, args: Args, precision: str, generator: Any = None
+) -> tuple[Any, dict[str, Any], Any]:
+    """The joint objective ``NLL(goal | m) + w_vae * L_vae`` on one batch (module docstring).
+
+    ``vae_loss`` encodes the batch itself; ``m`` (the posterior mean, with its graph) is taken from
+    that same encoder pass by a forward hook on ``net.encoder`` (the module whose output is the
+    ``VaeParams``) instead of encoding twice. The perception runs under autocast per
+    ``precision``; the flow's log-density in float32 outside it. Returns ``(loss, terms, m)``:
+    ``terms`` holds ``loss``, ``nll`` and the VAE terms as ``vae_<name>``.
+    """
+    from services.perception.model import VAE_BATCH_KEYS
+
+    captured: list[Any] = []
+    handle = net.encoder.register_forward_hook(lambda _module, _inputs, out: captured.append(out))
+    try:
+        with _autocast(precision, args.device):
+            vae = net.vae_loss({k: batch[k] for k in VAE_BATCH_KEYS}, generator=generator)
+    finally:
+        handle.remove()
+    if len(captured) != 1:
+        raise RuntimeError(f"vae_loss ran the perception encoder {len(captured)} times, expected once")
+    m = captured[0].mean.float()
+    nll = -flow.log_prob(goals, m).mean()
+    loss = nll + args.finetune_vae_weight * vae["loss"].float()
+    return loss, {"loss": loss, "nll": nll, **{f"vae_{k}": v for k, v in vae.items()}}, m
+
+
+def _probe(
+    net: Any, flow: Any, batch: dict[str, Any], goals: Any, args: Args, precision: str
+) -> dict[str, float]:
+    """The fine-tuning objective's terms on one fixed batch with fixed VAE noise (seed
+    ``args.seed``), in training mode (batch statistics) but leaving the batch-norm running
+    statistics untouched: comparable before and after training."""
+    import torch
+
+    saved = {name: b.clone() for name, b in net.named_buffers()}
+    was_training = net.training
+    net.train()
+    try:
+        with torch.no_grad():
+            gen = torch.Generator().manual_seed(args.seed)
+            _, terms, _ = _finetune_loss(net, flow, batch, goals, args, precision, gen)
+    finally:
+        with torch.no_grad():
+            for name, b in net.named_buffers():
+                b.copy_(saved[name])
+        net.train(was_training)
+    return {name: float(value) for name, value in terms.items()}
 
 
 def _mean_nll(flow: Any, data: GoalData, batch: int = 4096) -> float:
@@ -537,43 +785,63 @@ def train(args: Args) -> dict[str, Any]:
     from clients.harness.dataset import read_manifest, split_episodes
     from services.goal_flow.model import GoalFlow, GoalFlowConfig
 
-    if args.finetune_perception:
-        raise NotImplementedError(
-            "--finetune-perception (joint fine-tuning of the perception encoder with the flow) is not "
-            "implemented yet; train with the frozen encoder (the default)"
-        )
+    finetune = args.finetune_perception
+    if finetune and args.context != "perception":
+        raise ValueError("--finetune-perception needs --context perception and --perception CHECKPOINT")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     paths = output_paths(args.out)
     progress = not args.quiet
     t0 = time.monotonic()
+    device = torch.device(args.device)
 
-    perception, perception_version = None, ""
-    if args.context == "perception":
-        from services.perception.inference import PerceptionRuntime
+    # frozen: the service's own inference path (bf16 where the CPU has it, else fp32), uncompiled,
+    # so that the context the flow is trained on is the one it is served. Fine-tuning: the network.
+    runtime, net, perception_version, precision = None, None, "", "fp32"
+    if finetune:
+        from services.perception.model import PerceptionNet
+        from training.perception import training_precision
 
-        # the service's own inference path (bf16 where the CPU has it, else fp32), uncompiled:
-        # the context the flow is trained on is the one it is served
-        perception = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
-        perception_version = perception.model_version
+        net = PerceptionNet.load(args.perception).to(device)
+        perception_version = net.model_version
+        precision = training_precision(args.finetune_precision, args.device)
         print(
-            f"dgp train goal-flow: perception {perception_version}, {perception.precision} "
-            f"({perception.precision_reason})",
+            f"dgp train goal-flow: fine-tuning perception {perception_version}, {precision} on {args.device}",
             file=sys.stderr,
         )
+    elif args.context == "perception":
+        from services.perception.inference import PerceptionRuntime
+
+        runtime = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
+        perception_version = runtime.model_version
+        print(
+            f"dgp train goal-flow: perception {perception_version}, {runtime.precision} "
+            f"({runtime.precision_reason})",
+            file=sys.stderr,
+        )
+    initial_perception_version = perception_version
 
     manifest = read_manifest(args.data)
+    cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
     train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
     if not held_eps:
         raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
-    train_data = load_goal_data(args, train_eps, perception, progress)
-    held_data = load_goal_data(args, held_eps, perception, progress)
+    # fine-tuning reads the training goals alone here (the normaliser), and embeds the held-out
+    # frames with the encoder as it is when they are evaluated
+    train_data = load_goal_data(args, train_eps, runtime, progress, contexts=not finetune)
+    held_data = load_goal_data(args, held_eps, runtime, progress, contexts=not finetune)
     if len(train_data) < 2:
         raise ValueError(f"only {len(train_data)} training frames")
 
+    def held_out_now() -> GoalData:
+        if net is None:
+            return held_data
+        return load_goal_data(args, held_eps, _EvalEncoder(net, precision, args.device), progress=False)
+
+    context_dim = net.config.embedding_dim if net is not None else int(train_data.context.shape[1])
     config = GoalFlowConfig(
-        context_dim=CONTEXT_DIM,
+        context_dim=context_dim,
         flow=args.flow,
         transforms=args.transforms,
         hidden_features=_hidden(args.hidden),
@@ -581,34 +849,50 @@ def train(args: Args) -> dict[str, Any]:
     )
     flow = GoalFlow(config)
     flow.fit_normaliser(train_data.goals)
-    baseline = _baseline(_hidden(args.hidden))
-    device = torch.device(args.device)
+    baseline = _baseline(_hidden(args.hidden), context_dim)
     flow.to(device)
     baseline.to(device)
-    opt = torch.optim.Adam(flow.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    # one optimiser, one parameter group per model: [flow] or [flow, perception]
+    groups: list[dict[str, Any]] = [{"params": list(flow.parameters()), "lr": args.lr}]
+    if net is not None:
+        groups.append({"params": list(net.parameters()), "lr": args.finetune_lr})
+    opt = torch.optim.Adam(groups, lr=args.lr, weight_decay=args.weight_decay)
     opt_base = torch.optim.Adam(baseline.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     step = 0
     history: list[dict[str, float]] = []
+    losses: list[float] = []
     if args.resume:
         if not paths["state"].exists():
             raise FileNotFoundError(f"--resume: no training state at {paths['state']}")
         state = torch.load(paths["state"], map_location=device, weights_only=True)
+        if ("perception" in state) != finetune:
+            was = "with" if "perception" in state else "without"
+            raise ValueError(f"--resume: {paths['state']} is from a run {was} --finetune-perception")
+        if finetune and state["perception_initial_model_version"] != initial_perception_version:
+            raise ValueError(
+                f"--resume: {paths['state']} fine-tunes perception "
+                f"{state['perception_initial_model_version']}, not --perception {initial_perception_version}"
+            )
         flow.load_state_dict(state["flow"])
         baseline.load_state_dict(state["baseline"])
+        if net is not None:
+            net.load_state_dict(state["perception"])
         opt.load_state_dict(state["opt"])
         opt_base.load_state_dict(state["opt_base"])
         step = int(state["step"])
         history = json.loads(state["history"])
-        torch.set_rng_state(state["rng"])
-
-    goals_t = torch.as_tensor(train_data.goals, dtype=torch.float32, device=device)
-    ctx_t = torch.as_tensor(train_data.context, dtype=torch.float32, device=device)
-    initial_train_nll = _mean_nll(flow.cpu(), train_data) if step == 0 else None
-    flow.to(device)
+        losses = [float(v) for v in state["losses"].tolist()] if "losses" in state else []
+        torch.set_rng_state(state["rng"].cpu())
 
     def save_state() -> None:
         paths["state"].parent.mkdir(parents=True, exist_ok=True)
         tmp = paths["state"].with_name(paths["state"].name + ".tmp")
+        extra = {}
+        if net is not None:
+            extra = {
+                "perception": net.state_dict(),
+                "perception_initial_model_version": initial_perception_version,
+            }
         torch.save(
             {
                 "flow": flow.state_dict(),
@@ -617,41 +901,77 @@ def train(args: Args) -> dict[str, Any]:
                 "opt_base": opt_base.state_dict(),
                 "step": step,
                 "history": json.dumps(history),
+                "losses": torch.tensor(losses, dtype=torch.float64),
                 "rng": torch.get_rng_state(),
+                **extra,
             },
             tmp,
         )
         os.replace(tmp, paths["state"])
 
+    initial_train_nll, probe_initial = None, None
+    if net is None:
+        goals_t = torch.as_tensor(train_data.goals, dtype=torch.float32, device=device)
+        ctx_t = torch.as_tensor(train_data.context, dtype=torch.float32, device=device)
+        initial_train_nll = _mean_nll(flow.cpu(), train_data) if step == 0 else None
+        flow.to(device)
+    else:
+        from training.perception import _to_device, make_batch
+
+        stream = _finetune_batches(args, train_eps, np.random.default_rng(args.seed + step), args.seed + step)
+        decoder_hw = (net.config.decoder_height_px, net.config.decoder_width_px)
+
+        def next_batch() -> tuple[dict[str, Any], Any]:
+            samples, goals = next(stream)
+            batch = _to_device(make_batch(samples, cameras, decoder_hw), args.device)
+            return batch, torch.as_tensor(goals, dtype=torch.float32, device=device)
+
+        probe = next_batch()
+        probe_initial = _probe(net, flow, *probe, args, precision) if step == 0 else None
+        net.train()
+
     bar = tqdm(total=args.steps, initial=step, desc="goal-flow", unit="step", disable=not progress)
-    n = goals_t.shape[0]
     while step < args.steps:
         flow.train()
         baseline.train()
-        batch = torch.randint(0, n, (min(args.batch_size, n),), device=device)
-        g, c = goals_t[batch], ctx_t[batch]
-        for group in (*opt.param_groups, *opt_base.param_groups):
-            group["lr"] = _lr_at(args, step)
-        loss = -flow.log_prob(g, c).mean()
+        lr = _lr_at(args.lr, step, args.steps)
+        opt.param_groups[0]["lr"] = lr
+        for group in opt_base.param_groups:
+            group["lr"] = lr
+        if net is None:
+            n = goals_t.shape[0]
+            batch_idx = torch.randint(0, n, (min(args.batch_size, n),), device=device)
+            g, c = goals_t[batch_idx], ctx_t[batch_idx]
+            loss = nll = -flow.log_prob(g, c).mean()
+        else:
+            opt.param_groups[1]["lr"] = _lr_at(args.finetune_lr, step, args.steps, args.finetune_warmup_steps)
+            batch, g = next_batch()
+            loss, terms, m = _finetune_loss(net, flow, batch, g, args, precision)
+            nll, c = terms["nll"], m.detach()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(flow.parameters(), args.grad_clip)
+        if net is not None:
+            torch.nn.utils.clip_grad_norm_(net.parameters(), args.grad_clip)
         opt.step()
         base_loss = (baseline(c) - flow.normaliser(g)).square().mean()
         opt_base.zero_grad(set_to_none=True)
         base_loss.backward()
         torch.nn.utils.clip_grad_norm_(baseline.parameters(), args.grad_clip)
         opt_base.step()
+        losses.append(float(loss.detach()))
+        if not math.isfinite(losses[-1]):
+            raise FloatingPointError(f"training loss is {losses[-1]} at step {step}")
         step += 1
         bar.update(1)
         if step % 25 == 0:
-            bar.set_postfix(nll=f"{float(loss.detach()):.3f}", base_mse=f"{float(base_loss.detach()):.3f}")
+            bar.set_postfix(nll=f"{float(nll.detach()):.3f}", base_mse=f"{float(base_loss.detach()):.3f}")
         if args.eval_every > 0 and step % args.eval_every == 0 and step < args.steps:
             flow.eval()
             entry = {
                 "step": step,
-                "train_nll_batch": float(loss.detach()),
-                "held_out_nll": _mean_nll(flow.cpu(), held_data),
+                "train_nll_batch": float(nll.detach()),
+                "held_out_nll": _mean_nll(flow.cpu(), held_out_now()),
             }
             flow.to(device)
             history.append(entry)
@@ -661,6 +981,22 @@ def train(args: Args) -> dict[str, Any]:
     bar.close()
     save_state()
 
+    finetune_metrics: dict[str, Any] | None = None
+    if net is not None:
+        probe_final = _probe(net, flow, *probe, args, precision)
+        perception_version = net.cpu().eval().save(paths["perception"], half=True)
+        from services.perception.inference import PerceptionRuntime
+
+        # the held-out contexts as served: the saved (float16) checkpoint through the runtime
+        runtime = PerceptionRuntime.from_checkpoint(paths["perception"], compile=False)
+        held_data = load_goal_data(args, held_eps, runtime, progress)
+        finetune_metrics = {
+            "training_precision": precision,
+            "held_out_precision": runtime.precision,
+            "probe_frames": int(probe[1].shape[0]),
+            "probe_initial": probe_initial,
+            "probe_final": probe_final,
+        }
     flow.cpu().eval()
     baseline.cpu().eval()
     version = flow.save(paths["checkpoint"])
@@ -674,18 +1010,26 @@ def train(args: Args) -> dict[str, Any]:
         },
     )
     metrics, fig_data = evaluate(flow, baseline, held_data, args, seed=args.seed)
+    window = max(1, min(20, len(losses) // 5))
     metrics = {
         "model_version": version,
         "context": args.context,
         "context_is_stand_in": args.context == "state",
         "perception_model_version": perception_version,
+        "perception_initial_model_version": initial_perception_version,
+        "finetuned_perception": finetune,
+        "perception_checkpoint": str(paths["perception"]) if finetune else args.perception,
         "horizon_steps": args.horizon,
         "steps": step,
         "train_episodes": train_eps,
         "held_out_episodes": held_eps,
         "train_frames": len(train_data),
         "train_nll_initial": initial_train_nll,
-        "train_nll_final": _mean_nll(flow, train_data),
+        "train_nll_final": None if finetune else _mean_nll(flow, train_data),
+        "train_loss_first": float(np.mean(losses[:window])) if losses else None,
+        "train_loss_last": float(np.mean(losses[-window:])) if losses else None,
+        "train_loss_window": window,
+        "finetune": finetune_metrics,
         "held_out": metrics,
         "history": history,
         "wall_s": time.monotonic() - t0,
@@ -702,7 +1046,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         metrics = train(args)
-    except (ValueError, FileNotFoundError, NotImplementedError) as exc:
+    except (ValueError, FileNotFoundError, FloatingPointError) as exc:
         print(f"dgp train goal-flow: {exc}", file=sys.stderr)
         return 2
     h = metrics["held_out"]

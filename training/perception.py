@@ -81,6 +81,8 @@ class Args:
     """use every stride-th step of an episode"""
     shuffle_buffer: int = 256
     """samples held in memory to mix episodes within a batch"""
+    mix_episodes: int = 16
+    """episodes streamed at once, interleaved, so that a batch mixes episodes (~165 MB each in memory)"""
     checkpoint_every: int = 500
     """steps between training-state checkpoints (0 = only at the end)"""
     resume: bool = False
@@ -116,8 +118,8 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     args = Args(**vars(ns))
     if not args.data:
         parser.error("--data DIR is required")
-    if args.steps < 1 or args.batch_size < 1 or args.stride < 1 or args.shuffle_buffer < 1:
-        parser.error("--steps, --batch-size, --stride and --shuffle-buffer must be >= 1")
+    if min(args.steps, args.batch_size, args.stride, args.shuffle_buffer, args.mix_episodes) < 1:
+        parser.error("--steps, --batch-size, --stride, --shuffle-buffer and --mix-episodes must be >= 1")
     if not 0.0 <= args.holdout_fraction < 1.0:
         parser.error("--holdout-fraction must be in [0, 1)")
     if args.precision not in ("auto", "bf16", "fp32"):
@@ -179,21 +181,59 @@ def make_batch(
     }
 
 
-def _training_batches(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[list[Any]]:
-    """Endless lists of ``batch_size`` samples: epochs over the training episodes (each in a new
-    shuffled order) through a shuffle buffer of ``shuffle_buffer`` samples (a sample arriving at
-    a full buffer swaps with a random resident, which joins the batch). If the whole training
-    set fits in the buffer, batches are drawn from it at random instead."""
+def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator, epoch: int) -> Iterator[Any]:
+    """One epoch of training samples, **interleaved across episodes**: ``mix_episodes`` episodes
+    are open at a time (each streaming its steps in a shuffled order) and every sample comes from
+    a randomly chosen open one; an exhausted episode is replaced by the next in a shuffled order.
+
+    Without this a minibatch would hold one episode's frames (one lighting, one place), and the
+    batch-norm statistics of training (per batch) and inference (running averages) would differ
+    by exactly the per-episode look the network learns to normalise away."""
     from clients.harness.dataset import iter_samples
 
+    order = iter([episodes[i] for i in rng.permutation(len(episodes))])
+    active: list[Iterator[Any]] = []
+
+    def open_next() -> None:
+        name = next(order, None)
+        if name is not None:
+            seed = int(rng.integers(2**31)) + epoch
+            active.append(
+                iter(
+                    iter_samples(
+                        args.data, [name], horizon=1, history=1, stride=args.stride, shuffle_seed=seed
+                    )
+                )
+            )
+
+    for _ in range(max(1, args.mix_episodes)):
+        open_next()
+    while active:
+        i = int(rng.integers(len(active)))
+        sample = next(active[i], None)
+        if sample is None:
+            active.pop(i)
+            open_next()
+            continue
+        # copies, so that a buffered sample does not keep its whole decoded episode alive
+        yield dataclasses.replace(
+            sample,
+            image=None if sample.image is None else sample.image.copy(),
+            next_image=None if sample.next_image is None else sample.next_image.copy(),
+        )
+
+
+def _training_batches(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[list[Any]]:
+    """Endless lists of ``batch_size`` samples: epochs of :func:`_mixed_samples` through a shuffle
+    buffer of ``shuffle_buffer`` samples (a sample arriving at a full buffer swaps with a random
+    resident, which joins the batch). If the whole training set fits in the buffer, batches are
+    drawn from it at random instead."""
     buffer: list[Any] = []
     pending: list[Any] = []
     epoch = 0
     while True:
         n_seen = 0
-        for s in iter_samples(
-            args.data, episodes, horizon=1, history=1, stride=args.stride, shuffle_seed=args.seed + epoch
-        ):
+        for s in _mixed_samples(args, episodes, rng, epoch):
             n_seen += 1
             if len(buffer) < args.shuffle_buffer:
                 buffer.append(s)

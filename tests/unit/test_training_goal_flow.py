@@ -1,4 +1,7 @@
-"""`dgp train goal-flow` on a tiny state-only data set: it learns, writes its outputs, resumes."""
+"""`dgp train goal-flow` on tiny data sets: the state stand-in and the frozen perception context
+learn, write their outputs and resume; joint fine-tuning of the perception encoder
+(``--finetune-perception``) lowers its objective, changes the encoder, writes both checkpoints with
+matching versions and resumes."""
 
 from __future__ import annotations
 
@@ -133,32 +136,262 @@ def test_state_context_is_256_d_and_zero_padded(data_dir):
     assert vec[0] == pytest.approx(sample.ego_state[2] / 10.0)
 
 
-def test_unsupported_options_fail_clearly(data_dir, tmp_path, capsys):
-    out = tmp_path / "g.safetensors"
-    assert tgf.main(_argv(data_dir, out, "--finetune-perception")) == 2
-    assert "not implemented" in capsys.readouterr().err
+def test_finetuning_needs_the_perception_context(data_dir, capsys):
+    with pytest.raises(SystemExit):
+        tgf.parse_args(["--data", str(data_dir), "--context", "state", "--finetune-perception"])
+    assert "needs --context perception" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         tgf.parse_args(["--data", str(data_dir)])  # perception context without a checkpoint
     assert "--context state" in capsys.readouterr().err
 
 
-def test_perception_context_uses_the_frozen_encoder_and_records_its_version(tmp_path):
+# --------------------------------------------------------------------- perception context
+
+IMAGE_STEPS = 40
+IMAGE_HORIZON = 8
+TINY_PERCEPTION = dict(
+    bev_x_max_m=16.0,
+    bev_y_min_m=-8.0,
+    bev_y_max_m=8.0,
+    bev_resolution_m=1.0,
+    voxel_layers=2,
+    resnet_channels=16,
+    attention_channels=8,
+    encoder_channels=(16, 32),
+    encoder_hidden=64,
+    embedding_dim=32,  # the flow's context size follows the perception's embedding size
+    decoder_height_px=16,
+    decoder_width_px=32,
+    decoder_channels=16,
+)
+
+
+@pytest.fixture(scope="module")
+def image_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from clients.harness import collect
-    from services.goal_flow.model import read_checkpoint_info
+
+    out = tmp_path_factory.mktemp("gf-img") / "town01"
+    argv = ["--town", "town01", "--episodes", "2", "--max-steps", str(IMAGE_STEPS), "--out", str(out)]
+    assert collect.main([*argv, "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def perception_ckpt(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """An untrained tiny perception checkpoint (144 x 256 images, as collected)."""
+    import torch
+
     from services.perception.model import PerceptionConfig, PerceptionNet
 
-    data = tmp_path / "img"
-    assert collect.main(["--town", "town01", "--episodes", "2", "--max-steps", "24", "--out", str(data)]) == 0
-    perception = tmp_path / "perception.safetensors"
-    version = PerceptionNet(PerceptionConfig(), load_pretrained=False).save(
-        perception
-    )  # untrained: plumbing only
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("gf-perception") / "perception.safetensors"
+    version = PerceptionNet(PerceptionConfig(**TINY_PERCEPTION), load_pretrained=False).save(path)
+    return path, version
+
+
+def _perception_argv(data: Path, out: Path, perception: Path, steps: int, *extra: str) -> list[str]:
+    argv = _argv(data, out, "--context", "perception", "--perception", str(perception), *extra)
+    argv[argv.index("--horizon") + 1] = str(IMAGE_HORIZON)
+    argv[argv.index("--steps") + 1] = str(steps)
+    return argv
+
+
+def test_perception_context_uses_the_frozen_encoder_and_records_its_version(
+    image_data, perception_ckpt, tmp_path
+):
+    from services.goal_flow.model import read_checkpoint_info
+
+    perception, version = perception_ckpt
     out = tmp_path / "goal_flow.safetensors"
-    argv = _argv(data, out, "--context", "perception", "--perception", str(perception), "--horizon", "8")
-    argv[argv.index("--steps") + 1] = "10"
-    assert tgf.main(argv) == 0
+    assert tgf.main(_perception_argv(image_data, out, perception, 10, "--no-figure")) == 0
     metrics = json.loads(tgf.output_paths(out)["metrics"].read_text())
     assert metrics["context"] == "perception" and not metrics["context_is_stand_in"]
-    assert metrics["perception_model_version"] == version
+    assert metrics["perception_model_version"] == version and not metrics["finetuned_perception"]
     assert read_checkpoint_info(out)["perception_model_version"] == version
-    assert metrics["held_out"]["frames"] == 24 - 8
+    assert metrics["held_out"]["frames"] == IMAGE_STEPS - IMAGE_HORIZON
+    assert not tgf.output_paths(out)["perception"].exists()
+
+
+FINETUNE_STEPS = 8
+
+
+def _finetune_argv(data: Path, out: Path, perception: Path, steps: int = FINETUNE_STEPS) -> list[str]:
+    return _perception_argv(
+        data,
+        out,
+        perception,
+        steps,
+        "--finetune-perception",
+        "--finetune-batch-size",
+        "4",
+        "--finetune-shuffle-buffer",
+        "16",
+        "--finetune-lr",
+        "1e-3",
+        "--finetune-warmup-steps",
+        "2",
+        "--finetune-vae-weight",
+        "0.5",
+        "--finetune-precision",
+        "fp32",
+        "--eval-every",
+        "4",
+        "--checkpoint-every",
+        "4",
+        "--num-goals",
+        "8",
+        "--no-figure",
+    )
+
+
+@pytest.fixture(scope="module")
+def finetuned(image_data, perception_ckpt, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("gf-ft") / "goal_flow.safetensors"
+    assert tgf.main(_finetune_argv(image_data, out, perception_ckpt[0])) == 0
+    return out, json.loads(tgf.output_paths(out)["metrics"].read_text())
+
+
+def test_finetuning_lowers_its_objective_and_changes_the_encoder(finetuned, perception_ckpt):
+    from services.perception.model import PerceptionNet
+
+    out, metrics = finetuned
+    assert metrics["finetuned_perception"] and metrics["steps"] == FINETUNE_STEPS
+    ft = metrics["finetune"]
+    before, after = ft["probe_initial"], ft["probe_final"]
+    assert ft["probe_frames"] == 4 and ft["training_precision"] == "fp32"
+    assert after["loss"] < before["loss"], (before, after)
+    for probe in (before, after):  # the objective is NLL + w * VAE loss
+        assert probe["loss"] == pytest.approx(probe["nll"] + 0.5 * probe["vae_loss"], rel=1e-5, abs=1e-5)
+    assert metrics["train_nll_initial"] is None and metrics["train_nll_final"] is None
+    assert [h["step"] for h in metrics["history"]] == [4]
+    assert math.isfinite(metrics["history"][0]["held_out_nll"])
+
+    initial = PerceptionNet.load(perception_ckpt[0]).state_dict()
+    tuned = PerceptionNet.load(tgf.output_paths(out)["perception"]).state_dict()
+    # every trained stage moved, the ResNet's first convolution included (beyond float16 rounding)
+    for name in ("backbone.resnet.conv1.weight", "encoder.mean.weight", "decoder.project.0.weight"):
+        assert float((tuned[name] - initial[name]).abs().max()) > 1e-3, name
+
+
+def test_finetuning_writes_both_checkpoints_with_matching_versions(finetuned, perception_ckpt, image_data):
+    import torch
+
+    from services.goal_flow.model import GoalFlow, read_checkpoint_info
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import read_checkpoint_info as read_perception_info
+
+    out, metrics = finetuned
+    paths = tgf.output_paths(out)
+    tuned = read_perception_info(paths["perception"])["model_version"]
+    assert metrics["perception_checkpoint"] == str(paths["perception"])
+    assert metrics["perception_initial_model_version"] == perception_ckpt[1] != tuned
+    assert metrics["perception_model_version"] == tuned
+    assert read_checkpoint_info(out)["perception_model_version"] == tuned
+    assert GoalFlow.load(out).model_version == metrics["model_version"]
+
+    # the held-out NLL is that of contexts from the fine-tuned checkpoint, as the service embeds them
+    runtime = PerceptionRuntime.from_checkpoint(paths["perception"], compile=False)
+    args = tgf.Args(**json.loads(paths["args"].read_text()))
+    held = tgf.load_goal_data(args, metrics["held_out_episodes"], runtime, progress=False)
+    flow = GoalFlow.load(out)
+    with torch.no_grad():
+        nll = float(-flow.log_prob(torch.as_tensor(held.goals), torch.as_tensor(held.context)).mean())
+    assert metrics["held_out"]["nll"] == pytest.approx(nll, rel=1e-4, abs=1e-4)
+    assert held.context.shape == (IMAGE_STEPS - IMAGE_HORIZON, TINY_PERCEPTION["embedding_dim"])
+
+
+def test_finetuning_resumes_with_the_perception_weights_and_optimiser(
+    finetuned, perception_ckpt, image_data, tmp_path
+):
+    import shutil
+
+    import torch
+
+    src = tgf.output_paths(finetuned[0])
+    state = torch.load(src["state"], weights_only=True)
+    assert state["step"] == FINETUNE_STEPS and len(state["losses"]) == FINETUNE_STEPS
+    assert len(state["opt"]["param_groups"]) == 2  # flow, perception
+    assert state["perception_initial_model_version"] == perception_ckpt[1]
+
+    # resuming at the saved step reproduces the same models: the state holds what was saved
+    same = tmp_path / "same" / "goal_flow.safetensors"
+    same.parent.mkdir()
+    shutil.copy(src["state"], tgf.output_paths(same)["state"])
+    assert tgf.main([*_finetune_argv(image_data, same, perception_ckpt[0]), "--resume"]) == 0
+    again = json.loads(tgf.output_paths(same)["metrics"].read_text())
+    assert again["perception_model_version"] == finetuned[1]["perception_model_version"]
+    assert again["model_version"] == finetuned[1]["model_version"]
+    assert again["finetune"]["probe_initial"] is None  # not re-measured
+
+    # and continuing trains both further
+    more = tmp_path / "more" / "goal_flow.safetensors"
+    more.parent.mkdir()
+    shutil.copy(src["state"], tgf.output_paths(more)["state"])
+    argv = _finetune_argv(image_data, more, perception_ckpt[0], steps=FINETUNE_STEPS + 2)
+    assert tgf.main([*argv, "--resume"]) == 0
+    resumed = json.loads(tgf.output_paths(more)["metrics"].read_text())
+    assert resumed["steps"] == FINETUNE_STEPS + 2
+    assert [h["step"] for h in resumed["history"]] == [4]  # kept from the first run; 9, 10 not due
+    assert resumed["perception_model_version"] != finetuned[1]["perception_model_version"]
+    assert resumed["perception_initial_model_version"] == perception_ckpt[1]
+    assert torch.load(tgf.output_paths(more)["state"], weights_only=True)["step"] == FINETUNE_STEPS + 2
+
+
+def test_finetune_loss_is_one_encoder_pass_and_the_nll_reaches_the_encoder(image_data, perception_ckpt):
+    """With the VAE weight 0 the objective is the NLL alone: its gradient reaches the encoder's
+    first layers and leaves the VAE decoder untouched; ``m`` is the encoder's posterior mean."""
+    import torch
+
+    from clients.harness.dataset import iter_samples, read_manifest
+    from services.goal_flow.model import GoalFlow, GoalFlowConfig
+    from services.perception.model import PerceptionNet
+    from training.perception import make_batch
+
+    net = PerceptionNet.load(perception_ckpt[0]).train()
+    flow = GoalFlow(GoalFlowConfig(context_dim=TINY_PERCEPTION["embedding_dim"], hidden_features=(16,)))
+    samples = [s for _, s in zip(range(3), iter_samples(image_data, horizon=IMAGE_HORIZON), strict=False)]
+    goals = torch.as_tensor(np.stack([tgf._frame_goal(s)[0] for s in samples]), dtype=torch.float32)
+    flow.fit_normaliser(goals.numpy())
+    cameras = {e["name"]: e["camera"] for e in read_manifest(image_data)["episodes"]}
+    batch = make_batch(samples, cameras, (16, 32))
+    args = tgf.Args(finetune_vae_weight=0.0)
+    loss, terms, m = tgf._finetune_loss(net, flow, batch, goals, args, "fp32")
+    assert float(loss.detach()) == pytest.approx(float(terms["nll"].detach()))
+    assert float(terms["vae_loss"].detach()) > 0.0  # computed (and reported) even at weight 0
+    loss.backward()
+    assert float(net.backbone.resnet.conv1.weight.grad.abs().max()) > 0.0
+    assert float(net.encoder.mean.weight.grad.abs().max()) > 0.0
+    assert all(p.grad is None or not p.grad.any() for p in net.decoder.parameters())
+    with torch.no_grad():
+        mean = net.encode(
+            batch["image"],
+            batch["camera"],
+            batch["waypoints_vehicle"],
+            batch["speed_mps"],
+            batch["target_speed_mps"],
+        ).mean
+    torch.testing.assert_close(m.detach(), mean, rtol=1e-5, atol=1e-5)
+
+    # under bf16 autocast the embedding handed to the flow is float32 and the loss finite
+    loss16, _, m16 = tgf._finetune_loss(net, flow, batch, goals, args, "bf16")
+    assert m16.dtype == torch.float32 and math.isfinite(float(loss16.detach()))
+
+
+def test_finetune_batches_carry_goals_and_own_their_images(image_data):
+    from clients.harness.dataset import read_manifest, split_episodes
+
+    args = tgf.Args(
+        data=str(image_data), horizon=IMAGE_HORIZON, finetune_batch_size=5, finetune_shuffle_buffer=8
+    )
+    train_eps, _ = split_episodes(read_manifest(image_data), args.holdout_fraction, args.split_seed)
+    stream = tgf._finetune_batches(args, train_eps, np.random.default_rng(0), epoch_seed=0)
+    seen = set()
+    for _ in range(8):  # more than one epoch of the 32 training frames
+        samples, goals = next(stream)
+        assert len(samples) == 5 and goals.shape == (5, 4)
+        for sample, goal in zip(samples, goals, strict=True):
+            assert sample.episode in train_eps and sample.next_image is not None
+            assert sample.image.base is None and sample.next_image.base is None  # copies, not views
+            np.testing.assert_array_equal(goal, tgf._frame_goal(sample)[0])
+            seen.add(sample.t)
+    assert len(seen) > 16  # shuffled across the episode, not its first frames only
