@@ -81,3 +81,19 @@ def test_tiny_run_lowers_the_loss_and_writes_a_loadable_checkpoint(dataset: Path
 
 def test_rejects_a_missing_data_folder(tmp_path: Path):
     assert tp.main(["--data", str(tmp_path / "nope"), "--out", str(tmp_path / "p.safetensors")]) == 1
+
+
+def test_training_batches_mix_episodes_and_cover_every_step_once_per_epoch(dataset: Path):
+    """Batches must not be single-episode (batch-norm statistics would then be per episode)."""
+    manifest = read_manifest(dataset)
+    episodes = [e["name"] for e in manifest["episodes"]]
+    args = tp.Args(data=str(dataset), stride=1, mix_episodes=2)
+    seen = [(s.episode, s.t) for s in tp._mixed_samples(args, episodes, np.random.default_rng(0), 0)]
+    expected = [(s.episode, s.t) for s in iter_samples(dataset, episodes, horizon=1, history=1)]
+    assert sorted(seen) == sorted(expected)  # one epoch: every step exactly once
+    first_half = {ep for ep, _ in seen[: len(seen) // 2]}
+    assert first_half == set(episodes)  # interleaved, not one episode after the other
+    args = tp.Args(data=str(dataset), stride=1, mix_episodes=2, batch_size=8, shuffle_buffer=16)
+    batches = tp._training_batches(args, episodes, np.random.default_rng(1))
+    mixed = [len({s.episode for s in next(batches)}) > 1 for _ in range(6)]
+    assert sum(mixed) >= 5
