@@ -77,9 +77,9 @@ The flow trained this way expects the fine-tuned encoder's embeddings: its check
   same value: the flow predicts a single goal *state* (not a trajectory), so the average over the
   trajectory's points degenerates to that one point — ADE = FDE here by definition.
 * ``fde_at_1``: the same error for one sample (the first of the ``K``).
-* ``junction_coverage``: among frames **near a junction** (the route ahead, from the ego's
-  projection to ``--junction-lookahead-m`` further, has ``max |curvature| >
-  --junction-curvature`` 1/m — an approximation: the data set has no junction labels), the share
+* ``junction_coverage``: among frames **approaching or inside a junction** (the route within
+  ``--junction-lookahead-m`` ahead enters one of the town's junction areas, from the simulator's
+  map of the manifest's town; :func:`junction_flags`), the share
   where at least one of the ``K`` samples lies within ``--coverage-radius-m`` of the expert's
   goal. ``coverage`` is the same over all held-out frames.
 * ``baseline_fde``: the baseline MLP's error [m] on the same frames (its one prediction), and
@@ -88,7 +88,7 @@ The flow trained this way expects the fine-tuned encoder's embeddings: its check
 Outputs (paths from ``--out``, default ``models/goal_flow.safetensors``): the checkpoint (with
 metadata ``horizon_steps``, ``context`` and ``perception_model_version`` added), ``<stem>.args.json``,
 ``<stem>.metrics.json``, ``<stem>.junction.png`` (samples over a top-down view of the route at
-the held-out frame with the largest route curvature) and ``<stem>.train.pt`` (resumable training
+the held-out junction frame whose samples spread widest along the route) and ``<stem>.train.pt`` (resumable training
 state: weights, optimiser, step, per-step losses; with fine-tuning also the perception weights,
 whose optimiser state is the second parameter group; ``--resume``; read with
 ``weights_only=True``). With ``--finetune-perception`` also ``<stem>.perception.safetensors``:
@@ -188,8 +188,12 @@ class Args:
     """hidden sizes of the context encoder MLP ("" = none)"""
     num_goals: int = 64
     """K samples per held-out frame"""
+    junction_source: str = "auto"
+    """how frames near a junction are found: ``town`` (the route ahead enters one of the data set's
+    town's junction areas), ``curvature`` (the route ahead turns more than --junction-curvature),
+    ``auto`` (town when the manifest names a known town)"""
     junction_curvature: float = 0.05
-    """|curvature| [1/m] above which the route ahead counts as a junction turn"""
+    """|curvature| [1/m] above which the route ahead counts as a junction turn (``curvature`` source)"""
     junction_lookahead_m: float = 20.0
     """how far ahead of the ego's projection the curvature is checked [m]"""
     coverage_radius_m: float = 2.0
@@ -227,6 +231,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
         "encoder frozen, or fine-tuned jointly with --finetune-perception).",
     )
     args = Args(**vars(parser.parse_args(argv)))
+    if args.junction_source not in ("auto", "town", "curvature"):
+        parser.error(f"--junction-source must be auto, town or curvature, got {args.junction_source!r}")
     if args.context not in ("perception", "state"):
         parser.error(f"--context must be perception or state, got {args.context!r}")
     if args.context == "perception" and not args.perception:
@@ -347,6 +353,52 @@ def _frame_goal(sample: Any) -> tuple[np.ndarray, np.ndarray, Any] | None:
     return goal, ego_f, path
 
 
+def junction_flags(
+    args: Args,
+    manifest: dict[str, Any],
+    waypoints: list[np.ndarray],
+    egos: list[np.ndarray],
+    kmax: np.ndarray,
+) -> np.ndarray:
+    """``(N,)`` bool: frames **approaching or inside a junction**.
+
+    ``town`` source: some point of the route polyline within ``--junction-lookahead-m`` ahead of
+    the ego (the waypoints densified to 0.5 m, measured from the waypoint nearest the ego) lies
+    inside one of the town's junction areas (:attr:`clients.sim.builder.Town.junction_polygons`;
+    roundabouts included). ``curvature`` source: ``max |kappa|`` of the route over the same
+    stretch exceeds ``--junction-curvature`` (catches turns, misses straight crossings).
+    """
+    source = args.junction_source
+    town = manifest.get("town")
+    if source == "auto":
+        source = "town" if town else "curvature"
+    if source == "curvature":
+        return kmax > args.junction_curvature
+    if source != "town":
+        raise ValueError(f"--junction-source must be auto, town or curvature, got {source!r}")
+    from matplotlib.path import Path as PolygonPath
+
+    from clients.sim.towns import get_town
+
+    try:
+        polygons = [PolygonPath(np.asarray(poly)[:, :2]) for poly in get_town(str(town)).junction_polygons]
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"--junction-source town: unknown town {town!r} in the manifest ({exc})") from exc
+    flags = np.zeros(len(waypoints), dtype=bool)
+    for i, (wp, ego) in enumerate(zip(waypoints, egos, strict=True)):
+        wp = wp[np.all(np.isfinite(wp), axis=1)]
+        start = int(np.argmin(np.linalg.norm(wp - ego[:2], axis=1)))
+        seg = wp[start:]
+        if len(seg) < 2:
+            continue
+        steps = np.linalg.norm(np.diff(seg, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(steps)])
+        dense_s = np.arange(0.0, min(arc[-1], args.junction_lookahead_m) + 1e-9, 0.5)
+        pts = np.column_stack([np.interp(dense_s, arc, seg[:, 0]), np.interp(dense_s, arc, seg[:, 1])])
+        flags[i] = any(poly.contains_points(pts).any() for poly in polygons)
+    return flags
+
+
 def load_goal_data(
     args: Args,
     episodes: list[str],
@@ -407,13 +459,14 @@ def load_goal_data(
         raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
     kmax = np.asarray(rows["kmax"])
     n = len(rows["goals"])
+    junction = junction_flags(args, manifest, rows["wp"], rows["ego"], kmax)
     return GoalData(
         goals=np.stack(rows["goals"]),
         goal_xy=np.stack(rows["xy"]),
         context=np.stack(rows["ctx"]).astype(np.float32) if contexts else np.zeros((n, 0), np.float32),
         waypoints=np.stack(rows["wp"]),
         ego=np.stack(rows["ego"]),
-        junction=kmax > args.junction_curvature,
+        junction=junction,
         max_curvature=kmax,
         frames=rows["frames"],
     )
@@ -643,7 +696,8 @@ def _mean_nll(flow: Any, data: GoalData, batch: int = 4096) -> float:
 def evaluate(
     flow: Any, baseline: Any, data: GoalData, args: Args, seed: int = 0
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Held-out metrics (module docstring) and, for the figure, the frame with the largest curvature.
+    """Held-out metrics (module docstring) and, for the figure, the junction frame whose samples
+    spread widest along the route (the most multi-modal one).
 
     Returns ``(metrics, figure_data)``.
     """
@@ -659,8 +713,8 @@ def evaluate(
     idx = np.arange(n) if n <= args.eval_max else np.sort(rng.choice(n, args.eval_max, replace=False))
     gen = torch.Generator().manual_seed(seed)
     min_fde, fde1, covered, base_fde, base_cov = [], [], [], [], []
-    best = int(idx[np.argmax(data.max_curvature[idx])])
     figure: dict[str, Any] = {}
+    best_spread = -1.0
     with torch.no_grad():
         ctx = torch.as_tensor(data.context[idx], dtype=torch.float32)
         base_u = baseline(ctx)
@@ -677,7 +731,10 @@ def evaluate(
         b_dist = float(np.linalg.norm(b_xy - data.goal_xy[i]))
         base_fde.append(b_dist)
         base_cov.append(b_dist <= args.coverage_radius_m)
-        if i == best:
+        # figure: the junction frame (any frame if none) whose samples spread widest along the route
+        spread = float(np.ptp(goals[:, 0].double().numpy())) + (1e6 if data.junction[i] else 0.0)
+        if spread > best_spread:
+            best_spread = spread
             figure = {
                 "path": path,
                 "waypoints": data.waypoints[i],
@@ -723,6 +780,17 @@ def _figure(path: Path, fig_data: dict[str, Any], args: Args) -> None:
     s = np.linspace(-5.0, route.length_m + 10.0, 200)
     centre = route.position(s)
     fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    ego = fig_data["ego"]
+    if fig_data.get("town"):  # the map around the ego: junction areas and every lane's centre line
+        from clients.sim.towns import get_town
+
+        town = get_town(str(fig_data["town"]))
+        for poly in town.junction_polygons:
+            ax.add_patch(plt.Polygon(np.asarray(poly)[:, :2], color="0.88", zorder=0))
+        for lane in town.network.lanes:
+            pts = np.asarray(lane.points)
+            if np.min(np.linalg.norm(pts - ego[:2], axis=1)) < 60.0:
+                ax.plot(pts[:, 0], pts[:, 1], "-", color="0.8", lw=0.6, zorder=1)
     ax.plot(centre[:, 0], centre[:, 1], "-", color="0.6", lw=1, label="route centre line")
     wp = fig_data["waypoints"]
     ax.plot(wp[:, 0], wp[:, 1], ".", color="0.4", ms=3)
@@ -735,7 +803,6 @@ def _figure(path: Path, fig_data: dict[str, Any], args: Args) -> None:
         label=f"{args.num_goals} flow samples",
     )
     fig.colorbar(sc, ax=ax, label="log p(goal | m)")
-    ego = fig_data["ego"]
     ax.plot(ego[0], ego[1], "ks", ms=7, label="ego at t")
     ax.arrow(ego[0], ego[1], 3 * math.cos(ego[3]), 3 * math.sin(ego[3]), color="k", width=0.15)
     ax.plot(*fig_data["goal_xy"], "r*", ms=14, label=f"expert goal (t + {args.horizon} steps)")
@@ -745,6 +812,8 @@ def _figure(path: Path, fig_data: dict[str, Any], args: Args) -> None:
     kind = "junction" if fig_data["junction"] else "no junction in held-out set; max curvature"
     ax.set_title(f"{ep} t={t}: {kind}, max |kappa| {fig_data['max_curvature']:.3f} 1/m", fontsize=9)
     ax.set_aspect("equal")
+    ax.set_xlim(ego[0] - 35.0, ego[0] + 35.0)
+    ax.set_ylim(ego[1] - 35.0, ego[1] + 35.0)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.legend(fontsize=7, loc="best")
@@ -1037,6 +1106,7 @@ def train(args: Args) -> dict[str, Any]:
     _write_json(paths["args"], dataclasses.asdict(args))
     _write_json(paths["metrics"], metrics)
     if args.figure and fig_data:
+        fig_data["town"] = manifest.get("town")
         _figure(paths["figure"], fig_data, args)
     return metrics
 

@@ -395,3 +395,25 @@ def test_finetune_batches_carry_goals_and_own_their_images(image_data):
             np.testing.assert_array_equal(goal, tgf._frame_goal(sample)[0])
             seen.add(sample.t)
     assert len(seen) > 16  # shuffled across the episode, not its first frames only
+
+
+def test_junction_flags_follow_the_towns_junction_areas():
+    from clients.sim.towns import get_town
+
+    poly = np.asarray(get_town("town01").junction_polygons[0])[:, :2]
+    centre = poly.mean(axis=0)
+    # a straight route through the junction's centre, the ego 15 m before it; and one far away
+    near_wp = centre + np.column_stack([np.arange(-15.0, 25.0, 2.0), np.zeros(20)])
+    far_wp = near_wp + np.array([0.0, 1000.0])
+    ego_near = np.array([*near_wp[0], 5.0, 0.0])
+    ego_far = np.array([*far_wp[0], 5.0, 0.0])
+    args = tgf.Args(junction_source="town", junction_lookahead_m=20.0)
+    flags = tgf.junction_flags(args, {"town": "town01"}, [near_wp, far_wp], [ego_near, ego_far], np.zeros(2))
+    assert flags.tolist() == [True, False]
+    short = tgf.Args(junction_source="town", junction_lookahead_m=5.0)  # the junction is 15 m ahead
+    assert not tgf.junction_flags(short, {"town": "town01"}, [near_wp], [ego_near], np.zeros(1))[0]
+    curv = tgf.Args(junction_source="auto", junction_curvature=0.05)  # no town: curvature threshold
+    assert tgf.junction_flags(curv, {}, [near_wp] * 2, [ego_near] * 2, np.array([0.1, 0.01])).tolist() == [
+        True,
+        False,
+    ]
