@@ -824,16 +824,11 @@ def _figure(path: Path, fig_data: dict[str, Any], args: Args) -> None:
 
 
 def _add_metadata(path: Path, extra: dict[str, str]) -> None:
-    """Rewrite a safetensors file with ``extra`` metadata keys (tensors and hash unchanged)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file, save_file
+    """Rewrite a safetensors file atomically with ``extra`` metadata keys (tensors and hash
+    unchanged; :func:`services.runtime.checkpoints.add_metadata`)."""
+    from services.runtime.checkpoints import add_metadata
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata() or {})
-    tensors = load_file(str(path))
-    tmp = path.with_name(path.name + ".meta.tmp")
-    save_file(tensors, str(tmp), metadata={**meta, **extra})
-    os.replace(tmp, path)
+    add_metadata(path, extra)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:

@@ -30,13 +30,13 @@ for goal-flow training is ``ego_states[t + horizon]``.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from services.runtime.checkpoints import atomic_replace
 
 __all__ = [
     "FORMAT_VERSION",
@@ -72,17 +72,13 @@ def write_episode(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     lengths = {k: len(v) for k, v in arrays.items()}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"episode arrays differ in length: {lengths}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_replace(path, lambda tmp: _savez(tmp, arrays))
     return path
+
+
+def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name
+        np.savez_compressed(f, **arrays)
 
 
 def write_manifest(root: Path, manifest: dict) -> None:

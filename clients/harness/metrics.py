@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+
+from services.runtime.checkpoints import atomic_write_bytes
 
 __all__ = [
     "EpisodeRecord",
@@ -203,12 +203,5 @@ class EpisodeStore:
 
 def atomic_write_json(path: Path, data: dict) -> None:
     """Write ``data`` as JSON to ``path`` atomically (same-directory temp file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True, allow_nan=True)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    text = json.dumps(data, indent=2, sort_keys=True, allow_nan=True)
+    atomic_write_bytes(path, text.encode())

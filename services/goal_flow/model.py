@@ -35,14 +35,10 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -54,6 +50,8 @@ from zuko.flows.autoregressive import MaskedAutoregressiveTransform
 from zuko.nn import MaskedLinear
 from zuko.transforms import MonotonicAffineTransform
 from zuko.utils import unpack
+
+from services.runtime import checkpoints
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -282,64 +280,46 @@ class GoalFlow(nn.Module):
         from; for a model never saved, of its current weights (float32)."""
         if self._model_version is not None:
             return self._model_version
-        return _version(self.config, _state_tensors(self, None))
+        return checkpoints.content_version(
+            _version_prefix(self.config), self.config.to_dict(), self._tensors()
+        )
 
     def save(self, path: str | os.PathLike[str], half: bool = False) -> str:
         """Write a safetensors checkpoint atomically; returns the model version.
 
         ``half=True`` stores the flow and encoder weights as float16 (normaliser and masks keep
-        their dtype); they are cast back to float32 on load.
+        their dtype); they are cast back to float32 on load. The layout and the hash are those of
+        :mod:`services.runtime.checkpoints`, plus the metadata key ``weights_dtype``.
         """
-        from safetensors.torch import save_file
-
-        tensors = _state_tensors(self, torch.float16 if half else None)
-        version = _version(self.config, tensors)
-        metadata = {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_FORMAT_VERSION,
-            "config": json.dumps(self.config.to_dict(), sort_keys=True),
-            "model_version": version,
-            "weights_dtype": "float16" if half else "float32",
-        }
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata=metadata)
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        version = checkpoints.save_checkpoint(
+            path,
+            self._tensors(half),
+            format=CHECKPOINT_FORMAT,
+            format_version=CHECKPOINT_FORMAT_VERSION,
+            config=self.config.to_dict(),
+            prefix=_version_prefix(self.config),
+            extra_metadata={"weights_dtype": "float16" if half else "float32"},
+        )
         self._model_version = version
         return version
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> GoalFlow:
         """Load a checkpoint written by :meth:`save` (float32, eval mode); verifies its content hash."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         info = read_checkpoint_info(path)
         config = GoalFlowConfig.from_dict(info["config"])
-        try:
-            tensors = load_file(str(path), device="cpu")
-        except (OSError, SafetensorError) as exc:
-            raise ValueError(f"{path}: unreadable checkpoint tensors ({exc})") from exc
-        if _version(config, tensors) != info["model_version"]:
-            raise ValueError(f"{path}: content hash does not match model_version {info['model_version']}")
+        tensors = checkpoints.load_checkpoint_tensors(path, info, prefix=_version_prefix(config))
         model = cls(config)
-        expected = model.state_dict()
-        if set(tensors) != set(expected):
-            missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-            raise ValueError(
-                f"{path}: tensors do not match the config (missing {missing}, unexpected {extra})"
-            )
-        model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
+        checkpoints.load_state_into(model, tensors, source=path)
         model._model_version = info["model_version"]
         return model.eval()
 
     # ------------------------------------------------------------------ helpers
+    def _tensors(self, half: bool = False) -> dict[str, Tensor]:
+        """State dict as contiguous CPU tensors; with ``half``, flow/encoder floats as float16
+        (the normaliser keeps its dtype)."""
+        return checkpoints.state_tensors(self, half, keep=("normaliser.",))
+
     def _dtype(self) -> torch.dtype:
         return self.normaliser.mean.dtype
 
@@ -457,23 +437,9 @@ def read_checkpoint_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     Returns ``{"format", "format_version", "config" (dict), "model_version", "weights_dtype"}``;
     raises ``ValueError`` if the file is not a goal-flow checkpoint of a known version.
     """
-    from safetensors import SafetensorError, safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = dict(f.metadata() or {})
-    except (OSError, SafetensorError) as exc:
-        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from exc
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a goal-flow checkpoint (format={meta.get('format')!r})")
-    if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
-        raise ValueError(f"{path}: unsupported goal-flow checkpoint version {meta.get('format_version')!r}")
-    try:
-        meta["config"] = json.loads(meta["config"])
-        meta["model_version"] = str(meta["model_version"])
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: malformed checkpoint metadata ({exc})") from exc
-    return meta
+    return checkpoints.read_checkpoint_metadata(
+        path, format=CHECKPOINT_FORMAT, format_version=CHECKPOINT_FORMAT_VERSION, kind="goal-flow"
+    )
 
 
 def _std_normal_log_prob(z: Tensor) -> Tensor:
@@ -481,25 +447,9 @@ def _std_normal_log_prob(z: Tensor) -> Tensor:
     return -0.5 * (z.square().sum(-1) + z.shape[-1] * _LOG_2PI)
 
 
-def _state_tensors(model: GoalFlow, half: torch.dtype | None) -> dict[str, Tensor]:
-    """State dict as contiguous CPU tensors; flow/encoder floats cast to ``half`` when given."""
-    out: dict[str, Tensor] = {}
-    for name, t in model.state_dict().items():
-        t = t.detach().cpu()
-        if half is not None and t.is_floating_point() and not name.startswith("normaliser."):
-            t = t.to(half)
-        out[name] = t.contiguous()
-    return out
-
-
-def _version(config: GoalFlowConfig, tensors: dict[str, Tensor]) -> str:
-    """``goal-flow-<flow>-<sha12>`` over the config JSON and every tensor's name, dtype, shape, bytes."""
-    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return f"goal-flow-{config.flow}-{digest.hexdigest()[:12]}"
+def _version_prefix(config: GoalFlowConfig) -> str:
+    """``goal-flow-<flow>``: the model-version prefix (the hash follows, see :mod:`services.runtime.checkpoints`)."""
+    return f"goal-flow-{config.flow}"
 
 
 def _checked(

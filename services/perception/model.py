@@ -62,10 +62,7 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -77,6 +74,7 @@ from torch import Tensor, nn
 
 from services.perception.oft import BevGrid, OrthographicFeatureTransform, as_camera_batch
 from services.perception.waypoints import rasterize_waypoints, route_vector
+from services.runtime import checkpoints
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -93,6 +91,7 @@ CHECKPOINT_FORMAT = "dgp.perception"
 """Value of the ``format`` metadata key of a perception checkpoint."""
 CHECKPOINT_FORMAT_VERSION = "2"
 """Version of the checkpoint layout; bump when tensor names or metadata change."""
+_VERSION_PREFIX = "perception"
 VAE_BATCH_KEYS = (
     "image",
     "camera",
@@ -599,59 +598,34 @@ class PerceptionNet(nn.Module):
         for a model never saved, of its current weights."""
         if self._model_version is not None:
             return self._model_version
-        return _version(self.config, _state_tensors(self))
+        return checkpoints.content_version(
+            _VERSION_PREFIX, self.config.to_dict(), checkpoints.state_tensors(self)
+        )
 
     def save(self, path: str | os.PathLike[str], *, half: bool = False) -> str:
         """Write a safetensors checkpoint atomically (config JSON and content hash in the
-        metadata); returns the model version. ``half`` stores floating-point tensors as float16
-        (half the size; :meth:`load` casts them back to the model's float32)."""
-        from safetensors.torch import save_file
-
-        tensors = _state_tensors(self)
-        if half:
-            tensors = {k: v.half() if v.is_floating_point() else v for k, v in tensors.items()}
-        version = _version(self.config, tensors)
-        metadata = {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_FORMAT_VERSION,
-            "config": json.dumps(self.config.to_dict(), sort_keys=True),
-            "model_version": version,
-        }
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata=metadata)
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        metadata, :mod:`services.runtime.checkpoints`); returns the model version. ``half`` stores
+        floating-point tensors as float16 (half the size; :meth:`load` casts them back to the
+        model's float32)."""
+        version = checkpoints.save_checkpoint(
+            path,
+            checkpoints.state_tensors(self, half),
+            format=CHECKPOINT_FORMAT,
+            format_version=CHECKPOINT_FORMAT_VERSION,
+            config=self.config.to_dict(),
+            prefix=_VERSION_PREFIX,
+        )
         self._model_version = version
         return version
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> PerceptionNet:
         """Load a checkpoint written by :meth:`save` (eval mode); verifies its content hash."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         info = read_checkpoint_info(path)
         config = PerceptionConfig.from_dict(info["config"])
-        try:
-            tensors = load_file(str(path), device="cpu")
-        except (OSError, SafetensorError) as exc:
-            raise ValueError(f"{path}: unreadable checkpoint tensors ({exc})") from exc
-        if _version(config, tensors) != info["model_version"]:
-            raise ValueError(f"{path}: content hash does not match model_version {info['model_version']}")
+        tensors = checkpoints.load_checkpoint_tensors(path, info, prefix=_VERSION_PREFIX)
         model = cls(config, load_pretrained=False)
-        expected = model.state_dict()
-        if set(tensors) != set(expected):
-            missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-            raise ValueError(
-                f"{path}: tensors do not match the config (missing {missing}, unexpected {extra})"
-            )
-        model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
+        checkpoints.load_state_into(model, tensors, source=path)
         model._model_version = info["model_version"]
         return model.eval()
 
@@ -677,23 +651,9 @@ def read_checkpoint_info(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Metadata of a perception checkpoint without loading its weights:
     ``{"format", "format_version", "config" (dict), "model_version"}``; ``ValueError`` if the
     file is not a perception checkpoint of a known version."""
-    from safetensors import SafetensorError, safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = dict(f.metadata() or {})
-    except (OSError, SafetensorError) as exc:
-        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from exc
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a perception checkpoint (format={meta.get('format')!r})")
-    if meta.get("format_version") != CHECKPOINT_FORMAT_VERSION:
-        raise ValueError(f"{path}: unsupported perception checkpoint version {meta.get('format_version')!r}")
-    try:
-        meta["config"] = json.loads(meta["config"])
-        meta["model_version"] = str(meta["model_version"])
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{path}: malformed checkpoint metadata ({exc})") from exc
-    return meta
+    return checkpoints.read_checkpoint_metadata(
+        path, format=CHECKPOINT_FORMAT, format_version=CHECKPOINT_FORMAT_VERSION, kind="perception"
+    )
 
 
 def _as_unit_float(image: Tensor) -> Tensor:
@@ -725,18 +685,3 @@ def _load_resnet_weights(resnet: nn.Module, path: str) -> None:
             f"{file}: not ResNet-18 weights (missing {result.missing_keys[:5]}, "
             f"unexpected {result.unexpected_keys[:5]})"
         )
-
-
-def _state_tensors(model: nn.Module) -> dict[str, Tensor]:
-    return {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
-
-
-def _version(config: PerceptionConfig, tensors: Mapping[str, Tensor]) -> str:
-    """``perception-<sha12>`` over the config JSON and every tensor's name, dtype, shape and bytes."""
-    digest = hashlib.sha256(json.dumps(config.to_dict(), sort_keys=True).encode())
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        t = t.reshape(-1)
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return f"perception-{digest.hexdigest()[:12]}"

@@ -8,5 +8,6 @@
 * :mod:`.liveliness` — ``dgp/v1/alive/<service>/<instance>`` tokens, queries, health check.
 * :mod:`.metrics`    — per-service Prometheus counters and stage histograms.
 * :mod:`.loop`       — ``ServiceSpec``, the latest-only ``ServiceLoop``, ``Service``, ``run_service``.
+* :mod:`.checkpoints` — atomic writes and the safetensors checkpoint layout (hash-checked).
 * :mod:`.router`     — ``dgp serve router``; :mod:`.supervisor` — ``dgp up``.
 """
