@@ -102,7 +102,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Iterator
@@ -832,10 +831,9 @@ def _add_metadata(path: Path, extra: dict[str, str]) -> None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    from services.runtime.checkpoints import atomic_write_bytes
+
+    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 # ------------------------------------------------------------------------- train
@@ -949,29 +947,26 @@ def train(args: Args) -> dict[str, Any]:
         torch.set_rng_state(state["rng"].cpu())
 
     def save_state() -> None:
-        paths["state"].parent.mkdir(parents=True, exist_ok=True)
-        tmp = paths["state"].with_name(paths["state"].name + ".tmp")
+        from services.runtime.checkpoints import atomic_replace
+
         extra = {}
         if net is not None:
             extra = {
                 "perception": net.state_dict(),
                 "perception_initial_model_version": initial_perception_version,
             }
-        torch.save(
-            {
-                "flow": flow.state_dict(),
-                "baseline": baseline.state_dict(),
-                "opt": opt.state_dict(),
-                "opt_base": opt_base.state_dict(),
-                "step": step,
-                "history": json.dumps(history),
-                "losses": torch.tensor(losses, dtype=torch.float64),
-                "rng": torch.get_rng_state(),
-                **extra,
-            },
-            tmp,
-        )
-        os.replace(tmp, paths["state"])
+        state = {
+            "flow": flow.state_dict(),
+            "baseline": baseline.state_dict(),
+            "opt": opt.state_dict(),
+            "opt_base": opt_base.state_dict(),
+            "step": step,
+            "history": json.dumps(history),
+            "losses": torch.tensor(losses, dtype=torch.float64),
+            "rng": torch.get_rng_state(),
+            **extra,
+        }
+        atomic_replace(paths["state"], lambda tmp: torch.save(state, tmp))
 
     initial_train_nll, probe_initial = None, None
     if net is None:

@@ -417,19 +417,16 @@ def _save_state(path: Path, model: Any, opt: Any, config: Any, step: int, losses
     ``weights_only=True``)."""
     import torch
 
-    tmp = path.with_name(path.name + ".tmp")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(
-        {
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "config": json.dumps(config.to_dict(), sort_keys=True),
-            "step": step,
-            "losses": torch.tensor(losses, dtype=torch.float64),
-        },
-        tmp,
-    )
-    tmp.replace(path)
+    from services.runtime.checkpoints import atomic_replace
+
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "config": json.dumps(config.to_dict(), sort_keys=True),
+        "step": step,
+        "losses": torch.tensor(losses, dtype=torch.float64),
+    }
+    atomic_replace(path, lambda tmp: torch.save(state, tmp))
 
 
 def evaluate(
