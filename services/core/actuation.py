@@ -21,7 +21,10 @@ so physical -> normalised -> physical is the identity inside the feasible range
 returns the *commanded* acceleration; a kinematic model must still stop the speed at zero.
 
 Parameters are stored as JSON (SI units in the key names, plus a free-text ``source``); the
-shipped ``models/actuation_default.json`` holds defaults to use until a calibration exists.
+shipped ``models/actuation_default.json`` holds defaults to use until a calibration exists, and
+``dgp train actuation`` writes the calibration fitted on demonstrations to ``models/actuation.json``
+(:data:`CALIBRATED_ACTUATION_PATH`). :meth:`ActuationMap.shipped` loads the calibration when that
+file exists and the defaults otherwise.
 
 >>> amap = ActuationMap(ActuationParams())
 >>> cmd = amap.to_normalised(accel_mps2=1.0, steer_rad=0.3, speed_mps=10.0)
@@ -46,16 +49,28 @@ import numpy as np
 from services.core.types import NormalisedControl
 
 __all__ = [
+    "CALIBRATED_ACTUATION_PATH",
     "DEFAULT_ACTUATION_PATH",
     "MOVING_SPEED_MPS",
     "ActuationMap",
     "ActuationParams",
+    "shipped_actuation_path",
 ]
 
 DEFAULT_ACTUATION_PATH = Path(__file__).resolve().parents[2] / "models" / "actuation_default.json"
 """The shipped default parameters (``<repo>/models/actuation_default.json``)."""
+CALIBRATED_ACTUATION_PATH = DEFAULT_ACTUATION_PATH.with_name("actuation.json")
+"""The fitted parameters written by ``dgp train actuation`` (``<repo>/models/actuation.json``)."""
 MOVING_SPEED_MPS = 0.01
 """Speed [m/s] above which rolling resistance acts."""
+
+
+def shipped_actuation_path(
+    calibrated: str | os.PathLike[str] = CALIBRATED_ACTUATION_PATH,
+    default: str | os.PathLike[str] = DEFAULT_ACTUATION_PATH,
+) -> Path:
+    """The parameters file to use when none is named: ``calibrated`` if it exists, else ``default``."""
+    return Path(calibrated) if Path(calibrated).is_file() else Path(default)
 
 
 @dataclass(frozen=True)
@@ -143,6 +158,12 @@ class ActuationMap:
     def default(cls, path: str | os.PathLike[str] | None = None) -> ActuationMap:
         """The shipped defaults (``models/actuation_default.json``), or the file at ``path``."""
         return cls.from_file(DEFAULT_ACTUATION_PATH if path is None else path)
+
+    @classmethod
+    def shipped(cls) -> ActuationMap:
+        """The calibration ``models/actuation.json`` if it exists, else the defaults
+        (:func:`shipped_actuation_path`)."""
+        return cls.from_file(shipped_actuation_path())
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the parameters as JSON, atomically (temporary file, then rename)."""

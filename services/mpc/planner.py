@@ -25,7 +25,9 @@ cold solve would find (a few percent of candidates on S-bends; set ``warm_start=
 always solve cold).
 
 ``Planner.act`` maps the chosen trajectory's first control ``[accel_mps2, steer_rad]`` to a
-normalised throttle/brake/steer command with the actuation map.
+normalised throttle/brake/steer command with the actuation map: the one given to the planner, else
+:meth:`ActuationMap.shipped` (the fitted ``models/actuation.json`` if it exists, else the
+uncalibrated ``models/actuation_default.json``).
 """
 
 from __future__ import annotations
@@ -103,8 +105,8 @@ class Planner:
 
     Args:
         config: planner settings (default :class:`PlannerConfig`).
-        actuation: the physical -> normalised command map (default ``ActuationMap.default()``,
-            loaded on first use of :meth:`act`).
+        actuation: the physical -> normalised command map (default ``ActuationMap.shipped()``:
+            ``models/actuation.json`` if present, else the defaults; loaded on first use of :meth:`act`).
 
     >>> import numpy as np
     >>> from services.core.types import EgoState, GoalSet, Route
@@ -127,7 +129,7 @@ class Planner:
     def actuation(self) -> ActuationMap:
         """The actuation map in use."""
         if self._actuation is None:
-            self._actuation = ActuationMap.default()
+            self._actuation = ActuationMap.shipped()
         return self._actuation
 
     def warmup(self) -> None:

@@ -8,6 +8,12 @@ publishes ``CONTROL`` (first) and ``PLAN`` for that vehicle with the goal set's 
 publishing. Bad input becomes an ``Error`` on ``ERROR("mpc")``; the service keeps serving. The
 solver is compiled and run once (warm-up) before the liveliness token ``ALIVE("mpc", <instance>)``
 is declared.
+
+Actuation map (physical ``[accel_mps2, steer_rad]`` -> normalised command): the file named by
+``DGP_MPC_ACTUATION`` (or ``--actuation``; an unreadable file is an error, never a silent
+fallback), else the calibration ``models/actuation.json`` written by ``dgp train actuation`` when
+it exists, else the uncalibrated ``models/actuation_default.json`` with a warning. The startup log
+names the file and its ``source``.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import sys
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,19 +34,72 @@ from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Rout
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings
+from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import CONTROL, GOALS, PLAN, Topic
 
 if TYPE_CHECKING:
     from services.core.actuation import ActuationMap
     from services.mpc.planner import Planner, PlannerConfig
 
-__all__ = ["SERVICE", "MpcResult", "VehiclePlanners", "build_spec", "warmup_goal_set", "main"]
+__all__ = [
+    "SERVICE",
+    "MpcResult",
+    "MpcSettings",
+    "VehiclePlanners",
+    "build_spec",
+    "load_actuation",
+    "warmup_goal_set",
+    "main",
+]
 
 SERVICE = "mpc"
 """Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_MPC_`` env prefix)."""
 
 log = logging.getLogger("dgp.mpc")
+
+
+class MpcSettings(ServiceSettings):
+    """:class:`ServiceSettings` plus the planner's (``DGP_MPC_*``).
+
+    Attributes:
+        actuation: actuation-map parameters file (JSON); empty = ``models/actuation.json`` if it
+            exists, else the uncalibrated ``models/actuation_default.json``.
+    """
+
+    actuation: str = ""
+
+
+def load_actuation(
+    settings: MpcSettings, calibrated: Path | None = None, default: Path | None = None
+) -> tuple[ActuationMap, Path]:
+    """``(map, path)``: the actuation map the settings select and the file it came from.
+
+    ``settings.actuation`` when set (``FileNotFoundError`` / ``ValueError`` if unreadable), else
+    ``calibrated`` (default ``models/actuation.json``) when it exists, else ``default`` (the
+    shipped uncalibrated parameters, with a warning in the log).
+    """
+    from services.core.actuation import (
+        CALIBRATED_ACTUATION_PATH,
+        DEFAULT_ACTUATION_PATH,
+        ActuationMap,
+        shipped_actuation_path,
+    )
+
+    calibrated = CALIBRATED_ACTUATION_PATH if calibrated is None else calibrated
+    default = DEFAULT_ACTUATION_PATH if default is None else default
+    if settings.actuation:
+        path = Path(settings.actuation)
+    else:
+        path = shipped_actuation_path(calibrated, default)
+        if path == Path(default):
+            log.warning(
+                "no calibrated actuation map (%s absent, %sACTUATION unset): using the UNCALIBRATED "
+                "defaults %s; fit one with `dgp train actuation`",
+                calibrated,
+                env_prefix(SERVICE),
+                default,
+            )
+    return ActuationMap.from_file(path), path
 
 
 @dataclass(frozen=True)
@@ -65,8 +125,10 @@ class VehiclePlanners:
     Args:
         config: planner settings (default ``PlannerConfig()``).
         factory: makes a planner, ``factory() -> Planner``; default
-            ``Planner(config, actuation=<one shared ActuationMap.default()>)``.
+            ``Planner(config, actuation=<the one shared actuation map>)``.
         max_vehicles: planners kept; the least recently used is forgotten beyond it.
+        actuation: the actuation map every planner shares (default ``ActuationMap.shipped()``,
+            loaded on first use).
     """
 
     def __init__(
@@ -75,10 +137,11 @@ class VehiclePlanners:
         *,
         factory: Callable[[], Planner] | None = None,
         max_vehicles: int = 64,
+        actuation: ActuationMap | None = None,
     ) -> None:
         self._factory = factory
         self._config = config
-        self._actuation: ActuationMap | None = None
+        self._actuation = actuation
         self._max = max_vehicles
         self._planners: collections.OrderedDict[str, tuple[str, Planner]] = collections.OrderedDict()
         self._lock = threading.Lock()
@@ -90,7 +153,7 @@ class VehiclePlanners:
         from services.mpc.planner import Planner
 
         if self._actuation is None:
-            self._actuation = ActuationMap.default()
+            self._actuation = ActuationMap.shipped()
         return Planner(self._config, actuation=self._actuation)
 
     def get(self, vehicle: str, episode: str) -> Planner:
@@ -184,19 +247,30 @@ def main(argv: list[str] | None = None) -> int:
         "(same sequence number as the goal set), serves request/reply on dgp/v1/rpc/mpc\n"
         "(GoalSet -> PlannerOutput), reports bad input on dgp/v1/<vehicle>/error/mpc and declares\n"
         "dgp/v1/alive/mpc/<instance> once warmed up.",
+        extra_env=(
+            ("ACTUATION", "actuation-map JSON (default models/actuation.json, else actuation_default.json)"),
+        ),
     )
-    settings = settings_from_args(SERVICE, ServiceSettings, parser.parse_args(argv))
+    parser.add_argument("--actuation", help="actuation-map parameters file (JSON)")
+    settings = settings_from_args(SERVICE, MpcSettings, parser.parse_args(argv))
     if settings is None:
         return 2
     configure_logging(settings)
+    try:
+        actuation, actuation_path = load_actuation(settings)
+    except (OSError, ValueError) as exc:
+        log.error("cannot load the actuation map: %s", exc)
+        return 2
     log.info(
-        "mpc starting: connect %s, vehicle %r, instance %r, metrics port %d",
+        "mpc starting: actuation map %s (source: %s); connect %s, vehicle %r, instance %r, metrics port %d",
+        actuation_path,
+        actuation.params.source,
         ",".join(settings.zenoh_connect),
         settings.vehicle,
         settings.instance_id,
         settings.metrics_port,
     )
-    return run_service(build_spec(), settings)
+    return run_service(build_spec(VehiclePlanners(actuation=actuation)), settings)
 
 
 if __name__ == "__main__":
