@@ -432,9 +432,10 @@ def _save_state(path: Path, model: Any, opt: Any, config: Any, step: int, losses
 def evaluate(
     model: Any, args: Args, episodes: list[str], cameras: dict[str, dict], recon_png: Path | None = None
 ) -> dict[str, Any]:
-    """Held-out metrics (see the module docstring) over ``episodes`` (at most
-    ``args.eval_max_samples``), in batches of ``args.batch_size``; writes the reconstruction grid
-    (examples spread over the evaluated samples) to ``recon_png`` if given."""
+    """Held-out metrics (see the module docstring) over ``episodes`` (at most about
+    ``args.eval_max_samples``, taken evenly from every episode by a coarser step stride), in
+    batches of ``args.batch_size``; writes the reconstruction grid (examples spread over the
+    evaluated samples) to ``recon_png`` if given."""
     import torch
 
     from clients.harness.dataset import iter_samples
@@ -471,9 +472,15 @@ def evaluate(
         n += len(pending)
         pending.clear()
 
+    from clients.harness.dataset import read_manifest
+
     limit = args.eval_max_samples if args.eval_max_samples > 0 else None
-    spacing = max(1, (limit or 600) // max(1, args.recon_examples))  # spread the PNG's examples
-    for s in iter_samples(args.data, episodes, horizon=1, history=1, stride=args.stride):
+    # a cap must not mean "the first few episodes": thin every episode evenly instead
+    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(args.data)["episodes"]}
+    total = sum(max(steps.get(name, 0) - 1, 0) for name in episodes)
+    stride = args.stride if limit is None else max(args.stride, math.ceil(total / limit))
+    spacing = max(1, min(limit or total, total // max(stride, 1)) // max(1, args.recon_examples))
+    for s in iter_samples(args.data, episodes, horizon=1, history=1, stride=stride):
         pending.append(s)
         if len(pending) == args.batch_size:
             flush()
