@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -97,6 +97,9 @@ class GoalSampler:
         horizon_steps: steps between the embedding's time and the goal's.
         num_goals: ``K``.
         generator: torch generator used for sampling (``None``: torch's global one).
+        perception_model_version: the perception model whose embeddings the flow was trained on
+            (checkpoint metadata; empty = unknown). An embedding from another perception model is
+            still answered, with a warning logged once per version: its goals do not mean much.
     """
 
     flow: GoalFlow
@@ -104,6 +107,8 @@ class GoalSampler:
     horizon_steps: int = DEFAULT_HORIZON_STEPS
     num_goals: int = 64
     generator: torch.Generator | None = None
+    perception_model_version: str = ""
+    _warned_versions: set[str] = field(default_factory=set, repr=False)
 
     @property
     def horizon_s(self) -> float:
@@ -130,6 +135,7 @@ class GoalSampler:
             raise DecodeError(
                 f"SceneEmbedding.values: dim {values.shape[0]}, the goal-flow model expects {self.context_dim}"
             )
+        self._check_perception_version(msg.model_version)
         goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
         frenet = goals.double().numpy()
         lp = log_prob.double().numpy()
@@ -140,6 +146,17 @@ class GoalSampler:
         except ValueError as exc:
             raise DecodeError(f"SceneEmbedding.route: {exc}") from exc
         return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=lp)
+
+    def _check_perception_version(self, version: str) -> None:
+        expected = self.perception_model_version
+        if expected and version and version != expected and version not in self._warned_versions:
+            self._warned_versions.add(version)
+            log.warning(
+                "embedding from perception %s, but this goal flow was trained on %s embeddings: its goals "
+                "do not follow this embedding (serve the matching perception checkpoint)",
+                version,
+                expected,
+            )
 
     def encode(self, msg: codec.EmbeddingMessage, goals: GoalSet) -> dict[Topic, Message]:
         """The ``GOALS`` message answering ``msg``."""
@@ -193,8 +210,15 @@ def load_sampler(
             "embeddings; its goals do not follow the SceneEmbedding it is given",
             path,
         )
-    log.info("loaded %s (%s, horizon %d steps)", path, flow.model_version, horizon)
-    return GoalSampler(flow, flow.model_version, horizon, num_goals, generator)
+    perception_version = str(info.get("perception_model_version", ""))
+    log.info(
+        "loaded %s (%s, horizon %d steps, trained on perception %s)",
+        path,
+        flow.model_version,
+        horizon,
+        perception_version or "unknown",
+    )
+    return GoalSampler(flow, flow.model_version, horizon, num_goals, generator, perception_version)
 
 
 def warmup_embedding(dim: int = 256, vehicle: str = "warmup") -> bytes:
