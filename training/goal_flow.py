@@ -157,6 +157,8 @@ class Args:
     """weight w of the perception's VAE loss in the fine-tuning objective (keeps the encoder's features)"""
     finetune_shuffle_buffer: int = 256
     """frames held in memory to mix episodes within a fine-tuning minibatch"""
+    finetune_mix_episodes: int = 16
+    """fine-tuning: episodes streamed at once, interleaved, so that a batch mixes episodes"""
     finetune_precision: str = "auto"
     """fine-tuning compute: bf16 (autocast), fp32, or auto (bf16 on CUDA or CPUs with AMX/AVX512-BF16)"""
     horizon: int = 40
@@ -246,8 +248,14 @@ def parse_args(argv: list[str] | None = None) -> Args:
             parser.error(
                 "--finetune-perception fine-tunes the perception encoder: it needs --context perception"
             )
-        if args.finetune_batch_size < 1 or args.finetune_shuffle_buffer < 1 or args.finetune_warmup_steps < 0:
-            parser.error("--finetune-batch-size and --finetune-shuffle-buffer must be >= 1, warm-up >= 0")
+        if (
+            min(args.finetune_batch_size, args.finetune_shuffle_buffer, args.finetune_mix_episodes) < 1
+            or args.finetune_warmup_steps < 0
+        ):
+            parser.error(
+                "--finetune-batch-size, --finetune-shuffle-buffer and --finetune-mix-episodes must be >= 1, "
+                "--finetune-warmup-steps >= 0"
+            )
         if not (args.finetune_lr > 0 and args.finetune_vae_weight >= 0):
             parser.error("--finetune-lr must be > 0 and --finetune-vae-weight >= 0")
         if args.finetune_precision not in ("auto", "bf16", "fp32"):
@@ -536,14 +544,16 @@ def _finetune_batches(
     ``args.horizon``: each has its goal state, and the frame, speed and expert command at
     ``t + 1`` that the VAE term reconstructs) and their Frenet goals ``(B, 4)``.
 
-    Epochs over the training episodes, each in a new shuffled episode and step order
-    (``shuffle_seed = epoch_seed + epoch``), through a buffer of ``finetune_shuffle_buffer`` frames:
+    Epochs over the training episodes, interleaved across ``finetune_mix_episodes`` episodes at a
+    time (:func:`clients.harness.dataset.iter_interleaved`, order from ``rng``; so that a batch
+    mixes episodes and the batch-norm statistics are not per episode), through a buffer of
+    ``finetune_shuffle_buffer`` frames:
     an arriving frame swaps with a random resident, which joins the batch (the scheme of
     :func:`training.perception._training_batches`, which streams horizon-1 samples). If the whole
     training set fits in the buffer, batches are drawn from it at random. Buffered frames hold
     copies of their two images, not views that would keep whole episodes' images in memory.
     """
-    from clients.harness.dataset import iter_samples
+    from clients.harness.dataset import iter_interleaved
 
     size, batch_size = args.finetune_shuffle_buffer, args.finetune_batch_size
     buffer: list[tuple[Any, np.ndarray]] = []
@@ -555,13 +565,14 @@ def _finetune_batches(
     epoch = 0
     while True:
         seen = 0
-        samples = iter_samples(
+        samples = iter_interleaved(
             args.data,
             episodes,
+            rng,
+            mix_episodes=args.finetune_mix_episodes,
             horizon=args.horizon,
             history=1,
             stride=args.stride,
-            shuffle_seed=epoch_seed + epoch,
         )
         for sample in samples:
             found = _frame_goal(sample)
@@ -569,8 +580,7 @@ def _finetune_batches(
                 continue
             if sample.image is None or sample.next_image is None:
                 raise ValueError(_no_images_message(args, sample.episode))
-            image, next_image = sample.image.copy(), sample.next_image.copy()
-            item = (dataclasses.replace(sample, image=image, next_image=next_image), found[0])
+            item = (sample, found[0])  # iter_interleaved yields copies of the images
             seen += 1
             if len(buffer) < size:
                 buffer.append(item)

@@ -182,45 +182,14 @@ def make_batch(
 
 
 def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator, epoch: int) -> Iterator[Any]:
-    """One epoch of training samples, **interleaved across episodes**: ``mix_episodes`` episodes
-    are open at a time (each streaming its steps in a shuffled order) and every sample comes from
-    a randomly chosen open one; an exhausted episode is replaced by the next in a shuffled order.
+    """One epoch of horizon-1 training samples interleaved across ``args.mix_episodes`` episodes
+    (:func:`clients.harness.dataset.iter_interleaved`; ``epoch`` is kept for the signature, the
+    order comes from ``rng``)."""
+    from clients.harness.dataset import iter_interleaved
 
-    Without this a minibatch would hold one episode's frames (one lighting, one place), and the
-    batch-norm statistics of training (per batch) and inference (running averages) would differ
-    by exactly the per-episode look the network learns to normalise away."""
-    from clients.harness.dataset import iter_samples
-
-    order = iter([episodes[i] for i in rng.permutation(len(episodes))])
-    active: list[Iterator[Any]] = []
-
-    def open_next() -> None:
-        name = next(order, None)
-        if name is not None:
-            seed = int(rng.integers(2**31)) + epoch
-            active.append(
-                iter(
-                    iter_samples(
-                        args.data, [name], horizon=1, history=1, stride=args.stride, shuffle_seed=seed
-                    )
-                )
-            )
-
-    for _ in range(max(1, args.mix_episodes)):
-        open_next()
-    while active:
-        i = int(rng.integers(len(active)))
-        sample = next(active[i], None)
-        if sample is None:
-            active.pop(i)
-            open_next()
-            continue
-        # copies, so that a buffered sample does not keep its whole decoded episode alive
-        yield dataclasses.replace(
-            sample,
-            image=None if sample.image is None else sample.image.copy(),
-            next_image=None if sample.next_image is None else sample.next_image.copy(),
-        )
+    return iter_interleaved(
+        args.data, episodes, rng, mix_episodes=args.mix_episodes, horizon=1, history=1, stride=args.stride
+    )
 
 
 def _training_batches(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[list[Any]]:

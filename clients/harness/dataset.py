@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,7 @@ __all__ = [
     "split_episodes",
     "Sample",
     "iter_samples",
+    "iter_interleaved",
 ]
 
 FORMAT_VERSION = 1
@@ -207,3 +208,61 @@ def iter_samples(
                 next_expert_control=ep["expert_controls"][t + 1],
                 next_speed_mps=float(states[t + 1, 2]),
             )
+
+
+def iter_interleaved(
+    root: Path | str,
+    episodes: list[str],
+    rng: np.random.Generator,
+    *,
+    mix_episodes: int = 16,
+    horizon: int = 40,
+    history: int = 10,
+    images: bool = True,
+    stride: int = 1,
+) -> Iterator[Sample]:
+    """One epoch of samples **interleaved across episodes**, for training minibatches.
+
+    ``mix_episodes`` episodes are open at a time, each streaming its steps in a shuffled order
+    (:func:`iter_samples` with a seed drawn from ``rng``). Every sample comes from a randomly
+    chosen open episode; an exhausted one is replaced by the next in a shuffled order. Every
+    step of every episode is yielded exactly once. Images are copies, so a sample kept in a
+    shuffle buffer does not keep its whole decoded episode (~165 MB) alive.
+
+    Streaming episode after episode would put one episode's frames (one lighting, one place) in
+    every minibatch. Batch-norm statistics in training (per batch) and inference (running
+    averages) would then differ by exactly the per-episode look the network learns to
+    normalise away.
+    """
+    order = iter([episodes[i] for i in rng.permutation(len(episodes))])
+    active: list[Iterator[Sample]] = []
+
+    def open_next() -> None:
+        name = next(order, None)
+        if name is not None:
+            seed = int(rng.integers(2**31))
+            stream = iter_samples(
+                root,
+                [name],
+                horizon=horizon,
+                history=history,
+                images=images,
+                stride=stride,
+                shuffle_seed=seed,
+            )
+            active.append(iter(stream))
+
+    for _ in range(max(1, int(mix_episodes))):
+        open_next()
+    while active:
+        i = int(rng.integers(len(active)))
+        sample = next(active[i], None)
+        if sample is None:
+            active.pop(i)
+            open_next()
+            continue
+        yield replace(
+            sample,
+            image=None if sample.image is None else sample.image.copy(),
+            next_image=None if sample.next_image is None else sample.next_image.copy(),
+        )

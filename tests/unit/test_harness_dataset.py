@@ -62,3 +62,22 @@ def test_bad_data_is_rejected(tmp_path):
         read_manifest(tmp_path)
     with pytest.raises(ValueError, match="lacks arrays"):
         write_episode(tmp_path / "x.npz", {"ego_states": np.zeros((3, 4))})
+
+
+def test_iter_interleaved_yields_every_step_once_mixing_episodes_with_copied_images(tmp_path):
+    """Each step once per epoch, episodes interleaved, images not views of the episode archive."""
+    from clients.harness import collect
+    from clients.harness.dataset import iter_interleaved, iter_samples, read_manifest
+
+    assert (
+        collect.main(["--town", "town01", "--episodes", "2", "--max-steps", "30", "--out", str(tmp_path)])
+        == 0
+    )
+    episodes = [e["name"] for e in read_manifest(tmp_path)["episodes"]]
+    got = list(
+        iter_interleaved(tmp_path, episodes, np.random.default_rng(0), mix_episodes=2, horizon=5, history=2)
+    )
+    want = [(s.episode, s.t) for s in iter_samples(tmp_path, episodes, horizon=5, history=2, images=False)]
+    assert sorted((s.episode, s.t) for s in got) == sorted(want)
+    assert {s.episode for s in got[: len(got) // 2]} == set(episodes)
+    assert all(s.image.base is None and s.next_image.base is None for s in got)
