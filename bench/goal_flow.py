@@ -17,14 +17,13 @@ p50 <= 3 ms for K = 64.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
 from pathlib import Path
 from typing import Any
 
-from bench.timing import time_calls
+from bench.timing import time_calls, write_report
 
 __all__ = ["main"]
 
@@ -128,10 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpu_count": os.cpu_count(),
         },
     }
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.json}")
+    write_report(report, args.json)
     return 0
 
 

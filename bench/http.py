@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from bench.timing import write_report
+
 __all__ = ["RAMP_RATES_HZ", "request_body", "run_phase", "run", "main"]
 
 RAMP_RATES_HZ = (20, 30, 40, 50, 60, 80, 100, 130, 160, 200, 250, 320)
@@ -259,11 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"dgp bench http: {exc}", file=sys.stderr)
         return 1
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    write_report(result, args.json, echo=True)
     return 0
 
 

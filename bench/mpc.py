@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import platform
 import sys
@@ -42,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.timing import write_report
 from services.core.types import wrap_angle
 from services.mpc import ilqr
 
@@ -295,10 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     machine = _machine(base)
     machine["load_average_1m_at_start"] = load_start
     report = {"cases": results, "machine": machine, "config": asdict(base), "seed": args.seed}
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.json}")
+    write_report(report, args.json)
     return 0
 
 

@@ -20,7 +20,6 @@ top level. Budget (DESIGN.md §6): p50 <= 12 ms.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -28,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.timing import time_calls
+from bench.timing import time_calls, write_report
 
 __all__ = ["main"]
 
@@ -173,10 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         },
     }
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.json}")
+    write_report(report, args.json)
     return 0
 
 

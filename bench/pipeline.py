@@ -13,12 +13,13 @@ Writes ``{"agent", "steps", "rate_hz", "p50_ms", "p99_ms", "deadline_misses", "s
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+
+from bench.timing import write_report
 
 __all__ = ["main", "run"]
 
@@ -81,11 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     result = run(args.agent, args.steps, args.rate_hz, args.router, args.deadline_ms)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    write_report(result, args.json, echo=True)
     return 0
 
 

@@ -11,11 +11,12 @@ Writes ``{"steps_per_s", "step_ms_p50", "step_ms_p99", "vehicles", "pedestrians"
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+
+from bench.timing import write_report
 
 __all__ = ["main", "run"]
 
@@ -68,11 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-render", action="store_true", help="camera off (actors and events only)")
     args = p.parse_args(argv)
     result = run(args.suite, args.route, args.seed, args.steps, render=not args.no_render)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    write_report(result, args.json, echo=True)
     return 0
 
 

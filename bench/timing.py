@@ -1,11 +1,14 @@
-"""Timing helper shared by the latency benchmarks."""
+"""Helpers shared by the benchmarks: the timing loop and the JSON report."""
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
-__all__ = ["time_calls"]
+__all__ = ["time_calls", "write_report"]
 
 
 def time_calls(fn: Callable[[int], object], repeats: int, warmup: int) -> dict[str, float]:
@@ -26,3 +29,16 @@ def time_calls(fn: Callable[[int], object], repeats: int, warmup: int) -> dict[s
         "p99_ms": float(np.percentile(ms, 99)),
         "mean_ms": float(ms.mean()),
     }
+
+
+def write_report(report: dict[str, Any], path: Path | None, *, echo: bool = False) -> None:
+    """The benchmark's JSON report: printed to stdout when ``echo``, written to ``path`` (its
+    folder created) when given; without ``echo``, a ``wrote PATH`` line says where it went."""
+    text = json.dumps(report, indent=2)
+    if echo:
+        print(text)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+        if not echo:
+            print(f"wrote {path}")
