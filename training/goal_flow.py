@@ -112,6 +112,7 @@ from typing import Any
 import numpy as np
 
 from training.cli import dataclass_parser
+from training.schedule import warmup_cosine_lr
 
 __all__ = [
     "Args",
@@ -526,19 +527,11 @@ def _baseline(hidden: tuple[int, ...], context_dim: int = CONTEXT_DIM, goal_dim:
     return nn.Sequential(*layers)
 
 
-def _lr_at(peak: float, step: int, steps: int, warmup: int = 0) -> float:
-    """Learning rate at ``step``: linear warm-up from 0 to ``peak`` over ``warmup`` steps, times a
-    cosine decay from ``peak`` to ``peak / 10`` over ``steps``."""
-    ramp = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
-    frac = min(step / steps, 1.0) if steps > 0 else 0.0
-    return peak * ramp * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac)))
-
-
 # ------------------------------------------------------------------- fine-tuning
 
 
 def _finetune_batches(
-    args: Args, episodes: list[str], rng: np.random.Generator, epoch_seed: int
+    args: Args, episodes: list[str], rng: np.random.Generator
 ) -> Iterator[tuple[list[Any], np.ndarray]]:
     """Endless fine-tuning minibatches: ``finetune_batch_size`` samples with images (horizon
     ``args.horizon``: each has its goal state, and the frame, speed and expert command at
@@ -546,25 +539,14 @@ def _finetune_batches(
 
     Epochs over the training episodes, interleaved across ``finetune_mix_episodes`` episodes at a
     time (:func:`clients.harness.dataset.iter_interleaved`, order from ``rng``; so that a batch
-    mixes episodes and the batch-norm statistics are not per episode), through a buffer of
-    ``finetune_shuffle_buffer`` frames:
-    an arriving frame swaps with a random resident, which joins the batch (the scheme of
-    :func:`training.perception._training_batches`, which streams horizon-1 samples). If the whole
-    training set fits in the buffer, batches are drawn from it at random. Buffered frames hold
-    copies of their two images, not views that would keep whole episodes' images in memory.
+    mixes episodes and the batch-norm statistics are not per episode; images are copies), frames
+    without a finite goal skipped, through a buffer of ``finetune_shuffle_buffer`` frames
+    (:func:`training.batches.shuffle_buffer_batches`, as perception training does).
     """
     from clients.harness.dataset import iter_interleaved
+    from training.batches import shuffle_buffer_batches
 
-    size, batch_size = args.finetune_shuffle_buffer, args.finetune_batch_size
-    buffer: list[tuple[Any, np.ndarray]] = []
-    pending: list[tuple[Any, np.ndarray]] = []
-
-    def unzip(items: list[tuple[Any, np.ndarray]]) -> tuple[list[Any], np.ndarray]:
-        return [sample for sample, _ in items], np.stack([goal for _, goal in items])
-
-    epoch = 0
-    while True:
-        seen = 0
+    def epoch() -> Iterator[tuple[Any, np.ndarray]]:
         samples = iter_interleaved(
             args.data,
             episodes,
@@ -580,24 +562,17 @@ def _finetune_batches(
                 continue
             if sample.image is None or sample.next_image is None:
                 raise ValueError(_no_images_message(args, sample.episode))
-            item = (sample, found[0])  # iter_interleaved yields copies of the images
-            seen += 1
-            if len(buffer) < size:
-                buffer.append(item)
-                continue
-            i = int(rng.integers(len(buffer)))
-            buffer[i], item = item, buffer[i]
-            pending.append(item)
-            if len(pending) == batch_size:
-                yield unzip(pending)
-                pending = []
-        if seen == 0:
-            raise ValueError(f"{args.data}: no usable training frames in {episodes} (horizon {args.horizon})")
-        if len(buffer) < size:
-            while True:
-                idx = rng.choice(len(buffer), size=batch_size, replace=len(buffer) < batch_size)
-                yield unzip([buffer[int(i)] for i in idx])
-        epoch += 1
+            yield sample, found[0]
+
+    batches = shuffle_buffer_batches(
+        epoch,
+        args.finetune_shuffle_buffer,
+        args.finetune_batch_size,
+        rng,
+        f"{args.data}: no usable training frames in {episodes} (horizon {args.horizon})",
+    )
+    for items in batches:
+        yield [sample for sample, _ in items], np.stack([goal for _, goal in items])
 
 
 def _autocast(precision: str, device: str) -> Any:
@@ -987,7 +962,7 @@ def train(args: Args) -> dict[str, Any]:
     else:
         from training.perception import _to_device, make_batch
 
-        stream = _finetune_batches(args, train_eps, np.random.default_rng(args.seed + step), args.seed + step)
+        stream = _finetune_batches(args, train_eps, np.random.default_rng(args.seed + step))
         decoder_hw = (net.config.decoder_height_px, net.config.decoder_width_px)
 
         def next_batch() -> tuple[dict[str, Any], Any]:
@@ -1003,7 +978,7 @@ def train(args: Args) -> dict[str, Any]:
     while step < args.steps:
         flow.train()
         baseline.train()
-        lr = _lr_at(args.lr, step, args.steps)
+        lr = warmup_cosine_lr(args.lr, step, args.steps)
         opt.param_groups[0]["lr"] = lr
         for group in opt_base.param_groups:
             group["lr"] = lr
@@ -1013,7 +988,9 @@ def train(args: Args) -> dict[str, Any]:
             g, c = goals_t[batch_idx], ctx_t[batch_idx]
             loss = nll = -flow.log_prob(g, c).mean()
         else:
-            opt.param_groups[1]["lr"] = _lr_at(args.finetune_lr, step, args.steps, args.finetune_warmup_steps)
+            opt.param_groups[1]["lr"] = warmup_cosine_lr(
+                args.finetune_lr, step, args.steps, args.finetune_warmup_steps
+            )
             batch, g = next_batch()
             loss, terms, m = _finetune_loss(net, flow, batch, g, args, precision)
             nll, c = terms["nll"], m.detach()

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from training.cli import dataclass_parser
+from training.schedule import warmup_cosine_lr
 
 __all__ = ["Args", "parse_args", "make_batch", "output_paths", "train", "main"]
 
@@ -181,10 +182,9 @@ def make_batch(
     }
 
 
-def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator, epoch: int) -> Iterator[Any]:
+def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[Any]:
     """One epoch of horizon-1 training samples interleaved across ``args.mix_episodes`` episodes
-    (:func:`clients.harness.dataset.iter_interleaved`; ``epoch`` is kept for the signature, the
-    order comes from ``rng``)."""
+    (:func:`clients.harness.dataset.iter_interleaved`; the order comes from ``rng``)."""
     from clients.harness.dataset import iter_interleaved
 
     return iter_interleaved(
@@ -194,42 +194,16 @@ def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator, ep
 
 def _training_batches(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[list[Any]]:
     """Endless lists of ``batch_size`` samples: epochs of :func:`_mixed_samples` through a shuffle
-    buffer of ``shuffle_buffer`` samples (a sample arriving at a full buffer swaps with a random
-    resident, which joins the batch). If the whole training set fits in the buffer, batches are
-    drawn from it at random instead."""
-    buffer: list[Any] = []
-    pending: list[Any] = []
-    epoch = 0
-    while True:
-        n_seen = 0
-        for s in _mixed_samples(args, episodes, rng, epoch):
-            n_seen += 1
-            if len(buffer) < args.shuffle_buffer:
-                buffer.append(s)
-                continue
-            i = int(rng.integers(len(buffer)))
-            buffer[i], s = s, buffer[i]
-            pending.append(s)
-            if len(pending) == args.batch_size:
-                yield pending
-                pending = []
-        if n_seen == 0:
-            raise ValueError(f"no training samples in {args.data} (episodes {episodes})")
-        if len(buffer) < args.shuffle_buffer:
-            while True:
-                idx = rng.choice(len(buffer), size=args.batch_size, replace=len(buffer) < args.batch_size)
-                yield [buffer[int(i)] for i in idx]
-        epoch += 1
+    buffer of ``shuffle_buffer`` samples (:func:`training.batches.shuffle_buffer_batches`)."""
+    from training.batches import shuffle_buffer_batches
 
-
-# ----------------------------------------------------------------------------------- loop
-def lr_at(args: Args, step: int) -> float:
-    """Learning rate at ``step``: linear warm-up to ``lr`` over ``warmup_steps``, then cosine
-    decay to ``0.1 lr`` at ``steps``."""
-    if step < args.warmup_steps:
-        return args.lr * (step + 1) / args.warmup_steps
-    frac = (step - args.warmup_steps) / max(1, args.steps - args.warmup_steps)
-    return args.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, frac))))
+    return shuffle_buffer_batches(
+        lambda: _mixed_samples(args, episodes, rng),
+        args.shuffle_buffer,
+        args.batch_size,
+        rng,
+        f"no training samples in {args.data} (episodes {episodes})",
+    )
 
 
 def training_precision(requested: str, device: str) -> str:
@@ -308,7 +282,7 @@ def train(args: Args) -> dict[str, Any]:
     for step in bar:
         batch = _to_device(make_batch(next(batches), cameras, decoder_hw), args.device)
         for group in opt.param_groups:
-            group["lr"] = lr_at(args, step)
+            group["lr"] = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)
         with torch.autocast(amp_device, dtype=torch.bfloat16, enabled=precision == "bf16"):
             terms = model.vae_loss({k: batch[k] for k in keys}, generator=gen)
         opt.zero_grad(set_to_none=True)

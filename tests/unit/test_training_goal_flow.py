@@ -384,7 +384,7 @@ def test_finetune_batches_carry_goals_and_own_their_images(image_data):
         data=str(image_data), horizon=IMAGE_HORIZON, finetune_batch_size=5, finetune_shuffle_buffer=8
     )
     train_eps, _ = split_episodes(read_manifest(image_data), args.holdout_fraction, args.split_seed)
-    stream = tgf._finetune_batches(args, train_eps, np.random.default_rng(0), epoch_seed=0)
+    stream = tgf._finetune_batches(args, train_eps, np.random.default_rng(0))
     seen = set()
     for _ in range(8):  # more than one epoch of the 32 training frames
         samples, goals = next(stream)

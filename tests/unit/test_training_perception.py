@@ -88,7 +88,7 @@ def test_training_batches_mix_episodes_and_cover_every_step_once_per_epoch(datas
     manifest = read_manifest(dataset)
     episodes = [e["name"] for e in manifest["episodes"]]
     args = tp.Args(data=str(dataset), stride=1, mix_episodes=2)
-    seen = [(s.episode, s.t) for s in tp._mixed_samples(args, episodes, np.random.default_rng(0), 0)]
+    seen = [(s.episode, s.t) for s in tp._mixed_samples(args, episodes, np.random.default_rng(0))]
     expected = [(s.episode, s.t) for s in iter_samples(dataset, episodes, horizon=1, history=1)]
     assert sorted(seen) == sorted(expected)  # one epoch: every step exactly once
     first_half = {ep for ep, _ in seen[: len(seen) // 2]}
