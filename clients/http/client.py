@@ -27,6 +27,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from services.runtime.codec import CAMERA_FIELDS
+
 __all__ = [
     "DEFAULT_URL",
     "CAMERA_FIELDS",
@@ -47,22 +49,6 @@ DEFAULT_URL = "http://127.0.0.1:8080"
 """Where ``dgp up`` serves the gateway."""
 
 PREDICT_PATH = "/v1/predict-goals"
-
-CAMERA_FIELDS = (
-    "width_px",
-    "height_px",
-    "fx_px",
-    "fy_px",
-    "cx_px",
-    "cy_px",
-    "mount_x_m",
-    "mount_y_m",
-    "mount_z_m",
-    "mount_yaw_rad",
-    "mount_pitch_rad",
-    "mount_roll_rad",
-)
-"""Fields of the request's ``camera`` (those of ``dgp.v1.CameraInfo`` / ``clients.sim.scene.CameraInfo``)."""
 
 
 class GatewayError(Exception):

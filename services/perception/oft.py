@@ -59,6 +59,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from services.runtime.codec import CAMERA_FIELDS
+
 __all__ = [
     "CAMERA_FIELDS",
     "BevGrid",
@@ -71,22 +73,6 @@ __all__ = [
     "vehicle_to_optical",
     "project_vehicle_points",
 ]
-
-CAMERA_FIELDS = (
-    "width_px",
-    "height_px",
-    "fx_px",
-    "fy_px",
-    "cx_px",
-    "cy_px",
-    "mount_x_m",
-    "mount_y_m",
-    "mount_z_m",
-    "mount_yaw_rad",
-    "mount_pitch_rad",
-    "mount_roll_rad",
-)
-"""Camera parameters in the order of :class:`CameraBatch` (the fields of ``dgp.v1.CameraInfo``)."""
 
 _CAMERA_DEFAULTS = {"mount_y_m": 0.0, "mount_yaw_rad": 0.0, "mount_pitch_rad": 0.0, "mount_roll_rad": 0.0}
 

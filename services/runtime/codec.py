@@ -46,6 +46,7 @@ from services.runtime.errors import DecodeError
 from services.runtime.topics import validate_id
 
 __all__ = [
+    "CAMERA_FIELDS",
     "DecodeError",
     "SCHEMA_VERSION",
     "SPEED_LIMIT_MPS",
@@ -585,7 +586,9 @@ class CameraModel:
     mount_roll_rad: float
 
 
-_CAMERA_FIELDS = tuple(f.name for f in fields(CameraModel))
+CAMERA_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(CameraModel))
+"""The camera parameters in ``dgp.v1.CameraInfo`` order: pixels, metres, radians (one definition for
+the codec, the OFT's ``CameraBatch`` and the HTTP client)."""
 
 
 def encode_camera_info(
@@ -593,7 +596,7 @@ def encode_camera_info(
 ) -> sensors_pb2.CameraInfo:
     """Camera intrinsics and mounting -> ``dgp.v1.CameraInfo``."""
     msg = sensors_pb2.CameraInfo() if out is None else out
-    for name in _CAMERA_FIELDS:
+    for name in CAMERA_FIELDS:
         value = getattr(camera, name)
         setattr(msg, name, int(value) if name.endswith("_px") and name[0] in "wh" else float(value))
     return msg
@@ -603,7 +606,7 @@ def decode_camera_info(msg: sensors_pb2.CameraInfo, where: str = "CameraInfo") -
     """``dgp.v1.CameraInfo`` -> :class:`CameraModel`: sizes in ``1..MAX_IMAGE_SIDE_PX``,
     focal lengths > 0, everything finite."""
     values: dict[str, float | int] = {}
-    for name in _CAMERA_FIELDS:
+    for name in CAMERA_FIELDS:
         if name in ("width_px", "height_px"):
             values[name] = _int_range(f"{where}.{name}", getattr(msg, name), 1, MAX_IMAGE_SIDE_PX)
         else:
