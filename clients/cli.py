@@ -14,8 +14,8 @@ command                                runs ``main(argv)`` of
 ``dgp bench <name>``                   ``bench.<name>``
 ``dgp eval``                           ``clients.harness.eval``
 ``dgp collect``                        ``clients.harness.collect``
-``dgp train <perception|goal-flow|``   ``training.<name>``
-``actuation>``
+``dgp train <perception|perception-``  ``training.<name>``
+``decoder|goal-flow|actuation>``
 ``dgp predict-goals``                  ``clients.http.cli``
 =====================================  ====================================
 """
@@ -33,7 +33,7 @@ __all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "m
 
 SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "gateway")
 """What ``dgp serve`` can run."""
-TRAIN_TARGETS = ("perception", "goal-flow", "actuation")
+TRAIN_TARGETS = ("perception", "perception-decoder", "goal-flow", "actuation")
 """What ``dgp train`` can train."""
 
 _PASS_THROUGH = {

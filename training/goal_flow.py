@@ -545,6 +545,7 @@ def _finetune_batches(
     """
     from clients.harness.dataset import iter_interleaved
     from training.batches import shuffle_buffer_batches
+    from training.perception import SAMPLE_HISTORY
 
     def epoch() -> Iterator[tuple[Any, np.ndarray]]:
         samples = iter_interleaved(
@@ -553,7 +554,7 @@ def _finetune_batches(
             rng,
             mix_episodes=args.finetune_mix_episodes,
             horizon=args.horizon,
-            history=1,
+            history=SAMPLE_HISTORY,
             stride=args.stride,
         )
         for sample in samples:

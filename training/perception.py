@@ -12,6 +12,9 @@ the VAE batch (:data:`services.perception.model.VAE_BATCH_KEYS`):
 * ``waypoints_vehicle``: the route ahead in the vehicle frame [m],
   ``p_v = R(-psi_t) (p - (x_t, y_t))``;
 * ``speed_mps``, ``target_speed_mps``: the ego speed and the route's target speed at ``t``;
+* ``last_control``: the command applied at ``t - 1`` (zeros at ``t = 0``) and ``ego_history``
+  (states ``t - 10 .. t``), which the decoder's dynamics context reads; its standardisation statistics come from the training episodes
+  (:func:`context_statistics`) before the first step;
 * ``next_image``: frame ``t + 1`` area-downsampled to the decoder size;
 * ``next_speed_mps``: speed at ``t + 1``; ``next_steer``: ``next_expert_control[2]`` (the
   expert's normalised steering command at ``t + 1``).
@@ -51,7 +54,21 @@ import numpy as np
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
-__all__ = ["Args", "parse_args", "make_batch", "output_paths", "train", "main"]
+SAMPLE_HISTORY = 11
+"""Ego states ``t - 10 .. t`` read per sample (``Sample.history``), for the dynamics context's
+history terms (``PerceptionConfig.context_history <= SAMPLE_HISTORY - 1``)."""
+
+__all__ = [
+    "Args",
+    "parse_args",
+    "make_batch",
+    "context_statistics",
+    "SAMPLE_HISTORY",
+    "output_paths",
+    "train",
+    "evaluate",
+    "main",
+]
 
 
 @dataclass
@@ -177,9 +194,54 @@ def make_batch(
         "next_steer": torch.tensor([float(s.next_expert_control[2]) for s in samples], dtype=torch.float32),
         "speed_mps": torch.tensor([float(s.ego_state[2]) for s in samples], dtype=torch.float32),
         "target_speed_mps": torch.tensor([float(s.target_speed_mps) for s in samples], dtype=torch.float32),
+        "last_control": torch.from_numpy(np.stack([s.last_control for s in samples]).astype(np.float32)),
+        "ego_history": torch.from_numpy(np.stack([s.history for s in samples]).astype(np.float64)),
         "steer": torch.tensor([float(s.expert_control[2]) for s in samples], dtype=torch.float32),
         "image_small": F.interpolate(image, size=decoder_hw, mode="area"),
     }
+
+
+def context_statistics(
+    model: Any, data: str, episodes: list[str], stride: int = 1, max_samples: int = 50_000
+) -> tuple[Any, Any]:
+    """Per-feature mean and standard deviation of the decoder's dynamics context ``q``
+    (:meth:`~services.perception.model.PerceptionNet.dynamics_context`) over the steps of
+    ``episodes`` (no images are read; every episode thinned evenly to about ``max_samples``)."""
+    import torch
+
+    from clients.harness.dataset import iter_samples, read_manifest
+    from services.perception.waypoints import waypoints_to_vehicle
+
+    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(data)["episodes"]}
+    total = sum(steps.get(name, 0) for name in episodes)
+    stride = max(stride, math.ceil(total / max(max_samples, 1)))
+    rows = []
+    chunk: list[Any] = []
+
+    def flush() -> None:
+        ego = np.stack([s.ego_state for s in chunk]).astype(np.float64)
+        wp = np.stack([s.waypoints_xy_m for s in chunk]).astype(np.float64)
+        rows.append(
+            model.dynamics_context(
+                waypoints_to_vehicle(wp, ego[:, :2], ego[:, 3]).float(),
+                torch.tensor(ego[:, 2], dtype=torch.float32),
+                torch.tensor([s.target_speed_mps for s in chunk], dtype=torch.float32),
+                torch.from_numpy(np.stack([s.last_control for s in chunk]).astype(np.float32)),
+                torch.from_numpy(np.stack([s.history for s in chunk]).astype(np.float64)),
+            )
+        )
+        chunk.clear()
+
+    for s in iter_samples(data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride):
+        chunk.append(s)
+        if len(chunk) == 1024:
+            flush()
+    if chunk:
+        flush()
+    if not rows:
+        raise ValueError(f"no samples in episodes {episodes} of {data}")
+    q = torch.cat(rows)
+    return q.mean(0), q.std(0, unbiased=False)
 
 
 def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator) -> Iterator[Any]:
@@ -188,7 +250,13 @@ def _mixed_samples(args: Args, episodes: list[str], rng: np.random.Generator) ->
     from clients.harness.dataset import iter_interleaved
 
     return iter_interleaved(
-        args.data, episodes, rng, mix_episodes=args.mix_episodes, horizon=1, history=1, stride=args.stride
+        args.data,
+        episodes,
+        rng,
+        mix_episodes=args.mix_episodes,
+        horizon=1,
+        history=SAMPLE_HISTORY,
+        stride=args.stride,
     )
 
 
@@ -254,6 +322,8 @@ def train(args: Args) -> dict[str, Any]:
         if args.resume:
             print(f"dgp train perception: no {paths['state']}; starting from scratch", file=sys.stderr)
         config = PerceptionConfig(**overrides)
+    if config.context_history + 1 > SAMPLE_HISTORY:
+        raise ValueError(f"context_history must be <= {SAMPLE_HISTORY - 1}, got {config.context_history}")
     torch.manual_seed(args.seed)
     model = PerceptionNet(config, load_pretrained=state is None).to(args.device)
     precision = training_precision(args.precision, args.device)
@@ -265,6 +335,8 @@ def train(args: Args) -> dict[str, Any]:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         start_step, losses = int(state["step"]), [float(x) for x in state["losses"].tolist()]
+    else:
+        model.set_context_normalisation(*context_statistics(model, args.data, train_eps, args.stride))
     paths["args"].parent.mkdir(parents=True, exist_ok=True)
     paths["args"].write_text(json.dumps(dataclasses.asdict(args), indent=2, sort_keys=True) + "\n")
 
@@ -401,7 +473,14 @@ def evaluate(
                 batch["speed_mps"],
                 batch["target_speed_mps"],
             )
-            out = model.decode(params.mean, batch["speed_mps"], batch["target_speed_mps"])
+            context = model.dynamics_context(
+                batch["waypoints_vehicle"],
+                batch["speed_mps"],
+                batch["target_speed_mps"],
+                batch["last_control"],
+                batch["ego_history"],
+            )
+            out = model.decode(params.mean, context)
         target = batch["next_image"]
         sums["speed"] += float((out.speed_mps - batch["next_speed_mps"]).abs().sum())
         sums["speed_repeat"] += float((batch["speed_mps"] - batch["next_speed_mps"]).abs().sum())
@@ -423,7 +502,7 @@ def evaluate(
     total = sum(max(steps.get(name, 0) - 1, 0) for name in episodes)
     stride = args.stride if limit is None else max(args.stride, math.ceil(total / limit))
     spacing = max(1, min(limit or total, total // max(stride, 1)) // max(1, args.recon_examples))
-    for s in iter_samples(args.data, episodes, horizon=1, history=1, stride=stride):
+    for s in iter_samples(args.data, episodes, horizon=1, history=SAMPLE_HISTORY, stride=stride):
         pending.append(s)
         if len(pending) == args.batch_size:
             flush()

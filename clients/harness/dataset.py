@@ -141,6 +141,8 @@ class Sample:
         goal_state: ``(4,)`` the state ``horizon`` steps ahead (= ``future_states[-1]``).
         expert_control, next_expert_control: ``(3,)`` labels at ``t`` and ``t + 1``.
         next_speed_mps: speed at ``t + 1``.
+        last_control: ``(3,)`` the command applied at ``t - 1`` (``applied_controls[t - 1]``, what
+            the observation's ``last_control`` carries live); zeros at ``t = 0``.
     """
 
     episode: str
@@ -156,6 +158,7 @@ class Sample:
     expert_control: np.ndarray
     next_expert_control: np.ndarray
     next_speed_mps: float
+    last_control: np.ndarray
 
 
 def iter_samples(
@@ -186,6 +189,8 @@ def iter_samples(
         if rng is not None:
             steps = rng.permutation(steps)
         has_images = images and "images" in ep
+        applied = ep["applied_controls"]
+        no_control = np.zeros(3, dtype=applied.dtype)
         for t in steps:
             t = int(t)
             h0 = max(t - history + 1, 0)
@@ -207,6 +212,7 @@ def iter_samples(
                 expert_control=ep["expert_controls"][t],
                 next_expert_control=ep["expert_controls"][t + 1],
                 next_speed_mps=float(states[t + 1, 2]),
+                last_control=applied[t - 1] if t > 0 else no_control,
             )
 
 

@@ -154,6 +154,7 @@ class PipelineAgent(RemoteAgent):
             obs.ego,
             history,
             target_speed_mps=obs.target_speed_mps,
+            last_control=obs.last_control,
         )
         return topics.OBS, msg.SerializeToString()
 

@@ -52,6 +52,8 @@ class Obs:
         image: ``(H, W, 3)`` uint8 camera frame, or ``None`` when not rendering.
         camera: the camera's intrinsics and mounting.
         ego_z_m, ego_pitch_rad: ground height under the rear axle [m] and body pitch (positive nose down).
+        last_control: the command :meth:`SimEnv.step` applied to reach this state (``None``
+            after a reset).
     """
 
     step: int
@@ -64,6 +66,7 @@ class Obs:
     camera: CameraInfo
     ego_z_m: float = 0.0
     ego_pitch_rad: float = 0.0
+    last_control: NormalisedControl | None = None
 
     @property
     def route(self) -> Route:
@@ -169,6 +172,7 @@ class SimEnv:
         self.reason = ""
         state = self.world.ego.state(0.0).as_array()
         self._history: deque[np.ndarray] = deque([state] * self.history_len, maxlen=self.history_len)
+        self._last_control: NormalisedControl | None = None
         return self._obs()
 
     def step(self, control: NormalisedControl) -> tuple[Obs, StepInfo]:
@@ -177,6 +181,7 @@ class SimEnv:
         if self.done:
             raise RuntimeError("episode is over; call reset()")
         events = w.step(control)
+        self._last_control = control
         self._history.append(w.ego.state(w.time_s).as_array())
         if events.collisions:
             self.done, self.reason = True, "collision"
@@ -245,4 +250,5 @@ class SimEnv:
             camera=self.camera,
             ego_z_m=float(w.town.terrain.height(ego.x, ego.y)),
             ego_pitch_rad=ego.pitch(),
+            last_control=self._last_control,
         )

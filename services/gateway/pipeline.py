@@ -199,7 +199,10 @@ class Pipeline:
         history = [EgoState(x, y, v, yaw) for x, y, v, yaw in options.history]
         target = options.speed_mps if options.target_speed_mps is None else options.target_speed_mps
         header = codec.make_header(options.vehicle_id, episode_id=episode_id)
-        return codec.encode_observation(header, rgb, camera, route, ego, history, target_speed_mps=target)
+        last = options.last_control.to_model() if options.last_control is not None else None
+        return codec.encode_observation(
+            header, rgb, camera, route, ego, history, target_speed_mps=target, last_control=last
+        )
 
     def predict(
         self, options: PredictGoalsOptions, image: ImageSource, num_goals: int

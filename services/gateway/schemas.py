@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from services.core.types import NormalisedControl
 from services.runtime import codec
 
 __all__ = [
@@ -98,6 +99,20 @@ class EgoPose(BaseModel):
     yaw_rad: float = 0.0
 
 
+class LastControlIn(BaseModel):
+    """The normalised command the vehicle applied at the previous control step."""
+
+    model_config = _STRICT
+
+    throttle: float = Field(..., ge=0.0, le=1.0)
+    brake: float = Field(..., ge=0.0, le=1.0)
+    steer: float = Field(..., ge=-1.0, le=1.0, description="positive turns left")
+
+    def to_model(self) -> NormalisedControl:
+        """As a :class:`services.core.types.NormalisedControl`."""
+        return NormalisedControl(throttle=self.throttle, brake=self.brake, steer=self.steer)
+
+
 class ImageMeta(BaseModel):
     """How to read the image bytes.
 
@@ -130,6 +145,7 @@ class PredictGoalsOptions(BaseModel):
         target_speed_mps: speed the route asks for [m/s]; default ``speed_mps``.
         ego: ego pose in the waypoints' frame (default: the vehicle frame).
         history: past ego states ``[[x_m, y_m, speed_mps, yaw_rad], ...]``, oldest first.
+        last_control: the command applied at the previous step, when the caller knows it.
         camera: the camera that took the image (default: the simulator's, 256x144).
         num_goals: goal hypotheses K to return (limit: the gateway's ``max_num_goals``).
         plan: also plan a trajectory to the goals with the MPC and return it.
@@ -161,6 +177,7 @@ class PredictGoalsOptions(BaseModel):
     history: list[tuple[float, float, float, float]] = Field(
         default_factory=list, max_length=codec.MAX_HISTORY
     )
+    last_control: LastControlIn | None = None
     camera: CameraIn | None = None
     num_goals: int | None = Field(None, ge=1, description="default: the gateway's default_num_goals")
     plan: bool = False

@@ -26,13 +26,21 @@ Pipeline (shapes for the default :class:`PerceptionConfig`, batch ``B``):
 6. **Encoder.** Four stride-2 3x3 conv/BN/ReLU blocks (80 -> 5), flatten, concatenated with
    the state MLP's features, MLP -> VAE mean and log-variance in ``R^256``; the embedding is the
    mean.
-7. **VAE heads** (pre-training only), a conditional VAE decoder ``p(x' | z, c)``: it maps a
+7. **VAE heads** (pre-training only), a conditional VAE decoder ``p(x' | z, q)``: it maps a
    latent ``z`` to the *next* frame at reduced resolution ``(B, 3, 36, 64)`` in [0, 1], and
-   ``[z, c]`` to the next speed ``v' = v + s_{dv} g_0`` [m/s] (a residual on the current speed)
-   and the next steering ``delta' = s_delta g_1`` (the dataset's steering units). Since the
-   decoder is given ``c``, ``z`` alone must also reconstruct the input state ``c`` (``hat c``):
-   otherwise nothing would make the embedding carry the speed that the goal flow, conditioned
-   on ``m`` only, needs. :meth:`PerceptionNet.vae_loss` is
+   ``[z, q]`` (an MLP, 2 x ``dynamics_hidden``) to the next speed ``v' = v + s_{dv} g_0`` [m/s]
+   (a residual on the current speed) and the next steering ``delta' = s_delta g_1`` (the
+   dataset's steering units). The **dynamics context** ``q`` (:meth:`PerceptionNet.dynamics_context`)
+   is the rest of the observation that the next step depends on: ``c``, the command applied at
+   the previous step ``u_{t-1}`` (steer and throttle - brake; the observation's
+   ``last_control``, zero when unknown), the last ``K = 5`` per-step heading and speed changes
+   of the ego history (``psi_{t-k+1} - psi_{t-k}`` [rad], ``v_{t-k+1} - v_{t-k}`` [m/s]: they
+   reveal the lagged steering angle and acceleration the actuators still hold) and the route geometry
+   (:func:`.waypoints.route_geometry`: offset, segment headings, curvatures), standardised by
+   per-feature statistics of the training set stored in the checkpoint. Since the decoder is
+   given ``c``, ``z`` alone must also reconstruct the input state ``c`` (``hat c``): otherwise
+   nothing would make the embedding carry the speed that the goal flow, conditioned on ``m``
+   only, needs. :meth:`PerceptionNet.vae_loss` is
 
    .. math::
        L = \mathrm{MSE}(\hat I, I') + w_v \mathrm{MSE}(\hat v / s_{dv}, v' / s_{dv})
@@ -62,6 +70,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
@@ -73,7 +82,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from services.perception.oft import BevGrid, OrthographicFeatureTransform, as_camera_batch
-from services.perception.waypoints import rasterize_waypoints, route_vector
+from services.perception.waypoints import (
+    rasterize_waypoints,
+    route_geometry,
+    route_geometry_dim,
+    route_vector,
+)
 from services.runtime import checkpoints
 
 __all__ = [
@@ -89,7 +103,7 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "dgp.perception"
 """Value of the ``format`` metadata key of a perception checkpoint."""
-CHECKPOINT_FORMAT_VERSION = "2"
+CHECKPOINT_FORMAT_VERSION = "3"
 """Version of the checkpoint layout; bump when tensor names or metadata change."""
 _VERSION_PREFIX = "perception"
 VAE_BATCH_KEYS = (
@@ -98,6 +112,8 @@ VAE_BATCH_KEYS = (
     "waypoints_vehicle",
     "speed_mps",
     "target_speed_mps",
+    "last_control",
+    "ego_history",
     "next_image",
     "next_speed_mps",
     "next_steer",
@@ -133,6 +149,10 @@ class PerceptionConfig:
         decoder_channels: channels of the decoder's first feature map.
         route_vector_points: waypoints ``P_r`` in the route vector (see the module docstring).
         state_hidden: width of the state MLP's output.
+        context_headings, context_curvatures: segment headings and curvatures of the route in
+            the decoder's dynamics context (:func:`.waypoints.route_geometry`).
+        context_history: ``K``, past steps of heading and speed changes in the dynamics context.
+        dynamics_hidden: width of the two hidden layers of the next-speed/steering MLP.
         speed_scale_mps: speed [m/s] that the speeds in ``c`` are divided by.
         speed_delta_scale_mps: scale ``s_dv`` of the next-speed residual and its MSE [m/s].
         steer_scale: scale ``s_delta`` of the steering output and its MSE.
@@ -168,6 +188,10 @@ class PerceptionConfig:
     decoder_channels: int = 64
     route_vector_points: int = 10
     state_hidden: int = 64
+    context_headings: int = 10
+    context_curvatures: int = 12
+    context_history: int = 5
+    dynamics_hidden: int = 256
     speed_scale_mps: float = 10.0
     speed_delta_scale_mps: float = 0.1
     steer_scale: float = 0.1
@@ -208,6 +232,13 @@ class PerceptionConfig:
             raise ValueError("speed, speed-delta and steer scales must be > 0 and kl_beta >= 0")
         if self.route_vector_points < 1 or self.state_hidden < 1:
             raise ValueError("route_vector_points and state_hidden must be >= 1")
+        if (
+            min(self.context_curvatures, self.context_history) < 0
+            or min(self.context_headings, self.dynamics_hidden) < 1
+        ):
+            raise ValueError(
+                "need context_headings >= 1, context_curvatures >= 0, context_history >= 0, dynamics_hidden >= 1"
+            )
         self.grid  # noqa: B018 - validates the BEV extent
 
     @property
@@ -232,6 +263,14 @@ class PerceptionConfig:
     def state_dim(self) -> int:
         """Length of the state vector ``s``: the route vector (``2 P_r``) and ``c`` (2)."""
         return 2 * self.route_vector_points + 2
+
+    @property
+    def context_dim(self) -> int:
+        """Length of the dynamics context ``q``: ``c`` (2), ``u_{t-1}`` (2), the ego history
+        (``2 K``) and the route geometry."""
+        return (
+            4 + 2 * self.context_history + route_geometry_dim(self.context_headings, self.context_curvatures)
+        )
 
     @property
     def bev_channels(self) -> int:
@@ -370,8 +409,8 @@ class _BevEncoder(nn.Module):
 
 
 class _Decoder(nn.Module):
-    """Latent ``z`` -> next frame (reduced resolution); ``[z, c]`` -> next-speed residual and
-    steering (normalised units)."""
+    """Latent ``z`` -> next frame (reduced resolution); ``[z, q]`` -> next-speed residual and
+    steering (normalised units); ``z`` -> ``hat c``."""
 
     def __init__(self, config: PerceptionConfig) -> None:
         super().__init__()
@@ -393,18 +432,26 @@ class _Decoder(nn.Module):
             nn.ReLU(inplace=True),
             nn.Conv2d(c // 2, 3, 3, padding=1),
         )
+        hidden = config.dynamics_hidden
         self.dynamics = nn.Sequential(
-            nn.Linear(config.embedding_dim + 2, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
+            nn.Linear(config.embedding_dim + config.context_dim, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, 2),
         )
 
         self.state = nn.Sequential(
             nn.Linear(config.embedding_dim, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
         )
 
-    def forward(self, z: Tensor, ego: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(frame, [g_0, g_1], hat c)``."""
-        x = self.project(z).reshape(-1, self.c0, self.h0, self.w0)
-        dyn = self.dynamics(torch.cat([z, ego.to(z.dtype)], dim=1))
+    def forward(
+        self, z: Tensor, context: Tensor, image_rows: int | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(frame, [g_0, g_1], hat c)`` from ``z`` and the standardised context ``q``; the frame
+        only for the first ``image_rows`` rows when given."""
+        x = self.project(z[:image_rows]).reshape(-1, self.c0, self.h0, self.w0)
+        dyn = self.dynamics(torch.cat([z, context.to(z.dtype)], dim=1))
         return torch.sigmoid(self.frame(x)), dyn, self.state(z)
 
 
@@ -422,6 +469,8 @@ class PerceptionNet(nn.Module):
 
     mean_rgb: Tensor
     std_rgb: Tensor
+    context_mean: Tensor
+    context_std: Tensor
 
     def __init__(self, config: PerceptionConfig | None = None, load_pretrained: bool = True) -> None:
         super().__init__()
@@ -439,6 +488,9 @@ class PerceptionNet(nn.Module):
         self.decoder = _Decoder(config)
         self.register_buffer("mean_rgb", torch.tensor(_IMAGENET_MEAN).reshape(1, 3, 1, 1), persistent=False)
         self.register_buffer("std_rgb", torch.tensor(_IMAGENET_STD).reshape(1, 3, 1, 1), persistent=False)
+        # standardisation of the dynamics context q, set from training data (set_context_normalisation)
+        self.register_buffer("context_mean", torch.zeros(config.context_dim))
+        self.register_buffer("context_std", torch.ones(config.context_dim))
         self._model_version: str | None = None
         if load_pretrained and config.pretrained_path:
             _load_resnet_weights(self.backbone.resnet, config.pretrained_path)
@@ -487,6 +539,67 @@ class PerceptionNet(nn.Module):
         rv = route_vector(waypoints_vehicle, self.config.route_vector_points)
         return torch.cat([rv.to(ego.device), ego], dim=1)
 
+    def dynamics_context(
+        self,
+        waypoints_vehicle: Tensor,
+        speed_mps: Any,
+        target_speed_mps: Any,
+        last_control: Any = None,
+        ego_history: Any = None,
+    ) -> Tensor:
+        """The raw dynamics context ``q`` ``(B, context_dim)`` float32 (before standardisation):
+        ``[c, u_steer, u_throttle - u_brake, dpsi_1..dpsi_K, dv_1..dv_K, route_geometry(waypoints)]``
+        (``dpsi_k = psi_{t-k+1} - psi_{t-k}`` wrapped to (-pi, pi], ``dv_k`` alike, most recent first).
+
+        Args:
+            waypoints_vehicle: ``(B, P, 2)`` route points in the vehicle frame [m].
+            speed_mps, target_speed_mps: as in :meth:`ego_vector`.
+            last_control: ``(B, 3)`` ``[throttle, brake, steer]`` applied at the previous step, or
+                ``None`` (unknown: zeros).
+            ego_history: ``(B, H, 4)`` ego states ``[x_m, y_m, speed_mps, yaw_rad]`` at
+                ``t - H + 1 .. t`` (oldest first, the **last row the current state**), or ``None``;
+                missing steps (``H <= K``) give zero changes.
+        """
+        wp = torch.as_tensor(waypoints_vehicle)
+        if wp.ndim != 3 or wp.shape[-1] != 2:
+            raise ValueError(f"waypoints_vehicle must be (B, P, 2), got {tuple(wp.shape)}")
+        B = wp.shape[0]
+        ego = self.ego_vector(speed_mps, target_speed_mps, B)
+        if last_control is None:
+            u = torch.zeros(B, 3)
+        else:
+            u = torch.as_tensor(last_control, dtype=torch.float32).reshape(-1, 3).cpu()
+            if u.shape[0] != B:
+                raise ValueError(f"last_control must be ({B}, 3), got {tuple(u.shape)}")
+            if not bool(torch.isfinite(u).all()):
+                raise ValueError("last_control must be finite")
+        cfg = self.config
+        changes = torch.zeros(B, 2 * cfg.context_history)
+        if ego_history is not None and cfg.context_history > 0:
+            h = torch.as_tensor(ego_history, dtype=torch.float64).cpu()
+            if h.ndim != 3 or h.shape[0] != B or h.shape[-1] != 4:
+                raise ValueError(f"ego_history must be ({B}, H, 4), got {tuple(h.shape)}")
+            if not bool(torch.isfinite(h).all()):
+                raise ValueError("ego_history must be finite")
+            d = torch.diff(h[:, -(cfg.context_history + 1) :], dim=1).flip(1)  # most recent first
+            k = d.shape[1]
+            dyaw = torch.remainder(d[..., 3] + math.pi, 2.0 * math.pi) - math.pi
+            changes[:, :k] = dyaw.float()
+            changes[:, cfg.context_history : cfg.context_history + k] = d[..., 2].float()
+        geometry = route_geometry(wp.cpu(), cfg.context_headings, cfg.context_curvatures)
+        return torch.cat([ego.cpu(), u[:, 2:3], u[:, 0:1] - u[:, 1:2], changes, geometry], dim=1)
+
+    def set_context_normalisation(self, mean: Tensor, std: Tensor, min_std: float = 1e-3) -> None:
+        """Store the per-feature statistics of ``q`` (from training data) used by :meth:`decode`;
+        ``std`` is floored at ``min_std`` (a constant feature stays finite)."""
+        mean = torch.as_tensor(mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(std, dtype=torch.float32).reshape(-1)
+        if mean.shape != self.context_mean.shape or std.shape != self.context_std.shape:
+            raise ValueError(f"context statistics must have {self.config.context_dim} values")
+        with torch.no_grad():
+            self.context_mean.copy_(mean)
+            self.context_std.copy_(std.clamp_min(min_std))
+
     def head(self, bev: Tensor, route: Tensor, state: Tensor) -> VaeParams:
         """Raw BEV ``(B, C_f, X, Y)``, route grid ``(B, 1, X, Y)`` and state vector
         ``(B, state_dim)`` -> ``VaeParams``."""
@@ -523,13 +636,17 @@ class PerceptionNet(nn.Module):
         """The embedding m = posterior mean, ``(B, embedding_dim)`` (see :meth:`encode`)."""
         return self.encode(image, camera, waypoints_vehicle, speed_mps, target_speed_mps).mean
 
-    def decode(self, z: Tensor, speed_mps: Any, target_speed_mps: Any) -> VaeDecoding:
-        """Latent ``(B, embedding_dim)`` and the current speeds [m/s] -> next frame
-        ``(B, 3, h, w)`` in [0, 1], next speed [m/s] ``(B,)`` and next steering ``(B,)``."""
+    def decode(self, z: Tensor, context: Tensor, image_rows: int | None = None) -> VaeDecoding:
+        """Latent ``(B, embedding_dim)`` and the raw dynamics context ``q`` ``(B, context_dim)``
+        (:meth:`dynamics_context`) -> next frame ``(B, 3, h, w)`` in [0, 1], next speed [m/s]
+        ``(B,)`` and next steering ``(B,)`` (and ``hat c`` [m/s]). ``image_rows`` decodes the
+        frame of the first rows only (the costly part, for training on large batches)."""
         cfg = self.config
-        ego = self.ego_vector(speed_mps, target_speed_mps, z.shape[0]).to(z.device)
-        frame, dyn, c_hat = self.decoder(z, ego)
-        speed = ego[:, 0].to(dyn.dtype) * cfg.speed_scale_mps + dyn[:, 0] * cfg.speed_delta_scale_mps
+        q = torch.as_tensor(context, dtype=torch.float32).to(z.device)
+        if q.ndim != 2 or q.shape != (z.shape[0], cfg.context_dim):
+            raise ValueError(f"context must be ({z.shape[0]}, {cfg.context_dim}), got {tuple(q.shape)}")
+        frame, dyn, c_hat = self.decoder(z, (q - self.context_mean) / self.context_std, image_rows)
+        speed = q[:, 0].to(dyn.dtype) * cfg.speed_scale_mps + dyn[:, 0] * cfg.speed_delta_scale_mps
         return VaeDecoding(frame, speed, dyn[:, 1] * cfg.steer_scale, c_hat * cfg.speed_scale_mps)
 
     def vae_loss(
@@ -537,7 +654,9 @@ class PerceptionNet(nn.Module):
     ) -> dict[str, Tensor]:
         """VAE objective on a batch with :data:`VAE_BATCH_KEYS` (``next_image`` ``(B, 3, H', W')``
         uint8 or [0, 1], resized by area averaging to the decoder size; ``speed_mps``, ``target_speed_mps``
-        (current, the inputs ``c``), ``next_speed_mps`` and ``next_steer`` ``(B,)``).
+        (current, the inputs ``c``), ``last_control`` ``(B, 3)`` ``[throttle, brake, steer]`` applied
+        at the previous step, ``ego_history`` ``(B, H, 4)`` (see :meth:`dynamics_context`),
+        ``next_speed_mps`` and ``next_steer`` ``(B,)``).
 
         Returns scalars ``{"loss", "recon", "speed", "steer", "state", "kl"}`` (see the module docstring;
         ``beta`` overrides ``config.kl_beta``).
@@ -545,7 +664,6 @@ class PerceptionNet(nn.Module):
         missing = [k for k in VAE_BATCH_KEYS if k not in batch]
         if missing:
             raise ValueError(f"vae_loss batch is missing {missing}")
-        cfg = self.config
         params = self.encode(
             batch["image"],
             batch["camera"],
@@ -556,8 +674,31 @@ class PerceptionNet(nn.Module):
         noise_device = generator.device if generator is not None else params.mean.device
         eps = torch.randn(params.mean.shape, generator=generator, device=noise_device).to(params.mean.device)
         z = params.mean + torch.exp(0.5 * params.log_var) * eps
-        out = self.decode(z, batch["speed_mps"], batch["target_speed_mps"])
-        target = _as_unit_float(torch.as_tensor(batch["next_image"], device=z.device))
+        context = self.dynamics_context(
+            batch["waypoints_vehicle"],
+            batch["speed_mps"],
+            batch["target_speed_mps"],
+            batch["last_control"],
+            batch["ego_history"],
+        )
+        return self.decoder_loss(z, params, context, batch, beta)
+
+    def decoder_loss(
+        self,
+        z: Tensor,
+        params: VaeParams,
+        context: Tensor,
+        batch: Mapping[str, Any],
+        beta: float | None = None,
+        image_rows: int | None = None,
+    ) -> dict[str, Tensor]:
+        """The terms of :meth:`vae_loss` for a latent sample ``z`` of the posterior ``params``,
+        the raw context ``q`` and the batch's targets (``next_image``, ``next_speed_mps``,
+        ``next_steer``, ``speed_mps``, ``target_speed_mps``); the frame term over the first
+        ``image_rows`` rows only when given."""
+        cfg = self.config
+        out = self.decode(z, context, image_rows)
+        target = _as_unit_float(torch.as_tensor(batch["next_image"][:image_rows], device=z.device))
         if target.shape[-2:] != out.image.shape[-2:]:
             target = F.interpolate(target, size=out.image.shape[-2:], mode="area")
         speed = torch.as_tensor(batch["next_speed_mps"], dtype=z.dtype, device=z.device).reshape(-1)
@@ -609,7 +750,7 @@ class PerceptionNet(nn.Module):
         model's float32)."""
         version = checkpoints.save_checkpoint(
             path,
-            checkpoints.state_tensors(self, half),
+            checkpoints.state_tensors(self, half, keep=("context_mean", "context_std")),
             format=CHECKPOINT_FORMAT,
             format_version=CHECKPOINT_FORMAT_VERSION,
             config=self.config.to_dict(),

@@ -32,7 +32,14 @@ from torch import Tensor
 
 from services.perception.oft import BevGrid
 
-__all__ = ["waypoints_to_vehicle", "densify_waypoints", "rasterize_waypoints", "route_vector"]
+__all__ = [
+    "waypoints_to_vehicle",
+    "densify_waypoints",
+    "rasterize_waypoints",
+    "route_vector",
+    "route_geometry",
+    "route_geometry_dim",
+]
 
 
 def waypoints_to_vehicle(
@@ -126,3 +133,51 @@ def route_vector(waypoints_vehicle: Tensor, points: int, scale_m: float = 20.0) 
     if wp.shape[1] < points:
         wp = torch.cat([wp, wp.new_zeros(wp.shape[0], points - wp.shape[1], 2)], dim=1)
     return torch.nan_to_num(wp, nan=0.0, posinf=0.0, neginf=0.0).flatten(1) / float(scale_m)
+
+
+def route_geometry_dim(headings: int, curvatures: int) -> int:
+    """Length of :func:`route_geometry`'s vector: ``2 + (headings - 1) + curvatures``."""
+    return 1 + headings + curvatures
+
+
+def route_geometry(waypoints_vehicle: Tensor, headings: int = 10, curvatures: int = 12) -> Tensor:
+    r"""The route's local geometry in the vehicle frame, ``(B, 1 + headings + curvatures)``:
+    ``[y_0, psi_0 .. psi_{H-1}, 10 kappa_1 .. 10 kappa_C]``.
+
+    With the waypoints ``p_k`` and segments ``d_k = p_{k+1} - p_k``:
+
+    * ``y_0`` [m]: the lateral position of the first waypoint (the route at the ego's projection:
+      minus the lateral offset of the rear axle);
+    * ``psi_k = atan2(d_k^y, d_k^x)`` [rad], unwrapped along the route: the heading of segment
+      ``k`` relative to the ego (``psi_0`` is minus the heading error);
+    * ``kappa_k = (psi_k - psi_{k-1}) / ((|d_{k-1}| + |d_k|) / 2)`` [1/m], the discrete
+      curvature at waypoint ``k``, times 10 m (so a 10 m radius reads 1).
+
+    These are what a path-tracking steering law reads (offset, heading error, curvature ahead),
+    to the precision it needs; the ``/ 20 m`` waypoint coordinates of :func:`route_vector` carry
+    them too, but centimetres become 5e-4 there. Values that need a NaN (padding) waypoint, or a
+    point past the route's end, are 0.
+
+    >>> g = route_geometry(torch.tensor([[[0.0, 0.5], [2.0, 0.5], [4.0, 0.7]]]), headings=2, curvatures=1)
+    >>> [round(v, 4) for v in g[0].tolist()]
+    [0.5, 0.0, 0.0997, 0.4971]
+    """
+    wp = torch.as_tensor(waypoints_vehicle)
+    if wp.ndim != 3 or wp.shape[-1] != 2:
+        raise ValueError(f"waypoints_vehicle must be (B, P, 2), got {tuple(wp.shape)}")
+    if headings < 1 or curvatures < 0:
+        raise ValueError("route_geometry needs headings >= 1 and curvatures >= 0")
+    wp = wp.double()
+    B, P = wp.shape[:2]
+    need = max(headings + 1, curvatures + 2)
+    if need > P:
+        wp = torch.cat([wp, wp.new_full((B, need - P, 2), float("nan"))], dim=1)
+    seg = wp[:, 1:] - wp[:, :-1]
+    length = torch.linalg.vector_norm(seg, dim=-1)
+    raw = torch.atan2(seg[..., 1], seg[..., 0])
+    # unwrap along the route (a NaN step leaves the rest NaN, which becomes 0 below)
+    step = torch.remainder(torch.diff(raw, dim=1) + math.pi, 2.0 * math.pi) - math.pi
+    psi = torch.cat([raw[:, :1], raw[:, :1] + torch.cumsum(step, dim=1)], dim=1)
+    kappa = torch.diff(psi, dim=1) / (0.5 * (length[:, :-1] + length[:, 1:]))
+    out = torch.cat([wp[:, 0, 1:2], psi[:, :headings], 10.0 * kappa[:, :curvatures]], dim=1)
+    return torch.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).float()

@@ -693,6 +693,8 @@ class ObservationMessage:
         ego: current ego state.
         history: past ego states, oldest first.
         target_speed_mps: speed the route asks for [m/s].
+        last_control: the command applied at the previous step, ``None`` when unset (an
+            episode's first step, or a sender that does not know it).
     """
 
     header: header_pb2.Header
@@ -702,6 +704,7 @@ class ObservationMessage:
     ego: EgoState
     history: tuple[EgoState, ...] = ()
     target_speed_mps: float = 0.0
+    last_control: NormalisedControl | None = None
 
 
 def encode_observation(
@@ -714,9 +717,15 @@ def encode_observation(
     *,
     target_speed_mps: float = 0.0,
     image_encoding: str = "rgb8",
+    last_control: NormalisedControl | None = None,
 ) -> observation_pb2.Observation:
-    """Camera frame, route and ego states -> ``dgp.v1.Observation``."""
+    """Camera frame, route and ego states (and the last applied command, when known) ->
+    ``dgp.v1.Observation``."""
     msg = observation_pb2.Observation(target_speed_mps=float(target_speed_mps))
+    if last_control is not None:
+        msg.last_control.throttle = float(last_control.throttle)
+        msg.last_control.brake = float(last_control.brake)
+        msg.last_control.steer = float(last_control.steer)
     msg.header.CopyFrom(header)
     encode_image(image_rgb, image_encoding, msg.camera.image)
     encode_camera_info(camera, msg.camera.info)
@@ -740,6 +749,14 @@ def decode_observation(payload: bytes | observation_pb2.Observation) -> Observat
             f"{camera.width_px}x{camera.height_px}"
         )
     target = _in_range("Observation.target_speed_mps", msg.target_speed_mps, 0.0, SPEED_LIMIT_MPS)
+    last = None
+    if msg.HasField("last_control"):
+        c = msg.last_control
+        last = NormalisedControl(
+            throttle=_in_range("Observation.last_control.throttle", c.throttle, 0.0, 1.0),
+            brake=_in_range("Observation.last_control.brake", c.brake, 0.0, 1.0),
+            steer=_in_range("Observation.last_control.steer", c.steer, -1.0, 1.0),
+        )
     return ObservationMessage(
         header=header,
         image_rgb=image,
@@ -748,6 +765,7 @@ def decode_observation(payload: bytes | observation_pb2.Observation) -> Observat
         ego=decode_ego_state(msg.ego, "Observation.ego"),
         history=_decode_history(msg.history, "Observation.history"),
         target_speed_mps=target,
+        last_control=last,
     )
 
 

@@ -227,6 +227,12 @@ def test_json_png_request_returns_k_goals_with_versions_and_timings(http):
     assert {"perception/compute", "goal-flow/compute"} <= set(out["service_timings_ms"])
 
 
+def test_the_last_applied_command_is_accepted(http):
+    r = predict(http, body(last_control={"throttle": 0.3, "brake": 0.0, "steer": -0.2}, num_goals=4))
+    assert r.status_code == 200, r.text
+    check_goals(r.json(), 4)
+
+
 def test_more_goals_than_one_goal_flow_reply_are_collected_from_several(http):
     r = predict(http, body(num_goals=SERVICE_K + 4))
     assert r.status_code == 200, r.text
@@ -340,6 +346,13 @@ BAD_JSON_REQUESTS = [
     ),
     ("unknown field", body(colour="red"), 422, "invalid_argument", "colour: Extra inputs are not permitted"),
     ("bad camera", body(camera={"fx_px": -1.0}), 422, "invalid_argument", "camera.fx_px"),
+    (
+        "last_control out of range",
+        body(last_control={"throttle": 0.2, "brake": 0.0, "steer": 1.5}),
+        422,
+        "invalid_argument",
+        "last_control.steer",
+    ),
 ]
 
 

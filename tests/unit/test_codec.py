@@ -203,6 +203,26 @@ def test_observation_round_trip(header, image, route, ego, history, target, enco
     assert back.target_speed_mps == target
 
 
+def test_observation_last_control_round_trip_and_validation():
+    args = (
+        codec.make_header("v"),
+        np.zeros((6, 8, 3), np.uint8),
+        CAMERA,
+        Route(np.eye(2)),
+        EgoState(0, 0, 0, 0),
+    )
+    assert codec.decode_observation(codec.encode_observation(*args)).last_control is None  # unset
+    last = NormalisedControl(throttle=0.25, brake=0.0, steer=-0.5)
+    msg = codec.encode_observation(*args, last_control=last)
+    assert codec.decode_observation(msg.SerializeToString()).last_control == last
+    msg.last_control.steer = 1.5
+    with pytest.raises(DecodeError, match=r"last_control\.steer"):
+        codec.decode_observation(msg)
+    msg.last_control.steer = float("nan")
+    with pytest.raises(DecodeError, match=r"last_control\.steer"):
+        codec.decode_observation(msg)
+
+
 def test_jpeg_observation_keeps_the_size():
     image = np.full((6, 8, 3), 120, np.uint8)
     msg = codec.encode_observation(

@@ -4,6 +4,7 @@ run lowers it), local ImageNet weights, and safetensors checkpoints."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -87,7 +88,7 @@ def test_stage_shapes_and_dtypes(net: PerceptionNet) -> None:
         grid = net.route_grid(route)
         params = net.encode(image, CameraInfo(), route, 5.0, 9.0)
         m = net(image, CameraInfo(), route, 5.0, 9.0)
-        dec = net.decode(m, 5.0, 9.0)
+        dec = net.decode(m, net.dynamics_context(route, 5.0, 9.0))
     assert f.shape == (2, cfg.attention_channels + cfg.resnet_channels, 18, 32)
     assert layers.shape == (2, cfg.voxel_layers, cfg.feature_channels, 18, 32)
     assert bev.shape == (2, cfg.feature_channels, 80, 80) and bev.dtype == torch.float32
@@ -167,6 +168,8 @@ def _tiny_batch(batch: int) -> dict[str, object]:
         "target_speed_mps": torch.tensor([9.0, 6.0][:batch]),
         "next_speed_mps": torch.tensor([4.0, 6.0][:batch]),
         "next_steer": torch.tensor([0.1, -0.05][:batch]),
+        "last_control": torch.tensor([[0.3, 0.0, 0.05], [0.0, 0.2, -0.1]][:batch]),
+        "ego_history": torch.zeros(batch, 3, 4),
     }
 
 
@@ -279,7 +282,7 @@ def test_the_next_speed_is_a_residual_on_the_current_speed(net: PerceptionNet) -
         with torch.no_grad():
             last.weight.zero_()
             last.bias.zero_()
-            out = net.decode(z, speeds, 9.0)
+            out = net.decode(z, net.dynamics_context(_route(3), speeds, 9.0))
     finally:
         with torch.no_grad():
             last.weight.copy_(saved[0])
@@ -287,4 +290,42 @@ def test_the_next_speed_is_a_residual_on_the_current_speed(net: PerceptionNet) -
     torch.testing.assert_close(out.speed_mps, speeds)
     assert out.steer.abs().max() == 0
     with pytest.raises(ValueError, match="finite"):
-        net.decode(z, float("nan"), 9.0)
+        net.dynamics_context(_route(3), float("nan"), 9.0)
+    with pytest.raises(ValueError, match="context must be"):
+        net.decode(z, torch.zeros(3, 2))
+
+
+def test_dynamics_context_layout_and_standardisation(net: PerceptionNet) -> None:
+    """q = [v / s_v, v_ref / s_v, u_steer, u_throttle - u_brake, route geometry]; decode
+    standardises it with the stored statistics, so shifting both leaves the output unchanged."""
+    from services.perception.waypoints import route_geometry
+
+    cfg = net.config
+    route = _route(2)
+    u = torch.tensor([[0.4, 0.0, 0.2], [0.0, 0.7, -0.3]])
+    q = net.dynamics_context(route, torch.tensor([5.0, 2.0]), 9.0, u)
+    assert q.shape == (2, cfg.context_dim) and cfg.context_dim == 4 + 2 * 5 + 1 + 10 + 12
+    torch.testing.assert_close(q[:, :4], torch.tensor([[0.5, 0.9, 0.2, 0.4], [0.2, 0.9, -0.3, -0.7]]))
+    torch.testing.assert_close(q[:, 14:], route_geometry(route, 10, 12))
+    assert not q[:, 2 + 2 : 14].any()  # no history given: zero changes
+    assert not net.dynamics_context(route, 5.0, 9.0)[:, 2:4].any()  # unknown command: zeros
+    # history: states t-3..t; yaw crosses +-pi (the change is wrapped), speed rises 1 m/s per step
+    yaw = torch.tensor([3.10, -3.13, -3.08, -3.00])
+    hist = torch.stack([torch.zeros(4), torch.zeros(4), torch.arange(4.0), yaw], dim=-1)[None].expand(2, 4, 4)
+    qh = net.dynamics_context(route, 5.0, 9.0, None, hist)
+    dyaw = [0.08, 0.05, 2 * math.pi - 6.23]  # most recent first
+    torch.testing.assert_close(qh[0, 4:9], torch.tensor([*dyaw, 0.0, 0.0]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(qh[0, 9:14], torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0]))
+    z = torch.randn(2, cfg.embedding_dim)
+    with torch.inference_mode():
+        a = net.decode(z, q)
+        shift = torch.linspace(-1.0, 1.0, cfg.context_dim)
+        shift[0] = 0.0  # column 0 is also the speed the residual adds to
+        saved = net.context_mean.clone(), net.context_std.clone()
+        net.set_context_normalisation(saved[0] + shift, saved[1])
+        b = net.decode(z, q + shift)
+        net.set_context_normalisation(*saved)
+    torch.testing.assert_close(a.steer, b.steer)
+    torch.testing.assert_close(a.speed_mps, b.speed_mps)
+    with pytest.raises(ValueError, match="last_control"):
+        net.dynamics_context(route, 5.0, 9.0, torch.zeros(3, 3))

@@ -99,3 +99,37 @@ def test_route_vector_takes_the_first_points_scales_and_pads() -> None:
     assert padded.shape == (1, 8) and padded[0, 4:].abs().sum() == 0
     with pytest.raises(ValueError, match="B, P, 2"):
         route_vector(wp[0], points=3)
+
+
+def test_route_geometry_of_a_circle_reads_offset_heading_and_curvature():
+    """Waypoints on a circle of radius 20 m (left turn) starting 0.3 m to the left, rotated by
+    0.1 rad: offset 0.3, headings 0.1 + k * step, curvature 1 / 20 m (x 10) everywhere."""
+    from services.perception.waypoints import route_geometry, route_geometry_dim
+
+    r, ds = 20.0, 2.0
+    a = torch.arange(20, dtype=torch.float64) * ds / r
+    pts = torch.stack([r * torch.sin(a), r * (1 - torch.cos(a))], dim=-1)
+    c, s = math.cos(0.1), math.sin(0.1)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    wp = (pts @ rot.T + torch.tensor([0.0, 0.3], dtype=torch.float64))[None]
+    g = route_geometry(wp, headings=10, curvatures=12)
+    assert g.shape == (1, route_geometry_dim(10, 12)) == (1, 23)
+    assert float(g[0, 0]) == pytest.approx(0.3, abs=1e-6)
+    step = ds / r  # heading step between consecutive chords
+    expected = 0.1 + step / 2.0 + step * torch.arange(10, dtype=torch.float64)
+    torch.testing.assert_close(g[0, 1:11].double(), expected, atol=1e-5, rtol=0)
+    seg = 2.0 * r * math.sin(step / 2.0)  # chord length
+    torch.testing.assert_close(
+        g[0, 11:].double(), torch.full((12,), 10.0 * step / seg, dtype=torch.float64), atol=1e-5, rtol=0
+    )
+    assert 10.0 * step / seg == pytest.approx(10.0 / r, rel=1e-3)
+
+
+def test_route_geometry_pads_short_and_nan_routes_with_zeros():
+    from services.perception.waypoints import route_geometry
+
+    wp = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [4.0, 0.2], [float("nan"), float("nan")]]])
+    g = route_geometry(wp, headings=4, curvatures=3)
+    assert torch.isfinite(g).all()
+    assert g[0, 3:5].tolist() == [0.0, 0.0]  # headings of segments that touch the NaN row / the end
+    assert float(g[0, 5]) != 0.0 and g[0, 6:].tolist() == [0.0, 0.0]

@@ -38,8 +38,14 @@ def test_observation_contents():
     env = SimEnv("hills", 1, 0, render=False, history=10)
     obs = env.reset()
     assert obs.step == 0 and obs.sim_time_s == 0.0 and obs.image is None
+    assert obs.last_control is None  # nothing applied yet
     assert obs.camera == DEFAULT_CAMERA
     assert obs.ego_history.shape == (10, 4) and np.allclose(obs.ego_history, obs.ego.as_array())
+    for k in range(30):
+        command = NormalisedControl(0.6, 0.0, 0.01 * k)
+        obs, info = env.step(command)
+        assert obs.last_control == command  # the command that led to this state
+    assert env.reset().last_control is None
     for _ in range(30):
         obs, info = env.step(NormalisedControl(0.6, 0.0, 0.0))
     assert obs.step == 30 and obs.sim_time_s == pytest.approx(1.5)

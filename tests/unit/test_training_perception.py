@@ -40,6 +40,10 @@ def test_make_batch_builds_the_vae_batch_in_the_vehicle_frame(dataset: Path):
     assert float(batch["waypoints_vehicle"][:, -1, 0].min()) > 10.0
     assert batch["next_speed_mps"][1] == pytest.approx(s.next_speed_mps)
     assert batch["next_steer"][1] == pytest.approx(float(s.next_expert_control[2]))
+    # the command applied at t - 1 (zeros at the first step), as the live observation carries it
+    applied = np.load(dataset / "episodes" / f"{s.episode}.npz")["applied_controls"]
+    np.testing.assert_allclose(batch["last_control"][1].numpy(), applied[s.t - 1] if s.t else 0.0)
+    assert samples[0].t == 0 and not batch["last_control"][0].any()
 
 
 def test_tiny_run_lowers_the_loss_and_writes_a_loadable_checkpoint(dataset: Path, tmp_path: Path):
@@ -97,3 +101,55 @@ def test_training_batches_mix_episodes_and_cover_every_step_once_per_epoch(datas
     batches = tp._training_batches(args, episodes, np.random.default_rng(1))
     mixed = [len({s.episode for s in next(batches)}) > 1 for _ in range(6)]
     assert sum(mixed) >= 5
+
+
+def test_stage_two_refits_the_decoder_and_keeps_the_encoder(dataset: Path, tmp_path: Path, capsys):
+    from services.perception.model import PerceptionNet
+    from training import perception_decoder as td
+
+    init = tmp_path / "stage1.safetensors"
+    argv = ["--data", str(dataset), "--out", str(init), "--steps", "2", "--batch-size", "4"]
+    assert tp.main([*argv, "--shuffle-buffer", "8", "--eval-max-samples", "4", "--quiet"]) == 0
+    out = tmp_path / "stage2.safetensors"
+    argv = ["--data", str(dataset), "--init", str(init), "--out", str(out), "--steps", "60"]
+    argv += ["--batch-size", "16", "--lr", "3e-3", "--warmup-steps", "5", "--eval-every", "30"]
+    argv += ["--eval-max-samples", "12", "--recon-examples", "2", "--quiet"]
+    argv += ["--config-json", '{"dynamics_hidden": 64}']
+    assert td.main(argv) == 0
+    metrics = json.loads(td.output_paths(out)["metrics"].read_text())
+    assert metrics["encoder_unchanged"] is True
+    assert metrics["train_loss_last"] < metrics["train_loss_first"]
+    assert [c["step"] for c in metrics["held_out_curve_cached"]] == [0, 30, 60]
+    assert metrics["held_out_samples"] == 12 and np.isfinite(metrics["steer_mae"])
+    assert "decoder.dynamics.0.weight" in metrics["init"]["new_decoder"]  # resized: fresh
+    assert "decoder.project.0.weight" in metrics["init"]["kept_decoder"]
+    a, b = PerceptionNet.load(init), PerceptionNet.load(out)
+    assert a.model_version != b.model_version
+    sample = next(iter_samples(dataset, horizon=1, history=1))
+    image = torch.from_numpy(sample.image).permute(2, 0, 1)[None]
+    cam = read_manifest(dataset)["episodes"][0]["camera"]
+    wp = torch.tensor([[[2.0 * k, 0.1 * k] for k in range(20)]])
+    with torch.inference_mode():
+        torch.testing.assert_close(a(image, cam, wp, 4.0, 8.0), b(image, cam, wp, 4.0, 8.0))
+    assert bool((b.context_std != 1.0).any())  # standardisation fitted and saved (float32)
+    # a second run with the same inputs reads the cache instead of encoding again
+    capsys.readouterr()
+    assert td.main([*argv[:7], "2", *argv[8:]]) == 0
+    assert "using the cache" in capsys.readouterr().err
+
+
+def test_stage_two_rejects_encoder_changes(tmp_path: Path):
+    from training import perception_decoder as td
+
+    with pytest.raises(ValueError, match="decoder-side"):
+        td.load_encoder(tmp_path / "x.safetensors", {"embedding_dim": 128})
+
+
+def test_probe_steer_runs_on_the_decoder_context(dataset: Path, capsys):
+    from training import probe_steer
+
+    assert (
+        probe_steer.main(["--data", str(dataset), "--steps", "3", "--stride", "1", "--test-stride", "1"]) == 0
+    )
+    out = capsys.readouterr().out
+    assert "repeat the current value" in out and "full q (+ ego history): steer MAE" in out

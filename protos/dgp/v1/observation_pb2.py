@@ -27,7 +27,7 @@ from protos.dgp.v1 import sensors_pb2 as protos_dot_dgp_dot_v1_dot_sensors__pb2
 from protos.dgp.v1 import state_pb2 as protos_dot_dgp_dot_v1_dot_state__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1fprotos/dgp/v1/observation.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x1bprotos/dgp/v1/sensors.proto\x1a\x19protos/dgp/v1/state.proto\"\xcc\x01\n\x0bObservation\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12#\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x13.dgp.v1.CameraFrame\x12\x1c\n\x05route\x18\x03 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x04 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12!\n\x07history\x18\x05 \x03(\x0b\x32\x10.dgp.v1.EgoState\x12\x18\n\x10target_speed_mps\x18\x06 \x01(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1fprotos/dgp/v1/observation.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x1bprotos/dgp/v1/sensors.proto\x1a\x19protos/dgp/v1/state.proto\"\xfa\x01\n\x0bObservation\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12#\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x13.dgp.v1.CameraFrame\x12\x1c\n\x05route\x18\x03 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x04 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12!\n\x07history\x18\x05 \x03(\x0b\x32\x10.dgp.v1.EgoState\x12\x18\n\x10target_speed_mps\x18\x06 \x01(\x01\x12,\n\x0clast_control\x18\x07 \x01(\x0b\x32\x16.dgp.v1.AppliedControl\"@\n\x0e\x41ppliedControl\x12\x10\n\x08throttle\x18\x01 \x01(\x01\x12\r\n\x05\x62rake\x18\x02 \x01(\x01\x12\r\n\x05steer\x18\x03 \x01(\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,5 +35,7 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'protos.dgp.v1.observation_p
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_OBSERVATION']._serialized_start=128
-  _globals['_OBSERVATION']._serialized_end=332
+  _globals['_OBSERVATION']._serialized_end=378
+  _globals['_APPLIEDCONTROL']._serialized_start=380
+  _globals['_APPLIEDCONTROL']._serialized_end=444
 # @@protoc_insertion_point(module_scope)
