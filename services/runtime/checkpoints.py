@@ -76,13 +76,16 @@ def atomic_replace(path: str | os.PathLike[str], writer: Callable[[Path], None])
     If ``writer`` raises (or the process is interrupted in Python), the temporary file is removed
     and any old ``path`` is left untouched. The temporary file is created empty with mode
     ``0o666`` minus the umask (like ``open(path, "w")``; not ``tempfile.mkstemp``'s ``0o600``),
-    and ``writer`` may replace or truncate it. Returns ``path`` as a ``Path``.
+    and ``writer`` may replace or truncate it; the mode is restored if ``writer`` replaced the file
+    (safetensors writes ``0o600`` files). Returns ``path`` as a ``Path``.
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = _create_temp(target)
+    mode = tmp.stat().st_mode & 0o777
     try:
         writer(tmp)
+        os.chmod(tmp, mode)
         os.replace(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)

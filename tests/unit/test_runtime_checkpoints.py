@@ -86,6 +86,16 @@ def test_atomic_write_creates_folders_replaces_and_respects_umask(tmp_path) -> N
     assert list(target.parent.iterdir()) == [target]
 
 
+def test_saved_checkpoints_get_the_umask_mode_not_safetensors_0600(tmp_path) -> None:
+    path = tmp_path / "m.safetensors"
+    old_umask = os.umask(0o022)
+    try:
+        _save(path, _net())
+    finally:
+        os.umask(old_umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
 def test_failed_checkpoint_save_keeps_the_previous_checkpoint(tmp_path) -> None:
     path = tmp_path / "m.safetensors"
     version = _save(path, _net())
