@@ -201,6 +201,23 @@ def make_batch(
     }
 
 
+def context_batch(model: Any, samples: Sequence[Any]) -> Any:
+    """The raw dynamics contexts ``q`` ``(B, context_dim)`` of :class:`Sample` s (images not needed)."""
+    import torch
+
+    from services.perception.waypoints import waypoints_to_vehicle
+
+    ego = np.stack([s.ego_state for s in samples]).astype(np.float64)
+    wp = np.stack([s.waypoints_xy_m for s in samples]).astype(np.float64)
+    return model.dynamics_context(
+        waypoints_to_vehicle(wp, ego[:, :2], ego[:, 3]).float(),
+        torch.tensor(ego[:, 2], dtype=torch.float32),
+        torch.tensor([s.target_speed_mps for s in samples], dtype=torch.float32),
+        torch.from_numpy(np.stack([s.last_control for s in samples]).astype(np.float32)),
+        torch.from_numpy(np.stack([s.history for s in samples]).astype(np.float64)),
+    )
+
+
 def context_statistics(
     model: Any, data: str, episodes: list[str], stride: int = 1, max_samples: int = 50_000
 ) -> tuple[Any, Any]:
@@ -210,7 +227,6 @@ def context_statistics(
     import torch
 
     from clients.harness.dataset import iter_samples, read_manifest
-    from services.perception.waypoints import waypoints_to_vehicle
 
     steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(data)["episodes"]}
     total = sum(steps.get(name, 0) for name in episodes)
@@ -219,17 +235,7 @@ def context_statistics(
     chunk: list[Any] = []
 
     def flush() -> None:
-        ego = np.stack([s.ego_state for s in chunk]).astype(np.float64)
-        wp = np.stack([s.waypoints_xy_m for s in chunk]).astype(np.float64)
-        rows.append(
-            model.dynamics_context(
-                waypoints_to_vehicle(wp, ego[:, :2], ego[:, 3]).float(),
-                torch.tensor(ego[:, 2], dtype=torch.float32),
-                torch.tensor([s.target_speed_mps for s in chunk], dtype=torch.float32),
-                torch.from_numpy(np.stack([s.last_control for s in chunk]).astype(np.float32)),
-                torch.from_numpy(np.stack([s.history for s in chunk]).astype(np.float64)),
-            )
-        )
+        rows.append(context_batch(model, chunk))
         chunk.clear()
 
     for s in iter_samples(data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride):

@@ -63,7 +63,7 @@ class Args:
     data: str = ""
     """data set folder written by ``dgp collect`` (required)"""
     init: str = "models/perception.safetensors"
-    """perception checkpoint (format 2 or 3) whose encoder is kept"""
+    """perception checkpoint (format 2 to 4) whose encoder is kept"""
     out: str = "models/perception.safetensors"
     """inference checkpoint to write; args/metrics/recon/cache files go beside it"""
     steps: int = 20000
@@ -111,6 +111,7 @@ _DECODER_CONFIG_KEYS = frozenset(
         "decoder_channels",
         "context_headings",
         "context_history",
+        "context_route_points",
         "context_curvatures",
         "dynamics_hidden",
         "speed_delta_scale_mps",
@@ -154,7 +155,7 @@ def output_paths(out: str | Path) -> dict[str, Path]:
 
 # ------------------------------------------------------------------------------- encoder
 def load_encoder(path: str | Path, overrides: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-    """A :class:`PerceptionNet` with the encoder of the checkpoint at ``path`` (format 2 or 3,
+    """A :class:`PerceptionNet` with the encoder of the checkpoint at ``path`` (format 2 to 4,
     content hash verified) and ``overrides`` (decoder-side config keys only) applied.
 
     Decoder tensors are copied where name and shape still fit. Returns the model (eval mode)
@@ -171,9 +172,9 @@ def load_encoder(path: str | Path, overrides: dict[str, Any] | None = None) -> t
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata() or {}
     version = meta.get("format_version")
-    if meta.get("format") != CHECKPOINT_FORMAT or version not in ("2", "3"):
+    if meta.get("format") != CHECKPOINT_FORMAT or version not in ("2", "3", "4"):
         raise ValueError(
-            f"{path}: not a perception checkpoint of format 2 or 3 ({meta.get('format')!r} {version!r})"
+            f"{path}: not a perception checkpoint of format 2 to 4 ({meta.get('format')!r} {version!r})"
         )
     info = checkpoints.read_checkpoint_metadata(
         path, format=CHECKPOINT_FORMAT, format_version=version, kind="perception"
@@ -325,16 +326,30 @@ def build_cache(
     from services.runtime.checkpoints import atomic_replace
 
     path = output_paths(args.out)["cache"]
-    if path.exists():
-        cached = torch.load(path, map_location="cpu", weights_only=True)
-        if json.loads(cached.get("key", "{}")) == key:
-            print(f"dgp train perception-decoder: using the cache {path}", file=sys.stderr)
-            return cached
-        print(f"dgp train perception-decoder: {path} is for other inputs; recomputing", file=sys.stderr)
     steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(args.data)["episodes"]}
     total = sum(max(steps.get(name, 0) - 1, 0) for name in held_out)
     limit = args.eval_max_samples if args.eval_max_samples > 0 else None
     eval_stride = args.stride if limit is None else max(args.stride, math.ceil(total / limit))
+    if path.exists():
+        cached = torch.load(path, map_location="cpu", weights_only=True)
+        old = json.loads(cached.get("key", "{}"))
+        if old == key:
+            print(f"dgp train perception-decoder: using the cache {path}", file=sys.stderr)
+            return cached
+        if {k: v for k, v in old.items() if k != "context"} == {
+            k: v for k, v in key.items() if k != "context"
+        }:
+            # same posteriors, another context layout: recompute q only (no images are read)
+            print(f"dgp train perception-decoder: {path}: recomputing the contexts", file=sys.stderr)
+            for part, eps, stride, cap in (
+                ("train", train_eps, args.stride, None),
+                ("held_out", held_out, eval_stride, limit),
+            ):
+                cached[part]["context"] = _recompute_contexts(model, args, eps, stride, cap, cached[part])
+            cached["key"] = json.dumps(key, sort_keys=True)
+            atomic_replace(path, lambda tmp: torch.save(cached, tmp))
+            return cached
+        print(f"dgp train perception-decoder: {path} is for other inputs; recomputing", file=sys.stderr)
     cache = {
         "key": json.dumps(key, sort_keys=True),
         "train": _cache_split(
@@ -346,6 +361,36 @@ def build_cache(
     }
     atomic_replace(path, lambda tmp: torch.save(cache, tmp))
     return cache
+
+
+def _recompute_contexts(
+    model: Any, args: Args, episodes: list[str], stride: int, limit: int | None, part: dict[str, Any]
+) -> Any:
+    """The raw contexts ``q`` of the samples of a cached split, in the cache's order (the same
+    iteration as :func:`_cache_split`, without images); ``ValueError`` if they do not line up
+    with the cached targets."""
+    import itertools
+
+    import torch
+
+    from clients.harness.dataset import iter_samples
+    from training.perception import SAMPLE_HISTORY, context_batch
+
+    samples = iter_samples(
+        args.data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride
+    )
+    if limit is not None:
+        samples = itertools.islice(samples, limit)
+    rows, steer = [], []
+    while chunk := list(itertools.islice(samples, 1024)):
+        rows.append(context_batch(model, chunk))
+        steer.extend(float(s.next_expert_control[2]) for s in chunk)
+    q = torch.cat(rows)
+    if q.shape[0] != part["next_steer"].shape[0] or not torch.equal(
+        torch.tensor(steer, dtype=part["next_steer"].dtype), part["next_steer"]
+    ):
+        raise ValueError("the cached samples do not line up with the data set; delete the cache file")
+    return q
 
 
 # --------------------------------------------------------------------------------- train
@@ -414,6 +459,7 @@ def train(args: Args) -> dict[str, Any]:
             model.config.context_headings,
             model.config.context_curvatures,
             model.config.context_history,
+            model.config.context_route_points,
         ],
     }
     t0 = time.perf_counter()
@@ -463,7 +509,7 @@ def train(args: Args) -> dict[str, Any]:
             raise FloatingPointError(f"decoder loss is {loss} at step {step}")
         losses.append(loss)
         if hasattr(bar, "set_postfix") and step % 50 == 0:
-            bar.set_postfix(loss=f"{loss:.4f}", steer=f"{float(terms['steer']):.3f}")
+            bar.set_postfix(loss=f"{loss:.4f}", steer=f"{float(terms['steer'].detach()):.3f}")
         done = step + 1
         if (args.eval_every > 0 and done % args.eval_every == 0) or done == args.steps:
             decoder.eval()

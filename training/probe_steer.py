@@ -12,7 +12,8 @@ second fit, to the next speed as a residual on the current one). The feature set
 * ``geometry + speeds``: the decoder's dynamics context ``q``
   (:meth:`PerceptionNet.dynamics_context`) without the last command and the ego history;
 * ``+ last command``: with ``Observation.last_control`` (the command applied at ``t - 1``);
-* ``full q``: also with the ego history's heading and speed changes.
+* ``+ ego history``: also with the ego history's heading and speed changes;
+* ``full q``: also with the route vector.
 
 It prints each set's held-out MAE next to the "repeat the current value" baselines. This bounds
 what the decoder's heads can reach from the context alone, and shows what each input adds.
@@ -116,12 +117,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"speed MAE {float(np.abs(ho['speed'] - ho['next_speed']).mean()):.4f} m/s"
     )
     k = cfg.context_history
-    geometry = list(range(4 + 2 * k, cfg.context_dim))
+    geometry = list(range(4 + 2 * k, cfg.context_dim - 2 * cfg.context_route_points))
     sets = {
         "route vector + speeds": ("state", slice(None)),
         "geometry + speeds": ("q", [0, 1, *geometry]),
         "+ last command": ("q", [0, 1, 2, 3, *geometry]),
-        "full q (+ ego history)": ("q", slice(None)),
+        "+ ego history (the shipped q without its route vector)": ("q", list(range(0, geometry[-1] + 1))),
+        "full q (+ route vector)": ("q", slice(None)),
     }
     for name, (key, cols) in sets.items():
         xtr, xho = tr[key][:, cols], ho[key][:, cols]

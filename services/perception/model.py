@@ -35,8 +35,8 @@ Pipeline (shapes for the default :class:`PerceptionConfig`, batch ``B``):
    the previous step ``u_{t-1}`` (steer and throttle - brake; the observation's
    ``last_control``, zero when unknown), the last ``K = 5`` per-step heading and speed changes
    of the ego history (``psi_{t-k+1} - psi_{t-k}`` [rad], ``v_{t-k+1} - v_{t-k}`` [m/s]: they
-   reveal the lagged steering angle and acceleration the actuators still hold) and the route geometry
-   (:func:`.waypoints.route_geometry`: offset, segment headings, curvatures), standardised by
+   reveal the lagged steering angle and acceleration the actuators still hold), the route geometry
+   (:func:`.waypoints.route_geometry`: offset, segment headings, curvatures) and the route vector, standardised by
    per-feature statistics of the training set stored in the checkpoint. Since the decoder is
    given ``c``, ``z`` alone must also reconstruct the input state ``c`` (``hat c``): otherwise
    nothing would make the embedding carry the speed that the goal flow, conditioned on ``m``
@@ -103,7 +103,7 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "dgp.perception"
 """Value of the ``format`` metadata key of a perception checkpoint."""
-CHECKPOINT_FORMAT_VERSION = "3"
+CHECKPOINT_FORMAT_VERSION = "4"
 """Version of the checkpoint layout; bump when tensor names or metadata change."""
 _VERSION_PREFIX = "perception"
 VAE_BATCH_KEYS = (
@@ -152,6 +152,8 @@ class PerceptionConfig:
         context_headings, context_curvatures: segment headings and curvatures of the route in
             the decoder's dynamics context (:func:`.waypoints.route_geometry`).
         context_history: ``K``, past steps of heading and speed changes in the dynamics context.
+        context_route_points: waypoints of :func:`.waypoints.route_vector` also in the dynamics
+            context (0: none).
         dynamics_hidden: width of the two hidden layers of the next-speed/steering MLP.
         speed_scale_mps: speed [m/s] that the speeds in ``c`` are divided by.
         speed_delta_scale_mps: scale ``s_dv`` of the next-speed residual and its MSE [m/s].
@@ -191,6 +193,7 @@ class PerceptionConfig:
     context_headings: int = 10
     context_curvatures: int = 12
     context_history: int = 5
+    context_route_points: int = 10
     dynamics_hidden: int = 256
     speed_scale_mps: float = 10.0
     speed_delta_scale_mps: float = 0.1
@@ -233,11 +236,12 @@ class PerceptionConfig:
         if self.route_vector_points < 1 or self.state_hidden < 1:
             raise ValueError("route_vector_points and state_hidden must be >= 1")
         if (
-            min(self.context_curvatures, self.context_history) < 0
+            min(self.context_curvatures, self.context_history, self.context_route_points) < 0
             or min(self.context_headings, self.dynamics_hidden) < 1
         ):
             raise ValueError(
-                "need context_headings >= 1, context_curvatures >= 0, context_history >= 0, dynamics_hidden >= 1"
+                "need context_headings >= 1, dynamics_hidden >= 1 and context_curvatures, "
+                "context_history, context_route_points >= 0"
             )
         self.grid  # noqa: B018 - validates the BEV extent
 
@@ -267,10 +271,9 @@ class PerceptionConfig:
     @property
     def context_dim(self) -> int:
         """Length of the dynamics context ``q``: ``c`` (2), ``u_{t-1}`` (2), the ego history
-        (``2 K``) and the route geometry."""
-        return (
-            4 + 2 * self.context_history + route_geometry_dim(self.context_headings, self.context_curvatures)
-        )
+        (``2 K``), the route geometry and the route vector (``2 P_q``)."""
+        geometry = route_geometry_dim(self.context_headings, self.context_curvatures)
+        return 4 + 2 * self.context_history + geometry + 2 * self.context_route_points
 
     @property
     def bev_channels(self) -> int:
@@ -548,7 +551,8 @@ class PerceptionNet(nn.Module):
         ego_history: Any = None,
     ) -> Tensor:
         """The raw dynamics context ``q`` ``(B, context_dim)`` float32 (before standardisation):
-        ``[c, u_steer, u_throttle - u_brake, dpsi_1..dpsi_K, dv_1..dv_K, route_geometry(waypoints)]``
+        ``[c, u_steer, u_throttle - u_brake, dpsi_1..dpsi_K, dv_1..dv_K, route_geometry(waypoints),
+        route_vector(waypoints, P_q)]``
         (``dpsi_k = psi_{t-k+1} - psi_{t-k}`` wrapped to (-pi, pi], ``dv_k`` alike, most recent first).
 
         Args:
@@ -587,7 +591,10 @@ class PerceptionNet(nn.Module):
             changes[:, :k] = dyaw.float()
             changes[:, cfg.context_history : cfg.context_history + k] = d[..., 2].float()
         geometry = route_geometry(wp.cpu(), cfg.context_headings, cfg.context_curvatures)
-        return torch.cat([ego.cpu(), u[:, 2:3], u[:, 0:1] - u[:, 1:2], changes, geometry], dim=1)
+        route = (
+            route_vector(wp.cpu(), cfg.context_route_points) if cfg.context_route_points else geometry[:, :0]
+        )
+        return torch.cat([ego.cpu(), u[:, 2:3], u[:, 0:1] - u[:, 1:2], changes, geometry, route], dim=1)
 
     def set_context_normalisation(self, mean: Tensor, std: Tensor, min_std: float = 1e-3) -> None:
         """Store the per-feature statistics of ``q`` (from training data) used by :meth:`decode`;

@@ -298,15 +298,16 @@ def test_the_next_speed_is_a_residual_on_the_current_speed(net: PerceptionNet) -
 def test_dynamics_context_layout_and_standardisation(net: PerceptionNet) -> None:
     """q = [v / s_v, v_ref / s_v, u_steer, u_throttle - u_brake, route geometry]; decode
     standardises it with the stored statistics, so shifting both leaves the output unchanged."""
-    from services.perception.waypoints import route_geometry
+    from services.perception.waypoints import route_geometry, route_vector
 
     cfg = net.config
     route = _route(2)
     u = torch.tensor([[0.4, 0.0, 0.2], [0.0, 0.7, -0.3]])
     q = net.dynamics_context(route, torch.tensor([5.0, 2.0]), 9.0, u)
-    assert q.shape == (2, cfg.context_dim) and cfg.context_dim == 4 + 2 * 5 + 1 + 10 + 12
+    assert q.shape == (2, cfg.context_dim) and cfg.context_dim == 4 + 2 * 5 + 1 + 10 + 12 + 2 * 10
     torch.testing.assert_close(q[:, :4], torch.tensor([[0.5, 0.9, 0.2, 0.4], [0.2, 0.9, -0.3, -0.7]]))
-    torch.testing.assert_close(q[:, 14:], route_geometry(route, 10, 12))
+    torch.testing.assert_close(q[:, 14:37], route_geometry(route, 10, 12))
+    torch.testing.assert_close(q[:, 37:], route_vector(route, 10))
     assert not q[:, 2 + 2 : 14].any()  # no history given: zero changes
     assert not net.dynamics_context(route, 5.0, 9.0)[:, 2:4].any()  # unknown command: zeros
     # history: states t-3..t; yaw crosses +-pi (the change is wrapped), speed rises 1 m/s per step

@@ -136,6 +136,11 @@ def test_stage_two_refits_the_decoder_and_keeps_the_encoder(dataset: Path, tmp_p
     capsys.readouterr()
     assert td.main([*argv[:7], "2", *argv[8:]]) == 0
     assert "using the cache" in capsys.readouterr().err
+    # another context layout: the posteriors are reused, only q is recomputed (no images)
+    other = [*argv[:7], "2", *argv[8:-1], '{"dynamics_hidden": 64, "context_route_points": 0}']
+    assert td.main(other) == 0
+    assert "recomputing the contexts" in capsys.readouterr().err
+    assert PerceptionNet.load(out).config.context_route_points == 0
 
 
 def test_stage_two_rejects_encoder_changes(tmp_path: Path):
@@ -152,4 +157,4 @@ def test_probe_steer_runs_on_the_decoder_context(dataset: Path, capsys):
         probe_steer.main(["--data", str(dataset), "--steps", "3", "--stride", "1", "--test-stride", "1"]) == 0
     )
     out = capsys.readouterr().out
-    assert "repeat the current value" in out and "full q (+ ego history): steer MAE" in out
+    assert "repeat the current value" in out and "full q (+ route vector): steer MAE" in out
