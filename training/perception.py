@@ -479,13 +479,7 @@ def evaluate(
                 batch["speed_mps"],
                 batch["target_speed_mps"],
             )
-            context = model.dynamics_context(
-                batch["waypoints_vehicle"],
-                batch["speed_mps"],
-                batch["target_speed_mps"],
-                batch["last_control"],
-                batch["ego_history"],
-            )
+            context = model.batch_context(batch)
             out = model.decode(params.mean, context)
         target = batch["next_image"]
         sums["speed"] += float((out.speed_mps - batch["next_speed_mps"]).abs().sum())

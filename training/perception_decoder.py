@@ -234,13 +234,7 @@ def _encode_samples(
 
     cfg = model.config
     batch = make_batch(samples, cameras, (cfg.decoder_height_px, cfg.decoder_width_px))
-    context = model.dynamics_context(
-        batch["waypoints_vehicle"],
-        batch["speed_mps"],
-        batch["target_speed_mps"],
-        batch["last_control"],
-        batch["ego_history"],
-    )
+    context = model.batch_context(batch)
     dev = _to_device(batch, device)
     amp = "cuda" if device.startswith("cuda") else "cpu"
     with torch.inference_mode(), torch.autocast(amp, dtype=torch.bfloat16, enabled=precision == "bf16"):

@@ -596,6 +596,17 @@ class PerceptionNet(nn.Module):
         )
         return torch.cat([ego.cpu(), u[:, 2:3], u[:, 0:1] - u[:, 1:2], changes, geometry, route], dim=1)
 
+    def batch_context(self, batch: Mapping[str, Any]) -> Tensor:
+        """:meth:`dynamics_context` of a VAE batch (:data:`VAE_BATCH_KEYS`; ``last_control`` and
+        ``ego_history`` may be absent: unknown)."""
+        return self.dynamics_context(
+            batch["waypoints_vehicle"],
+            batch["speed_mps"],
+            batch["target_speed_mps"],
+            batch.get("last_control"),
+            batch.get("ego_history"),
+        )
+
     def set_context_normalisation(self, mean: Tensor, std: Tensor, min_std: float = 1e-3) -> None:
         """Store the per-feature statistics of ``q`` (from training data) used by :meth:`decode`;
         ``std`` is floored at ``min_std`` (a constant feature stays finite)."""
@@ -681,14 +692,7 @@ class PerceptionNet(nn.Module):
         noise_device = generator.device if generator is not None else params.mean.device
         eps = torch.randn(params.mean.shape, generator=generator, device=noise_device).to(params.mean.device)
         z = params.mean + torch.exp(0.5 * params.log_var) * eps
-        context = self.dynamics_context(
-            batch["waypoints_vehicle"],
-            batch["speed_mps"],
-            batch["target_speed_mps"],
-            batch["last_control"],
-            batch["ego_history"],
-        )
-        return self.decoder_loss(z, params, context, batch, beta)
+        return self.decoder_loss(z, params, self.batch_context(batch), batch, beta)
 
     def decoder_loss(
         self,
