@@ -40,11 +40,12 @@ Outputs (``--out`` default ``models/perception.safetensors``): the inference che
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -62,7 +63,10 @@ __all__ = [
     "Args",
     "parse_args",
     "make_batch",
+    "context_batch",
+    "context_chunks",
     "context_statistics",
+    "thinned_stride",
     "SAMPLE_HISTORY",
     "output_paths",
     "train",
@@ -218,6 +222,27 @@ def context_batch(model: Any, samples: Sequence[Any]) -> Any:
     )
 
 
+def thinned_stride(data: str, episodes: list[str], stride: int, limit: int | None) -> tuple[int, int]:
+    """``(stride', total)``: the step stride that takes about ``limit`` horizon-1 samples from
+    ``episodes``, evenly from every episode (at least ``stride``; ``limit=None``: ``stride``),
+    and the number of horizon-1 steps they have. A cap must not mean "the first few episodes"."""
+    from clients.harness.dataset import read_manifest
+
+    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(data)["episodes"]}
+    total = sum(max(steps.get(name, 0) - 1, 0) for name in episodes)
+    if limit is None:
+        return stride, total
+    return max(stride, math.ceil(total / max(limit, 1))), total
+
+
+def context_chunks(model: Any, samples: Iterable[Any], size: int = 1024) -> Iterator[tuple[list[Any], Any]]:
+    """``(chunk, q)`` for consecutive chunks of up to ``size`` samples: the samples and their raw
+    dynamics contexts (:func:`context_batch`)."""
+    it = iter(samples)
+    while chunk := list(itertools.islice(it, size)):
+        yield chunk, context_batch(model, chunk)
+
+
 def context_statistics(
     model: Any, data: str, episodes: list[str], stride: int = 1, max_samples: int = 50_000
 ) -> tuple[Any, Any]:
@@ -226,24 +251,11 @@ def context_statistics(
     ``episodes`` (no images are read; every episode thinned evenly to about ``max_samples``)."""
     import torch
 
-    from clients.harness.dataset import iter_samples, read_manifest
+    from clients.harness.dataset import iter_samples
 
-    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(data)["episodes"]}
-    total = sum(steps.get(name, 0) for name in episodes)
-    stride = max(stride, math.ceil(total / max(max_samples, 1)))
-    rows = []
-    chunk: list[Any] = []
-
-    def flush() -> None:
-        rows.append(context_batch(model, chunk))
-        chunk.clear()
-
-    for s in iter_samples(data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride):
-        chunk.append(s)
-        if len(chunk) == 1024:
-            flush()
-    if chunk:
-        flush()
+    stride, _ = thinned_stride(data, episodes, stride, max_samples)
+    samples = iter_samples(data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride)
+    rows = [q for _, q in context_chunks(model, samples)]
     if not rows:
         raise ValueError(f"no samples in episodes {episodes} of {data}")
     q = torch.cat(rows)
@@ -494,13 +506,8 @@ def evaluate(
         n += len(pending)
         pending.clear()
 
-    from clients.harness.dataset import read_manifest
-
     limit = args.eval_max_samples if args.eval_max_samples > 0 else None
-    # a cap must not mean "the first few episodes": thin every episode evenly instead
-    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(args.data)["episodes"]}
-    total = sum(max(steps.get(name, 0) - 1, 0) for name in episodes)
-    stride = args.stride if limit is None else max(args.stride, math.ceil(total / limit))
+    stride, total = thinned_stride(args.data, episodes, args.stride, limit)
     spacing = max(1, min(limit or total, total // max(stride, 1)) // max(1, args.recon_examples))
     for s in iter_samples(args.data, episodes, horizon=1, history=SAMPLE_HISTORY, stride=stride):
         pending.append(s)

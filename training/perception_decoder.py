@@ -211,21 +211,22 @@ def load_encoder(path: str | Path, overrides: dict[str, Any] | None = None) -> t
 
 
 def encoder_digest(model: Any) -> str:
-    """sha256[:12] over the encoder's tensors (every state-dict entry outside the decoder), to
-    show that stage 2 leaves them unchanged."""
-    import hashlib
+    """``encoder-<sha256[:12]>`` (:func:`services.runtime.checkpoints.content_version`) over the
+    encoder's tensors (every state-dict entry outside the decoder) as float32, so a float16 copy
+    of the same weights has the same digest: shows that stage 2 leaves them unchanged."""
+    from services.runtime import checkpoints
 
-    digest = hashlib.sha256()
-    for name, t in sorted(model.state_dict().items()):
-        if not name.startswith(_ENCODER_PREFIXES):
-            digest.update(name.encode())
-            digest.update(t.detach().cpu().float().contiguous().numpy().tobytes())
-    return digest.hexdigest()[:12]
+    tensors = {
+        name: t.float() if t.is_floating_point() else t
+        for name, t in checkpoints.state_tensors(model).items()
+        if not name.startswith(_ENCODER_PREFIXES)
+    }
+    return checkpoints.content_version("encoder", {}, tensors)
 
 
 # --------------------------------------------------------------------------------- cache
 def _encode_samples(
-    model: Any, samples: list[Any], cameras: dict, precision: str, device: str, keep_current: bool
+    model: Any, samples: list[Any], cameras: dict, precision: str, device: str
 ) -> dict[str, Any]:
     """One encoder pass over ``samples``: posterior, raw context and targets (CPU)."""
     import torch
@@ -250,11 +251,8 @@ def _encode_samples(
         "next_speed_mps": batch["next_speed_mps"],
         "next_steer": batch["next_steer"],
         "speed_mps": batch["speed_mps"],
-        "target_speed_mps": batch["target_speed_mps"],
         "steer": batch["steer"],
     }
-    if keep_current:
-        out["image_small"] = to_u8(batch["image_small"])
     return out
 
 
@@ -267,7 +265,6 @@ def _cache_split(
     limit: int | None,
     precision: str,
     desc: str,
-    keep_current: bool,
 ) -> dict[str, Any]:
     from clients.harness.dataset import iter_samples
     from training.perception import SAMPLE_HISTORY
@@ -279,7 +276,7 @@ def _cache_split(
     for s in iter_samples(args.data, episodes, horizon=1, history=SAMPLE_HISTORY, stride=stride):
         pending.append(s)
         if len(pending) == args.encode_batch:
-            parts.append(_encode_samples(model, pending, cameras, precision, args.device, keep_current))
+            parts.append(_encode_samples(model, pending, cameras, precision, args.device))
             n += len(pending)
             pending = []
             if bar is not None:
@@ -287,7 +284,7 @@ def _cache_split(
         if limit is not None and n + len(pending) >= limit:
             break
     if pending:
-        parts.append(_encode_samples(model, pending, cameras, precision, args.device, keep_current))
+        parts.append(_encode_samples(model, pending, cameras, precision, args.device))
     if bar is not None:
         bar.close()
     if not parts:
@@ -316,14 +313,12 @@ def build_cache(
     ``<out stem>.decoder-cache.pt`` when its key matches, else computed and written there."""
     import torch
 
-    from clients.harness.dataset import read_manifest
     from services.runtime.checkpoints import atomic_replace
+    from training.perception import thinned_stride
 
     path = output_paths(args.out)["cache"]
-    steps = {e["name"]: int(e.get("steps", 0)) for e in read_manifest(args.data)["episodes"]}
-    total = sum(max(steps.get(name, 0) - 1, 0) for name in held_out)
     limit = args.eval_max_samples if args.eval_max_samples > 0 else None
-    eval_stride = args.stride if limit is None else max(args.stride, math.ceil(total / limit))
+    eval_stride, _ = thinned_stride(args.data, held_out, args.stride, limit)
     if path.exists():
         cached = torch.load(path, map_location="cpu", weights_only=True)
         old = json.loads(cached.get("key", "{}"))
@@ -346,11 +341,9 @@ def build_cache(
         print(f"dgp train perception-decoder: {path} is for other inputs; recomputing", file=sys.stderr)
     cache = {
         "key": json.dumps(key, sort_keys=True),
-        "train": _cache_split(
-            model, args, train_eps, cameras, args.stride, None, precision, "encode train", False
-        ),
+        "train": _cache_split(model, args, train_eps, cameras, args.stride, None, precision, "encode train"),
         "held_out": _cache_split(
-            model, args, held_out, cameras, eval_stride, limit, precision, "encode held-out", True
+            model, args, held_out, cameras, eval_stride, limit, precision, "encode held-out"
         ),
     }
     atomic_replace(path, lambda tmp: torch.save(cache, tmp))
@@ -368,7 +361,7 @@ def _recompute_contexts(
     import torch
 
     from clients.harness.dataset import iter_samples
-    from training.perception import SAMPLE_HISTORY, context_batch
+    from training.perception import SAMPLE_HISTORY, context_chunks
 
     samples = iter_samples(
         args.data, episodes, horizon=1, history=SAMPLE_HISTORY, images=False, stride=stride
@@ -376,10 +369,10 @@ def _recompute_contexts(
     if limit is not None:
         samples = itertools.islice(samples, limit)
     rows, steer = [], []
-    while chunk := list(itertools.islice(samples, 1024)):
-        rows.append(context_batch(model, chunk))
+    for chunk, q in context_chunks(model, samples):
+        rows.append(q)
         steer.extend(float(s.next_expert_control[2]) for s in chunk)
-    q = torch.cat(rows)
+    q = torch.cat(rows) if rows else torch.zeros(0, model.config.context_dim)
     if q.shape[0] != part["next_steer"].shape[0] or not torch.equal(
         torch.tensor(steer, dtype=part["next_steer"].dtype), part["next_steer"]
     ):
@@ -488,7 +481,7 @@ def train(args: Args) -> dict[str, Any]:
         idx = torch.randint(0, n, (args.batch_size,), generator=gen)
         mu, lv = tr["mean"][idx], tr["log_var"][idx]
         z = mu + torch.exp(0.5 * lv) * torch.randn(mu.shape, generator=gen)
-        batch = {k: tr[k][idx] for k in ("next_speed_mps", "next_steer", "speed_mps", "target_speed_mps")}
+        batch = {k: tr[k][idx] for k in ("next_speed_mps", "next_steer")}
         batch["next_image"] = tr["next_image"][idx[: args.image_batch]]
         for group in opt.param_groups:
             group["lr"] = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)

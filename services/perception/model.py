@@ -704,9 +704,9 @@ class PerceptionNet(nn.Module):
         image_rows: int | None = None,
     ) -> dict[str, Tensor]:
         """The terms of :meth:`vae_loss` for a latent sample ``z`` of the posterior ``params``,
-        the raw context ``q`` and the batch's targets (``next_image``, ``next_speed_mps``,
-        ``next_steer``, ``speed_mps``, ``target_speed_mps``); the frame term over the first
-        ``image_rows`` rows only when given."""
+        the raw context ``q`` (its first two columns are ``c``, the state target) and the
+        batch's targets (``next_image``, ``next_speed_mps``, ``next_steer``); the frame term over
+        the first ``image_rows`` rows only when given."""
         cfg = self.config
         out = self.decode(z, context, image_rows)
         target = _as_unit_float(torch.as_tensor(batch["next_image"][:image_rows], device=z.device))
@@ -719,7 +719,7 @@ class PerceptionNet(nn.Module):
             out.speed_mps.float() / cfg.speed_delta_scale_mps, speed / cfg.speed_delta_scale_mps
         )
         steer_mse = F.mse_loss(out.steer.float() / cfg.steer_scale, steer / cfg.steer_scale)
-        ego = self.ego_vector(batch["speed_mps"], batch["target_speed_mps"], z.shape[0]).to(z.device)
+        ego = torch.as_tensor(context, dtype=torch.float32)[:, :2].to(z.device)
         state_mse = F.mse_loss(
             out.ego_mps.float() / cfg.state_recon_scale_mps,
             ego * (cfg.speed_scale_mps / cfg.state_recon_scale_mps),
