@@ -46,6 +46,10 @@ class AgentStep:
         goals_xy_m: ``(K, 2)`` goal positions to draw, or None.
         trajectories_xy_m: ``(K, N + 1, 2)`` candidate paths to draw, or None.
         chosen: index of the chosen candidate in ``trajectories_xy_m`` (-1 if none).
+        goal_log_prob: ``(K,)`` log-density of each goal in ``goals_xy_m`` (natural log), or
+            None; clips colour the goals by it.
+        service_fail_safe: True when the services themselves answered with a fail-safe control
+            (``Control.fail_safe``: a controlled stop when they cannot plan safely).
     """
 
     control: NormalisedControl
@@ -54,6 +58,8 @@ class AgentStep:
     goals_xy_m: np.ndarray | None = None
     trajectories_xy_m: np.ndarray | None = None
     chosen: int = -1
+    goal_log_prob: np.ndarray | None = None
+    service_fail_safe: bool = False
 
 
 class Agent(Protocol):

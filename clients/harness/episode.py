@@ -4,6 +4,16 @@ The runner never waits on the agent itself: remote agents enforce their own dead
 answer with the fail-safe brake (``AgentStep.fail_safe``) when it passes; the runner counts
 those steps. An exception raised by an agent ends the episode with ``termination="error"``
 (recorded, not hidden) and the evaluation goes on with the next episode.
+
+Every episode is diagnosed as it runs (:class:`clients.harness.diagnosis.EpisodeDiagnosis`,
+fed each step from the simulator's privileged state, which never reaches the agent): the
+record carries the failure step, a primary cause, the collision geometry, lane-invasion
+details, stuck intervals and fail-safe streaks.
+
+Hooks: ``hook(env, obs, agent_step)`` is called after each agent answer, before the step is
+applied; a hook with an ``on_end(env, obs)`` method is also called once when the episode ends
+(with the final observation). A hook whose ``needs_camera`` attribute is False renders what it
+needs itself, so it does not turn on per-step camera rendering.
 """
 
 from __future__ import annotations
@@ -15,14 +25,33 @@ from collections.abc import Callable
 import numpy as np
 
 from clients.harness.agents import Agent, AgentStep, EpisodeContext
+from clients.harness.diagnosis import EpisodeDiagnosis
 from clients.harness.metrics import EpisodeRecord, episode_key
 
-__all__ = ["run_episode", "StepHook"]
+__all__ = ["run_episode", "StepHook", "Hooks"]
 
 log = logging.getLogger(__name__)
 
 StepHook = Callable[[object, object, AgentStep], None]
 """Called after each agent answer with ``(env, obs, agent_step)`` (e.g. a video recorder)."""
+
+
+class Hooks:
+    """Several hooks called in order as one (``needs_camera`` if any of them needs it)."""
+
+    def __init__(self, *hooks: StepHook | None) -> None:
+        self.hooks = [h for h in hooks if h is not None]
+        self.needs_camera = any(getattr(h, "needs_camera", True) for h in self.hooks)
+
+    def __call__(self, env, obs, answer: AgentStep) -> None:
+        for h in self.hooks:
+            h(env, obs, answer)
+
+    def on_end(self, env, obs) -> None:
+        for h in self.hooks:
+            end = getattr(h, "on_end", None)
+            if end is not None:
+                end(env, obs)
 
 
 def run_episode(
@@ -39,14 +68,15 @@ def run_episode(
     """Drive ``agent`` through episode ``(suite, route_index, seed)`` and return its record.
 
     Args:
-        render: render camera frames (default: when the agent needs them or a hook is set).
+        render: render camera frames every step (default: when the agent needs them, or the
+            hook does: one without ``needs_camera = False``).
         max_steps: step limit (default: the suite's, 1500).
         hook: per-step callback for recording.
     """
     from clients.sim.env import SimEnv
 
     if render is None:
-        render = agent.needs_camera or hook is not None
+        render = agent.needs_camera or (hook is not None and getattr(hook, "needs_camera", True))
     env = SimEnv(suite, route_index, seed, render=render, max_steps=max_steps)
     obs = env.reset()
     context = EpisodeContext(
@@ -57,6 +87,7 @@ def run_episode(
         vehicle_id=vehicle_id,
     )
     agent.reset(env, context)
+    diagnosis = EpisodeDiagnosis()
     latencies: list[float] = []
     misses = 0
     steps = 0
@@ -70,7 +101,9 @@ def run_episode(
             misses += int(answer.fail_safe)
             if hook is not None:
                 hook(env, obs, answer)
-            obs, info = env.step(answer.control)
+            next_obs, info = env.step(answer.control)
+            diagnosis.observe(env, obs, answer, info)
+            obs = next_obs
             steps += 1
             if info.done:
                 termination = info.reason
@@ -78,6 +111,12 @@ def run_episode(
     except Exception:
         log.exception("episode %s/%d/%d ended by an agent error", suite, route_index, seed)
         termination = "error"
+    on_end = getattr(hook, "on_end", None)
+    if on_end is not None:
+        try:
+            on_end(env, obs)
+        except Exception:
+            log.exception("episode %s/%d/%d: the hook's on_end failed", suite, route_index, seed)
     lat = np.asarray(latencies) if latencies else np.zeros(1)
     measured = bool(np.any(lat > 0))
     return EpisodeRecord(
@@ -95,4 +134,6 @@ def run_episode(
         wall_time_s=time.perf_counter() - started,
         latency_p50_ms=float(np.percentile(lat, 50)) if measured else None,
         latency_p99_ms=float(np.percentile(lat, 99)) if measured else None,
+        route_progress=float(info.route_progress) if info else None,
+        **diagnosis.result(termination, steps),
     )

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from services.runtime.checkpoints import atomic_write_bytes
@@ -49,6 +49,21 @@ class EpisodeRecord:
         deadline_misses: steps whose control missed its deadline (fail-safe brake applied).
         wall_time_s: wall-clock duration of the episode [s].
         latency_p50_ms, latency_p99_ms: agent response time percentiles [ms] (None if unmeasured).
+
+    Diagnosis (:mod:`clients.harness.diagnosis`; optional, so records written before it load):
+        failure_step: simulator step of the failure (collision step, start of the final stuck
+            interval for a stuck timeout, last step for other timeouts); None for a success.
+        cause: primary cause from :data:`clients.harness.diagnosis.CAUSES`; None for a success
+            (and for records without a diagnosis).
+        collision: the collision's other party and relative geometry in the ego body-centre
+            frame (``kind, index, x_m, y_m, rel_heading_rad, ego_speed_mps, other_speed_mps,
+            closing_speed_mps, side, others``), or None.
+        lane_invasions_detail: ``{step, kind, x_m, y_m, route_s_m}`` per lane invasion.
+        stuck_intervals: ``{start_step, steps, blocked, blocker, blocked_fraction}`` per interval
+            below 0.5 m/s for over 5 s.
+        fail_safe_streaks: ``{start_step, steps}`` per run of deadline-miss fail-safe answers.
+        service_fail_safes: controls the services flagged ``fail_safe`` themselves.
+        route_progress: fraction of the route covered at the end (0..1), or None.
     """
 
     suite: str
@@ -65,6 +80,14 @@ class EpisodeRecord:
     wall_time_s: float = 0.0
     latency_p50_ms: float | None = None
     latency_p99_ms: float | None = None
+    failure_step: int | None = None
+    cause: str | None = None
+    collision: dict | None = None
+    lane_invasions_detail: list[dict] = field(default_factory=list)
+    stuck_intervals: list[dict] = field(default_factory=list)
+    fail_safe_streaks: list[dict] = field(default_factory=list)
+    service_fail_safes: int = 0
+    route_progress: float | None = None
 
     @property
     def key(self) -> str:
@@ -76,8 +99,11 @@ class EpisodeRecord:
 
     @classmethod
     def from_json(cls, data: dict) -> EpisodeRecord:
+        """A record from its JSON form; fields with defaults may be missing (older records) and
+        unknown keys are ignored."""
         names = {f.name for f in fields(cls)}
-        missing = names - set(data) - {"deadline_misses", "wall_time_s", "latency_p50_ms", "latency_p99_ms"}
+        required = {f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING}
+        missing = required - set(data)
         if missing:
             raise ValueError(f"episode record lacks fields {sorted(missing)}")
         return cls(**{k: v for k, v in data.items() if k in names})
@@ -160,7 +186,9 @@ def summarise(records: list[EpisodeRecord]) -> dict[str, SuiteSummary]:
 def format_table(agent: str, summaries: dict[str, SuiteSummary]) -> str:
     """The paper's layout: one row per suite, Success (%), Infractions/km and Distance (m),
     each as mean ± std over seeds."""
-    header = f"{'agent: ' + agent:<22} {'Success (%)':>15} {'Infra/km':>17} {'Distance (m)':>19} {'eps':>5}"
+    header = (
+        f"{'agent: ' + agent:<22} {'Success (%)':>15} {'Infractions/km':>17} {'Distance (m)':>19} {'eps':>5}"
+    )
     lines = [header, "-" * len(header)]
     for suite, s in summaries.items():
         lines.append(

@@ -5,8 +5,11 @@ Each step a remote agent publishes one request message for its vehicle (an ``Obs
 number, then waits for the ``Control`` on ``CONTROL`` whose header carries that sequence
 number. If none arrives within the deadline (default 100 ms) it answers the fail-safe brake
 (:data:`clients.harness.agents.FAIL_SAFE`) for that step, flagged ``fail_safe`` so the episode
-counts the miss; a late control for an old sequence number is ignored. The latest ``Plan`` for
-the vehicle is kept for drawing (goals and candidate trajectories).
+counts the miss; a late control for an old sequence number is ignored. A control the services
+flagged ``fail_safe`` themselves is passed on as ``AgentStep.service_fail_safe``. The latest
+``Plan`` for the vehicle is kept for drawing (candidate trajectories, the chosen one); the
+pipeline agent also keeps the latest ``GoalSet`` (goal positions and log-probabilities), the
+route-MPC agent draws the goals it published.
 
 Key expressions come from :mod:`services.runtime.topics`, messages from
 :mod:`services.runtime.codec` (the platform's public API; no service module is imported).
@@ -123,7 +126,12 @@ class RemoteAgent:
         drawn = self._drawn(plan)
         if control is None:
             return AgentStep(control=FAIL_SAFE, fail_safe=True, latency_ms=latency_ms, **drawn)
-        return AgentStep(control=control.control, latency_ms=latency_ms, **drawn)
+        return AgentStep(
+            control=control.control,
+            latency_ms=latency_ms,
+            service_fail_safe=bool(control.fail_safe),
+            **drawn,
+        )
 
     def _drawn(self, plan: codec.PlanMessage | None) -> dict:
         if plan is None:
@@ -142,6 +150,34 @@ class PipelineAgent(RemoteAgent):
 
     name = "dgp"
     needs_camera = True
+
+    def __init__(self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0) -> None:
+        super().__init__(session, vehicle_id, deadline_ms)
+        self._goal_set: codec.GoalSetMessage | None = None
+        self._subs.append(session.declare_subscriber(topics.GOALS.key(self.vehicle_id), self._on_goals))
+
+    def _on_goals(self, sample) -> None:
+        try:
+            msg = codec.decode_goal_set(bytes(sample.payload))
+        except codec.DecodeError:
+            return
+        with self._lock:
+            if msg.header.episode_id == self._episode_id:
+                self._goal_set = msg
+
+    def reset(self, env, context: EpisodeContext) -> None:
+        super().reset(env, context)
+        with self._lock:
+            self._goal_set = None
+
+    def _drawn(self, plan: codec.PlanMessage | None) -> dict:
+        drawn = super()._drawn(plan)
+        with self._lock:
+            goal_set = self._goal_set
+        if goal_set is not None:
+            drawn["goals_xy_m"] = goal_set.goals.cartesian[:, :2]
+            drawn["goal_log_prob"] = goal_set.goals.log_prob
+        return drawn
 
     def _request(self, obs) -> tuple[object, bytes]:
         header = self._header(obs)
@@ -227,4 +263,5 @@ class RouteMpcAgent(RemoteAgent):
         drawn = super()._drawn(plan)
         if self._goals is not None:
             drawn["goals_xy_m"] = self._goals.cartesian[:, :2]
+            drawn["goal_log_prob"] = self._goals.log_prob
         return drawn

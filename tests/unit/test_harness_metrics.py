@@ -67,3 +67,65 @@ def test_table_lists_every_suite():
     table = format_table("expert", summarise([rec(suite="hills"), rec(suite="roundabouts", success=False)]))
     assert "hills" in table and "roundabouts" in table
     assert "100.0" in table and "0.0" in table
+
+
+def test_table_header_spells_infractions_per_km():
+    header = format_table("expert", summarise([rec()])).splitlines()[0]
+    assert "Infractions/km" in header and "Infra/km" not in header.replace("Infractions/km", "")
+
+
+OLD_RECORD = {  # an episode file written before the diagnosis fields existed
+    "suite": "busy_town",
+    "route_index": 4,
+    "seed": 1,
+    "agent": "dgp",
+    "success": False,
+    "termination": "timeout",
+    "collisions": 0,
+    "lane_invasions": 2,
+    "distance_m": 312.5,
+    "steps": 1500,
+    "deadline_misses": 3,
+    "wall_time_s": 80.1,
+    "latency_p50_ms": 31.0,
+    "latency_p99_ms": 44.0,
+}
+
+
+def test_old_record_without_diagnosis_still_loads(tmp_path):
+    r = EpisodeRecord.from_json(dict(OLD_RECORD))
+    assert r.cause is None and r.failure_step is None and r.collision is None
+    assert r.stuck_intervals == [] and r.fail_safe_streaks == [] and r.lane_invasions_detail == []
+    assert r.service_fail_safes == 0 and r.route_progress is None
+    # Even older: without the optional timing fields; unknown keys are ignored.
+    core = {
+        k: v for k, v in OLD_RECORD.items() if k not in ("deadline_misses", "wall_time_s", "latency_p50_ms")
+    }
+    assert EpisodeRecord.from_json({**core, "from_the_future": 1}).deadline_misses == 0
+    with pytest.raises(ValueError, match="steps"):
+        EpisodeRecord.from_json({k: v for k, v in OLD_RECORD.items() if k != "steps"})
+    (tmp_path / "episodes").mkdir()
+    (tmp_path / "episodes" / "busy_town__r04__s0001.json").write_text(json.dumps(OLD_RECORD))
+    assert EpisodeStore(tmp_path).load_all() == [r]
+
+
+def test_diagnosis_fields_round_trip(tmp_path):
+    r = EpisodeRecord(
+        **{
+            **OLD_RECORD,
+            "termination": "collision",
+            "collisions": 1,
+            "failure_step": 812,
+            "cause": "collision_pedestrian",
+            "collision": {"kind": "pedestrian", "index": 3, "x_m": 2.4, "y_m": -0.3, "side": "front"},
+            "lane_invasions_detail": [
+                {"step": 5, "kind": "off_road", "x_m": 1.0, "y_m": 2.0, "route_s_m": 3.0}
+            ],
+            "stuck_intervals": [{"start_step": 10, "steps": 120, "blocked": True, "blocker": "vehicle 2"}],
+            "fail_safe_streaks": [{"start_step": 44, "steps": 3}],
+            "service_fail_safes": 2,
+            "route_progress": 0.5,
+        }
+    )
+    EpisodeStore(tmp_path).write(r)
+    assert EpisodeStore(tmp_path).load_all() == [r]
