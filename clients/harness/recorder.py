@@ -1,107 +1,278 @@
 """Episode video: camera view beside a top-down view, route / goals / trajectories drawn in.
 
-Frames are kept every ``every`` steps (up to ``max_frames``) and written as an animated GIF.
-In the top-down view the route is blue, goals yellow, candidate trajectories grey and the
-chosen one red; in the camera view the route points are projected onto the ground in blue and
-the chosen trajectory in red.
+A recorder is a :func:`clients.harness.episode.run_episode` hook. Every ``every`` steps it
+keeps a cheap *snapshot* (the scene description, the observation and the agent's answer);
+frames are only composed (camera rendered if the agent did not need one, top-down drawn) when
+they are asked for (:attr:`EpisodeRecorder.frames`, :meth:`EpisodeRecorder.save_gif`), so a
+recorder whose frames are never saved costs little. Two modes:
+
+* from the start (default): the first ``max_frames`` snapshots (the per-suite videos);
+* ring (``ring=True``, :meth:`EpisodeRecorder.clip`): only the last ``max_frames``, e.g. the
+  last 6 s before a failure at every 2nd step (60 frames), plus the final state when the
+  episode ends (:meth:`EpisodeRecorder.on_end`).
+
+Drawing: in the top-down view the ego's body is outlined in white, the route is blue, candidate trajectories grey and the chosen
+one red; goals are coloured by their log-probability with matplotlib's *viridis* map over the
+frame's own log-prob range (dark purple = least likely of the frame, yellow = most likely;
+all yellow when they are equal), most likely drawn last; goals without log-probabilities are
+yellow. In the camera view the route points are projected onto the ground in blue, the goals
+in their colours and the chosen trajectory in red. A caption gives the step, sim time and
+ego speed; a red bar on top marks a harness fail-safe (deadline miss), an orange one a
+fail-safe control of the services.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from clients.harness.agents import AgentStep
 
-__all__ = ["EpisodeRecorder"]
+__all__ = ["EpisodeRecorder", "goal_colours"]
 
 ROUTE_RGB = (40, 120, 255)
 GOAL_RGB = (255, 220, 0)
 CANDIDATE_RGB = (170, 170, 170)
 CHOSEN_RGB = (255, 50, 50)
+FAIL_SAFE_RGB = (255, 0, 0)
+SERVICE_FAIL_SAFE_RGB = (255, 140, 0)
+EGO_RGB = (255, 255, 255)
+SIM_STEP_S = 0.05
+"""Simulator step [s] (20 Hz)."""
 
 
-def _dots(image: np.ndarray, uv: np.ndarray, rgb: tuple[int, int, int], radius: int = 1) -> None:
-    """Paint square dots of half-size ``radius`` at finite pixel coordinates ``uv`` (in place)."""
+def _dots(image: np.ndarray, uv: np.ndarray, rgb, radius: int = 1) -> None:
+    """Paint square dots of half-size ``radius`` at finite pixel coordinates ``uv`` ``(M, 2)``
+    (in place, vectorised); ``rgb`` is one colour or one ``(3,)`` colour per point."""
     h, w = image.shape[:2]
-    for u, v in uv[np.all(np.isfinite(uv), axis=1)]:
-        iu, iv = int(round(u)), int(round(v))
-        if 0 <= iu < w and 0 <= iv < h:
-            image[max(iv - radius, 0) : iv + radius + 1, max(iu - radius, 0) : iu + radius + 1] = rgb
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    colours = np.broadcast_to(np.asarray(rgb, dtype=np.uint8), (len(uv), 3))
+    ok = np.all(np.isfinite(uv), axis=1)
+    centre = np.rint(uv[ok]).astype(np.int64)
+    colours = colours[ok]
+    inside = (centre[:, 0] >= 0) & (centre[:, 0] < w) & (centre[:, 1] >= 0) & (centre[:, 1] < h)
+    centre, colours = centre[inside], colours[inside]
+    if not len(centre):
+        return
+    r = np.arange(-radius, radius + 1)
+    du, dv = np.meshgrid(r, r)
+    cols = np.clip(centre[:, 0, None] + du.ravel()[None], 0, w - 1)
+    rows = np.clip(centre[:, 1, None] + dv.ravel()[None], 0, h - 1)
+    image[rows, cols] = colours[:, None, :]
+
+
+def _ego_box(ego) -> np.ndarray:
+    """``(4, 2)`` world corners of the ego body box from its rear-axle state."""
+    from clients.sim.vehicle import EGO_LENGTH_M, EGO_REAR_OVERHANG_M, EGO_WIDTH_M
+
+    c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
+    front, rear, half = EGO_LENGTH_M - EGO_REAR_OVERHANG_M, -EGO_REAR_OVERHANG_M, EGO_WIDTH_M / 2.0
+    local = np.array([[front, half], [front, -half], [rear, -half], [rear, half]])
+    return np.array([ego.x_m, ego.y_m]) + local @ np.array([[c, s], [-s, c]])
+
+
+def goal_colours(log_prob: np.ndarray | None, k: int) -> np.ndarray:
+    """``(k, 3)`` uint8 colours of ``k`` goals: viridis over the range of ``log_prob`` (see the
+    module docstring), or all :data:`GOAL_RGB` when ``log_prob`` is None or does not match."""
+    if log_prob is None or len(log_prob) != k or k == 0:
+        return np.tile(np.array(GOAL_RGB, dtype=np.uint8), (k, 1))
+    import matplotlib
+
+    lp = np.asarray(log_prob, dtype=float)
+    lo, hi = float(np.min(lp)), float(np.max(lp))
+    t = (lp - lo) / (hi - lo) if hi > lo else np.ones_like(lp)
+    rgba = matplotlib.colormaps["viridis"](t)
+    return (np.asarray(rgba)[:, :3] * 255.0 + 0.5).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    scene: object  # clients.sim.scene.SceneDescription
+    obs: object  # clients.sim.env.Obs
+    answer: AgentStep
 
 
 class EpisodeRecorder:
-    """Collects frames through :func:`clients.harness.episode.run_episode`'s ``hook``.
+    """Collects snapshots through :func:`clients.harness.episode.run_episode`'s ``hook``.
 
     Args:
-        every: keep one frame every ``every`` steps.
-        max_frames: stop keeping frames after this many.
-        topdown_extent_m: side of the top-down crop [m].
+        every: keep one snapshot every ``every`` steps.
+        max_frames: how many to keep (the first ones, or the last ones with ``ring``).
+        topdown_extent_m: side of the top-down crop [m], heading up, the ego a quarter of it
+            behind the centre (so three quarters of the view are ahead).
+        ring: keep the last ``max_frames`` (a ring buffer) instead of the first.
     """
 
-    def __init__(self, every: int = 2, max_frames: int = 300, topdown_extent_m: float = 50.0) -> None:
+    needs_camera = False
+    """The recorder renders the camera itself for the frames it composes."""
+
+    def __init__(
+        self, every: int = 2, max_frames: int = 300, topdown_extent_m: float = 50.0, ring: bool = False
+    ) -> None:
+        if every < 1 or max_frames < 1:
+            raise ValueError("every and max_frames must be >= 1")
         self.every = every
         self.max_frames = max_frames
         self.topdown_extent_m = topdown_extent_m
-        self.frames: list[np.ndarray] = []
+        self.ring = ring
+        self._snaps: deque[_Snapshot] = deque(maxlen=max_frames if ring else None)
         self._step = 0
+        self._last: AgentStep | None = None
+        self._frames: list[np.ndarray] | None = None
 
+    @classmethod
+    def clip(cls, seconds: float = 6.0, every: int = 2, topdown_extent_m: float = 50.0) -> EpisodeRecorder:
+        """A ring recorder of the last ``seconds`` [s] of an episode, one frame every ``every`` steps."""
+        frames = max(1, round(seconds / (every * SIM_STEP_S)))
+        return cls(every=every, max_frames=frames, topdown_extent_m=topdown_extent_m, ring=True)
+
+    # ------------------------------------------------------------------ hook
     def __call__(self, env, obs, answer: AgentStep) -> None:
         step = self._step
         self._step += 1
-        if step % self.every or len(self.frames) >= self.max_frames:
+        self._last = answer
+        if step % self.every or (not self.ring and len(self._snaps) >= self.max_frames):
             return
-        self.frames.append(self.compose(env, obs, answer))
+        self._snaps.append(_Snapshot(env.scene_description(), obs, answer))
+        self._frames = None
+
+    def on_end(self, env, obs) -> None:
+        """Keep the final state (e.g. the collision) with the last answer (ring mode only)."""
+        if self.ring and self._last is not None:
+            self._snaps.append(_Snapshot(env.scene_description(), obs, self._last))
+            self._frames = None
+
+    def __len__(self) -> int:
+        return len(self._snaps)
+
+    # --------------------------------------------------------------- frames
+    @property
+    def frames(self) -> list[np.ndarray]:
+        """The kept snapshots composed into frames (composed once, then cached)."""
+        if self._frames is None:
+            self._frames = [self.compose_snapshot(s) for s in self._snaps]
+        return self._frames
 
     def compose(self, env, obs, answer: AgentStep) -> np.ndarray:
-        """One frame: camera (H x W) and a top-down view (H x H) side by side."""
-        from clients.sim.render import Points, Polyline, project_points, render_camera, render_topdown
+        """One frame of the current state of ``env``: see :meth:`compose_snapshot`."""
+        return self.compose_snapshot(_Snapshot(env.scene_description(), obs, answer))
 
-        scene = env.scene_description()
+    def compose_snapshot(self, snap: _Snapshot) -> np.ndarray:
+        """One frame: camera (H x W) and a top-down view (H x H) side by side.
+
+        The top-down ground and actor boxes come from :func:`clients.sim.render.render_topdown`
+        (given only the boxes near the ego); candidates, goals and the chosen trajectory are
+        transformed in one vectorised call and drawn here."""
+        from dataclasses import replace
+
+        from PIL import Image, ImageDraw
+
+        from clients.sim.render import Polyline, project_points, render_camera, render_topdown
+        from clients.sim.render.topdown import world_to_topdown
+        from clients.sim.scene import Boxes
+
+        scene, obs, answer = snap.scene, snap.obs, snap.answer
         camera = obs.image if obs.image is not None else render_camera(scene)
-        camera = camera.copy()
+        camera = np.array(camera, dtype=np.uint8, copy=True)
         h = camera.shape[0]
         ground_z = obs.ego_z_m
-        route3 = np.column_stack([obs.waypoints_xy_m, np.full(len(obs.waypoints_xy_m), ground_z)])
-        uv, _ = project_points(route3, scene.camera, scene.camera_pose)
-        _dots(camera, uv, ROUTE_RGB)
-        overlays = [Polyline(obs.waypoints_xy_m, ROUTE_RGB, 2)]
-        if answer.trajectories_xy_m is not None:
-            for k, traj in enumerate(answer.trajectories_xy_m):
-                if k != answer.chosen:
-                    overlays.append(Polyline(traj, CANDIDATE_RGB, 1))
-            if 0 <= answer.chosen < len(answer.trajectories_xy_m):
-                chosen = answer.trajectories_xy_m[answer.chosen]
-                overlays.append(Polyline(chosen, CHOSEN_RGB, 2))
-                uv, _ = project_points(
-                    np.column_stack([chosen, np.full(len(chosen), ground_z)]), scene.camera, scene.camera_pose
-                )
-                _dots(camera, uv, CHOSEN_RGB)
-        if answer.goals_xy_m is not None:
-            overlays.append(Points(answer.goals_xy_m, GOAL_RGB, 2.0))
+        ahead = self.topdown_extent_m / 4.0  # the view's centre is this far ahead of the ego [m]
+        centre = (
+            obs.ego.x_m + ahead * np.cos(obs.ego.yaw_rad),
+            obs.ego.y_m + ahead * np.sin(obs.ego.yaw_rad),
+        )
+
+        def to_camera(xy: np.ndarray) -> np.ndarray:
+            xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+            uv, _ = project_points(
+                np.column_stack([xy, np.full(len(xy), ground_z)]), scene.camera, scene.camera_pose
+            )
+            return uv
+
+        _dots(camera, to_camera(obs.waypoints_xy_m), ROUTE_RGB)
+        boxes = scene.boxes
+        if len(boxes.centers_xyz_m):
+            near = np.flatnonzero(
+                np.abs(boxes.centers_xyz_m[:, :2] - np.asarray(centre)).max(axis=1) < self.topdown_extent_m
+            )
+            boxes = Boxes(
+                boxes.centers_xyz_m[near],
+                boxes.sizes_lwh_m[near],
+                boxes.yaws_rad[near],
+                boxes.colors_rgb[near],
+            )
         top = render_topdown(
-            scene,
-            (obs.ego.x_m, obs.ego.y_m),
+            replace(scene, boxes=boxes),
+            centre,
             yaw_rad=obs.ego.yaw_rad,
             extent_m=self.topdown_extent_m,
             size_px=h,
-            overlays=overlays,
+            overlays=[Polyline(obs.waypoints_xy_m, ROUTE_RGB, 2)],
         )
+        image = Image.fromarray(top)
+        draw = ImageDraw.Draw(image)
+
+        def to_top(xy: np.ndarray) -> np.ndarray:
+            return world_to_topdown(xy, centre, obs.ego.yaw_rad, self.topdown_extent_m, h)
+
+        draw.polygon([tuple(p) for p in to_top(_ego_box(obs.ego)).tolist()], outline=EGO_RGB)
+
+        trajectories = answer.trajectories_xy_m
+        chosen = None
+        if trajectories is not None and len(trajectories):
+            trajectories = np.asarray(trajectories, dtype=float)
+            px = to_top(trajectories).tolist()
+            for k, line in enumerate(px):
+                if k != answer.chosen and len(line) >= 2:
+                    draw.line([tuple(p) for p in line], fill=CANDIDATE_RGB, width=1)
+            if 0 <= answer.chosen < len(trajectories):
+                chosen = trajectories[answer.chosen]
+        if answer.goals_xy_m is not None and len(answer.goals_xy_m):
+            goals = np.asarray(answer.goals_xy_m, dtype=float).reshape(-1, 2)
+            lp = answer.goal_log_prob
+            colours = goal_colours(lp, len(goals))
+            order = np.argsort(lp, kind="stable") if lp is not None and len(lp) == len(goals) else None
+            if order is not None:
+                goals, colours = goals[order], colours[order]
+            for (a, b), c in zip(to_top(goals).tolist(), colours.tolist(), strict=True):
+                draw.ellipse((a - 2.0, b - 2.0, a + 2.0, b + 2.0), fill=tuple(c))
+            _dots(camera, to_camera(goals), colours)
+        if chosen is not None:
+            draw.line([tuple(p) for p in to_top(chosen).tolist()], fill=CHOSEN_RGB, width=2)
+            _dots(camera, to_camera(chosen), CHOSEN_RGB)
+        caption = f"step {obs.step}  t {obs.step * SIM_STEP_S:.2f} s  v {obs.ego.speed_mps:.1f} m/s"
+        at = (3, h - 13)
+        draw.rectangle(draw.textbbox(at, caption), fill=(0, 0, 0))
+        draw.text(at, caption, fill=(255, 255, 255))
+        frame = np.concatenate([camera, np.asarray(image)], axis=1)
         if answer.fail_safe:
-            camera[:4, :] = (255, 0, 0)
-        return np.concatenate([camera, top], axis=1)
+            frame[:4, : camera.shape[1]] = FAIL_SAFE_RGB
+        elif answer.service_fail_safe:
+            frame[:4, : camera.shape[1]] = SERVICE_FAIL_SAFE_RGB
+        return frame
 
     def save_gif(self, path: Path | str, fps: float = 10.0) -> Path | None:
         """Write the kept frames as an animated GIF; returns the path, or None without frames."""
-        if not self.frames:
+        frames = self.frames
+        if not frames:
             return None
         from PIL import Image
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        images = [Image.fromarray(f) for f in self.frames]
+        images = [Image.fromarray(f) for f in frames]
+        tmp = path.with_name(f".{path.name}.tmp")
         images[0].save(
-            path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0, optimize=False
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / fps),
+            loop=0,
+            optimize=False,
         )
+        tmp.replace(path)
         return path
