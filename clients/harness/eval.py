@@ -1,15 +1,21 @@
 """``dgp eval``: CARNOVEL-lite evaluation of an agent on the built-in simulator.
 
 Runs every (route, seed) episode of the chosen suites, writes one record per episode as it
-finishes (``DIR/episodes/*.json``; a rerun skips finished episodes), then ``DIR/results.json``,
-``DIR/summary.png`` and one GIF per suite (``DIR/videos/<suite>.gif``, the first episode run
-of the suite in this invocation) and prints the paper-style table.
+finishes (``DIR/episodes/*.json``, with its diagnosis: failure step, cause, collision
+geometry, stuck intervals, fail-safe streaks; a rerun skips finished episodes), then
+``DIR/results.json``, ``DIR/summary.png``, ``DIR/report.md`` (results, failure causes, one line
+per failed episode, deadline misses and latency), one GIF per suite
+(``DIR/videos/<suite>.gif``, the first episode run of the suite in this invocation) and a clip
+of the last 6 s of every failed episode (``DIR/clips/<key>.gif``), and prints the paper-style
+table. ``--no-video`` skips the GIFs and clips (report.md is still written);
+``--report-only`` only rewrites report.md from the episodes already in ``--out``.
 
 Examples::
 
     dgp eval --suite carnovel-lite --agent expert --seeds 3 --out results/expert
     dgp eval --suite hills --agent route-mpc --seeds 1            # starts a local stack
     dgp eval --suite busy_town --agent route-mpc --router tcp/127.0.0.1:7447
+    dgp eval --report-only --out results/expert                  # report.md, no episodes run
 """
 
 from __future__ import annotations
@@ -20,7 +26,15 @@ import logging
 import sys
 from pathlib import Path
 
-from clients.harness.metrics import EpisodeRecord, EpisodeStore, atomic_write_json, format_table, summarise
+from clients.harness.metrics import (
+    EpisodeRecord,
+    EpisodeStore,
+    atomic_write_json,
+    episode_key,
+    format_table,
+    summarise,
+)
+from clients.harness.report import write_report
 
 __all__ = ["main", "CARNOVEL_LITE", "AGENTS", "episode_plan"]
 
@@ -70,7 +84,16 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--routes", type=int, nargs="*", default=None, help="only these route indices")
     p.add_argument("--out", type=Path, default=None, help="output folder (default results/eval-<agent>)")
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: 1500)")
-    p.add_argument("--no-video", action="store_true", help="skip the per-suite GIFs")
+    p.add_argument(
+        "--no-video",
+        action="store_true",
+        help="skip the per-suite GIFs and the failure clips (clips/<key>.gif)",
+    )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="only (re)write DIR/report.md from the episodes already in --out; runs nothing",
+    )
     p.add_argument("--fresh", action="store_true", help="ignore finished episodes in --out and rerun them")
     p.add_argument(
         "--router",
@@ -149,12 +172,28 @@ def _plot(path: Path, agent: str, summaries) -> None:
     plt.close(fig)
 
 
+def _report_only(args: argparse.Namespace) -> int:
+    """``--report-only``: report.md from the episodes stored in ``--out``."""
+    if not (args.out / "episodes").is_dir():
+        print(f"dgp eval: {args.out} has no episodes/ folder", file=sys.stderr)
+        return 1
+    try:
+        path = write_report(args.out)
+    except ValueError as exc:
+        print(f"dgp eval: {exc}", file=sys.stderr)
+        return 1
+    print(f"report: {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.report_only:
+        return _report_only(args)
     from tqdm import tqdm
 
-    from clients.harness.episode import run_episode
+    from clients.harness.episode import Hooks, run_episode
     from clients.harness.factory import make_agent
     from clients.harness.recorder import EpisodeRecorder
 
@@ -172,15 +211,27 @@ def main(argv: list[str] | None = None) -> int:
         bar = tqdm(todo, unit="ep", disable=args.quiet, dynamic_ncols=True)
         for suite, route, seed in bar:
             bar.set_description(f"{suite} r{route} s{seed}")
-            recorder = None
-            if not args.no_video and suite not in recorded:
-                recorder = EpisodeRecorder()
+            clip_path = args.out / "clips" / f"{episode_key(suite, route, seed)}.gif"
+            clip_path.unlink(missing_ok=True)  # a stale clip of an earlier run of this episode
+            recorder = clip = None
+            if not args.no_video:
+                clip = EpisodeRecorder.clip()
+                if suite not in recorded:
+                    recorder = EpisodeRecorder()
             record = run_episode(
-                suite, route, seed, agent, max_steps=args.max_steps, hook=recorder, vehicle_id=args.vehicle
+                suite,
+                route,
+                seed,
+                agent,
+                max_steps=args.max_steps,
+                hook=Hooks(recorder, clip) if clip is not None else None,
+                vehicle_id=args.vehicle,
             )
             store.write(record)
             if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is not None:
                 recorded.add(suite)
+            if clip is not None and not record.success:
+                clip.save_gif(clip_path)
             bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
     wanted = {(s, r, sd) for s, r, sd in plan}
     records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]
@@ -188,8 +239,9 @@ def main(argv: list[str] | None = None) -> int:
         print("dgp eval: no episodes finished", file=sys.stderr)
         return 1
     results = _write_results(args.out, args.agent, records)
+    report = write_report(args.out, args.agent, records)
     print(format_table(args.agent, summarise(records)))
-    print(f"results: {args.out / 'results.json'}")
+    print(f"results: {args.out / 'results.json'}; report: {report}")
     log.debug(json.dumps(results))
     return 0
 
