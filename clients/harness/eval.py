@@ -71,7 +71,11 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="dgp eval",
         description=__doc__.split("\n\n")[0],
-        epilog="Agents: " + "; ".join(f"{k}: {v}" for k, v in AGENTS.items()),
+        epilog="Agents: "
+        + "; ".join(f"{k}: {v}" for k, v in AGENTS.items())
+        + ".\n\nWrites to --out: episodes/<key>.json (one per episode, with its diagnosis), results.json,"
+        " summary.png, report.md (results, failure causes, failed episodes, deadline misses and latency),"
+        " videos/<suite>.gif and clips/<key>.gif (the last 6 s of each failed episode).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     choices = ["carnovel-lite", *[s for s in SUITE_NAMES if s != "town01"]]
@@ -92,7 +96,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--report-only",
         action="store_true",
-        help="only (re)write DIR/report.md from the episodes already in --out; runs nothing",
+        help="only (re)write report.md from the episodes already in --out (for the agent of its"
+        " results.json); runs nothing",
     )
     p.add_argument("--fresh", action="store_true", help="ignore finished episodes in --out and rerun them")
     p.add_argument(

@@ -41,6 +41,15 @@ def test_eval_expert_writes_results_and_resumes(tmp_path, capsys):
     assert {"infractions_per_km", "distance_m", "episodes", "success_rate"} <= set(hills)
     assert (out / "summary.png").stat().st_size > 0
     assert (out / "videos" / "hills.gif").stat().st_size > 0
+    # Both episodes time out after 120 steps: failed, diagnosed, a clip each, in report.md.
+    clips = sorted(p.name for p in (out / "clips").glob("*.gif"))
+    assert clips == ["hills__r00__s0000.gif", "hills__r01__s0000.gif"]
+    report = (out / "report.md").read_text()
+    assert "## Failure causes" in report and "Infractions/km" in report
+    assert "[clip](clips/hills__r00__s0000.gif)" in report
+    for p in (out / "episodes").glob("*.json"):
+        assert json.loads(p.read_text())["cause"] == "slow"
+    (out / "report.md").unlink()
     episodes = sorted((out / "episodes").glob("*.json"))
     assert len(episodes) == 2
     stamps = [p.stat().st_mtime_ns for p in episodes]
@@ -50,6 +59,10 @@ def test_eval_expert_writes_results_and_resumes(tmp_path, capsys):
     assert main([*args, "--out", str(out), "--quiet", "--no-video"]) == 0
     assert "2 already done" in capsys.readouterr().out
     assert [p.stat().st_mtime_ns for p in episodes] == stamps
+    assert (out / "report.md").exists()  # rewritten after every eval, also with --no-video
+    # A fresh rerun without video drops the old clips of the episodes it reruns.
+    assert main([*args, "--out", str(out), "--quiet", "--no-video", "--fresh", "--routes", "1"]) == 0
+    assert sorted(p.name for p in (out / "clips").glob("*.gif")) == ["hills__r00__s0000.gif"]
 
 
 @pytest.mark.slow
