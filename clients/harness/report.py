@@ -77,7 +77,7 @@ def _fmt_ms(value: float | None) -> str:
 def _collision_text(c: dict) -> str:
     heading = math.degrees(float(c.get("rel_heading_rad", 0.0)))
     text = (
-        f"{c.get('kind', '?')} {c.get('index', '?')} hit the ego's {c.get('side', '?')}: at"
+        f"{c.get('kind', '?')} {c.get('index', '?')} at the ego's {c.get('side', '?')}, its centre at"
         f" x {c.get('x_m', 0.0):+.1f} m, y {c.get('y_m', 0.0):+.1f} m (ego body centre, x forward,"
         f" y left), relative heading {heading:+.0f}°, ego {c.get('ego_speed_mps', 0.0):.1f} m/s,"
         f" other {c.get('other_speed_mps', 0.0):.1f} m/s, closing {c.get('closing_speed_mps', 0.0):.1f} m/s"

@@ -116,7 +116,7 @@ def test_episode_line_details():
         },
     )
     line = episode_line(r, "clips/x.gif")
-    assert "vehicle 4 hit the ego's front" in line and "x +3.1 m, y -0.2 m" in line
+    assert "vehicle 4 at the ego's front" in line and "x +3.1 m, y -0.2 m" in line
     assert "relative heading +90°" in line and "closing 6.1 m/s" in line
     stuck = rec(
         cause="stuck_blocked",
