@@ -33,7 +33,7 @@ __all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "m
 
 SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "gateway")
 """What ``dgp serve`` can run."""
-TRAIN_TARGETS = ("perception", "perception-decoder", "goal-flow", "actuation")
+TRAIN_TARGETS = ("perception", "perception-decoder", "occupancy", "goal-flow", "actuation")
 """What ``dgp train`` can train."""
 
 _PASS_THROUGH = {

@@ -67,6 +67,7 @@ def collect_episode(
         k: [] for k in ("images", "ego_states", "ego_z_m", "ego_pitch_rad", "waypoints_xy_m")
     }
     rows |= {k: [] for k in ("target_speed_mps", "sim_time_s", "expert_controls", "applied_controls")}
+    rows["actors"] = []
     info = None
     while True:
         clean = expert.act(obs)
@@ -89,6 +90,7 @@ def collect_episode(
         rows["sim_time_s"].append(obs.sim_time_s)
         rows["expert_controls"].append((clean.throttle, clean.brake, clean.steer))
         rows["applied_controls"].append((applied.throttle, applied.brake, applied.steer))
+        rows["actors"].append(env.actor_boxes())
         obs, info = env.step(applied)
         if info.done:
             break

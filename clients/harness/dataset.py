@@ -20,6 +20,12 @@ key                 shape, dtype    meaning
 ``sim_time_s``      (T,) f64        simulation time [s]
 ``expert_controls`` (T,3) f32       the clean expert command ``[throttle, brake, steer]`` (labels)
 ``applied_controls`` (T,3) f32      the command applied (expert + action noise)
+``actors``          (T,A,7) f32     optional (data sets collected since format 1.1): the
+                                    A=48 nearest NPC vehicles and pedestrians within 60 m,
+                                    ``[x_m, y_m, yaw_rad, length_m, width_m, speed_mps, kind]``
+                                    world frame, kind 1 vehicle / 2 pedestrian / 0 padding
+                                    (:meth:`clients.sim.env.SimEnv.actor_boxes`; privileged
+                                    ground truth for training labels only)
 ==================  ==============  ===================================================
 
 Future trajectories are the episode's own later states: :func:`iter_samples` slices

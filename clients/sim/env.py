@@ -30,7 +30,12 @@ from clients.sim.vehicle import ActuationParams, EgoVehicle
 from clients.sim.world import DT_S, StepEvents, World
 from services.core.types import EgoState, NormalisedControl, Route
 
-__all__ = ["DEFAULT_CAMERA", "Obs", "Privileged", "SimEnv", "StepInfo"]
+__all__ = ["ACTOR_COLUMNS", "ACTOR_KIND", "DEFAULT_CAMERA", "Obs", "Privileged", "SimEnv", "StepInfo"]
+
+ACTOR_COLUMNS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "speed_mps", "kind")
+"""Columns of :meth:`SimEnv.actor_boxes` (world frame; ``kind`` from :data:`ACTOR_KIND`)."""
+ACTOR_KIND = {"none": 0, "vehicle": 1, "pedestrian": 2}
+"""Actor kind codes of :meth:`SimEnv.actor_boxes` (0 pads unused rows)."""
 
 DEFAULT_CAMERA = CameraInfo.from_fov(256, 144, 90.0, mount_x_m=1.5, mount_z_m=1.4)
 """144 x 256 pinhole, 90 deg horizontal field of view, 1.4 m above the ground, 1.5 m ahead of the rear axle."""
@@ -221,6 +226,43 @@ class SimEnv:
             frozenset(w.traffic.ego_tickets),
             w.route_crosswalks,
         )
+
+    def actor_boxes(self, max_actors: int = 48, radius_m: float = 60.0) -> np.ndarray:
+        """Ground-truth boxes of the NPC vehicles and pedestrians nearest the ego (privileged:
+        training labels and evaluation diagnosis only, never an agent's input).
+
+        Returns ``(max_actors, 7)`` float32 rows ``[x_m, y_m, yaw_rad, length_m, width_m,
+        speed_mps, kind]`` (:data:`ACTOR_COLUMNS`, world frame, box centres) of the actors within
+        ``radius_m`` of the ego's rear axle, nearest first; rows past the last actor are zeros
+        (``kind`` 0). A pedestrian's speed is its walking speed (0 while it waits).
+        """
+        from clients.sim.pedestrians import PED_LENGTH_M, PED_WIDTH_M, WAIT
+
+        w = self._world()
+        tr, pd = w.traffic, w.pedestrians
+        rows = np.zeros((tr.n + pd.n, 7))
+        if tr.n:
+            rows[: tr.n] = np.column_stack(
+                [tr.xy, tr.yaw, tr.length, tr.width, tr.v, np.full(tr.n, ACTOR_KIND["vehicle"])]
+            )
+        if pd.n:
+            speed = np.where(pd.mode == WAIT, 0.0, pd.speed)
+            rows[tr.n :] = np.column_stack(
+                [
+                    pd.xy,
+                    pd.yaw,
+                    np.full(pd.n, PED_LENGTH_M),
+                    np.full(pd.n, PED_WIDTH_M),
+                    speed,
+                    np.full(pd.n, ACTOR_KIND["pedestrian"]),
+                ]
+            )
+        dist = np.hypot(rows[:, 0] - w.ego.x, rows[:, 1] - w.ego.y)
+        order = np.argsort(dist, kind="stable")
+        order = order[dist[order] <= radius_m][:max_actors]
+        out = np.zeros((max_actors, 7), dtype=np.float32)
+        out[: len(order)] = rows[order]
+        return out
 
     # ------------------------------------------------------------- helpers
     def _world(self) -> World:

@@ -169,6 +169,12 @@ class Plan:
         converged: whether every candidate met the convergence tolerance.
         solve_time_ms: wall time of the batched solve [ms].
         dt_s: step length [s].
+        scores: ``(K,)`` the choice rule's score of each candidate.
+        clearance_m: ``(K,)`` smallest gap to predicted occupancy along each candidate [m]
+            (``inf`` without an occupancy grid or with nothing near).
+        fail_safe: no candidate was admissible: the planner answers a controlled stop instead
+            of the chosen candidate's first action (``chosen`` is then only the one drawn).
+        stop_decel_mps2: deceleration of that stop [m/s^2] (0 when not a fail-safe plan).
     """
 
     states: np.ndarray
@@ -183,6 +189,9 @@ class Plan:
     solve_time_ms: float
     dt_s: float
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    clearance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fail_safe: bool = False
+    stop_decel_mps2: float = 0.0
 
     @property
     def chosen_trajectory(self) -> Trajectory:

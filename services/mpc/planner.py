@@ -5,14 +5,21 @@ from the ego state, measures every candidate's lateral offset from the route (cl
 Frenet projection of all ``K * (N + 1)`` states on the route's cubic spline), and chooses.
 
 Choice rule. A candidate is *admissible* when ``max_k |d_k| <= road_half_width_m`` along its
-states (and, with a clearance hook, its clearance is at least ``min_clearance_m``). Among the
+states and its clearance is at least ``min_clearance_m``: the clearance against the predicted
+occupancy grid the goal set carries (:meth:`services.core.occupancy.OccupancyGrid.clearance`:
+the smallest gap between the ego's footprint discs and an occupied cell of the channel nearest
+in time, over the horizon), and against an optional static clearance hook. Among the
 admissible candidates the planner picks the maximiser of::
 
-    score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k|
+    score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k| + w_progress * s_N
 
 (``log_prob`` of the goal under the goal model [nats], ``cost`` the iLQR objective, ``d`` in
-metres). If no candidate is admissible it picks the one with the smallest ``max |d|`` and the
-plan says so (``Plan.admissible`` all False).
+metres, ``s_N`` the arc length along the route of the candidate's final state [m]: with
+obstacles in view the goal model alone does not say how far is safe, and among the safe
+candidates the one that gets on with the route is preferred). If no candidate is admissible
+the plan is a **fail-safe**: ``Planner.act`` answers a controlled stop (``fail_safe_decel_mps2``,
+wheels straight) instead of a candidate's first action, and ``chosen`` is only the least-bad
+candidate to draw (largest clearance, then smallest ``max |d|``).
 
 Warm start. The planner keeps the chosen control sequence of its last plan (one planner per
 vehicle). The next ``plan`` shifts it by one step (drops ``u_0``, repeats the last control)
@@ -24,7 +31,7 @@ continuous, but goals far from the previous choice can settle in a worse local m
 cold solve would find (a few percent of candidates on S-bends; set ``warm_start=False`` to
 always solve cold).
 
-``Planner.act`` maps the chosen trajectory's first control ``[accel_mps2, steer_rad]`` to a
+``Planner.act`` maps the chosen trajectory's first control (or the fail-safe stop) ``[accel_mps2, steer_rad]`` to a
 normalised throttle/brake/steer command with the actuation map: the one given to the planner, else
 :meth:`ActuationMap.shipped` (the fitted ``models/actuation.json`` if it exists, else the
 uncalibrated ``models/actuation_default.json``).
@@ -39,7 +46,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.core.actuation import ActuationMap
+from services.core.bicycle import rollout
 from services.core.frenet import frenet_to_states
+from services.core.occupancy import EgoFootprint, OccupancyGrid
 from services.core.spline import CubicSplinePath
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.mpc import ilqr
@@ -63,8 +72,12 @@ class PlannerConfig:
         w_route_offset: weight of the mean |lateral offset| from the route [1/m].
         road_half_width_m: admissible |lateral offset| [m]; ``None`` uses the route's
             ``road_half_width_m``.
-        clearance_fn: optional obstacle clearance hook (:data:`ClearanceFn`).
+        w_progress: weight of the route arc length of the final state in the score [1/m].
+        clearance_fn: optional static obstacle clearance hook (:data:`ClearanceFn`).
         min_clearance_m: candidates whose clearance is below this [m] are inadmissible.
+        occupancy_threshold: probability from which an occupancy cell counts as occupied.
+        footprint: the ego's discs for the occupancy clearance.
+        fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
     """
 
@@ -72,13 +85,21 @@ class PlannerConfig:
     w_log_prob: float = 1.0
     w_cost: float = 0.1
     w_route_offset: float = 0.5
+    w_progress: float = 0.0
     road_half_width_m: float | None = None
     clearance_fn: ClearanceFn | None = None
-    min_clearance_m: float = 0.0
+    min_clearance_m: float = 0.3
+    occupancy_threshold: float = 0.5
+    footprint: EgoFootprint = field(default_factory=EgoFootprint)
+    fail_safe_decel_mps2: float = 2.5
     warm_start: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("w_log_prob", "w_cost", "w_route_offset", "min_clearance_m"):
+        if not (0.0 < self.occupancy_threshold <= 1.0):
+            raise ValueError(f"occupancy_threshold must be in (0, 1], got {self.occupancy_threshold}")
+        if not (math.isfinite(self.fail_safe_decel_mps2) and self.fail_safe_decel_mps2 > 0.0):
+            raise ValueError(f"fail_safe_decel_mps2 must be positive, got {self.fail_safe_decel_mps2}")
+        for name in ("w_log_prob", "w_cost", "w_route_offset", "w_progress", "min_clearance_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -158,8 +179,12 @@ class Planner:
             self._path_waypoints = wp.copy()
         return self._path
 
-    def plan(self, ego: EgoState, route: Route, goals: GoalSet) -> Plan:
+    def plan(
+        self, ego: EgoState, route: Route, goals: GoalSet, occupancy: OccupancyGrid | None = None
+    ) -> Plan:
         """Solve for every goal, score the candidates and choose one (see the module docstring).
+
+        ``occupancy``: the predicted occupancy of other road users (the goal set's), if any.
 
         Raises:
             ValueError: for an empty goal set, non-finite ego state, goals or log-probabilities.
@@ -174,25 +199,44 @@ class Planner:
 
         k = sol.states.shape[0]
         path = self._route_path(route)
-        _, d = path.to_frenet(sol.states[..., :2])
+        s_along, d = path.to_frenet(sol.states[..., :2])
         abs_d = np.abs(d.reshape(k, -1))
         max_offset = abs_d.max(axis=1)
         mean_offset = abs_d.mean(axis=1)
+        progress = s_along.reshape(k, -1)[:, -1] - s_along.reshape(k, -1)[:, 0]
         half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
         admissible = max_offset <= half_width
+        clearance = np.full(k, np.inf)
+        if occupancy is not None:
+            clearance = occupancy.clearance(
+                sol.states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
+            )
         if cfg.clearance_fn is not None:
-            clearance = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
-            if clearance.shape != (k,):
-                raise ValueError(f"clearance_fn must return shape ({k},), got {clearance.shape}")
-            admissible &= clearance >= cfg.min_clearance_m
-        scores = cfg.w_log_prob * goals.log_prob - cfg.w_cost * sol.costs - cfg.w_route_offset * mean_offset
-        if admissible.any():
+            static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
+            if static.shape != (k,):
+                raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
+            clearance = np.minimum(clearance, static)
+        admissible &= clearance >= cfg.min_clearance_m
+        scores = (
+            cfg.w_log_prob * goals.log_prob
+            - cfg.w_cost * sol.costs
+            - cfg.w_route_offset * mean_offset
+            + cfg.w_progress * progress
+        )
+        fail_safe = not admissible.any()
+        stop_decel = 0.0
+        if fail_safe:
+            stop_decel = self._stop_decel(x0, occupancy)
+        if not fail_safe:
             candidates = np.flatnonzero(admissible)
             chosen = int(candidates[np.argmax(scores[candidates])])
         else:
-            chosen = int(np.argmin(max_offset))
+            chosen = int(np.lexsort((max_offset, -np.minimum(clearance, 1e9)))[0])
 
-        self._previous_controls = sol.controls[chosen].copy()
+        if fail_safe:
+            self._previous_controls = None  # the stop is not a candidate: the next solve starts cold
+        else:
+            self._previous_controls = sol.controls[chosen].copy()
         return Plan(
             states=sol.states,
             controls=sol.controls,
@@ -206,12 +250,40 @@ class Planner:
             solve_time_ms=sol.solve_time_ms,
             dt_s=cfg.ilqr.dt_s,
             scores=scores,
+            clearance_m=clearance,
+            fail_safe=fail_safe,
+            stop_decel_mps2=stop_decel,
         )
 
+    def _stop_decel(self, x0: np.ndarray, occupancy: OccupancyGrid | None) -> float:
+        """Deceleration of the fail-safe stop [m/s^2]: the controlled ``fail_safe_decel_mps2``
+        when stopping at that rate, wheels straight, keeps ``min_clearance_m`` from the predicted
+        occupancy; otherwise the hardest the control box allows (an emergency stop)."""
+        cfg = self.config
+        decel = cfg.fail_safe_decel_mps2
+        if occupancy is None or x0[2] <= 0.0:
+            return decel
+        n, dt = cfg.ilqr.horizon, cfg.ilqr.dt_s
+        speeds = np.maximum(x0[2] - decel * dt * np.arange(n + 1), 0.0)
+        controls = np.zeros((1, n, 2))
+        controls[0, :, 0] = np.diff(speeds) / dt
+        states = rollout(x0, controls, cfg.ilqr.wheelbase_m, dt)
+        clear = occupancy.clearance(states, dt, threshold=cfg.occupancy_threshold, footprint=cfg.footprint)[0]
+        return decel if clear >= cfg.min_clearance_m else max(decel, -cfg.ilqr.u_min[0])
+
     def act(self, plan: Plan, speed_mps: float) -> tuple[NormalisedControl, float, float]:
-        """The chosen trajectory's first control as ``(normalised command, accel_mps2, steer_rad)``.
+        """The chosen trajectory's first control as ``(normalised command, accel_mps2, steer_rad)``;
+        for a fail-safe plan the controlled stop: ``-fail_safe_decel_mps2`` (0 once stopped),
+        wheels straight.
 
         ``speed_mps`` is the ego's current speed (the actuation map depends on it).
         """
+        if plan.fail_safe:
+            decel = plan.stop_decel_mps2 or self.config.fail_safe_decel_mps2
+            accel = -decel if speed_mps > 0.05 else 0.0
+            control = self.actuation.to_normalised(accel, 0.0, speed_mps)
+            if speed_mps <= 0.05:  # hold the car: full brake, no creeping off
+                control = NormalisedControl(throttle=0.0, brake=1.0, steer=0.0)
+            return control, accel, 0.0
         accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
         return self.actuation.to_normalised(accel, steer, speed_mps), accel, steer

@@ -1,0 +1,361 @@
+"""``dgp train occupancy``: the BEV occupancy head on the frozen perception features.
+
+Data: ``dgp collect`` episodes with the ``actors`` array (ground-truth boxes of the vehicles
+and pedestrians near the ego, :meth:`clients.sim.env.SimEnv.actor_boxes`). For a frame ``t`` the
+label of channel ``c`` rasterises the boxes of step ``t + times_s[c] / dt`` in the vehicle frame
+of ``t`` (:func:`services.core.occupancy.rasterize_boxes`); channels past the episode's end are
+masked out. The same episode split as perception (``split_episodes``, seed 0).
+
+Training: the perception checkpoint is frozen, so its BEV features of a frame never change.
+They are computed once (front end + OFT, ``torch.no_grad``) for every ``--stride``-th frame of
+the training episodes (at most ``--max-frames``, drawn evenly over the episodes), pooled to
+1 m cells (:meth:`~services.perception.occupancy.OccupancyHead.pool`) and cached in memory as
+float16 with their labels (``<out stem>.occupancy-cache.pt``, reused by a rerun with the same
+perception version and frame choice). The head is then fitted on minibatches of cached frames
+by binary cross-entropy with ``pos_weight`` (occupied cells are a few percent of the grid),
+AdamW with warm-up and cosine decay (:mod:`training.schedule`). Checkpoints every
+``--checkpoint-every`` steps; ``--resume`` continues from ``<out stem>.train.pt``.
+
+Evaluation on held-out episodes (every ``--eval-stride``-th frame): per channel IoU, precision and
+recall of the cells at ``p >= 0.5``, and the recall by forward range (0-10, 10-20, 20-40 m), written
+to ``<out stem>.metrics.json``.
+
+Example::
+
+    dgp train occupancy --data data/town01 --perception models/perception.safetensors \\
+        --out models/occupancy.safetensors --steps 1500
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Args", "build_cache", "evaluate", "frame_labels", "main", "train"]
+
+RANGES_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0))
+"""Forward ranges of the recall-by-range metric [m]."""
+
+
+@dataclass
+class Args:
+    """Arguments of ``dgp train occupancy`` (saved as ``<out stem>.args.json``)."""
+
+    data: str = "data/town01"
+    perception: str = "models/perception.safetensors"
+    out: str = "models/occupancy.safetensors"
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 50
+    pos_weight: float = 4.0
+    hidden: int = 32
+    stride: int = 10
+    max_frames: int = 6000
+    eval_stride: int = 20
+    eval_episodes: int = 24
+    checkpoint_every: int = 250
+    threads: int = 2
+    seed: int = 0
+    resume: bool = False
+
+
+def parse_args(argv: Sequence[str] | None = None) -> Args:
+    p = argparse.ArgumentParser(
+        prog="dgp train occupancy",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    defaults = Args()
+    for name, value in asdict(defaults).items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            p.add_argument(flag, action="store_true", help=f"{name.replace('_', ' ')}")
+        else:
+            p.add_argument(flag, type=type(value), default=value, help=f"{name.replace('_', ' ')}")
+    ns = p.parse_args(argv)
+    args = Args(**vars(ns))
+    if args.steps < 1 or args.batch_size < 1:
+        p.error("--steps and --batch-size must be >= 1")
+    return args
+
+
+def frame_labels(
+    actors: np.ndarray, ego_states: np.ndarray, t: int, spec: Any, dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(labels (C, X, Y), valid (C,))`` of frame ``t``: channel ``c`` rasterises the actors of
+    step ``t + round(times_s[c] / dt_s)`` in the vehicle frame of ``t``; steps past the episode's
+    end are invalid (all-zero labels)."""
+    from services.core.occupancy import rasterize_boxes
+
+    pose = tuple(float(v) for v in ego_states[t, [0, 1, 3]])
+    steps = [t + round(tc / dt_s) for tc in spec.times_s]
+    valid = np.array([k < len(actors) for k in steps])
+    sets = [
+        actors[k][actors[k][:, 6] > 0] if ok else np.zeros((0, 7)) for k, ok in zip(steps, valid, strict=True)
+    ]
+    return rasterize_boxes(spec, pose, sets).probs, valid
+
+
+def _cameras(root: str) -> tuple[dict[str, dict], dict[str, float]]:
+    from clients.harness.dataset import read_manifest
+
+    manifest = read_manifest(root)
+    return (
+        {e["name"]: e["camera"] for e in manifest["episodes"]},
+        {e["name"]: float(e.get("dt_s", 0.05)) for e in manifest["episodes"]},
+    )
+
+
+def _frame_plan(root: str, names: list[str], stride: int, max_frames: int) -> list[tuple[str, int]]:
+    """Every ``stride``-th frame of each episode, thinned evenly to at most ``max_frames``."""
+    from clients.harness.dataset import read_manifest
+
+    steps = {e["name"]: int(e["steps"]) for e in read_manifest(root)["episodes"]}
+    plan = [(n, t) for n in names for t in range(0, steps[n], stride)]
+    if len(plan) > max_frames:
+        keep = np.linspace(0, len(plan) - 1, max_frames).round().astype(int)
+        plan = [plan[i] for i in keep]
+    return plan
+
+
+def build_cache(perception: Any, root: str, plan: list[tuple[str, int]], spec: Any, batch: int = 32) -> dict:
+    """Pooled float16 BEV features, uint8 labels and validity of the frames of ``plan``."""
+    import torch
+    from tqdm import tqdm
+
+    from clients.harness.dataset import load_episode
+    from services.perception.occupancy import OccupancyHead
+    from services.perception.oft import CameraBatch
+
+    cameras, dts = _cameras(root)
+    feats, labels, valid = [], [], []
+    by_episode: dict[str, list[int]] = {}
+    for name, t in plan:
+        by_episode.setdefault(name, []).append(t)
+    bar = tqdm(total=len(plan), unit="frame", desc="features", dynamic_ncols=True)
+    for name, ts in by_episode.items():
+        ep = load_episode(root, name)
+        if "actors" not in ep:
+            raise ValueError(
+                f"episode {name} has no 'actors' array: recollect the data set with this version of `dgp collect`"
+            )
+        for i in range(0, len(ts), batch):
+            chunk = ts[i : i + batch]
+            image = torch.from_numpy(ep["images"][chunk]).permute(0, 3, 1, 2).contiguous()
+            cams = CameraBatch.from_infos([cameras[name]] * len(chunk))
+            with torch.no_grad():
+                bev = perception.bev_features(perception.front(image), cams)
+                feats.append(OccupancyHead.pool(bev).half())
+            for t in chunk:
+                lab, ok = frame_labels(ep["actors"], ep["ego_states"], t, spec, dts[name])
+                labels.append(torch.from_numpy(lab.astype(np.uint8)))
+                valid.append(torch.from_numpy(ok))
+            bar.update(len(chunk))
+    bar.close()
+    return {"features": torch.cat(feats), "labels": torch.stack(labels), "valid": torch.stack(valid)}
+
+
+def _loss(head: Any, cache: dict, index: Any, pos_weight: float) -> Any:
+    import torch
+    import torch.nn.functional as F
+
+    logits = head.decode(cache["features"][index])
+    labels = cache["labels"][index].float()
+    mask = cache["valid"][index][:, :, None, None].float().expand_as(logits)
+    per_cell = F.binary_cross_entropy_with_logits(
+        logits, labels, pos_weight=torch.tensor(pos_weight), reduction="none"
+    )
+    return (per_cell * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def evaluate(head: Any, cache: dict, spec: Any) -> dict[str, Any]:
+    """IoU / precision / recall per channel at ``p >= 0.5`` and recall by forward range
+    (channel 0, the present) over the cached held-out frames."""
+    import torch
+
+    c = len(spec.times_s)
+    tp, fp, fn = np.zeros(c), np.zeros(c), np.zeros(c)
+    x_centres, _ = spec.cell_centres()
+    range_hits, range_total = np.zeros(len(RANGES_M)), np.zeros(len(RANGES_M))
+    n = len(cache["labels"])
+    head.eval()
+    for i in range(0, n, 64):
+        with torch.no_grad():
+            pred = (torch.sigmoid(head.decode(cache["features"][i : i + 64])) >= 0.5).numpy()
+        lab = cache["labels"][i : i + 64].numpy() >= 1
+        val = cache["valid"][i : i + 64].numpy()
+        for ch in range(c):
+            v = val[:, ch]
+            p, y = pred[v, ch], lab[v, ch]
+            tp[ch] += np.sum(p & y)
+            fp[ch] += np.sum(p & ~y)
+            fn[ch] += np.sum(~p & y)
+        for r, (lo, hi) in enumerate(RANGES_M):
+            rows = (x_centres >= lo) & (x_centres < hi)
+            y = lab[:, 0, rows]
+            range_hits[r] += np.sum(pred[:, 0, rows] & y)
+            range_total[r] += np.sum(y)
+    head.train()
+    return {
+        "frames": n,
+        "times_s": list(spec.times_s),
+        "iou": (tp / np.maximum(tp + fp + fn, 1)).round(4).tolist(),
+        "precision": (tp / np.maximum(tp + fp, 1)).round(4).tolist(),
+        "recall": (tp / np.maximum(tp + fn, 1)).round(4).tolist(),
+        "recall_by_range_t0": {
+            f"{lo:.0f}-{hi:.0f} m": round(float(h / max(m, 1)), 4)
+            for (lo, hi), h, m in zip(RANGES_M, range_hits, range_total, strict=True)
+        },
+        "occupied_fraction_t0": round(float((tp[0] + fn[0]) / max(n * spec.nx * spec.ny, 1)), 5),
+    }
+
+
+def _cached(path: Path, key: dict, make: Any) -> dict:
+    import torch
+
+    if path.exists():
+        data = torch.load(path, weights_only=True)
+        if data.get("key") == json.dumps(key, sort_keys=True):
+            print(f"using cached features {path}")
+            return data
+    data = make() | {"key": json.dumps(key, sort_keys=True)}
+    tmp = path.with_suffix(".tmp")
+    torch.save(data, tmp)
+    tmp.replace(path)
+    return data
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Fit the head; write the checkpoint, args and metrics; returns the metrics."""
+    import torch
+    from tqdm import tqdm
+
+    from clients.harness.dataset import read_manifest, split_episodes
+    from services.perception.model import PerceptionNet
+    from services.perception.occupancy import OccupancyHead, OccupancyHeadConfig
+    from services.runtime.checkpoints import atomic_write_bytes
+    from training.schedule import warmup_cosine_lr
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    stem = out.with_suffix("")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state_path = Path(f"{stem}.train.pt")
+    perception = PerceptionNet.load(args.perception).eval()
+    for p in perception.parameters():
+        p.requires_grad_(False)
+    cfg = perception.config
+    head_cfg = OccupancyHeadConfig(
+        in_channels=cfg.feature_channels,
+        hidden=args.hidden,
+        x_min_m=cfg.bev_x_min_m,
+        x_max_m=cfg.bev_x_max_m,
+        y_min_m=cfg.bev_y_min_m,
+        y_max_m=cfg.bev_y_max_m,
+        resolution_m=cfg.bev_resolution_m,
+    )
+    spec = head_cfg.spec
+    train_names, held_out = split_episodes(read_manifest(args.data))
+    held_out = held_out[: args.eval_episodes]
+    t0 = time.perf_counter()
+    plan = _frame_plan(args.data, train_names, args.stride, args.max_frames)
+    key = {"perception": perception.model_version, "plan": plan, "times_s": list(spec.times_s)}
+    cache = _cached(
+        Path(f"{stem}.occupancy-cache.pt"), key, lambda: build_cache(perception, args.data, plan, spec)
+    )
+    eval_plan = _frame_plan(args.data, held_out, args.eval_stride, 10**9)
+    eval_key = {"perception": perception.model_version, "plan": eval_plan, "times_s": list(spec.times_s)}
+    eval_cache = _cached(
+        Path(f"{stem}.occupancy-eval-cache.pt"),
+        eval_key,
+        lambda: build_cache(perception, args.data, eval_plan, spec),
+    )
+    cache_s = time.perf_counter() - t0
+    head = OccupancyHead(head_cfg)
+    opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: warmup_cosine_lr(1.0, k, args.steps, args.warmup_steps)
+    )
+    start, losses = 0, []
+    if args.resume and state_path.exists():
+        state = torch.load(state_path, weights_only=True)
+        head.load_state_dict(state["head"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        start, losses = int(state["step"]), list(state["losses"])
+        print(f"resumed from {state_path} at step {start}")
+    head.train()
+    n = len(cache["labels"])
+    t1 = time.perf_counter()
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
+    for step in bar:
+        index = torch.from_numpy(rng.integers(0, n, args.batch_size))
+        loss = _loss(head, cache, index, args.pos_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss))
+        bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+        if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
+            state = {
+                "head": head.state_dict(),
+                "opt": opt.state_dict(),
+                "sched": sched.state_dict(),
+                "step": step + 1,
+                "losses": losses,
+            }
+            tmp = state_path.with_suffix(".tmp")
+            torch.save(state, tmp)
+            tmp.replace(state_path)
+    train_s = time.perf_counter() - t1
+    version = head.save(out, perception.model_version)
+    loaded = OccupancyHead.load(out)  # the metrics are those of the written (float16) file
+    metrics = evaluate(loaded, eval_cache, spec)
+    metrics |= {
+        "model_version": version,
+        "perception_model_version": perception.model_version,
+        "steps": args.steps,
+        "train_frames": n,
+        "train_episodes": len(train_names),
+        "held_out_episodes": len(held_out),
+        "cache_seconds": round(cache_s, 1),
+        "train_seconds_this_run": round(train_s, 1),
+        "loss_first_50": round(float(np.mean(losses[:50])), 5) if losses else None,
+        "loss_last_50": round(float(np.mean(losses[-50:])), 5) if losses else None,
+        "train_metrics": evaluate(
+            loaded, {k: v[: min(n, 1000)] for k, v in cache.items() if k != "key"}, spec
+        ),
+    }
+    atomic_write_bytes(Path(f"{stem}.metrics.json"), json.dumps(metrics, indent=2).encode())
+    atomic_write_bytes(Path(f"{stem}.args.json"), json.dumps(asdict(args), indent=2).encode())
+    return metrics
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        metrics = train(args)
+    except ValueError as exc:
+        print(f"dgp train occupancy: {exc}")
+        return 2
+    print(json.dumps({k: metrics[k] for k in ("iou", "recall", "precision", "recall_by_range_t0")}, indent=1))
+    if not math.isfinite(metrics.get("loss_last_50") or 0.0):
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
