@@ -9,6 +9,18 @@ publishes ``GOALS`` with the embedding's sequence number, route and ego state, t
 ``model_version`` and ``horizon_s = horizon_steps * 0.05 s``. ``RPC("goal-flow")`` takes a
 ``SceneEmbedding`` and replies the ``GoalSet`` without publishing.
 
+Route proposals. Beside the ``K`` samples the service adds a few goals along the route
+(:func:`services.core.route_goals.route_goals` at the embedding's ``target_speed_mps``: speed
+factors 1, 0.5 and 0, i.e. "go on at the target speed", "slow down", "stop within the horizon"),
+each with its log-density **under the flow** for this embedding. Sampling alone can miss a mode
+the planner needs once obstacles are taken into account (after a stop the samples collapse onto
+"stay stopped"); scored by the flow they compete with the samples on the same footing. They are
+the last ``R`` goals of the set; ``DGP_GOAL_FLOW_ROUTE_PROPOSALS=0`` turns them off, and they are
+skipped when the embedding carries no target speed.
+
+Occupancy. The embedding's predicted occupancy grid (if any) is forwarded unchanged in the
+``GoalSet`` for the mpc's clearance check.
+
 Checkpoint: ``DGP_GOAL_FLOW_CHECKPOINT``, else ``models/goal_flow.safetensors`` if it exists,
 else an **untrained** (randomly initialised) flow, announced by a loud warning and
 ``model_version = "untrained"``. ``horizon_steps`` comes from the checkpoint metadata key
@@ -79,9 +91,11 @@ class GoalFlowSettings(ServiceSettings):
         checkpoint: safetensors checkpoint path; empty = ``models/goal_flow.safetensors`` if present.
         torch_threads: intra-op threads torch may use (1: the other services share the cores).
         seed: seed of the sampling generator; ``None`` = nondeterministic.
+        route_proposals: add the route proposals (module docstring).
     """
 
-    num_goals: int = Field(default=64, ge=1, le=codec.MAX_GOALS)
+    num_goals: int = Field(default=64, ge=1, le=codec.MAX_GOALS - 8)
+    route_proposals: bool = True
     checkpoint: str = ""
     torch_threads: int = Field(default=1, ge=1, le=256)
     seed: int | None = None
@@ -100,6 +114,7 @@ class GoalSampler:
         perception_model_version: the perception model whose embeddings the flow was trained on
             (checkpoint metadata; empty = unknown). An embedding from another perception model is
             still answered, with a warning logged once per version: its goals do not mean much.
+        route_speed_factors: speed factors of the route proposals (empty: none).
     """
 
     flow: GoalFlow
@@ -108,6 +123,7 @@ class GoalSampler:
     num_goals: int = 64
     generator: torch.Generator | None = None
     perception_model_version: str = ""
+    route_speed_factors: tuple[float, ...] = (1.0, 0.5, 0.0)
     _warned_versions: set[str] = field(default_factory=set, repr=False)
 
     @property
@@ -128,6 +144,7 @@ class GoalSampler:
         produced non-finite goals.
         """
         from services.core.frenet import frenet_to_states
+        from services.core.route_goals import route_goals
         from services.core.spline import CubicSplinePath
 
         values = np.asarray(msg.values, dtype=np.float32).reshape(-1)
@@ -139,13 +156,34 @@ class GoalSampler:
         goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
         frenet = goals.double().numpy()
         lp = log_prob.double().numpy()
-        if not (np.all(np.isfinite(frenet)) and np.all(np.isfinite(lp))):
-            raise ValueError("the goal flow produced non-finite goals or log-densities")
         try:
             path = CubicSplinePath(msg.route.waypoints_xy_m)
         except ValueError as exc:
             raise DecodeError(f"SceneEmbedding.route: {exc}") from exc
+        if self.route_speed_factors and msg.target_speed_mps > 0.0:
+            proposals = route_goals(
+                msg.ego,
+                msg.route,
+                msg.target_speed_mps,
+                self.horizon_s,
+                lateral_offsets_m=(0.0,),
+                speed_factors=self.route_speed_factors,
+                path=path,
+            ).frenet
+            frenet = np.concatenate([frenet, proposals])
+            lp = np.concatenate([lp, self.log_prob(values, proposals)])
+        if not (np.all(np.isfinite(frenet)) and np.all(np.isfinite(lp))):
+            raise ValueError("the goal flow produced non-finite goals or log-densities")
         return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=lp)
+
+    def log_prob(self, values: np.ndarray, frenet: np.ndarray) -> np.ndarray:
+        """``log p(goal | m)`` of Frenet goals ``(R, 4)`` under the flow for embedding ``values``."""
+        import torch
+
+        with torch.inference_mode():
+            goals = torch.as_tensor(frenet, dtype=torch.float32)
+            context = torch.as_tensor(values, dtype=torch.float32).reshape(1, -1).expand(len(goals), -1)
+            return self.flow.log_prob(goals, context).double().numpy()
 
     def _check_perception_version(self, version: str) -> None:
         expected = self.perception_model_version
@@ -168,12 +206,17 @@ class GoalSampler:
                 msg.ego,
                 model_version=self.model_version,
                 horizon_s=self.horizon_s,
+                occupancy=msg.occupancy_msg,
             )
         }
 
 
 def load_sampler(
-    checkpoint: str | Path | None = None, *, num_goals: int = 64, seed: int | None = None
+    checkpoint: str | Path | None = None,
+    *,
+    num_goals: int = 64,
+    seed: int | None = None,
+    route_proposals: bool = True,
 ) -> GoalSampler:
     """The sampler for ``checkpoint`` (or the default one, or an untrained flow with a warning).
 
@@ -195,7 +238,14 @@ def load_sampler(
             path,
         )
         flow = GoalFlow(GoalFlowConfig()).eval()
-        return GoalSampler(flow, UNTRAINED_VERSION, DEFAULT_HORIZON_STEPS, num_goals, generator)
+        return GoalSampler(
+            flow,
+            UNTRAINED_VERSION,
+            DEFAULT_HORIZON_STEPS,
+            num_goals,
+            generator,
+            route_speed_factors=(1.0, 0.5, 0.0) if route_proposals else (),
+        )
     info = read_checkpoint_info(path)
     flow = GoalFlow.load(path)
     try:
@@ -218,7 +268,15 @@ def load_sampler(
         horizon,
         perception_version or "unknown",
     )
-    return GoalSampler(flow, flow.model_version, horizon, num_goals, generator, perception_version)
+    return GoalSampler(
+        flow,
+        flow.model_version,
+        horizon,
+        num_goals,
+        generator,
+        perception_version,
+        route_speed_factors=(1.0, 0.5, 0.0) if route_proposals else (),
+    )
 
 
 def warmup_embedding(dim: int = 256, vehicle: str = "warmup") -> bytes:
@@ -226,7 +284,9 @@ def warmup_embedding(dim: int = 256, vehicle: str = "warmup") -> bytes:
     +x, ego at the origin at 5 m/s."""
     route = Route(np.column_stack([np.arange(0.0, 40.0, 2.0), np.zeros(20)]), road_half_width_m=3.5)
     header = codec.make_header(vehicle, episode_id="warmup")
-    msg = codec.encode_embedding(header, np.zeros(dim, np.float32), route, EgoState(0.0, 0.0, 5.0, 0.0))
+    msg = codec.encode_embedding(
+        header, np.zeros(dim, np.float32), route, EgoState(0.0, 0.0, 5.0, 0.0), target_speed_mps=8.0
+    )
     return msg.SerializeToString()
 
 
@@ -267,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             ("NUM_GOALS", "goals K per embedding (default 64)"),
             ("TORCH_THREADS", "torch intra-op threads (default 1)"),
             ("SEED", "sampling seed (default: nondeterministic)"),
+            ("ROUTE_PROPOSALS", "1 | 0: add route proposals scored by the flow (default 1)"),
         ),
     )
     parser.add_argument("--checkpoint", help="goal-flow checkpoint (.safetensors)")
@@ -279,7 +340,12 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(settings.torch_threads)
     try:
-        sampler = load_sampler(settings.checkpoint or None, num_goals=settings.num_goals, seed=settings.seed)
+        sampler = load_sampler(
+            settings.checkpoint or None,
+            num_goals=settings.num_goals,
+            seed=settings.seed,
+            route_proposals=settings.route_proposals,
+        )
     except ValueError as exc:
         log.error("goal-flow: cannot load the model: %s", exc)
         return 1

@@ -4,7 +4,10 @@ Subscribes to ``GOALS`` (every vehicle, or ``DGP_MPC_VEHICLE``), and for each go
 ``Planner.plan`` + ``Planner.act`` with one :class:`~services.mpc.planner.Planner` per vehicle
 (warm-started from its previous plan; reset when the header's ``episode_id`` changes), then
 publishes ``CONTROL`` (first) and ``PLAN`` for that vehicle with the goal set's sequence number.
-``RPC("mpc")`` takes a ``GoalSet`` and replies a ``PlannerOutput`` (control + plan) without
+The goal set's predicted occupancy (if perception predicted one) makes candidates that come
+closer than ``DGP_MPC_MIN_CLEARANCE_M`` to occupied cells inadmissible; with no admissible
+candidate the control is the planner's fail-safe stop, flagged ``Control.fail_safe``
+(:mod:`services.mpc.planner`). ``RPC("mpc")`` takes a ``GoalSet`` and replies a ``PlannerOutput`` (control + plan) without
 publishing. Bad input becomes an ``Error`` on ``ERROR("mpc")``; the service keeps serving. The
 solver is compiled and run once (warm-up) before the liveliness token ``ALIVE("mpc", <instance>)``
 is declared.
@@ -29,6 +32,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from google.protobuf.message import Message
+from pydantic import Field
 
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime import codec
@@ -64,9 +68,19 @@ class MpcSettings(ServiceSettings):
     Attributes:
         actuation: actuation-map parameters file (JSON); empty = ``models/actuation.json`` if it
             exists, else the uncalibrated ``models/actuation_default.json``.
+        min_clearance_m: smallest admissible gap to predicted occupancy [m].
+        w_progress: weight of the route progress in the choice rule [1/m].
     """
 
     actuation: str = ""
+    min_clearance_m: float = Field(default=0.3, ge=0.0, le=10.0)
+    w_progress: float = Field(default=0.1, ge=0.0, le=10.0)
+
+    def planner_config(self) -> PlannerConfig:
+        """The :class:`PlannerConfig` these settings select."""
+        from services.mpc.planner import PlannerConfig
+
+        return PlannerConfig(min_clearance_m=self.min_clearance_m, w_progress=self.w_progress)
 
 
 def load_actuation(
@@ -185,7 +199,7 @@ class VehiclePlanners:
     def compute(self, msg: codec.GoalSetMessage) -> MpcResult:
         """Plan for one decoded goal set and pick the first action."""
         planner = self.get(msg.header.vehicle_id, msg.header.episode_id)
-        plan = planner.plan(msg.ego, msg.route, msg.goals)
+        plan = planner.plan(msg.ego, msg.route, msg.goals, msg.occupancy)
         control, accel, steer = planner.act(plan, msg.ego.speed_mps)
         return MpcResult(plan=plan, control=control, accel_mps2=float(accel), steer_rad=float(steer))
 
@@ -193,7 +207,11 @@ class VehiclePlanners:
 def _encode(msg: codec.GoalSetMessage, result: MpcResult) -> dict[Topic, Message]:
     return {
         CONTROL: codec.encode_control(
-            msg.header, result.control, accel_mps2=result.accel_mps2, steer_rad=result.steer_rad
+            msg.header,
+            result.control,
+            accel_mps2=result.accel_mps2,
+            steer_rad=result.steer_rad,
+            fail_safe=result.plan.fail_safe,
         ),
         PLAN: codec.encode_plan(msg.header, result.plan),
     }
@@ -249,6 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         "dgp/v1/alive/mpc/<instance> once warmed up.",
         extra_env=(
             ("ACTUATION", "actuation-map JSON (default models/actuation.json, else actuation_default.json)"),
+            ("MIN_CLEARANCE_M", "smallest admissible gap to predicted occupancy [m] (default 0.3)"),
+            ("W_PROGRESS", "weight of route progress in the choice rule [1/m] (default 0.1)"),
         ),
     )
     parser.add_argument("--actuation", help="actuation-map parameters file (JSON)")
@@ -270,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         settings.instance_id,
         settings.metrics_port,
     )
-    return run_service(build_spec(VehiclePlanners(actuation=actuation)), settings)
+    return run_service(build_spec(VehiclePlanners(settings.planner_config(), actuation=actuation)), settings)
 
 
 if __name__ == "__main__":

@@ -128,6 +128,8 @@ class PerceptionRuntime:
         self.compiled = False
         self.fallback_reason: str | None = None
         self._model_version: str | None = None
+        self.occupancy_head: Any = None
+        """The attached occupancy head (:meth:`attach_occupancy`), or None."""
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         if compile:
@@ -190,6 +192,12 @@ class PerceptionRuntime:
         """Embeddings ``(B, embedding_dim)`` float32 for ``image (B, 3, H, W)`` (uint8 or [0, 1]),
         a camera (see :meth:`PerceptionNet.encode`), ``waypoints_vehicle (B, P, 2)`` [m] and the
         ego and target speeds [m/s] (floats or ``(B,)``)."""
+        return self._embed(image, camera, waypoints_vehicle, speed_mps, target_speed_mps)[0]
+
+    def _embed(
+        self, image: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> tuple[Tensor, Tensor]:
+        """``(embeddings, BEV features)`` of :meth:`embed`."""
         model = self.model
         B = model._check_image(image)
         cams = as_camera_batch(camera, B)
@@ -225,12 +233,17 @@ class PerceptionRuntime:
         """One frame: ``image_rgb (H, W, 3)`` uint8 (as decoded from the wire), one camera,
         ``waypoints_vehicle (P, 2)`` [m], ego and target speed [m/s] -> embedding
         ``(embedding_dim,)`` float32 numpy."""
+        batch, wp = self._one(image_rgb, waypoints_vehicle)
+        return self.embed(batch, camera, wp, speed_mps, target_speed_mps)[0].numpy()
+
+    @staticmethod
+    def _one(image_rgb: np.ndarray | Tensor, waypoints_vehicle: np.ndarray | Tensor) -> tuple[Tensor, Tensor]:
+        """One ``(H, W, 3)`` frame and ``(P, 2)`` waypoints as a batch of one."""
         img = torch.as_tensor(np.asarray(image_rgb))
         if img.ndim != 3 or img.shape[-1] != 3:
             raise ValueError(f"image_rgb must be (H, W, 3), got {tuple(img.shape)}")
-        batch = img.permute(2, 0, 1).unsqueeze(0)
         wp = torch.as_tensor(np.asarray(waypoints_vehicle, dtype=np.float32)).unsqueeze(0)
-        return self.embed(batch, camera, wp, speed_mps, target_speed_mps)[0].numpy()
+        return img.permute(2, 0, 1).unsqueeze(0), wp
 
     def warmup(self, iterations: int = 3, camera: Any = None) -> float:
         """Run ``iterations`` embeddings of a synthetic frame (compiling on the first); returns the
@@ -248,14 +261,47 @@ class PerceptionRuntime:
             self.embed(image, cam, route, 5.0, 9.0)
         return time.perf_counter() - t0
 
+    def attach_occupancy(self, head: Any) -> None:
+        """Also predict occupancy with ``head`` (an :class:`~services.perception.occupancy.OccupancyHead`)
+        from the same BEV features (:meth:`embed_one_with_occupancy`). ``ValueError`` if the head
+        was trained on another perception model's features."""
+        expected = getattr(head, "perception_model_version", "")
+        if expected and expected != self.model_version:
+            raise ValueError(
+                f"occupancy head {head.model_version} reads the features of perception {expected}, "
+                f"not of {self.model_version}: train one for this model (`dgp train occupancy`)"
+            )
+        head.eval()
+        for p in head.parameters():
+            p.requires_grad_(False)
+        self.occupancy_head = head
+
+    def embed_one_with_occupancy(
+        self,
+        image_rgb: np.ndarray,
+        camera: Any,
+        waypoints_vehicle: np.ndarray,
+        speed_mps: float,
+        target_speed_mps: float,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`embed_one` plus the occupancy probabilities ``(C, X, Y)`` float32 of the attached
+        head from the same forward pass (``None`` without a head)."""
+        batch, wp = self._one(image_rgb, waypoints_vehicle)
+        m, bev = self._embed(batch, camera, wp, speed_mps, target_speed_mps)
+        if self.occupancy_head is None:
+            return m[0].numpy(), None
+        with torch.inference_mode():
+            probs = torch.sigmoid(self.occupancy_head(bev))[0].numpy()
+        return m[0].numpy(), probs
+
     # ------------------------------------------------------------------------------ internals
-    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> Tensor:
+    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
         with self._autocast():
             layers = self._front(image)
         bev = self.model.bev_features(layers, cams)
         with self._autocast():
             mean = self._head(bev, route, state)
-        return mean.float()
+        return mean.float(), bev
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
         """bf16 autocast on the bf16 path; while compiled, Inductor weight freezing and in-process

@@ -14,6 +14,14 @@ becomes an ``Error`` on ``ERROR("perception")``; the service keeps serving.
 
 The model comes from ``DGP_PERCEPTION_CHECKPOINT``, else ``models/perception.safetensors`` when
 that file exists, else an **untrained** network (a loud warning; ``model_version`` "untrained").
+
+Occupancy. With an occupancy head (``DGP_PERCEPTION_OCCUPANCY``, else
+``models/occupancy.safetensors`` when it exists and was trained on this perception model's
+features; ``none`` disables it) the same forward pass also predicts the bird's-eye-view
+occupancy of vehicles and pedestrians now and up to 2 s ahead
+(:mod:`services.perception.occupancy`); it travels in ``SceneEmbedding.occupancy`` with the
+observation's ego pose, and goal-flow forwards it to the mpc's clearance check. The embedding
+also carries the observation's ``target_speed_mps``.
 The runtime is warmed up with the default camera before the liveliness token is declared.
 """
 
@@ -29,6 +37,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from google.protobuf.message import Message
 
+from services.core.occupancy import OccupancyGrid
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.loop import ServiceSpec, run_service
@@ -44,6 +53,8 @@ __all__ = [
     "UNTRAINED_VERSION",
     "PerceptionSettings",
     "Perceiver",
+    "Perception",
+    "load_occupancy",
     "load_runtime",
     "build_spec",
     "main",
@@ -54,6 +65,8 @@ SERVICE = "perception"
 
 DEFAULT_CHECKPOINT = Path("models/perception.safetensors")
 """Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (relative to the working dir)."""
+DEFAULT_OCCUPANCY = Path("models/occupancy.safetensors")
+"""Occupancy head used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (relative to the working dir)."""
 
 UNTRAINED_VERSION = "untrained"
 """``model_version`` published when no checkpoint was found."""
@@ -69,9 +82,12 @@ class PerceptionSettings(ServiceSettings):
         precision: ``auto`` (bf16 where the CPU has it natively), ``bf16`` or ``fp32``.
         compile: compile the image front end and BEV encoder with ``torch.compile``.
         threads: torch intra-op threads (1: other services share the CPU).
+        occupancy: occupancy head checkpoint; empty = ``models/occupancy.safetensors`` if present
+            and matching the perception model; ``none`` = no occupancy.
     """
 
     checkpoint: str = ""
+    occupancy: str = ""
     precision: Literal["auto", "bf16", "fp32"] = "auto"
     compile: bool = True
     threads: int = 1
@@ -86,6 +102,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
     path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
     if settings.checkpoint or path.is_file():
         runtime = PerceptionRuntime.from_checkpoint(path, **kwargs)
+        load_occupancy(runtime, settings.occupancy)
         return runtime, runtime.model_version, str(path)
     log.warning(
         "!!! NO PERCEPTION CHECKPOINT (%s absent, %sCHECKPOINT unset): serving an UNTRAINED model; "
@@ -94,6 +111,43 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
         env_prefix(SERVICE),
     )
     return PerceptionRuntime(**kwargs), UNTRAINED_VERSION, UNTRAINED_VERSION
+
+
+def load_occupancy(runtime: PerceptionRuntime, setting: str) -> None:
+    """Attach the occupancy head named by ``setting`` (see :class:`PerceptionSettings`). A named
+    head that is missing or belongs to another perception model raises ``ValueError``; the
+    default one is skipped with a warning in that case."""
+    from services.perception.occupancy import OccupancyHead
+
+    if setting.strip().lower() == "none":
+        log.info("occupancy: disabled (%sOCCUPANCY=none)", env_prefix(SERVICE))
+        return
+    path = Path(setting) if setting else DEFAULT_OCCUPANCY
+    if not path.is_file():
+        if setting:
+            raise ValueError(f"occupancy head {path} does not exist")
+        log.warning(
+            "occupancy: no head at %s: embeddings carry no occupancy (the mpc sees no obstacles)", path
+        )
+        return
+    head = OccupancyHead.load(path)
+    try:
+        runtime.attach_occupancy(head)
+    except ValueError as exc:
+        if setting:
+            raise
+        log.warning("occupancy: %s; serving without occupancy", exc)
+        return
+    log.info("occupancy: head %s from %s", head.model_version, path)
+
+
+@dataclass(frozen=True)
+class Perception:
+    """What perception computes for one observation: the embedding ``m`` and, with an occupancy
+    head, the predicted occupancy grid in the observation's vehicle frame."""
+
+    embedding: np.ndarray
+    occupancy: OccupancyGrid | None = None
 
 
 @dataclass
@@ -108,8 +162,8 @@ class Perceiver:
     runtime: PerceptionRuntime
     model_version: str
 
-    def compute(self, msg: codec.ObservationMessage) -> np.ndarray:
-        """Embedding ``(embedding_dim,)`` float32 of one decoded observation: route waypoints
+    def compute(self, msg: codec.ObservationMessage) -> Perception:
+        """Embedding ``(embedding_dim,)`` float32 (and occupancy) of one decoded observation: route waypoints
         rotated into the ego's vehicle frame, the ego speed and the route's target speed, then
         :meth:`PerceptionRuntime.embed_one`.
 
@@ -135,16 +189,30 @@ class Perceiver:
             )
         local = waypoints_to_vehicle(wp, np.array([ego.x_m, ego.y_m]), ego.yaw_rad).float().numpy()
         image = np.array(msg.image_rgb)  # the decoded RGB8 view is read-only; torch wants writable
-        m = self.runtime.embed_one(image, msg.camera, local, *speeds)
+        m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
         if not np.isfinite(m).all():
             raise ValueError("perception produced a non-finite embedding")
-        return m
+        grid = None
+        if probs is not None:
+            head = self.runtime.occupancy_head
+            grid = OccupancyGrid(spec=head.config.spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
+        return Perception(m, grid)
 
-    def encode(self, msg: codec.ObservationMessage, values: np.ndarray) -> dict[Topic, Message]:
-        """``{EMBEDDING: SceneEmbedding}`` with the observation's route, ego and history."""
+    def encode(self, msg: codec.ObservationMessage, out: Perception) -> dict[Topic, Message]:
+        """``{EMBEDDING: SceneEmbedding}`` with the observation's route, ego, history, target
+        speed and the predicted occupancy."""
+        head = self.runtime.occupancy_head
         return {
             EMBEDDING: codec.encode_embedding(
-                msg.header, values, msg.route, msg.ego, msg.history, model_version=self.model_version
+                msg.header,
+                out.embedding,
+                msg.route,
+                msg.ego,
+                msg.history,
+                model_version=self.model_version,
+                occupancy=out.occupancy,
+                occupancy_version=head.model_version if head is not None else "",
+                target_speed_mps=msg.target_speed_mps,
             )
         }
 
@@ -199,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             ("PRECISION", "auto | bf16 | fp32 (default auto: bf16 where the CPU has it)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("THREADS", "torch threads (default 1)"),
+            ("OCCUPANCY", f"occupancy head (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
     )
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
@@ -207,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
     )
     parser.add_argument("--threads", type=int, help="torch threads")
+    parser.add_argument("--occupancy", help="occupancy head checkpoint (safetensors), or none")
     settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
     if settings is None:
         return 2

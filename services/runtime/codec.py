@@ -37,10 +37,12 @@ from protos.dgp.v1 import (
     goals_pb2,
     header_pb2,
     observation_pb2,
+    occupancy_pb2,
     plan_pb2,
     sensors_pb2,
     state_pb2,
 )
+from services.core.occupancy import OccupancyGrid, OccupancySpec
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime.errors import DecodeError
 from services.runtime.topics import validate_id
@@ -56,6 +58,10 @@ __all__ = [
     "MAX_HISTORY",
     "MAX_EMBEDDING_DIM",
     "MAX_IMAGE_SIDE_PX",
+    "MAX_OCCUPANCY_CHANNELS",
+    "MAX_OCCUPANCY_SIDE",
+    "encode_occupancy",
+    "decode_occupancy",
     "CameraLike",
     "CameraModel",
     "GoalSetMessage",
@@ -107,6 +113,12 @@ MAX_EMBEDDING_DIM = 65_536
 """Largest embedding dimension."""
 MAX_IMAGE_SIDE_PX = 8192
 """Largest image width or height [px]."""
+MAX_OCCUPANCY_CHANNELS = 16
+"""Largest number of time channels of an ``OccupancyGrid``."""
+MAX_OCCUPANCY_SIDE = 512
+"""Largest number of cells along either side of an ``OccupancyGrid``."""
+MAX_OCCUPANCY_EXTENT_M = 500.0
+"""Largest |coordinate| of an ``OccupancyGrid``'s extent [m]."""
 
 M = TypeVar("M", bound=Message)
 
@@ -299,6 +311,7 @@ class GoalSetMessage:
         ego: ego state at the observation.
         model_version: goal model identifier.
         horizon_s: time from the observation to the goals [s].
+        occupancy: predicted occupancy of other road users, forwarded from perception (or None).
     """
 
     header: header_pb2.Header
@@ -307,6 +320,7 @@ class GoalSetMessage:
     ego: EgoState
     model_version: str = ""
     horizon_s: float = 0.0
+    occupancy: OccupancyGrid | None = None
 
 
 def encode_goal_set(
@@ -317,9 +331,14 @@ def encode_goal_set(
     *,
     model_version: str = "",
     horizon_s: float = 0.0,
+    occupancy: OccupancyGrid | occupancy_pb2.OccupancyGrid | None = None,
 ) -> goals_pb2.GoalSet:
-    """Core goals + context -> ``dgp.v1.GoalSet``. Each goal's speed is ``goals.frenet[k, 2]``."""
+    """Core goals + context -> ``dgp.v1.GoalSet``. Each goal's speed is ``goals.frenet[k, 2]``;
+    ``occupancy`` (a core grid, or the message as received, copied without re-encoding) is
+    forwarded to the planner."""
     msg = goals_pb2.GoalSet(model_version=model_version, horizon_s=float(horizon_s))
+    if occupancy is not None:
+        _set_occupancy(msg.occupancy, occupancy)
     msg.header.CopyFrom(header)
     f = np.asarray(goals.frenet, dtype=np.float64).tolist()
     c = np.asarray(goals.cartesian, dtype=np.float64).tolist()
@@ -360,6 +379,7 @@ def decode_goal_set(payload: bytes | goals_pb2.GoalSet) -> GoalSetMessage:
         ego=decode_ego_state(msg.ego, "GoalSet.ego"),
         model_version=msg.model_version,
         horizon_s=horizon,
+        occupancy=decode_occupancy(msg.occupancy, "GoalSet.occupancy") if msg.HasField("occupancy") else None,
     )
 
 
@@ -783,6 +803,9 @@ class EmbeddingMessage:
         route: route of the observation.
         ego: ego state of the observation.
         history: past ego states, oldest first.
+        occupancy: predicted occupancy of other road users (None without an occupancy head).
+        occupancy_msg: the same grid as received (forwarded to the goal set without re-encoding).
+        target_speed_mps: the route's target speed at the observation [m/s] (0 when unknown).
     """
 
     header: header_pb2.Header
@@ -791,6 +814,9 @@ class EmbeddingMessage:
     ego: EgoState
     history: tuple[EgoState, ...] = ()
     model_version: str = ""
+    occupancy: OccupancyGrid | None = None
+    occupancy_msg: occupancy_pb2.OccupancyGrid | None = None
+    target_speed_mps: float = 0.0
 
 
 def encode_embedding(
@@ -801,10 +827,18 @@ def encode_embedding(
     history: Sequence[EgoState] = (),
     *,
     model_version: str = "",
+    occupancy: OccupancyGrid | None = None,
+    occupancy_version: str = "",
+    target_speed_mps: float = 0.0,
 ) -> embedding_pb2.SceneEmbedding:
-    """Embedding vector + context -> ``dgp.v1.SceneEmbedding``."""
+    """Embedding vector + context (and optionally the predicted occupancy, with the version of
+    the model that predicted it) -> ``dgp.v1.SceneEmbedding``."""
     vec = np.asarray(values, dtype=np.float32).reshape(-1)
-    msg = embedding_pb2.SceneEmbedding(dim=vec.shape[0], model_version=model_version)
+    msg = embedding_pb2.SceneEmbedding(
+        dim=vec.shape[0], model_version=model_version, target_speed_mps=float(target_speed_mps)
+    )
+    if occupancy is not None:
+        encode_occupancy(occupancy, msg.occupancy, model_version=occupancy_version)
     msg.header.CopyFrom(header)
     msg.values[:] = vec.tolist()
     encode_route(route, msg.route)
@@ -822,6 +856,7 @@ def decode_embedding(payload: bytes | embedding_pb2.SceneEmbedding) -> Embedding
     dim = _count("SceneEmbedding.values", len(msg.values), 1, MAX_EMBEDDING_DIM)
     if msg.dim != dim:
         raise DecodeError(f"SceneEmbedding.dim: {msg.dim} but {dim} values")
+    has_occupancy = msg.HasField("occupancy")
     return EmbeddingMessage(
         header=header,
         values=_finite_array("SceneEmbedding.values", msg.values, np.float32),
@@ -829,7 +864,79 @@ def decode_embedding(payload: bytes | embedding_pb2.SceneEmbedding) -> Embedding
         ego=decode_ego_state(msg.ego, "SceneEmbedding.ego"),
         history=_decode_history(msg.history, "SceneEmbedding.history"),
         model_version=msg.model_version,
+        occupancy=decode_occupancy(msg.occupancy, "SceneEmbedding.occupancy") if has_occupancy else None,
+        occupancy_msg=msg.occupancy if has_occupancy else None,
+        target_speed_mps=_in_range(
+            "SceneEmbedding.target_speed_mps", msg.target_speed_mps, 0.0, SPEED_LIMIT_MPS
+        ),
     )
+
+
+# --------------------------------------------------------------------------- occupancy
+
+
+def encode_occupancy(
+    grid: OccupancyGrid, out: occupancy_pb2.OccupancyGrid | None = None, *, model_version: str = ""
+) -> occupancy_pb2.OccupancyGrid:
+    """Core :class:`~services.core.occupancy.OccupancyGrid` -> ``dgp.v1.OccupancyGrid``
+    (probabilities quantised to bytes, ``round(255 p)``)."""
+    msg = out if out is not None else occupancy_pb2.OccupancyGrid()
+    spec = grid.spec
+    msg.x_min_m, msg.x_max_m = spec.x_min_m, spec.x_max_m
+    msg.y_min_m, msg.y_max_m = spec.y_min_m, spec.y_max_m
+    msg.resolution_m = spec.resolution_m
+    msg.times_s[:] = [float(t) for t in spec.times_s]
+    msg.probs_u8 = np.clip(np.rint(np.asarray(grid.probs) * 255.0), 0, 255).astype(np.uint8).tobytes()
+    msg.origin_x_m, msg.origin_y_m, msg.origin_yaw_rad = (float(v) for v in grid.pose)
+    msg.model_version = model_version
+    return msg
+
+
+def _set_occupancy(
+    out: occupancy_pb2.OccupancyGrid, grid: OccupancyGrid | occupancy_pb2.OccupancyGrid
+) -> None:
+    if isinstance(grid, occupancy_pb2.OccupancyGrid):
+        out.CopyFrom(grid)
+    else:
+        encode_occupancy(grid, out)
+
+
+def decode_occupancy(
+    payload: bytes | occupancy_pb2.OccupancyGrid, where: str = "OccupancyGrid"
+) -> OccupancyGrid:
+    """``dgp.v1.OccupancyGrid`` -> core grid, validated *before* any array is built: finite
+    extent within ``+-MAX_OCCUPANCY_EXTENT_M``, positive resolution, at most
+    ``MAX_OCCUPANCY_SIDE`` cells a side and ``MAX_OCCUPANCY_CHANNELS`` increasing non-negative
+    times, exactly ``C * nx * ny`` probability bytes, finite pose."""
+    msg = parse(occupancy_pb2.OccupancyGrid, payload)
+    ext = [
+        _in_range(f"{where}.{name}", getattr(msg, name), -MAX_OCCUPANCY_EXTENT_M, MAX_OCCUPANCY_EXTENT_M)
+        for name in ("x_min_m", "x_max_m", "y_min_m", "y_max_m")
+    ]
+    res = _finite(f"{where}.resolution_m", msg.resolution_m)
+    if res <= 0.0:
+        raise DecodeError(f"{where}.resolution_m: {res} must be > 0")
+    for lo, hi, axis in ((ext[0], ext[1], "x"), (ext[2], ext[3], "y")):
+        cells = (hi - lo) / res
+        if not (1 <= round(cells) <= MAX_OCCUPANCY_SIDE and abs(cells - round(cells)) < 1e-6):
+            raise DecodeError(
+                f"{where}: {axis} extent [{lo}, {hi}] must be 1..{MAX_OCCUPANCY_SIDE} whole cells of {res} m"
+            )
+    _count(f"{where}.times_s", len(msg.times_s), 1, MAX_OCCUPANCY_CHANNELS)
+    times = tuple(_finite_array(f"{where}.times_s", msg.times_s).tolist())
+    try:
+        spec = OccupancySpec(ext[0], ext[1], ext[2], ext[3], res, times)
+    except ValueError as exc:
+        raise DecodeError(f"{where}: {exc}") from exc
+    expected = int(np.prod(spec.shape))
+    if len(msg.probs_u8) != expected:
+        raise DecodeError(f"{where}.probs_u8: {len(msg.probs_u8)} bytes, expected {expected} (C x nx x ny)")
+    pose = tuple(
+        _finite(f"{where}.{name}", getattr(msg, name))
+        for name in ("origin_x_m", "origin_y_m", "origin_yaw_rad")
+    )
+    probs = np.frombuffer(msg.probs_u8, dtype=np.uint8).reshape(spec.shape).astype(np.float32) / 255.0
+    return OccupancyGrid(spec=spec, probs=probs, pose=pose)
 
 
 # --------------------------------------------------------------------------- error

@@ -1,12 +1,16 @@
-"""The goal-flow service's sampler: perception-version check (no bus)."""
+"""The goal-flow service's sampler: perception-version check, route proposals, occupancy (no bus)."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
 
+import numpy as np
+import pytest
 import torch
 
+from services.core.occupancy import DEFAULT_SPEC, OccupancyGrid
+from services.core.route_goals import route_goals
 from services.goal_flow.model import GoalFlow, GoalFlowConfig
 from services.goal_flow.service import GoalSampler, warmup_embedding
 from services.runtime import codec
@@ -20,6 +24,7 @@ def test_a_foreign_perception_version_is_answered_with_one_warning(caplog) -> No
         num_goals=4,
         generator=torch.Generator().manual_seed(0),
         perception_model_version="perception-aaaaaaaaaaaa",
+        route_speed_factors=(),
     )
     msg = codec.decode_embedding(warmup_embedding(sampler.context_dim))
     matching = dataclasses.replace(msg, model_version="perception-aaaaaaaaaaaa")
@@ -31,3 +36,68 @@ def test_a_foreign_perception_version_is_answered_with_one_warning(caplog) -> No
             assert sampler.sample_goals(foreign).frenet.shape == (4, 4)
     warnings = [r for r in caplog.records if "perception-bbbbbbbbbbbb" in r.getMessage()]
     assert len(warnings) == 1 and "perception-aaaaaaaaaaaa" in warnings[0].getMessage()
+
+
+def _sampler(factors: tuple[float, ...] = (1.0, 0.5, 0.0)) -> GoalSampler:
+    torch.manual_seed(0)
+    flow = GoalFlow(GoalFlowConfig()).eval()
+    return GoalSampler(
+        flow,
+        "goal-flow-test",
+        num_goals=5,
+        generator=torch.Generator().manual_seed(0),
+        route_speed_factors=factors,
+    )
+
+
+def test_route_proposals_follow_the_samples_with_the_flows_own_density() -> None:
+    sampler = _sampler()
+    msg = codec.decode_embedding(warmup_embedding(sampler.context_dim))
+    assert msg.target_speed_mps == pytest.approx(8.0)
+    goals = sampler.sample_goals(msg)
+    assert goals.frenet.shape == (5 + 3, 4)
+    expected = route_goals(
+        msg.ego,
+        msg.route,
+        msg.target_speed_mps,
+        sampler.horizon_s,
+        lateral_offsets_m=(0.0,),
+        speed_factors=(1.0, 0.5, 0.0),
+    )
+    np.testing.assert_allclose(goals.frenet[5:], expected.frenet, atol=1e-9)
+    context = torch.as_tensor(msg.values).reshape(1, -1).expand(3, -1)
+    with torch.no_grad():
+        lp = sampler.flow.log_prob(torch.as_tensor(expected.frenet, dtype=torch.float32), context)
+    np.testing.assert_allclose(goals.log_prob[5:], lp.double().numpy(), rtol=1e-5, atol=1e-5)
+    # the last proposal stops within the horizon
+    assert goals.frenet[-1, 2] == 0.0
+
+
+def test_no_route_proposals_without_a_target_speed_or_when_disabled() -> None:
+    sampler = _sampler()
+    msg = codec.decode_embedding(warmup_embedding(sampler.context_dim))
+    assert sampler.sample_goals(dataclasses.replace(msg, target_speed_mps=0.0)).frenet.shape == (5, 4)
+    assert _sampler(()).sample_goals(msg).frenet.shape == (5, 4)
+
+
+def test_the_occupancy_grid_is_forwarded_in_the_goal_set() -> None:
+    sampler = _sampler()
+    probs = np.zeros(DEFAULT_SPEC.shape, np.float32)
+    probs[0, 30:34, 38:42] = 1.0
+    grid = OccupancyGrid(DEFAULT_SPEC, probs, (1.0, 2.0, 0.3))
+    raw = codec.decode_embedding(warmup_embedding(sampler.context_dim))
+    emb = codec.encode_embedding(
+        raw.header,
+        raw.values,
+        raw.route,
+        raw.ego,
+        occupancy=grid,
+        occupancy_version="occ-x",
+        target_speed_mps=8.0,
+    )
+    msg = codec.decode_embedding(emb.SerializeToString())
+    out = sampler.encode(msg, sampler.sample_goals(msg))
+    goals = codec.decode_goal_set(next(iter(out.values())).SerializeToString())
+    assert goals.occupancy is not None
+    np.testing.assert_array_equal(goals.occupancy.probs, probs)
+    assert goals.occupancy.pose == (1.0, 2.0, 0.3)

@@ -23,16 +23,17 @@ _sym_db = _symbol_database.Default()
 
 
 from protos.dgp.v1 import header_pb2 as protos_dot_dgp_dot_v1_dot_header__pb2
+from protos.dgp.v1 import occupancy_pb2 as protos_dot_dgp_dot_v1_dot_occupancy__pb2
 from protos.dgp.v1 import state_pb2 as protos_dot_dgp_dot_v1_dot_state__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dprotos/dgp/v1/embedding.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x19protos/dgp/v1/state.proto\"\xc4\x01\n\x0eSceneEmbedding\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12\x0e\n\x06values\x18\x02 \x03(\x02\x12\x0b\n\x03\x64im\x18\x03 \x01(\r\x12\x15\n\rmodel_version\x18\x04 \x01(\t\x12\x1c\n\x05route\x18\x05 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x06 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12!\n\x07history\x18\x07 \x03(\x0b\x32\x10.dgp.v1.EgoStateb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dprotos/dgp/v1/embedding.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x1dprotos/dgp/v1/occupancy.proto\x1a\x19protos/dgp/v1/state.proto\"\x88\x02\n\x0eSceneEmbedding\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12\x0e\n\x06values\x18\x02 \x03(\x02\x12\x0b\n\x03\x64im\x18\x03 \x01(\r\x12\x15\n\rmodel_version\x18\x04 \x01(\t\x12\x1c\n\x05route\x18\x05 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x06 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12!\n\x07history\x18\x07 \x03(\x0b\x32\x10.dgp.v1.EgoState\x12(\n\toccupancy\x18\x08 \x01(\x0b\x32\x15.dgp.v1.OccupancyGrid\x12\x18\n\x10target_speed_mps\x18\t \x01(\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'protos.dgp.v1.embedding_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_SCENEEMBEDDING']._serialized_start=97
-  _globals['_SCENEEMBEDDING']._serialized_end=293
+  _globals['_SCENEEMBEDDING']._serialized_start=128
+  _globals['_SCENEEMBEDDING']._serialized_end=392
 # @@protoc_insertion_point(module_scope)

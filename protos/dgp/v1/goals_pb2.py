@@ -23,18 +23,19 @@ _sym_db = _symbol_database.Default()
 
 
 from protos.dgp.v1 import header_pb2 as protos_dot_dgp_dot_v1_dot_header__pb2
+from protos.dgp.v1 import occupancy_pb2 as protos_dot_dgp_dot_v1_dot_occupancy__pb2
 from protos.dgp.v1 import state_pb2 as protos_dot_dgp_dot_v1_dot_state__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19protos/dgp/v1/goals.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x19protos/dgp/v1/state.proto\"\x82\x01\n\x04Goal\x12\x0b\n\x03s_m\x18\x01 \x01(\x01\x12\x0b\n\x03\x64_m\x18\x02 \x01(\x01\x12\x11\n\tspeed_mps\x18\x03 \x01(\x01\x12\x10\n\x08\x64yaw_rad\x18\x04 \x01(\x01\x12\x0b\n\x03x_m\x18\x05 \x01(\x01\x12\x0b\n\x03y_m\x18\x06 \x01(\x01\x12\x0f\n\x07yaw_rad\x18\x07 \x01(\x01\x12\x10\n\x08log_prob\x18\x08 \x01(\x01\"\xad\x01\n\x07GoalSet\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12\x1b\n\x05goals\x18\x02 \x03(\x0b\x32\x0c.dgp.v1.Goal\x12\x1c\n\x05route\x18\x03 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x04 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12\x15\n\rmodel_version\x18\x05 \x01(\t\x12\x11\n\thorizon_s\x18\x06 \x01(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19protos/dgp/v1/goals.proto\x12\x06\x64gp.v1\x1a\x1aprotos/dgp/v1/header.proto\x1a\x1dprotos/dgp/v1/occupancy.proto\x1a\x19protos/dgp/v1/state.proto\"\x82\x01\n\x04Goal\x12\x0b\n\x03s_m\x18\x01 \x01(\x01\x12\x0b\n\x03\x64_m\x18\x02 \x01(\x01\x12\x11\n\tspeed_mps\x18\x03 \x01(\x01\x12\x10\n\x08\x64yaw_rad\x18\x04 \x01(\x01\x12\x0b\n\x03x_m\x18\x05 \x01(\x01\x12\x0b\n\x03y_m\x18\x06 \x01(\x01\x12\x0f\n\x07yaw_rad\x18\x07 \x01(\x01\x12\x10\n\x08log_prob\x18\x08 \x01(\x01\"\xd7\x01\n\x07GoalSet\x12\x1e\n\x06header\x18\x01 \x01(\x0b\x32\x0e.dgp.v1.Header\x12\x1b\n\x05goals\x18\x02 \x03(\x0b\x32\x0c.dgp.v1.Goal\x12\x1c\n\x05route\x18\x03 \x01(\x0b\x32\r.dgp.v1.Route\x12\x1d\n\x03\x65go\x18\x04 \x01(\x0b\x32\x10.dgp.v1.EgoState\x12\x15\n\rmodel_version\x18\x05 \x01(\t\x12\x11\n\thorizon_s\x18\x06 \x01(\x01\x12(\n\toccupancy\x18\x07 \x01(\x0b\x32\x15.dgp.v1.OccupancyGridb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'protos.dgp.v1.goals_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_GOAL']._serialized_start=93
-  _globals['_GOAL']._serialized_end=223
-  _globals['_GOALSET']._serialized_start=226
-  _globals['_GOALSET']._serialized_end=399
+  _globals['_GOAL']._serialized_start=124
+  _globals['_GOAL']._serialized_end=254
+  _globals['_GOALSET']._serialized_start=257
+  _globals['_GOALSET']._serialized_end=472
 # @@protoc_insertion_point(module_scope)
