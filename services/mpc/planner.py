@@ -76,6 +76,10 @@ class PlannerConfig:
         clearance_fn: optional static obstacle clearance hook (:data:`ClearanceFn`).
         min_clearance_m: candidates whose clearance is below this [m] are inadmissible.
         occupancy_threshold: probability from which an occupancy cell counts as occupied.
+        clearance_extension_s: the clearance check continues each candidate past its horizon
+            for this long at its final speed and heading [s] (only as far as the occupancy grid
+            has time channels): a candidate that ends at speed in front of a crossing car is not
+            safe just because the horizon ends first.
         footprint: the ego's discs for the occupancy clearance.
         fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
@@ -90,6 +94,7 @@ class PlannerConfig:
     clearance_fn: ClearanceFn | None = None
     min_clearance_m: float = 0.3
     occupancy_threshold: float = 0.5
+    clearance_extension_s: float = 1.0
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
     fail_safe_decel_mps2: float = 2.5
     warm_start: bool = True
@@ -99,7 +104,14 @@ class PlannerConfig:
             raise ValueError(f"occupancy_threshold must be in (0, 1], got {self.occupancy_threshold}")
         if not (math.isfinite(self.fail_safe_decel_mps2) and self.fail_safe_decel_mps2 > 0.0):
             raise ValueError(f"fail_safe_decel_mps2 must be positive, got {self.fail_safe_decel_mps2}")
-        for name in ("w_log_prob", "w_cost", "w_route_offset", "w_progress", "min_clearance_m"):
+        for name in (
+            "w_log_prob",
+            "w_cost",
+            "w_route_offset",
+            "w_progress",
+            "min_clearance_m",
+            "clearance_extension_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
@@ -209,7 +221,10 @@ class Planner:
         clearance = np.full(k, np.inf)
         if occupancy is not None:
             clearance = occupancy.clearance(
-                sol.states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
+                self._extended(sol.states),
+                cfg.ilqr.dt_s,
+                threshold=cfg.occupancy_threshold,
+                footprint=cfg.footprint,
             )
         if cfg.clearance_fn is not None:
             static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
@@ -254,6 +269,21 @@ class Planner:
             fail_safe=fail_safe,
             stop_decel_mps2=stop_decel,
         )
+
+    def _extended(self, states: np.ndarray) -> np.ndarray:
+        """``states (K, N + 1, 4)`` continued for ``clearance_extension_s`` at the final speed and
+        heading (straight, constant speed), ``dt`` apart."""
+        cfg = self.config
+        steps = int(round(cfg.clearance_extension_s / cfg.ilqr.dt_s))
+        if steps <= 0:
+            return states
+        last = states[:, -1:, :]
+        t = cfg.ilqr.dt_s * np.arange(1, steps + 1)[None, :]
+        v = np.maximum(last[..., 2], 0.0)
+        ext = np.repeat(last, steps, axis=1).copy()
+        ext[..., 0] += v * t * np.cos(last[..., 3])
+        ext[..., 1] += v * t * np.sin(last[..., 3])
+        return np.concatenate([states, ext], axis=1)
 
     def _stop_decel(self, x0: np.ndarray, occupancy: OccupancyGrid | None) -> float:
         """Deceleration of the fail-safe stop [m/s^2]: the controlled ``fail_safe_decel_mps2``
