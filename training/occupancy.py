@@ -295,6 +295,7 @@ def train(args: Args) -> dict[str, Any]:
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
         start, losses = int(state["step"]), list(state["losses"])
+        rng = np.random.default_rng([args.seed, start])  # fresh batches, not a replay of the first ones
         print(f"resumed from {state_path} at step {start}")
     head.train()
     n = len(cache["labels"])
@@ -307,7 +308,7 @@ def train(args: Args) -> dict[str, Any]:
         loss.backward()
         opt.step()
         sched.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
             state = {

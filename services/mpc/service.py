@@ -235,7 +235,7 @@ def warmup_goal_set(vehicle: str = "warmup", k: int = 8) -> bytes:
 
 def build_spec(planners: VehiclePlanners | None = None) -> ServiceSpec:
     """The mpc :class:`~services.runtime.loop.ServiceSpec` (GOALS -> CONTROL + PLAN, RPC -> PlannerOutput)."""
-    planners = planners or VehiclePlanners()
+    planners = planners if planners is not None else VehiclePlanners()  # an empty one is falsy (__len__)
 
     def warmup() -> None:
         # Compile the solver and load the actuation map, end to end through the codec.
