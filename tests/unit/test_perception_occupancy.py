@@ -1,6 +1,8 @@
-"""Occupancy in perception: the head on the runtime's BEV features (same pass as the embedding),
-its checkpoint keyed to the perception version, the Perceiver's SceneEmbedding occupancy in the
-ego's frame, and ``load_occupancy``'s choices (untrained tiny models, eager fp32)."""
+"""Occupancy in perception: the :class:`OccupancyNet` (its own image network + OFT + BEV head)
+attached to the runtime beside the embedding (same frame and camera), its checkpoint (format
+``dgp.occupancy`` version 2, content-hashed, no perception version), the image-size check on
+attach, the Perceiver's SceneEmbedding occupancy in the ego's frame, and ``load_occupancy``'s
+choices (untrained tiny models, eager fp32)."""
 
 from __future__ import annotations
 
@@ -15,7 +17,13 @@ from clients.sim.scene import CameraInfo
 from services.core.types import EgoState, Route
 from services.perception.inference import PerceptionRuntime
 from services.perception.model import PerceptionConfig, PerceptionNet
-from services.perception.occupancy import OccupancyHead, OccupancyHeadConfig, read_occupancy_info
+from services.perception.occupancy import (
+    CHECKPOINT_FORMAT,
+    OccupancyHeadConfig,
+    OccupancyNet,
+    OccupancyNetConfig,
+    read_occupancy_info,
+)
 from services.perception.oft import CameraBatch
 from services.perception.service import DEFAULT_OCCUPANCY, Perceiver, load_occupancy
 from services.runtime import codec
@@ -58,120 +66,177 @@ def runtime() -> PerceptionRuntime:
     return PerceptionRuntime(PerceptionNet(TINY, load_pretrained=False), precision="fp32", compile=False)
 
 
-def _head(seed: int = 1, **overrides) -> OccupancyHead:
-    torch.manual_seed(seed)
-    cfg = OccupancyHeadConfig(
-        in_channels=TINY.feature_channels,
+def _config(height: int = 64, width: int = 128, **head_overrides) -> OccupancyNetConfig:
+    head = OccupancyHeadConfig(
+        in_channels=8,
         hidden=8,
-        x_min_m=TINY.bev_x_min_m,
-        x_max_m=TINY.bev_x_max_m,
-        y_min_m=TINY.bev_y_min_m,
-        y_max_m=TINY.bev_y_max_m,
-        resolution_m=TINY.bev_resolution_m,
-        **overrides,
+        x_min_m=0.0,
+        x_max_m=16.0,
+        y_min_m=-8.0,
+        y_max_m=8.0,
+        resolution_m=1.0,
+        **head_overrides,
     )
-    head = OccupancyHead(cfg)
+    return OccupancyNetConfig(
+        image_height_px=height,
+        image_width_px=width,
+        channels=(8, 8, 16, 16),
+        layer_channels=8,
+        voxel_layers=2,
+        head=head,
+    )
+
+
+def _net(seed: int = 1, **kwargs) -> OccupancyNet:
+    torch.manual_seed(seed)
+    net = OccupancyNet(_config(**kwargs))
     # non-trivial batch-norm statistics, so that a save/load that lost them would show
     with torch.no_grad():
-        for m in head.modules():
+        for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
                 m.running_mean.uniform_(-0.5, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
-    return head.eval()
+    return net.eval()
 
 
 def _image(seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (64, 128, 3), dtype=np.uint8)
 
 
+def _batch(*seeds: int) -> torch.Tensor:
+    return torch.stack([torch.from_numpy(_image(s)).permute(2, 0, 1) for s in seeds])
+
+
 @pytest.fixture
 def fresh(runtime: PerceptionRuntime):
-    """The shared runtime with no head attached before and after the test."""
-    runtime.occupancy_head = None
+    """The shared runtime with no network attached before and after the test."""
+    runtime.occupancy_net = None
     yield runtime
-    runtime.occupancy_head = None
+    runtime.occupancy_net = None
 
 
-def test_attach_refuses_a_head_of_another_perception_model(fresh: PerceptionRuntime) -> None:
-    head = _head()
-    head.perception_model_version = "perception-0123456789ab"
-    with pytest.raises(ValueError, match="perception-0123456789ab"):
-        fresh.attach_occupancy(head)
-    assert fresh.occupancy_head is None
-    head.perception_model_version = fresh.model_version
-    head.train()
-    fresh.attach_occupancy(head)
-    assert fresh.occupancy_head is head and not head.training
-    assert not any(p.requires_grad for p in head.parameters())
+def test_config_checks_and_dict_round_trip() -> None:
+    cfg = _config(times_s=(0.0, 1.0))
+    assert OccupancyNetConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert cfg.spec == cfg.head.spec and cfg.spec.shape == (2, 16, 16)
+    assert OccupancyNetConfig().spec.shape == (5, 80, 80)  # the default: perception's BEV grid
+    with pytest.raises(ValueError, match="in_channels"):
+        OccupancyNetConfig(layer_channels=16)  # the default head reads 24 channels
+    with pytest.raises(ValueError, match="multiples of 16"):
+        _config(height=72)
 
 
-def test_embed_one_with_occupancy_is_embed_one_plus_the_heads_probabilities(fresh: PerceptionRuntime) -> None:
+def test_attach_refuses_a_network_for_another_image_size(fresh: PerceptionRuntime) -> None:
+    other = _net(height=144, width=256)
+    with pytest.raises(ValueError, match="256x144") as info:
+        fresh.attach_occupancy(other)
+    assert "128x64" in str(info.value)
+    assert fresh.occupancy_net is None
+    net = _net()
+    net.train()
+    fresh.attach_occupancy(net)
+    assert fresh.occupancy_net is net and not net.training
+    assert not any(p.requires_grad for p in net.parameters())
+
+
+def test_embed_one_with_occupancy_is_embed_one_plus_the_networks_probabilities(
+    fresh: PerceptionRuntime,
+) -> None:
     image = _image(3)
     m_plain, none = fresh.embed_one_with_occupancy(image, CAMERA, WAYPOINTS, 5.0, 9.0)
     assert none is None
-    head = _head()
-    fresh.attach_occupancy(head)
+    net = _net()
+    fresh.attach_occupancy(net)
     m, probs = fresh.embed_one_with_occupancy(image, CAMERA, WAYPOINTS, 5.0, 9.0)
     expected_m = fresh.embed_one(image, CAMERA, WAYPOINTS, 5.0, 9.0)
     np.testing.assert_allclose(m, expected_m, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(m_plain, expected_m, rtol=1e-6, atol=1e-6)
     assert m.shape == (TINY.embedding_dim,) and m.dtype == np.float32
-    assert probs.shape == head.config.spec.shape == (5, 16, 16) and probs.dtype == np.float32
+    assert probs.shape == net.config.spec.shape == (5, 16, 16) and probs.dtype == np.float32
     assert probs.min() >= 0.0 and probs.max() <= 1.0 and probs.std() > 0.0
-    # they are the head's sigmoid on the model's own BEV features of this frame
-    model = fresh.model
-    batch = torch.from_numpy(image).permute(2, 0, 1)[None]
+    # they are the sigmoid of the network's logits for this frame and camera
     with torch.inference_mode():
-        bev = model.bev_features(model.front(batch), CameraBatch.from_infos([CAMERA]))
-        expected = torch.sigmoid(head(bev))[0].numpy()
+        expected = torch.sigmoid(net(_batch(3), CameraBatch.from_infos([CAMERA])))[0].numpy()
     np.testing.assert_allclose(probs, expected, atol=1e-5)
     # another image, other probabilities
     _, other = fresh.embed_one_with_occupancy(_image(4), CAMERA, WAYPOINTS, 5.0, 9.0)
     assert np.abs(other - probs).max() > 1e-4
+    # the observation's camera is the one projected: a pitched camera, other probabilities
+    pitched = CameraInfo.from_fov(
+        width_px=128, height_px=64, hfov_deg=90.0, mount_x_m=1.5, mount_z_m=1.4, mount_pitch_rad=0.15
+    )
+    m_pitched, by_pitched = fresh.embed_one_with_occupancy(image, pitched, WAYPOINTS, 5.0, 9.0)
+    with torch.inference_mode():
+        expected = torch.sigmoid(net(_batch(3), CameraBatch.from_infos([pitched])))[0].numpy()
+    np.testing.assert_allclose(by_pitched, expected, atol=1e-5)
+    assert np.abs(by_pitched - probs).max() > 1e-4
+    np.testing.assert_allclose(m_pitched, fresh.embed_one(image, pitched, WAYPOINTS, 5.0, 9.0), atol=1e-6)
 
 
-def test_head_checkpoint_round_trip_keeps_outputs_and_version(tmp_path, runtime: PerceptionRuntime) -> None:
-    head = _head(times_s=(0.0, 1.0, 2.0))
-    features = torch.randn(2, TINY.feature_channels, 16, 16, generator=torch.Generator().manual_seed(5))
+def test_network_takes_uint8_or_unit_float_images_per_camera() -> None:
+    net = _net()
+    images = _batch(5, 6)
+    cams = CameraBatch.from_infos([CAMERA, CAMERA])
     with torch.no_grad():
-        expected = head(features)
+        logits = net(images, cams)
+        torch.testing.assert_close(net(images.float() / 255.0, cams), logits, rtol=1e-5, atol=1e-5)
+        # a batch is its frames one by one
+        torch.testing.assert_close(
+            net(images[1:], CameraBatch.from_infos([CAMERA])), logits[1:], atol=1e-5, rtol=1e-5
+        )
+    assert logits.shape == (2, 5, 16, 16) and logits.dtype == torch.float32
+
+
+def test_checkpoint_round_trip_keeps_outputs_and_version(tmp_path) -> None:
+    net = _net(times_s=(0.0, 1.0, 2.0))
+    images, cams = _batch(5, 6), CameraBatch.from_infos([CAMERA, CAMERA])
+    with torch.no_grad():
+        expected = net(images, cams)
     exact = tmp_path / "occ32.safetensors"
-    version = head.save(exact, runtime.model_version, half=False)
-    assert version.startswith("occupancy-") and head.model_version == version
-    loaded = OccupancyHead.load(exact)
-    assert loaded.model_version == version and loaded.perception_model_version == runtime.model_version
-    assert loaded.config == head.config and loaded.config.times_s == (0.0, 1.0, 2.0) and not loaded.training
+    version = net.save(exact, half=False)
+    assert version.startswith("occupancy-") and net.model_version == version
+    loaded = OccupancyNet.load(exact)
+    assert loaded.model_version == version
+    assert (
+        loaded.config == net.config and loaded.config.spec.times_s == (0.0, 1.0, 2.0) and not loaded.training
+    )
     with torch.no_grad():
-        torch.testing.assert_close(loaded(features), expected, rtol=0, atol=0)
+        torch.testing.assert_close(loaded(images, cams), expected, rtol=0, atol=0)
     # the default float16 file: its own version, outputs within half precision
     half = tmp_path / "occ16.safetensors"
-    version16 = head.save(half, runtime.model_version)
-    assert version16 != version and OccupancyHead.load(half).model_version == version16
+    version16 = net.save(half)
+    assert version16 != version and OccupancyNet.load(half).model_version == version16
     with torch.no_grad():
-        torch.testing.assert_close(OccupancyHead.load(half)(features), expected, rtol=2e-2, atol=2e-2)
+        torch.testing.assert_close(OccupancyNet.load(half)(images, cams), expected, rtol=2e-2, atol=2e-2)
     info = read_occupancy_info(half)
-    assert info["perception_model_version"] == runtime.model_version and info["format"] == "dgp.occupancy"
+    assert info["format"] == CHECKPOINT_FORMAT == "dgp.occupancy" and info["format_version"] == "2"
+    assert info["model_version"] == version16 and "perception_model_version" not in info
+    assert OccupancyNetConfig.from_dict(info["config"]) == net.config
 
 
-def test_a_tampered_or_foreign_head_file_is_refused(tmp_path, runtime: PerceptionRuntime) -> None:
+def test_a_tampered_foreign_or_old_format_file_is_refused(tmp_path, runtime: PerceptionRuntime) -> None:
     from safetensors.torch import load_file, save_file
 
     path = tmp_path / "occ.safetensors"
-    _head().save(path, runtime.model_version)
+    _net().save(path)
     info = read_occupancy_info(path)
     tensors = load_file(str(path))
-    name = "out.bias"
-    tensors[name] = tensors[name] + 1.0
+    name = "head.out.bias"
+    assert name in tensors
+    meta = {k: (json.dumps(v) if k == "config" else v) for k, v in info.items()}
     bad = tmp_path / "tampered.safetensors"
-    save_file(
-        tensors, str(bad), metadata={k: (json.dumps(v) if k == "config" else v) for k, v in info.items()}
-    )
+    save_file({**tensors, name: tensors[name] + 1.0}, str(bad), metadata=meta)
     with pytest.raises(ValueError, match="content hash"):
-        OccupancyHead.load(bad)
+        OccupancyNet.load(bad)
+    # a version-1 file (the head on perception's features) is not read as a network
+    old = tmp_path / "old.safetensors"
+    save_file(tensors, str(old), metadata={**meta, "format_version": "1"})
+    with pytest.raises(ValueError, match="unsupported occupancy checkpoint version '1'"):
+        OccupancyNet.load(old)
     perception = tmp_path / "perception.safetensors"
     runtime.model.save(perception)
     with pytest.raises(ValueError, match="not a occupancy checkpoint"):
-        OccupancyHead.load(perception)
+        OccupancyNet.load(perception)
 
 
 def _observation(ego: EgoState, target: float = 8.5) -> codec.ObservationMessage:
@@ -203,23 +268,28 @@ def test_perceiver_puts_the_occupancy_in_the_ego_frame_into_the_scene_embedding(
     out = perceiver.encode(msg, plain)[EMBEDDING]
     assert not out.HasField("occupancy") and out.target_speed_mps == 8.5
 
-    head = _head()
-    fresh.attach_occupancy(head)
+    net = _net()
+    fresh.attach_occupancy(net)
+    perceiver.warmup()  # the warm-up runs the occupancy path too
     result = perceiver.compute(msg)
     np.testing.assert_allclose(result.embedding, plain.embedding, rtol=1e-6, atol=1e-6)
     grid = result.occupancy
-    assert grid.pose == (ego.x_m, ego.y_m, ego.yaw_rad) and grid.spec == head.config.spec
-    # the same frame with the route already in the vehicle frame gives the same probabilities
+    assert grid.pose == (ego.x_m, ego.y_m, ego.yaw_rad) and grid.spec == net.config.spec
+    # the same frame with the route already in the vehicle frame gives the same probabilities,
+    # and they are the network's on the observation's image and camera
     _, probs = fresh.embed_one_with_occupancy(np.array(msg.image_rgb), msg.camera, WAYPOINTS, 4.0, 8.5)
     np.testing.assert_allclose(grid.probs, probs, atol=1e-5)
+    with torch.inference_mode():
+        expected = torch.sigmoid(net(_batch(7), CameraBatch.from_infos([CAMERA])))[0].numpy()
+    np.testing.assert_allclose(grid.probs, expected, atol=1e-5)
 
     encoded = perceiver.encode(msg, result)
     assert set(encoded) == {EMBEDDING}
     back = codec.decode_embedding(encoded[EMBEDDING].SerializeToString())
     assert back.occupancy is not None and back.occupancy.pose == (ego.x_m, ego.y_m, ego.yaw_rad)
-    assert back.occupancy.spec == head.config.spec
+    assert back.occupancy.spec == net.config.spec
     assert np.abs(back.occupancy.probs - grid.probs).max() <= 0.5 / 255 + 1e-6
-    assert back.occupancy_msg.model_version == head.model_version
+    assert back.occupancy_msg.model_version == net.model_version
     assert back.target_speed_mps == 8.5 and back.model_version == "perception-test"
     assert back.header.sequence == 12 and back.ego == msg.ego
     np.testing.assert_allclose(back.values, result.embedding)
@@ -229,36 +299,38 @@ def test_load_occupancy_none_default_and_explicit(
     tmp_path, monkeypatch, caplog, fresh: PerceptionRuntime
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    # no default head here: nothing attached, no error, a warning
+    # no default network here: nothing attached, no error, a warning
     with caplog.at_level(logging.WARNING, logger="dgp.perception"):
         load_occupancy(fresh, "")
-    assert fresh.occupancy_head is None
-    assert "no head" in caplog.text
+    assert fresh.occupancy_net is None
+    assert "no network" in caplog.text
     with pytest.raises(ValueError, match="does not exist"):
         load_occupancy(fresh, str(tmp_path / "missing.safetensors"))
-    assert fresh.occupancy_head is None
+    assert fresh.occupancy_net is None
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_occupancy(fresh, str(garbage))
+    assert fresh.occupancy_net is None
 
     DEFAULT_OCCUPANCY.parent.mkdir(parents=True)
-    head = _head()
-    version = head.save(DEFAULT_OCCUPANCY, fresh.model_version)
-    load_occupancy(fresh, "none")  # disabled even though a matching default head exists
-    assert fresh.occupancy_head is None
+    net = _net()
+    version = net.save(DEFAULT_OCCUPANCY)
+    load_occupancy(fresh, "none")  # disabled even though a default network exists
+    assert fresh.occupancy_net is None
     load_occupancy(fresh, " None ")
-    assert fresh.occupancy_head is None
-    load_occupancy(fresh, "")  # the default head, matching this perception model
-    assert fresh.occupancy_head is not None and fresh.occupancy_head.model_version == version
-    fresh.occupancy_head = None
+    assert fresh.occupancy_net is None
+    load_occupancy(fresh, "")  # the default network
+    assert isinstance(fresh.occupancy_net, OccupancyNet) and fresh.occupancy_net.model_version == version
+    assert not fresh.occupancy_net.training
+    fresh.occupancy_net = None
     load_occupancy(fresh, str(DEFAULT_OCCUPANCY))
-    assert fresh.occupancy_head.model_version == version
+    assert fresh.occupancy_net.model_version == version
 
-    # a head of another perception model: refused when named, skipped (with a warning) by default
-    fresh.occupancy_head = None
+    # a network for another image size is refused when named
+    fresh.occupancy_net = None
     other = tmp_path / "other.safetensors"
-    head.save(other, "perception-ffffffffffff")
-    with pytest.raises(ValueError, match="perception-ffffffffffff"):
+    _net(height=144, width=256).save(other)
+    with pytest.raises(ValueError, match="256x144"):
         load_occupancy(fresh, str(other))
-    head.save(DEFAULT_OCCUPANCY, "perception-ffffffffffff")
-    caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="dgp.perception"):
-        load_occupancy(fresh, "")
-    assert fresh.occupancy_head is None and "without occupancy" in caplog.text
+    assert fresh.occupancy_net is None

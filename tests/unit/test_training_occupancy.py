@@ -1,6 +1,7 @@
 """``dgp train occupancy``: labels of a frame from the actors of later steps in the frame's
-vehicle frame, and a tiny end-to-end run (collected episodes with images, an untrained tiny
-perception checkpoint) that writes a loadable head and its metrics, then resumes."""
+vehicle frame, the in-memory frame cache, that the :class:`OccupancyNet` learns on a few
+rendered frames, and a tiny end-to-end run (collected episodes with images) that writes a
+loadable network and its metrics, then resumes."""
 
 from __future__ import annotations
 
@@ -95,6 +96,7 @@ TINY_PERCEPTION = dict(
     decoder_height_px=16,
     decoder_width_px=32,
     decoder_channels=16,
+    precision="fp32",
 )
 
 
@@ -113,76 +115,150 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def perception_ckpt(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
-    from services.perception.model import PerceptionConfig, PerceptionNet
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("occ-perception") / "perception.safetensors"
-    version = PerceptionNet(PerceptionConfig(**TINY_PERCEPTION), load_pretrained=False).save(path)
-    return path, version
-
-
 @pytest.fixture
-def _restore_threads():
+def _one_thread():
     previous = torch.get_num_threads()
+    torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
 
 
-@pytest.mark.usefixtures("_restore_threads")
-def test_tiny_training_writes_a_loadable_head_and_metrics_and_resumes(
-    dataset: Path, perception_ckpt: tuple[Path, str], tmp_path: Path, monkeypatch, capsys
+def _all_frames(root: Path, stride: int) -> list[tuple[str, int]]:
+    names = [e["name"] for e in read_manifest(root)["episodes"]]
+    return to._frame_plan(str(root), names, stride, 10**9)
+
+
+@pytest.mark.usefixtures("_one_thread")
+def test_build_cache_holds_the_planned_frames_cameras_and_labels(dataset: Path) -> None:
+    from services.perception.occupancy import OccupancyNetConfig
+
+    spec = OccupancyNetConfig().spec
+    plan = _all_frames(dataset, 7)  # frames 0, 7, 14, 21, 28 of both episodes
+    assert len(plan) == 10
+    cache = to.build_cache(str(dataset), plan, spec)
+    assert cache["images"].shape == (10, 3, 144, 256) and cache["images"].dtype == torch.uint8
+    assert cache["labels"].shape == (10, *spec.shape) and cache["labels"].dtype == torch.uint8
+    assert cache["valid"].shape == (10, 5) and cache["valid"].dtype == torch.bool
+    cameras = {e["name"]: e["camera"] for e in read_manifest(dataset)["episodes"]}
+    for i, (name, t) in enumerate(plan):
+        ep = load_episode(dataset, name)
+        np.testing.assert_array_equal(cache["images"][i].permute(1, 2, 0).numpy(), ep["images"][t])
+        assert cache["cameras"][i] == cameras[name]
+        labels, valid = to.frame_labels(ep["actors"], ep["ego_states"], t, spec, 0.05)
+        np.testing.assert_array_equal(cache["labels"][i].numpy(), labels.astype(np.uint8))
+        np.testing.assert_array_equal(cache["valid"][i].numpy(), valid)
+    assert cache["labels"][:, 0].sum() > 0  # there is something to learn
+
+
+@pytest.mark.usefixtures("_one_thread")
+def test_the_network_learns_occupancy_on_a_few_rendered_frames(dataset: Path) -> None:
+    """30 AdamW steps on 30 frames of two short episodes: the training loss falls and occupied
+    cells of the present score above free ones (about 10 s on one core)."""
+    from services.perception.occupancy import OccupancyNet, OccupancyNetConfig
+
+    torch.manual_seed(0)
+    net = OccupancyNet(OccupancyNetConfig())
+    spec = net.config.spec
+    plan = _all_frames(dataset, 2)
+    cache = to.build_cache(str(dataset), plan, spec)
+    every = torch.arange(len(plan))
+    occupied = cache["labels"][:, 0].bool()
+    assert len(plan) == 30 and occupied.any()
+
+    def measure() -> tuple[float, float]:
+        """(masked loss over every frame, mean logit on occupied minus free cells at t = 0)."""
+        net.eval()
+        with torch.no_grad():
+            loss = to._loss(net, cache, every, 4.0).item()
+            logits = net(cache["images"], to._camera_batch(cache, every))[:, 0]
+        net.train()
+        return loss, (logits[occupied].mean() - logits[~occupied].mean()).item()
+
+    loss_before, gap_before = measure()
+    opt = torch.optim.AdamW(net.parameters(), lr=3e-3, weight_decay=1e-4)
+    rng = np.random.default_rng(0)
+    losses = []
+    net.train()
+    for _ in range(30):
+        loss = to._loss(net, cache, torch.from_numpy(rng.integers(0, len(plan), 6)), 4.0)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), losses
+    loss_after, gap_after = measure()
+    assert loss_after < 0.5 * loss_before, (loss_before, loss_after)
+    assert gap_after > gap_before + 0.5 and gap_after > 0.5, (gap_before, gap_after)
+
+
+@pytest.mark.usefixtures("_one_thread")
+def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
+    dataset: Path, tmp_path: Path, monkeypatch, capsys
 ) -> None:
     from services.perception.inference import PerceptionRuntime
-    from services.perception.occupancy import OccupancyHead
+    from services.perception.model import PerceptionConfig, PerceptionNet
+    from services.perception.occupancy import OccupancyNet, OccupancyNetConfig
 
-    ckpt, perception_version = perception_ckpt
     out = tmp_path / "occ.safetensors"
-    argv = ["--data", str(dataset), "--perception", str(ckpt), "--out", str(out), "--steps", "4"]
+    argv = ["--data", str(dataset), "--out", str(out), "--steps", "4"]
     argv += ["--batch-size", "4", "--stride", "3", "--max-frames", "6", "--eval-stride", "10"]
-    argv += ["--checkpoint-every", "2", "--threads", "1", "--hidden", "8", "--warmup-steps", "1"]
+    argv += ["--checkpoint-every", "2", "--threads", "1", "--warmup-steps", "1"]
     assert to.main(argv) == 0
 
-    head = OccupancyHead.load(out)
-    assert head.perception_model_version == perception_version
-    assert head.config.in_channels == 24 and head.config.spec.shape == (5, 16, 16)
-    runtime = PerceptionRuntime.from_checkpoint(ckpt, precision="fp32", compile=False)
-    runtime.attach_occupancy(head)  # keyed to this very perception model
+    net = OccupancyNet.load(out)
+    assert net.config == OccupancyNetConfig() and net.config.spec.shape == (5, 80, 80)
+    # it serves beside a perception model of the data set's image size, on its frames and camera
+    torch.manual_seed(0)
+    runtime = PerceptionRuntime(
+        PerceptionNet(PerceptionConfig(**TINY_PERCEPTION), load_pretrained=False),
+        precision="fp32",
+        compile=False,
+    )
+    runtime.attach_occupancy(net)
+    entry = read_manifest(dataset)["episodes"][0]
+    frame = load_episode(dataset, entry["name"])["images"][5]
+    waypoints = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
+    _, probs = runtime.embed_one_with_occupancy(frame, entry["camera"], waypoints, 5.0, 8.0)
+    assert probs.shape == (5, 80, 80) and np.isfinite(probs).all()
 
     metrics = json.loads((tmp_path / "occ.metrics.json").read_text())
-    assert metrics["model_version"] == head.model_version
-    assert metrics["perception_model_version"] == perception_version
+    assert metrics["model_version"] == net.model_version and "perception_model_version" not in metrics
     assert metrics["steps"] == 4 and metrics["train_frames"] == 6
     assert metrics["train_episodes"] == 1 and metrics["held_out_episodes"] == 1
     assert metrics["frames"] == 3  # held-out frames 0, 10, 20 of a 30-step episode
+    assert metrics["train_metrics"]["frames"] == 6
     for key in ("iou", "recall", "precision"):
         assert len(metrics[key]) == 5 and all(0.0 <= v <= 1.0 for v in metrics[key]), key
     assert set(metrics["recall_by_range_t0"]) == {"0-10 m", "10-20 m", "20-40 m"}
     assert all(0.0 <= v <= 1.0 for v in metrics["recall_by_range_t0"].values())
     assert np.isfinite(metrics["loss_first_50"]) and np.isfinite(metrics["loss_last_50"])
-    assert json.loads((tmp_path / "occ.args.json").read_text())["steps"] == 4
+    args = json.loads((tmp_path / "occ.args.json").read_text())
+    assert args["steps"] == 4 and "perception" not in args
 
-    # the cached labels are frame_labels of the planned frames; the 1.5 s and 2 s channels of a
+    # the training frames: the planned ones, with frame_labels; the 1.5 s and 2 s channels of a
     # 1.5 s episode lie past its end for every frame
-    cache = torch.load(tmp_path / "occ.occupancy-cache.pt", weights_only=True)
-    assert cache["features"].shape == (6, 24, 8, 8) and cache["features"].dtype == torch.float16
-    assert cache["labels"].shape == (6, 5, 16, 16) and cache["labels"].dtype == torch.uint8
-    assert not cache["valid"][:, 3:].any() and cache["valid"][:, 0].all()
-    train_names, _ = split_episodes(read_manifest(dataset))
+    train_names, held_out = split_episodes(read_manifest(dataset))
     plan = to._frame_plan(str(dataset), train_names, 3, 6)
     assert len(plan) == 6
-    for i, (name, t) in enumerate(plan):
-        ep = load_episode(dataset, name, images=False)
-        labels, valid = to.frame_labels(ep["actors"], ep["ego_states"], t, head.config.spec, 0.05)
-        np.testing.assert_array_equal(cache["labels"][i].numpy(), labels.astype(np.uint8))
-        np.testing.assert_array_equal(cache["valid"][i].numpy(), valid)
+    cache = to.build_cache(str(dataset), plan, net.config.spec)
+    assert not cache["valid"][:, 3:].any() and cache["valid"][:, 0].all()
+    # evaluate: the held-out metrics are those of the written file; ``limit`` takes the first frames;
+    # the network's mode is kept
+    eval_cache = to.build_cache(
+        str(dataset), to._frame_plan(str(dataset), held_out, 10, 10**9), net.config.spec
+    )
+    again = to.evaluate(net, eval_cache, net.config.spec)
+    for key in ("frames", "iou", "recall", "precision", "recall_by_range_t0"):
+        assert again[key] == metrics[key], key
+    net.train()
+    assert to.evaluate(net, cache, net.config.spec, limit=2)["frames"] == 2 and net.training
 
     state = torch.load(tmp_path / "occ.train.pt", weights_only=True)
-    assert state["step"] == 4 and len(state["losses"]) == 4
+    assert state["step"] == 4 and len(state["losses"]) == 4 and set(state["net"]) == set(net.state_dict())
     first_losses = list(state["losses"])
 
-    # resume to 6 steps: two more optimiser steps from the saved state, the cached features reused
+    # resume to 6 steps: two more optimiser steps from the saved state
     calls = []
     original = to._loss
 
@@ -196,16 +272,16 @@ def test_tiny_training_writes_a_loadable_head_and_metrics_and_resumes(
     resume_argv[resume_argv.index("--steps") + 1] = "6"
     assert to.main(resume_argv) == 0
     printed = capsys.readouterr().out
-    assert "resumed from" in printed and "at step 4" in printed and "using cached features" in printed
+    assert "resumed from" in printed and "at step 4" in printed
     assert len(calls) == 2
     state = torch.load(tmp_path / "occ.train.pt", weights_only=True)
     assert state["step"] == 6 and len(state["losses"]) == 6 and state["losses"][:4] == first_losses
     metrics = json.loads((tmp_path / "occ.metrics.json").read_text())
-    assert metrics["steps"] == 6 and OccupancyHead.load(out).model_version == metrics["model_version"]
-    assert metrics["model_version"] != head.model_version
+    assert metrics["steps"] == 6 and OccupancyNet.load(out).model_version == metrics["model_version"]
+    assert metrics["model_version"] != net.model_version
 
 
-def test_rejects_a_data_set_without_actors(tmp_path: Path, perception_ckpt: tuple[Path, str], capsys) -> None:
+def test_rejects_a_data_set_without_actors(tmp_path: Path, capsys) -> None:
     root = tmp_path / "old"
     arrays, meta = collect_episode("town01", 0, images=True, max_steps=6)
     del arrays["actors"]
@@ -224,19 +300,13 @@ def test_rejects_a_data_set_without_actors(tmp_path: Path, perception_ckpt: tupl
     previous = torch.get_num_threads()
     try:
         rc = to.main(
-            [
-                "--data",
-                str(root),
-                "--perception",
-                str(perception_ckpt[0]),
-                "--out",
-                str(tmp_path / "o.safetensors"),
-                "--steps",
-                "1",
-                "--threads",
-                "1",
-            ]
+            ["--data", str(root), "--out", str(tmp_path / "o.safetensors"), "--steps", "1", "--threads", "1"]
         )
     finally:
         torch.set_num_threads(previous)
     assert rc == 2 and "no 'actors' array" in capsys.readouterr().out
+
+
+def test_the_perception_argument_is_gone() -> None:
+    with pytest.raises(SystemExit):
+        to.parse_args(["--perception", "models/perception.safetensors"])
