@@ -1,4 +1,4 @@
-"""``dgp train occupancy``: the BEV occupancy head on the frozen perception features.
+"""``dgp train occupancy``: the camera occupancy network (:class:`~services.perception.occupancy.OccupancyNet`).
 
 Data: ``dgp collect`` episodes with the ``actors`` array (ground-truth boxes of the vehicles
 and pedestrians near the ego, :meth:`clients.sim.env.SimEnv.actor_boxes`). For a frame ``t`` the
@@ -6,24 +6,20 @@ label of channel ``c`` rasterises the boxes of step ``t + times_s[c] / dt`` in t
 of ``t`` (:func:`services.core.occupancy.rasterize_boxes`); channels past the episode's end are
 masked out. The same episode split as perception (``split_episodes``, seed 0).
 
-Training: the perception checkpoint is frozen, so its BEV features of a frame never change.
-They are computed once (front end + OFT, ``torch.no_grad``) for every ``--stride``-th frame of
-the training episodes (at most ``--max-frames``, drawn evenly over the episodes), pooled to
-1 m cells (:meth:`~services.perception.occupancy.OccupancyHead.pool`) and cached in memory as
-float16 with their labels (``<out stem>.occupancy-cache.pt``, reused by a rerun with the same
-perception version and frame choice). The head is then fitted on minibatches of cached frames
-by binary cross-entropy with ``pos_weight`` (occupied cells are a few percent of the grid),
-AdamW with warm-up and cosine decay (:mod:`training.schedule`). Checkpoints every
-``--checkpoint-every`` steps; ``--resume`` continues from ``<out stem>.train.pt``.
+Training: every ``--stride``-th frame of the training episodes (at most ``--max-frames``, drawn
+evenly over the episodes) is loaded once with its camera and labels into memory (uint8), then
+the network is fitted on random minibatches by binary cross-entropy with ``pos_weight``
+(occupied cells are a few percent of the grid), AdamW with warm-up and cosine decay
+(:mod:`training.schedule`). Checkpoints every ``--checkpoint-every`` steps; ``--resume``
+continues from ``<out stem>.train.pt``.
 
 Evaluation on held-out episodes (every ``--eval-stride``-th frame): per channel IoU, precision and
 recall of the cells at ``p >= 0.5``, and the recall by forward range (0-10, 10-20, 20-40 m), written
-to ``<out stem>.metrics.json``.
+to ``<out stem>.metrics.json`` (the written float16 file is what is evaluated).
 
 Example::
 
-    dgp train occupancy --data data/town01 --perception models/perception.safetensors \\
-        --out models/occupancy.safetensors --steps 1500
+    dgp train occupancy --data data/town01 --out models/occupancy.safetensors --steps 1500
 """
 
 from __future__ import annotations
@@ -50,17 +46,15 @@ class Args:
     """Arguments of ``dgp train occupancy`` (saved as ``<out stem>.args.json``)."""
 
     data: str = "data/town01"
-    perception: str = "models/perception.safetensors"
     out: str = "models/occupancy.safetensors"
-    steps: int = 3000
-    batch_size: int = 64
+    steps: int = 1500
+    batch_size: int = 16
     lr: float = 3e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 50
     pos_weight: float = 4.0
-    hidden: int = 32
-    stride: int = 10
-    max_frames: int = 6000
+    stride: int = 8
+    max_frames: int = 8000
     eval_stride: int = 20
     eval_episodes: int = 24
     checkpoint_every: int = 250
@@ -128,48 +122,52 @@ def _frame_plan(root: str, names: list[str], stride: int, max_frames: int) -> li
     return plan
 
 
-def build_cache(perception: Any, root: str, plan: list[tuple[str, int]], spec: Any, batch: int = 32) -> dict:
-    """Pooled float16 BEV features, uint8 labels and validity of the frames of ``plan``."""
+def build_cache(root: str, plan: list[tuple[str, int]], spec: Any) -> dict:
+    """Images ``(N, 3, H, W)`` uint8, per-frame camera dicts, uint8 labels and validity of ``plan``."""
     import torch
     from tqdm import tqdm
 
     from clients.harness.dataset import load_episode
-    from services.perception.occupancy import OccupancyHead
-    from services.perception.oft import CameraBatch
 
     cameras, dts = _cameras(root)
-    feats, labels, valid = [], [], []
+    images, cams, labels, valid = [], [], [], []
     by_episode: dict[str, list[int]] = {}
     for name, t in plan:
         by_episode.setdefault(name, []).append(t)
-    bar = tqdm(total=len(plan), unit="frame", desc="features", dynamic_ncols=True)
+    bar = tqdm(total=len(plan), unit="frame", desc="frames", dynamic_ncols=True)
     for name, ts in by_episode.items():
         ep = load_episode(root, name)
         if "actors" not in ep:
             raise ValueError(
                 f"episode {name} has no 'actors' array: recollect the data set with this version of `dgp collect`"
             )
-        for i in range(0, len(ts), batch):
-            chunk = ts[i : i + batch]
-            image = torch.from_numpy(ep["images"][chunk]).permute(0, 3, 1, 2).contiguous()
-            cams = CameraBatch.from_infos([cameras[name]] * len(chunk))
-            with torch.no_grad():
-                bev = perception.bev_features(perception.front(image), cams)
-                feats.append(OccupancyHead.pool(bev).half())
-            for t in chunk:
-                lab, ok = frame_labels(ep["actors"], ep["ego_states"], t, spec, dts[name])
-                labels.append(torch.from_numpy(lab.astype(np.uint8)))
-                valid.append(torch.from_numpy(ok))
-            bar.update(len(chunk))
+        images.append(torch.from_numpy(ep["images"][ts]).permute(0, 3, 1, 2).contiguous())
+        for t in ts:
+            lab, ok = frame_labels(ep["actors"], ep["ego_states"], t, spec, dts[name])
+            labels.append(torch.from_numpy(lab.astype(np.uint8)))
+            valid.append(torch.from_numpy(ok))
+            cams.append(cameras[name])
+        bar.update(len(ts))
     bar.close()
-    return {"features": torch.cat(feats), "labels": torch.stack(labels), "valid": torch.stack(valid)}
+    return {
+        "images": torch.cat(images),
+        "cameras": cams,
+        "labels": torch.stack(labels),
+        "valid": torch.stack(valid),
+    }
 
 
-def _loss(head: Any, cache: dict, index: Any, pos_weight: float) -> Any:
+def _camera_batch(cache: dict, index: Any) -> Any:
+    from services.perception.oft import CameraBatch
+
+    return CameraBatch.from_infos([cache["cameras"][int(i)] for i in index])
+
+
+def _loss(net: Any, cache: dict, index: Any, pos_weight: float) -> Any:
     import torch
     import torch.nn.functional as F
 
-    logits = head.decode(cache["features"][index])
+    logits = net(cache["images"][index], _camera_batch(cache, index))
     labels = cache["labels"][index].float()
     mask = cache["valid"][index][:, :, None, None].float().expand_as(logits)
     per_cell = F.binary_cross_entropy_with_logits(
@@ -178,22 +176,24 @@ def _loss(head: Any, cache: dict, index: Any, pos_weight: float) -> Any:
     return (per_cell * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def evaluate(head: Any, cache: dict, spec: Any) -> dict[str, Any]:
+def evaluate(net: Any, cache: dict, spec: Any, limit: int | None = None) -> dict[str, Any]:
     """IoU / precision / recall per channel at ``p >= 0.5`` and recall by forward range
-    (channel 0, the present) over the cached held-out frames."""
+    (channel 0, the present) over the cached frames (the first ``limit``)."""
     import torch
 
     c = len(spec.times_s)
     tp, fp, fn = np.zeros(c), np.zeros(c), np.zeros(c)
     x_centres, _ = spec.cell_centres()
     range_hits, range_total = np.zeros(len(RANGES_M)), np.zeros(len(RANGES_M))
-    n = len(cache["labels"])
-    head.eval()
-    for i in range(0, n, 64):
+    n = len(cache["labels"]) if limit is None else min(limit, len(cache["labels"]))
+    was_training = net.training
+    net.eval()
+    for i in range(0, n, 32):
+        index = torch.arange(i, min(i + 32, n))
         with torch.no_grad():
-            pred = (torch.sigmoid(head.decode(cache["features"][i : i + 64])) >= 0.5).numpy()
-        lab = cache["labels"][i : i + 64].numpy() >= 1
-        val = cache["valid"][i : i + 64].numpy()
+            pred = (torch.sigmoid(net(cache["images"][index], _camera_batch(cache, index))) >= 0.5).numpy()
+        lab = cache["labels"][index].numpy() >= 1
+        val = cache["valid"][index].numpy()
         for ch in range(c):
             v = val[:, ch]
             p, y = pred[v, ch], lab[v, ch]
@@ -205,7 +205,7 @@ def evaluate(head: Any, cache: dict, spec: Any) -> dict[str, Any]:
             y = lab[:, 0, rows]
             range_hits[r] += np.sum(pred[:, 0, rows] & y)
             range_total[r] += np.sum(y)
-    head.train()
+    net.train(was_training)
     return {
         "frames": n,
         "times_s": list(spec.times_s),
@@ -220,29 +220,13 @@ def evaluate(head: Any, cache: dict, spec: Any) -> dict[str, Any]:
     }
 
 
-def _cached(path: Path, key: dict, make: Any) -> dict:
-    import torch
-
-    if path.exists():
-        data = torch.load(path, weights_only=True)
-        if data.get("key") == json.dumps(key, sort_keys=True):
-            print(f"using cached features {path}")
-            return data
-    data = make() | {"key": json.dumps(key, sort_keys=True)}
-    tmp = path.with_suffix(".tmp")
-    torch.save(data, tmp)
-    tmp.replace(path)
-    return data
-
-
 def train(args: Args) -> dict[str, Any]:
-    """Fit the head; write the checkpoint, args and metrics; returns the metrics."""
+    """Fit the network; write the checkpoint, args and metrics; returns the metrics."""
     import torch
     from tqdm import tqdm
 
     from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.model import PerceptionNet
-    from services.perception.occupancy import OccupancyHead, OccupancyHeadConfig
+    from services.perception.occupancy import OccupancyNet, OccupancyNetConfig
     from services.runtime.checkpoints import atomic_write_bytes
     from training.schedule import warmup_cosine_lr
 
@@ -253,57 +237,34 @@ def train(args: Args) -> dict[str, Any]:
     stem = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path = Path(f"{stem}.train.pt")
-    perception = PerceptionNet.load(args.perception).eval()
-    for p in perception.parameters():
-        p.requires_grad_(False)
-    cfg = perception.config
-    head_cfg = OccupancyHeadConfig(
-        in_channels=cfg.feature_channels,
-        hidden=args.hidden,
-        x_min_m=cfg.bev_x_min_m,
-        x_max_m=cfg.bev_x_max_m,
-        y_min_m=cfg.bev_y_min_m,
-        y_max_m=cfg.bev_y_max_m,
-        resolution_m=cfg.bev_resolution_m,
-    )
-    spec = head_cfg.spec
+    net = OccupancyNet(OccupancyNetConfig())
+    spec = net.config.spec
     train_names, held_out = split_episodes(read_manifest(args.data))
     held_out = held_out[: args.eval_episodes]
     t0 = time.perf_counter()
-    plan = _frame_plan(args.data, train_names, args.stride, args.max_frames)
-    key = {"perception": perception.model_version, "plan": plan, "times_s": list(spec.times_s)}
-    cache = _cached(
-        Path(f"{stem}.occupancy-cache.pt"), key, lambda: build_cache(perception, args.data, plan, spec)
-    )
-    eval_plan = _frame_plan(args.data, held_out, args.eval_stride, 10**9)
-    eval_key = {"perception": perception.model_version, "plan": eval_plan, "times_s": list(spec.times_s)}
-    eval_cache = _cached(
-        Path(f"{stem}.occupancy-eval-cache.pt"),
-        eval_key,
-        lambda: build_cache(perception, args.data, eval_plan, spec),
-    )
+    cache = build_cache(args.data, _frame_plan(args.data, train_names, args.stride, args.max_frames), spec)
+    eval_cache = build_cache(args.data, _frame_plan(args.data, held_out, args.eval_stride, 10**9), spec)
     cache_s = time.perf_counter() - t0
-    head = OccupancyHead(head_cfg)
-    opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: warmup_cosine_lr(1.0, k, args.steps, args.warmup_steps)
     )
     start, losses = 0, []
     if args.resume and state_path.exists():
         state = torch.load(state_path, weights_only=True)
-        head.load_state_dict(state["head"])
+        net.load_state_dict(state["net"])
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
         start, losses = int(state["step"]), list(state["losses"])
         rng = np.random.default_rng([args.seed, start])  # fresh batches, not a replay of the first ones
         print(f"resumed from {state_path} at step {start}")
-    head.train()
+    net.train()
     n = len(cache["labels"])
     t1 = time.perf_counter()
     bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
     for step in bar:
         index = torch.from_numpy(rng.integers(0, n, args.batch_size))
-        loss = _loss(head, cache, index, args.pos_weight)
+        loss = _loss(net, cache, index, args.pos_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -312,7 +273,7 @@ def train(args: Args) -> dict[str, Any]:
         bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
             state = {
-                "head": head.state_dict(),
+                "net": net.state_dict(),
                 "opt": opt.state_dict(),
                 "sched": sched.state_dict(),
                 "step": step + 1,
@@ -322,12 +283,11 @@ def train(args: Args) -> dict[str, Any]:
             torch.save(state, tmp)
             tmp.replace(state_path)
     train_s = time.perf_counter() - t1
-    version = head.save(out, perception.model_version)
-    loaded = OccupancyHead.load(out)  # the metrics are those of the written (float16) file
+    version = net.save(out)
+    loaded = OccupancyNet.load(out)  # the metrics are those of the written (float16) file
     metrics = evaluate(loaded, eval_cache, spec)
     metrics |= {
         "model_version": version,
-        "perception_model_version": perception.model_version,
         "steps": args.steps,
         "train_frames": n,
         "train_episodes": len(train_names),
@@ -336,9 +296,7 @@ def train(args: Args) -> dict[str, Any]:
         "train_seconds_this_run": round(train_s, 1),
         "loss_first_50": round(float(np.mean(losses[:50])), 5) if losses else None,
         "loss_last_50": round(float(np.mean(losses[-50:])), 5) if losses else None,
-        "train_metrics": evaluate(
-            loaded, {k: v[: min(n, 1000)] for k, v in cache.items() if k != "key"}, spec
-        ),
+        "train_metrics": evaluate(loaded, cache, spec, limit=1000),
     }
     atomic_write_bytes(Path(f"{stem}.metrics.json"), json.dumps(metrics, indent=2).encode())
     atomic_write_bytes(Path(f"{stem}.args.json"), json.dumps(asdict(args), indent=2).encode())

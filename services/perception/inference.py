@@ -128,8 +128,8 @@ class PerceptionRuntime:
         self.compiled = False
         self.fallback_reason: str | None = None
         self._model_version: str | None = None
-        self.occupancy_head: Any = None
-        """The attached occupancy head (:meth:`attach_occupancy`), or None."""
+        self.occupancy_net: Any = None
+        """The attached occupancy network (:meth:`attach_occupancy`), or None."""
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         if compile:
@@ -192,12 +192,6 @@ class PerceptionRuntime:
         """Embeddings ``(B, embedding_dim)`` float32 for ``image (B, 3, H, W)`` (uint8 or [0, 1]),
         a camera (see :meth:`PerceptionNet.encode`), ``waypoints_vehicle (B, P, 2)`` [m] and the
         ego and target speeds [m/s] (floats or ``(B,)``)."""
-        return self._embed(image, camera, waypoints_vehicle, speed_mps, target_speed_mps)[0]
-
-    def _embed(
-        self, image: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
-    ) -> tuple[Tensor, Tensor]:
-        """``(embeddings, BEV features)`` of :meth:`embed`."""
         model = self.model
         B = model._check_image(image)
         cams = as_camera_batch(camera, B)
@@ -261,20 +255,20 @@ class PerceptionRuntime:
             self.embed(image, cam, route, 5.0, 9.0)
         return time.perf_counter() - t0
 
-    def attach_occupancy(self, head: Any) -> None:
-        """Also predict occupancy with ``head`` (an :class:`~services.perception.occupancy.OccupancyHead`)
-        from the same BEV features (:meth:`embed_one_with_occupancy`). ``ValueError`` if the head
-        was trained on another perception model's features."""
-        expected = getattr(head, "perception_model_version", "")
-        if expected and expected != self.model_version:
+    def attach_occupancy(self, net: Any) -> None:
+        """Also predict occupancy with ``net`` (an :class:`~services.perception.occupancy.OccupancyNet`,
+        its own small image network) in :meth:`embed_one_with_occupancy`. ``ValueError`` if it
+        expects another image size than this model."""
+        cfg, occ = self.config, net.config
+        if (occ.image_height_px, occ.image_width_px) != (cfg.image_height_px, cfg.image_width_px):
             raise ValueError(
-                f"occupancy head {head.model_version} reads the features of perception {expected}, "
-                f"not of {self.model_version}: train one for this model (`dgp train occupancy`)"
+                f"occupancy network {net.model_version} takes {occ.image_width_px}x{occ.image_height_px} images, "
+                f"perception {cfg.image_width_px}x{cfg.image_height_px}"
             )
-        head.eval()
-        for p in head.parameters():
+        net.eval()
+        for p in net.parameters():
             p.requires_grad_(False)
-        self.occupancy_head = head
+        self.occupancy_net = net
 
     def embed_one_with_occupancy(
         self,
@@ -285,23 +279,23 @@ class PerceptionRuntime:
         target_speed_mps: float,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`embed_one` plus the occupancy probabilities ``(C, X, Y)`` float32 of the attached
-        head from the same forward pass (``None`` without a head)."""
+        network for the same frame and camera (``None`` without one)."""
         batch, wp = self._one(image_rgb, waypoints_vehicle)
-        m, bev = self._embed(batch, camera, wp, speed_mps, target_speed_mps)
-        if self.occupancy_head is None:
-            return m[0].numpy(), None
+        m = self.embed(batch, camera, wp, speed_mps, target_speed_mps)[0].numpy()
+        if self.occupancy_net is None:
+            return m, None
         with torch.inference_mode():
-            probs = torch.sigmoid(self.occupancy_head(bev))[0].numpy()
-        return m[0].numpy(), probs
+            probs = torch.sigmoid(self.occupancy_net(batch, as_camera_batch(camera, 1)))[0].numpy()
+        return m, probs
 
     # ------------------------------------------------------------------------------ internals
-    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
+    def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> Tensor:
         with self._autocast():
             layers = self._front(image)
         bev = self.model.bev_features(layers, cams)
         with self._autocast():
             mean = self._head(bev, route, state)
-        return mean.float(), bev
+        return mean.float()
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
         """bf16 autocast on the bf16 path; while compiled, Inductor weight freezing and in-process

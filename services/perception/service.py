@@ -15,11 +15,11 @@ becomes an ``Error`` on ``ERROR("perception")``; the service keeps serving.
 The model comes from ``DGP_PERCEPTION_CHECKPOINT``, else ``models/perception.safetensors`` when
 that file exists, else an **untrained** network (a loud warning; ``model_version`` "untrained").
 
-Occupancy. With an occupancy head (``DGP_PERCEPTION_OCCUPANCY``, else
-``models/occupancy.safetensors`` when it exists and was trained on this perception model's
-features; ``none`` disables it) the same forward pass also predicts the bird's-eye-view
-occupancy of vehicles and pedestrians now and up to 2 s ahead
-(:mod:`services.perception.occupancy`); it travels in ``SceneEmbedding.occupancy`` with the
+Occupancy. With an occupancy network (``DGP_PERCEPTION_OCCUPANCY``, else
+``models/occupancy.safetensors`` when it exists; ``none`` disables it) the service also predicts,
+from the same frame and camera, the bird's-eye-view occupancy of vehicles and pedestrians now
+and up to 2 s ahead (:mod:`services.perception.occupancy`: a small image network of its own
+with an orthographic feature transform); it travels in ``SceneEmbedding.occupancy`` with the
 observation's ego pose, and goal-flow forwards it to the mpc's clearance check. The embedding
 also carries the observation's ``target_speed_mps``.
 The runtime is warmed up with the default camera before the liveliness token is declared.
@@ -66,7 +66,7 @@ SERVICE = "perception"
 DEFAULT_CHECKPOINT = Path("models/perception.safetensors")
 """Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (relative to the working dir)."""
 DEFAULT_OCCUPANCY = Path("models/occupancy.safetensors")
-"""Occupancy head used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (relative to the working dir)."""
+"""Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (relative to the working dir)."""
 
 UNTRAINED_VERSION = "untrained"
 """``model_version`` published when no checkpoint was found."""
@@ -82,8 +82,8 @@ class PerceptionSettings(ServiceSettings):
         precision: ``auto`` (bf16 where the CPU has it natively), ``bf16`` or ``fp32``.
         compile: compile the image front end and BEV encoder with ``torch.compile``.
         threads: torch intra-op threads (1: other services share the CPU).
-        occupancy: occupancy head checkpoint; empty = ``models/occupancy.safetensors`` if present
-            and matching the perception model; ``none`` = no occupancy.
+        occupancy: occupancy network checkpoint; empty = ``models/occupancy.safetensors`` if
+            present; ``none`` = no occupancy.
     """
 
     checkpoint: str = ""
@@ -114,10 +114,10 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
 
 
 def load_occupancy(runtime: PerceptionRuntime, setting: str) -> None:
-    """Attach the occupancy head named by ``setting`` (see :class:`PerceptionSettings`). A named
-    head that is missing or belongs to another perception model raises ``ValueError``; the
-    default one is skipped with a warning in that case."""
-    from services.perception.occupancy import OccupancyHead
+    """Attach the occupancy network named by ``setting`` (see :class:`PerceptionSettings`). A
+    named file that is missing or unreadable raises ``ValueError``; a missing default is skipped
+    with a warning (the mpc then sees no obstacles)."""
+    from services.perception.occupancy import OccupancyNet
 
     if setting.strip().lower() == "none":
         log.info("occupancy: disabled (%sOCCUPANCY=none)", env_prefix(SERVICE))
@@ -125,20 +125,14 @@ def load_occupancy(runtime: PerceptionRuntime, setting: str) -> None:
     path = Path(setting) if setting else DEFAULT_OCCUPANCY
     if not path.is_file():
         if setting:
-            raise ValueError(f"occupancy head {path} does not exist")
+            raise ValueError(f"occupancy network {path} does not exist")
         log.warning(
-            "occupancy: no head at %s: embeddings carry no occupancy (the mpc sees no obstacles)", path
+            "occupancy: no network at %s: embeddings carry no occupancy (the mpc sees no obstacles)", path
         )
         return
-    head = OccupancyHead.load(path)
-    try:
-        runtime.attach_occupancy(head)
-    except ValueError as exc:
-        if setting:
-            raise
-        log.warning("occupancy: %s; serving without occupancy", exc)
-        return
-    log.info("occupancy: head %s from %s", head.model_version, path)
+    net = OccupancyNet.load(path)
+    runtime.attach_occupancy(net)
+    log.info("occupancy: network %s from %s", net.model_version, path)
 
 
 @dataclass(frozen=True)
@@ -194,14 +188,14 @@ class Perceiver:
             raise ValueError("perception produced a non-finite embedding")
         grid = None
         if probs is not None:
-            head = self.runtime.occupancy_head
-            grid = OccupancyGrid(spec=head.config.spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
+            net = self.runtime.occupancy_net
+            grid = OccupancyGrid(spec=net.config.spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
         return Perception(m, grid)
 
     def encode(self, msg: codec.ObservationMessage, out: Perception) -> dict[Topic, Message]:
         """``{EMBEDDING: SceneEmbedding}`` with the observation's route, ego, history, target
         speed and the predicted occupancy."""
-        head = self.runtime.occupancy_head
+        net = self.runtime.occupancy_net
         return {
             EMBEDDING: codec.encode_embedding(
                 msg.header,
@@ -211,7 +205,7 @@ class Perceiver:
                 msg.history,
                 model_version=self.model_version,
                 occupancy=out.occupancy,
-                occupancy_version=head.model_version if head is not None else "",
+                occupancy_version=net.model_version if net is not None else "",
                 target_speed_mps=msg.target_speed_mps,
             )
         }
@@ -227,7 +221,7 @@ class Perceiver:
         )
         route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
         for _ in range(2):
-            self.runtime.embed_one(frame, self.runtime.default_camera(), route, 5.0, 9.0)
+            self.runtime.embed_one_with_occupancy(frame, self.runtime.default_camera(), route, 5.0, 9.0)
         info = self.runtime.describe()
         log.info(
             "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",
@@ -267,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             ("PRECISION", "auto | bf16 | fp32 (default auto: bf16 where the CPU has it)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("THREADS", "torch threads (default 1)"),
-            ("OCCUPANCY", f"occupancy head (default {DEFAULT_OCCUPANCY} if present; none = off)"),
+            ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
     )
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
@@ -276,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
     )
     parser.add_argument("--threads", type=int, help="torch threads")
-    parser.add_argument("--occupancy", help="occupancy head checkpoint (safetensors), or none")
+    parser.add_argument("--occupancy", help="occupancy network checkpoint (safetensors), or none")
     settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
     if settings is None:
         return 2
