@@ -9,13 +9,14 @@ command                                runs ``main(argv)`` of
 =====================================  ====================================
 ``dgp serve router``                   ``services.runtime.router``
 ``dgp serve <perception|goal-flow|``   ``services.<name>.service``
-``mpc|gateway>``
+``mpc|cil|gateway>``
 ``dgp up``                             ``services.runtime.supervisor``
 ``dgp bench <name>``                   ``bench.<name>``
 ``dgp eval``                           ``clients.harness.eval``
 ``dgp collect``                        ``clients.harness.collect``
 ``dgp train <perception|perception-``  ``training.<name>``
-``decoder|goal-flow|actuation>``
+``decoder|occupancy|goal-flow|``
+``actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
 =====================================  ====================================
 """
@@ -31,9 +32,9 @@ from collections.abc import Sequence
 
 __all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "main"]
 
-SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "gateway")
+SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "cil", "gateway")
 """What ``dgp serve`` can run."""
-TRAIN_TARGETS = ("perception", "perception-decoder", "occupancy", "goal-flow", "actuation")
+TRAIN_TARGETS = ("perception", "perception-decoder", "occupancy", "goal-flow", "actuation", "cil")
 """What ``dgp train`` can train."""
 
 _PASS_THROUGH = {

@@ -15,6 +15,7 @@ Examples::
     dgp eval --suite carnovel-lite --agent expert --seeds 3 --out results/expert
     dgp eval --suite hills --agent route-mpc --seeds 1            # starts a local stack
     dgp eval --suite busy_town --agent route-mpc --router tcp/127.0.0.1:7447
+    dgp eval --suite hills --agent cil --seeds 1                  # perception + cil services
     dgp eval --report-only --out results/expert                  # report.md, no episodes run
 """
 
@@ -44,6 +45,7 @@ CARNOVEL_LITE = ("abnormal_turns", "busy_town", "hills", "roundabouts")
 AGENTS = {
     "expert": "privileged autopilot, in process (the upper bound)",
     "route-mpc": "goals from the route ahead at the target speed, planned by the mpc service over zenoh (no perception)",
+    "cil": "conditional-imitation baseline over zenoh: observation -> perception -> cil (command regressed from the embedding) -> control",
     "dgp": "the full pipeline over zenoh: observation -> perception -> goal-flow -> mpc -> control",
 }
 

@@ -20,7 +20,11 @@ from clients.harness.agents import Agent, ExpertAgent
 
 __all__ = ["make_agent", "LocalStack", "REMOTE_AGENT_SERVICES"]
 
-REMOTE_AGENT_SERVICES = {"route-mpc": ("mpc",), "dgp": ("perception", "goal-flow", "mpc")}
+REMOTE_AGENT_SERVICES = {
+    "route-mpc": ("mpc",),
+    "cil": ("perception", "cil"),
+    "dgp": ("perception", "goal-flow", "mpc"),
+}
 """Services each remote agent needs alive."""
 
 
@@ -112,7 +116,7 @@ def make_agent(
         raise ValueError(f"unknown agent {name!r}; known: expert, {', '.join(REMOTE_AGENT_SERVICES)}")
     import zenoh
 
-    from clients.harness.remote import PipelineAgent, RouteMpcAgent
+    from clients.harness.remote import CilAgent, PipelineAgent, RouteMpcAgent
     from services.runtime.bus import zenoh_config
 
     needed = REMOTE_AGENT_SERVICES[name]
@@ -124,7 +128,7 @@ def make_agent(
         session = zenoh.open(zenoh_config(mode="client", connect=[router], connect_timeout_s=start_timeout_s))
         stack.callback(session.close)
         _wait_services(session, needed, start_timeout_s, local)
-        cls = RouteMpcAgent if name == "route-mpc" else PipelineAgent
+        cls = {"route-mpc": RouteMpcAgent, "cil": CilAgent, "dgp": PipelineAgent}[name]
         agent = cls(session, vehicle_id=vehicle_id, deadline_ms=deadline_ms)
         stack.callback(agent.close)
         yield agent

@@ -26,7 +26,7 @@ from services.core.route_goals import route_goals
 from services.core.types import EgoState, GoalSet
 from services.runtime import codec, topics
 
-__all__ = ["RemoteAgent", "PipelineAgent", "RouteMpcAgent", "route_goals"]
+__all__ = ["RemoteAgent", "PipelineAgent", "CilAgent", "RouteMpcAgent", "route_goals"]
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +190,14 @@ class PipelineAgent(RemoteAgent):
             last_control=obs.last_control,
         )
         return topics.OBS, msg.SerializeToString()
+
+
+class CilAgent(PipelineAgent):
+    """The conditional-imitation baseline: the same observations on ``OBS``; perception and the
+    cil service (a head regressing the command from the embedding) answer with a control. No
+    goals or plan are published, so nothing is drawn beyond the camera."""
+
+    name = "cil"
 
 
 class RouteMpcAgent(RemoteAgent):

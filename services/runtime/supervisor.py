@@ -1,11 +1,13 @@
 """``dgp up``: the local stack as supervised processes.
 
 Starts a zenoh router (``dgp serve router``; skipped with ``--router ENDPOINT``, which connects
-the services to an existing one), then every service whose module exists (perception,
+the services to an existing one), then every default service whose module exists (perception,
 goal-flow, mpc, gateway; or the ``--services`` list), each as ``python -m clients.cli serve
 <name>`` with ``DGP_<NAME>_ZENOH_CONNECT`` pointing at the router: the same commands compose
-runs. A child that exits is restarted after a back-off (1 s doubling to 30 s, reset once it has
-run for 30 s) unless ``--no-restart``. Liveliness tokens are watched and printed, so the status
+runs. The opt-in services (``cil``, the conditional-imitation baseline) start only when named
+in ``--services``: cil publishes controls for the vehicle, as the mpc does. A child that exits
+is restarted after a back-off (1 s doubling to 30 s, reset once it has run for 30 s) unless
+``--no-restart``. Liveliness tokens are watched and printed, so the status
 lines say when each service is *ready*, not just started. SIGINT/SIGTERM stop the services
 (SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
 """
@@ -27,12 +29,23 @@ from dataclasses import dataclass, field
 
 from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, env_prefix
 
-__all__ = ["ALL_SERVICES", "available_services", "Child", "Supervisor", "main"]
+__all__ = [
+    "ALL_SERVICES",
+    "OPT_IN_SERVICES",
+    "available_services",
+    "default_services",
+    "Child",
+    "Supervisor",
+    "main",
+]
 
 log = logging.getLogger("dgp.up")
 
-ALL_SERVICES = ("perception", "goal-flow", "mpc", "gateway")
+ALL_SERVICES = ("perception", "goal-flow", "mpc", "cil", "gateway")
 """Services in start order (consumers of a stream after its producers do not matter: all latest-only)."""
+OPT_IN_SERVICES = ("cil",)
+"""Services ``dgp up`` starts only when named in ``--services``: ``cil`` publishes ``CONTROL`` for
+the vehicle like ``mpc`` does, and two services must not both drive one vehicle."""
 
 BACKOFF_INITIAL_S = 1.0
 BACKOFF_MAX_S = 30.0
@@ -49,6 +62,12 @@ def available_services() -> list[str]:
         except ModuleNotFoundError:
             continue
     return found
+
+
+def default_services() -> list[str]:
+    """What ``dgp up`` starts without ``--services``: :func:`available_services` less
+    :data:`OPT_IN_SERVICES`."""
+    return [name for name in available_services() if name not in OPT_IN_SERVICES]
 
 
 def _tcp_address(endpoint: str) -> tuple[str, int] | None:
@@ -273,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--services",
         default=None,
-        help=f"comma-separated services to run (default: those that exist of {', '.join(ALL_SERVICES)})",
+        help=(
+            "comma-separated services to run (default: those that exist of "
+            f"{', '.join(s for s in ALL_SERVICES if s not in OPT_IN_SERVICES)}; "
+            f"{', '.join(OPT_IN_SERVICES)} only when named here)"
+        ),
     )
     parser.add_argument(
         "--router",
@@ -299,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
 
     existing = available_services()
     if args.services is None:
-        services = existing
+        services = default_services()
     else:
         services = [s.strip() for s in args.services.split(",") if s.strip()]
         unknown = [s for s in services if s not in ALL_SERVICES]

@@ -68,7 +68,7 @@ __all__ = [
 PREFIX = "dgp/v1"
 """Root of every key expression: project and schema major version."""
 
-SERVICES = ("perception", "goal-flow", "mpc", "gateway")
+SERVICES = ("perception", "goal-flow", "mpc", "cil", "gateway")
 """Names of the services (their ``ERROR``/``RPC``/``ALIVE`` keys use these)."""
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")

@@ -48,3 +48,20 @@ def test_the_shipped_actuation_maps_load_and_round_trip(name: str):
     for accel_mps2, steer_rad in ((-2.0, 0.1), (0.5, -0.2), (1.5, 0.0)):
         control = amap.to_normalised(accel_mps2, steer_rad, 5.0)
         assert amap.to_physical(control, 5.0) == pytest.approx((accel_mps2, steer_rad), abs=1e-6)
+
+
+def test_the_shipped_cil_head_was_trained_on_the_shipped_perception():
+    from services.cil.model import CilHead, read_checkpoint_info
+    from services.perception.model import read_checkpoint_info as perception_info
+
+    path = MODELS / "cil.safetensors"
+    head = CilHead.load(path)  # verifies the content hash
+    info = read_checkpoint_info(path)
+    metrics = json.loads((MODELS / "cil.metrics.json").read_text())
+    perception = perception_info(MODELS / "perception.safetensors")["model_version"]
+    assert info["perception_model_version"] == perception == metrics["perception_model_version"]
+    assert head.model_version == metrics["model_version"]
+    assert head.model_version in (MODELS / "README.md").read_text()
+    assert head.config.embedding_dim == 256
+    # the model card's claim: held-out steering well below repeating the previous command
+    assert metrics["held_out"]["steer_mae"] < metrics["held_out"]["steer_mae_repeat"]
