@@ -19,7 +19,7 @@ to ``<out stem>.metrics.json`` (the written float16 file is what is evaluated).
 
 Example::
 
-    dgp train occupancy --data data/town01 --out models/occupancy.safetensors --steps 1500
+    dgp train occupancy --data data/town01 --out models/occupancy.safetensors
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ class Args:
 
     data: str = "data/town01"
     out: str = "models/occupancy.safetensors"
-    steps: int = 1500
-    batch_size: int = 16
+    steps: int = 3000
+    batch_size: int = 24
     lr: float = 3e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 50
@@ -58,9 +58,30 @@ class Args:
     eval_stride: int = 20
     eval_episodes: int = 24
     checkpoint_every: int = 250
-    threads: int = 2
+    threads: int = 1
     seed: int = 0
     resume: bool = False
+
+
+HELP = {
+    "data": "data set folder written by `dgp collect` (episodes with `actors`)",
+    "out": "checkpoint to write (float16 safetensors); args and metrics JSON go beside it",
+    "steps": "optimiser steps",
+    "batch_size": "frames per minibatch",
+    "lr": "peak AdamW learning rate (after warm-up, cosine decay to 0)",
+    "weight_decay": "AdamW weight decay",
+    "warmup_steps": "linear warm-up steps",
+    "pos_weight": "BCE weight of occupied cells (they are a few percent of the grid)",
+    "stride": "use every N-th frame of the training episodes",
+    "max_frames": "at most this many training frames held in memory (uint8)",
+    "eval_stride": "evaluate every N-th frame of the held-out episodes",
+    "eval_episodes": "held-out episodes evaluated",
+    "checkpoint_every": "write a resumable checkpoint every N steps",
+    "threads": "torch threads (1 is fastest when anything else runs on a 2-core machine)",
+    "seed": "random seed of the minibatch draw and the initialisation",
+    "resume": "continue from <out stem>.train.pt",
+}
+"""``--help`` text of each argument."""
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -73,9 +94,9 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     for name, value in asdict(defaults).items():
         flag = "--" + name.replace("_", "-")
         if isinstance(value, bool):
-            p.add_argument(flag, action="store_true", help=f"{name.replace('_', ' ')}")
+            p.add_argument(flag, action="store_true", help=HELP[name])
         else:
-            p.add_argument(flag, type=type(value), default=value, help=f"{name.replace('_', ' ')}")
+            p.add_argument(flag, type=type(value), default=value, help=HELP[name])
     ns = p.parse_args(argv)
     args = Args(**vars(ns))
     if args.steps < 1 or args.batch_size < 1:
