@@ -34,6 +34,14 @@ log = logging.getLogger(__name__)
 class RemoteAgent:
     """Common machinery: sequence numbers, the control subscription, the deadline.
 
+    Warm-up. Before its first episode the agent sends ``warmup_steps`` requests built from that
+    episode's first observation under the episode id ``warmup`` and waits up to
+    ``warmup_timeout_s`` for each answer (nothing is applied or recorded). The services' own
+    warm-up runs on a synthetic frame; the first real camera, route and vehicle still cost extra
+    (a new camera's feature-transform plan, the vehicle's planner) and would otherwise show as
+    deadline misses in the first steps of the first episode. The mpc resets the vehicle's
+    planner when the real episode id arrives.
+
     Args:
         session: an open zenoh session (client of the router the services use).
         vehicle_id: the vehicle's id on the bus.
@@ -42,8 +50,12 @@ class RemoteAgent:
 
     name = "remote"
     needs_camera = False
+    warmup_steps = 5
+    warmup_timeout_s = 30.0
+    WARMUP_EPISODE_ID = "warmup"
 
     def __init__(self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0) -> None:
+        self._warmed_up = False
         self.session = session
         self.vehicle_id = topics.validate_id(vehicle_id, "vehicle id")
         self.deadline_s = deadline_ms / 1000.0
@@ -86,12 +98,34 @@ class RemoteAgent:
 
     # ------------------------------------------------------------------ agent protocol
     def reset(self, env, context: EpisodeContext) -> None:
+        if not self._warmed_up and self.warmup_steps > 0:
+            self._warm_up(env.observe())
+        self._warmed_up = True
         with self._lock:
             self._context = context
             self._episode_id = context.episode_id
             self._sequence = 0
             self._control = None
             self._plan = None
+
+    def _warm_up(self, obs) -> None:
+        """Exchange ``warmup_steps`` requests for ``obs`` (class docstring); logs their latencies."""
+        saved_deadline = self.deadline_s
+        with self._lock:
+            self._episode_id = self.WARMUP_EPISODE_ID
+            self._sequence = 0
+        self.deadline_s = self.warmup_timeout_s
+        latencies = []
+        try:
+            for _ in range(self.warmup_steps):
+                step = self.act(obs)
+                latencies.append(step.latency_ms)
+                if step.fail_safe:  # no answer within warmup_timeout_s: the stack is not there
+                    log.warning("%s warm-up: no control within %.0f s", self.name, self.warmup_timeout_s)
+                    break
+        finally:
+            self.deadline_s = saved_deadline
+        log.info("%s warm-up: %s ms", self.name, ", ".join(f"{ms:.0f}" for ms in latencies))
 
     def _header(self, obs) -> object:
         self._sequence += 1

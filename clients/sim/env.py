@@ -180,6 +180,10 @@ class SimEnv:
         self._last_control: NormalisedControl | None = None
         return self._obs()
 
+    def observe(self) -> Obs:
+        """The current observation once more (the camera rendered again); changes nothing."""
+        return self._obs()
+
     def step(self, control: NormalisedControl) -> tuple[Obs, StepInfo]:
         """Apply one command for 0.05 s."""
         w = self._world()

@@ -175,6 +175,9 @@ class Plan:
         fail_safe: no candidate was admissible: the planner answers a controlled stop instead
             of the chosen candidate's first action (``chosen`` is then only the one drawn).
         stop_decel_mps2: deceleration of that stop [m/s^2] (0 when not a fail-safe plan).
+        stop_steer_rad: the stop's first steering angle, along the route [rad].
+        creeping: chosen by route progress: the ego had been stopped long enough to creep off
+            (:mod:`services.mpc.planner`).
     """
 
     states: np.ndarray
@@ -192,6 +195,8 @@ class Plan:
     clearance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     fail_safe: bool = False
     stop_decel_mps2: float = 0.0
+    stop_steer_rad: float = 0.0
+    creeping: bool = False
 
     @property
     def chosen_trajectory(self) -> Trajectory:

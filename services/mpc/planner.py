@@ -4,8 +4,10 @@
 from the ego state, measures every candidate's lateral offset from the route (closest-point
 Frenet projection of all ``K * (N + 1)`` states on the route's cubic spline), and chooses.
 
-Choice rule. A candidate is *admissible* when ``max_k |d_k| <= road_half_width_m`` along its
-states and its clearance is at least ``min_clearance_m``: the clearance against the predicted
+Choice rule. A candidate is *admissible* when ``max_k |d_k| <= max(road_half_width_m, |d_0|)``
+along its states (it stays on the road, or, when the ego is already off it, gets no further off:
+a car that left the road may still plan its way back) and its clearance is at least
+``min_clearance_m``: the clearance against the predicted
 occupancy grid the goal set carries (:meth:`services.core.occupancy.OccupancyGrid.clearance`:
 the smallest gap between the ego's footprint discs and an occupied cell of the channel nearest
 in time, over the horizon), and against an optional static clearance hook. Among the
@@ -17,9 +19,22 @@ admissible candidates the planner picks the maximiser of::
 metres, ``s_N`` the arc length along the route of the candidate's final state [m]: with
 obstacles in view the goal model alone does not say how far is safe, and among the safe
 candidates the one that gets on with the route is preferred). If no candidate is admissible
-the plan is a **fail-safe**: ``Planner.act`` answers a controlled stop (``fail_safe_decel_mps2``,
-wheels straight) instead of a candidate's first action, and ``chosen`` is only the least-bad
-candidate to draw (largest clearance, then smallest ``max |d|``).
+the plan is a **fail-safe**: ``Planner.act`` answers a controlled stop (``fail_safe_decel_mps2``)
+instead of a candidate's first action, and ``chosen`` is only the least-bad candidate to draw
+(largest clearance, then smallest ``max |d|``). The stop follows the route: each step steers by
+pure pursuit towards the route point ``max(stop_lookahead_min_m, stop_lookahead_s * v)`` ahead of
+the ego's projection, ``delta = atan(2 L y_l / D^2)`` (a straight-wheeled stop from speed in a
+bend leaves the road, and then nothing is admissible again).
+
+Creeping out of a stop. Imitation with speed inputs learns "stay stopped once stopped" (the
+inertia problem of behaviour cloning): the goal model's samples collapse onto "stop" although
+the road ahead is free. Once the ego has been below ``stopped_speed_mps`` for ``creep_after_s``
+the planner *creeps*: among the admissible candidates it picks the one with the most route
+progress ``s_N - s_0`` (the score breaks ties) until the ego is faster than
+``creep_release_speed_mps``. Admissibility, i.e. the predicted occupancy, still decides what is
+safe, and with nothing admissible the plan is the fail-safe stop as always.
+``creep_after_s = 0`` turns this off. Time comes from :meth:`Planner.plan`'s ``time_s`` (the
+observation's simulation time), else one ``ilqr.dt_s`` per call.
 
 Warm start. The planner keeps the chosen control sequence of its last plan (one planner per
 vehicle). The next ``plan`` shifts it by one step (drops ``u_0``, repeats the last control)
@@ -82,6 +97,11 @@ class PlannerConfig:
             safe just because the horizon ends first.
         footprint: the ego's discs for the occupancy clearance.
         fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
+        stop_lookahead_min_m, stop_lookahead_s: pure-pursuit lookahead of the fail-safe stop,
+            ``max(min, s * speed)`` [m], [s].
+        stopped_speed_mps: below this speed the ego counts as stopped [m/s].
+        creep_after_s: stopped this long, the planner creeps (module docstring) [s]; 0: never.
+        creep_release_speed_mps: creeping ends above this speed [m/s].
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
     """
 
@@ -97,6 +117,11 @@ class PlannerConfig:
     clearance_extension_s: float = 1.0
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
     fail_safe_decel_mps2: float = 2.5
+    stop_lookahead_min_m: float = 4.0
+    stop_lookahead_s: float = 1.0
+    stopped_speed_mps: float = 0.3
+    creep_after_s: float = 2.0
+    creep_release_speed_mps: float = 2.0
     warm_start: bool = True
 
     def __post_init__(self) -> None:
@@ -111,6 +136,11 @@ class PlannerConfig:
             "w_progress",
             "min_clearance_m",
             "clearance_extension_s",
+            "stop_lookahead_min_m",
+            "stop_lookahead_s",
+            "stopped_speed_mps",
+            "creep_after_s",
+            "creep_release_speed_mps",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -157,6 +187,9 @@ class Planner:
         self._previous_controls: np.ndarray | None = None
         self._path: CubicSplinePath | None = None
         self._path_waypoints: np.ndarray | None = None
+        self._stopped_s = 0.0
+        self._creeping = False
+        self._last_time_s: float | None = None
 
     @property
     def actuation(self) -> ActuationMap:
@@ -169,13 +202,36 @@ class Planner:
         """Compile (or load from cache) the iLQR and spline kernels with one tiny plan; keeps no state."""
         route = Route(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
         goals = GoalSet(frenet=np.zeros((1, 4)), cartesian=[[5.0, 0.0, 2.0, 0.0]], log_prob=[0.0])
-        previous = self._previous_controls
+        saved = (self._previous_controls, self._stopped_s, self._creeping, self._last_time_s)
         self.plan(EgoState(0.0, 0.0, 2.0, 0.0), route, goals)
-        self._previous_controls = previous
+        self._previous_controls, self._stopped_s, self._creeping, self._last_time_s = saved
 
     def reset(self) -> None:
-        """Forget the warm start (e.g. at a new episode)."""
+        """Forget the warm start and the stop timer (e.g. at a new episode)."""
         self._previous_controls = None
+        self._stopped_s = 0.0
+        self._creeping = False
+        self._last_time_s = None
+
+    def _update_creep(self, speed_mps: float, time_s: float | None) -> bool:
+        """Advance the stop timer by the time since the last plan; True while creeping."""
+        cfg = self.config
+        if time_s is None or self._last_time_s is None or time_s < self._last_time_s:
+            elapsed = cfg.ilqr.dt_s
+        else:
+            elapsed = time_s - self._last_time_s
+        self._last_time_s = time_s
+        if speed_mps < cfg.stopped_speed_mps:
+            self._stopped_s += elapsed
+        else:
+            self._stopped_s = 0.0
+        if cfg.creep_after_s <= 0.0:
+            self._creeping = False
+        elif self._stopped_s >= cfg.creep_after_s:
+            self._creeping = True
+        elif speed_mps > cfg.creep_release_speed_mps:
+            self._creeping = False
+        return self._creeping
 
     def warm_start_controls(self) -> np.ndarray | None:
         """The initial guess the next :meth:`plan` will use, ``(N, 2)``, or None for a cold start."""
@@ -192,11 +248,17 @@ class Planner:
         return self._path
 
     def plan(
-        self, ego: EgoState, route: Route, goals: GoalSet, occupancy: OccupancyGrid | None = None
+        self,
+        ego: EgoState,
+        route: Route,
+        goals: GoalSet,
+        occupancy: OccupancyGrid | None = None,
+        time_s: float | None = None,
     ) -> Plan:
         """Solve for every goal, score the candidates and choose one (see the module docstring).
 
         ``occupancy``: the predicted occupancy of other road users (the goal set's), if any.
+        ``time_s``: the observation's time [s] for the creep timer (None: one ``ilqr.dt_s`` per call).
 
         Raises:
             ValueError: for an empty goal set, non-finite ego state, goals or log-probabilities.
@@ -217,7 +279,7 @@ class Planner:
         mean_offset = abs_d.mean(axis=1)
         progress = s_along.reshape(k, -1)[:, -1] - s_along.reshape(k, -1)[:, 0]
         half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
-        admissible = max_offset <= half_width
+        admissible = max_offset <= np.maximum(half_width, abs_d[:, 0] + 1e-6)
         clearance = np.full(k, np.inf)
         if occupancy is not None:
             clearance = occupancy.clearance(
@@ -238,13 +300,18 @@ class Planner:
             - cfg.w_route_offset * mean_offset
             + cfg.w_progress * progress
         )
+        creeping = self._update_creep(ego.speed_mps, time_s)
         fail_safe = not admissible.any()
-        stop_decel = 0.0
+        stop_decel, stop_steer = 0.0, 0.0
         if fail_safe:
-            stop_decel = self._stop_decel(x0, occupancy)
+            stop_decel, stop_steer = self._stop(x0, path, occupancy)
         if not fail_safe:
             candidates = np.flatnonzero(admissible)
-            chosen = int(candidates[np.argmax(scores[candidates])])
+            if creeping:  # most progress first, the score breaks ties
+                order = np.lexsort((-scores[candidates], -progress[candidates]))
+                chosen = int(candidates[order[0]])
+            else:
+                chosen = int(candidates[np.argmax(scores[candidates])])
         else:
             chosen = int(np.lexsort((max_offset, -np.minimum(clearance, 1e9)))[0])
 
@@ -268,6 +335,8 @@ class Planner:
             clearance_m=clearance,
             fail_safe=fail_safe,
             stop_decel_mps2=stop_decel,
+            stop_steer_rad=stop_steer,
+            creeping=creeping and not fail_safe,
         )
 
     def _extended(self, states: np.ndarray) -> np.ndarray:
@@ -285,35 +354,83 @@ class Planner:
         ext[..., 1] += v * t * np.sin(last[..., 3])
         return np.concatenate([states, ext], axis=1)
 
-    def _stop_decel(self, x0: np.ndarray, occupancy: OccupancyGrid | None) -> float:
+    def _stop_rollout(self, x0: np.ndarray, path: CubicSplinePath, decel_mps2: float) -> np.ndarray:
+        """States ``(1, N + 1, 4)`` of a stop at ``decel_mps2`` steered along the route by pure pursuit
+        (module docstring); steering within the control box."""
+        cfg = self.config
+        n, dt, wheelbase = cfg.ilqr.horizon, cfg.ilqr.dt_s, cfg.ilqr.wheelbase_m
+        lo, hi = cfg.ilqr.u_min[1], cfg.ilqr.u_max[1]
+        states = np.empty((1, n + 1, 4))
+        x = np.array(x0, dtype=float)
+        states[0, 0] = x
+        for k in range(n):
+            v = max(x[2], 0.0)
+            accel = -min(decel_mps2, v / dt)  # stop at zero speed, no reversing
+            steer = float(np.clip(self._pursuit_steer(x, path), lo, hi))
+            controls = np.array([[[accel, steer]]])
+            x = rollout(x, controls, wheelbase, dt)[0, -1]
+            states[0, k + 1] = x
+        return states
+
+    def _pursuit_steer(self, x: np.ndarray, path: CubicSplinePath) -> float:
+        """Pure-pursuit steering [rad] from state ``x`` towards the route point
+        ``max(stop_lookahead_min_m, stop_lookahead_s * v)`` ahead of its projection."""
+        cfg = self.config
+        s0, _ = path.to_frenet(np.asarray(x[:2], dtype=float)[None, :])
+        lookahead = max(cfg.stop_lookahead_min_m, cfg.stop_lookahead_s * max(float(x[2]), 0.0))
+        target = np.asarray(path.position(float(s0[0]) + lookahead), dtype=float).reshape(2)
+        dx, dy = target[0] - x[0], target[1] - x[1]
+        y_l = -math.sin(x[3]) * dx + math.cos(x[3]) * dy
+        d2 = dx * dx + dy * dy
+        return math.atan(2.0 * cfg.ilqr.wheelbase_m * y_l / d2) if d2 > 1e-12 else 0.0
+
+    def _stop(
+        self, x0: np.ndarray, path: CubicSplinePath, occupancy: OccupancyGrid | None
+    ) -> tuple[float, float]:
+        """``(deceleration [m/s^2], first steering [rad])`` of the fail-safe stop along the route."""
+        return self._stop_decel(x0, occupancy, path), float(
+            np.clip(self._pursuit_steer(x0, path), self.config.ilqr.u_min[1], self.config.ilqr.u_max[1])
+        )
+
+    def _stop_decel(
+        self, x0: np.ndarray, occupancy: OccupancyGrid | None, path: CubicSplinePath | None = None
+    ) -> float:
         """Deceleration of the fail-safe stop [m/s^2]: the controlled ``fail_safe_decel_mps2``
-        when stopping at that rate, wheels straight, keeps ``min_clearance_m`` from the predicted
-        occupancy; otherwise the hardest the control box allows (an emergency stop)."""
+        when stopping at that rate along the route (``path``; wheels straight without one) keeps
+        ``min_clearance_m`` from the predicted occupancy; otherwise the hardest the control box
+        allows (an emergency stop)."""
         cfg = self.config
         decel = cfg.fail_safe_decel_mps2
         if occupancy is None or x0[2] <= 0.0:
             return decel
-        n, dt = cfg.ilqr.horizon, cfg.ilqr.dt_s
-        speeds = np.maximum(x0[2] - decel * dt * np.arange(n + 1), 0.0)
-        controls = np.zeros((1, n, 2))
-        controls[0, :, 0] = np.diff(speeds) / dt
-        states = rollout(x0, controls, cfg.ilqr.wheelbase_m, dt)
-        clear = occupancy.clearance(states, dt, threshold=cfg.occupancy_threshold, footprint=cfg.footprint)[0]
+        if path is not None:
+            states = self._stop_rollout(x0, path, decel)
+        else:
+            n, dt = cfg.ilqr.horizon, cfg.ilqr.dt_s
+            speeds = np.maximum(x0[2] - decel * dt * np.arange(n + 1), 0.0)
+            controls = np.zeros((1, n, 2))
+            controls[0, :, 0] = np.diff(speeds) / dt
+            states = rollout(x0, controls, cfg.ilqr.wheelbase_m, dt)
+        clear = occupancy.clearance(
+            states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
+        )[0]
         return decel if clear >= cfg.min_clearance_m else max(decel, -cfg.ilqr.u_min[0])
 
     def act(self, plan: Plan, speed_mps: float) -> tuple[NormalisedControl, float, float]:
         """The chosen trajectory's first control as ``(normalised command, accel_mps2, steer_rad)``;
-        for a fail-safe plan the controlled stop: ``-fail_safe_decel_mps2`` (0 once stopped),
-        wheels straight.
+        for a fail-safe plan the stop: ``-stop_decel_mps2`` (0 once stopped), steered along the
+        route (``plan.stop_steer_rad``).
 
         ``speed_mps`` is the ego's current speed (the actuation map depends on it).
         """
         if plan.fail_safe:
             decel = plan.stop_decel_mps2 or self.config.fail_safe_decel_mps2
-            accel = -decel if speed_mps > 0.05 else 0.0
-            control = self.actuation.to_normalised(accel, 0.0, speed_mps)
-            if speed_mps <= 0.05:  # hold the car: full brake, no creeping off
+            moving = speed_mps > 0.05
+            accel = -decel if moving else 0.0
+            steer = plan.stop_steer_rad if moving else 0.0
+            control = self.actuation.to_normalised(accel, steer, speed_mps)
+            if not moving:  # hold the car: full brake, no creeping off
                 control = NormalisedControl(throttle=0.0, brake=1.0, steer=0.0)
-            return control, accel, 0.0
+            return control, accel, steer
         accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
         return self.actuation.to_normalised(accel, steer, speed_mps), accel, steer

@@ -199,7 +199,7 @@ class VehiclePlanners:
     def compute(self, msg: codec.GoalSetMessage) -> MpcResult:
         """Plan for one decoded goal set and pick the first action."""
         planner = self.get(msg.header.vehicle_id, msg.header.episode_id)
-        plan = planner.plan(msg.ego, msg.route, msg.goals, msg.occupancy)
+        plan = planner.plan(msg.ego, msg.route, msg.goals, msg.occupancy, time_s=msg.header.sim_time_s)
         control, accel, steer = planner.act(plan, msg.ego.speed_mps)
         return MpcResult(plan=plan, control=control, accel_mps2=float(accel), steer_rad=float(steer))
 

@@ -15,6 +15,7 @@ from services.core.types import EgoState, Route
 def test_agent_that_never_answers_gets_the_fail_safe_brake(zclient):
     # No perception service is running: nobody answers the observations.
     agent = PipelineAgent(zclient, vehicle_id="nobody-home", deadline_ms=20.0)
+    agent.warmup_steps = 0  # nobody would answer the warm-up either
     try:
         record = run_episode("hills", 0, 0, agent, max_steps=12)
     finally:
@@ -38,6 +39,31 @@ def test_route_mpc_closes_the_loop_through_the_mpc_service(zclient, mpc_service)
     assert record.deadline_misses == 0
     assert record.collisions == 0 and record.lane_invasions == 0
     assert record.distance_m > 15.0  # it drove: 6 s from standstill towards the target speed
+
+
+def test_the_first_episode_is_preceded_by_a_warm_up_under_its_own_episode_id(zclient, mpc_service):
+    from services.runtime import codec, topics
+
+    seen: list[tuple[str, int]] = []
+
+    def on_goals(sample) -> None:
+        header = codec.decode_goal_set(bytes(sample.payload)).header
+        seen.append((header.episode_id, header.sequence))
+
+    vehicle = "it-warm-up"
+    sub = zclient.declare_subscriber(topics.GOALS.key(vehicle), on_goals)
+    agent = RouteMpcAgent(zclient, vehicle_id=vehicle, deadline_ms=1000.0)
+    try:
+        first = run_episode("hills", 0, 0, agent, max_steps=5)
+        second = run_episode("hills", 1, 0, agent, max_steps=5)
+    finally:
+        agent.close()
+        sub.undeclare()
+    warm = [s for s in seen if s[0] == RouteMpcAgent.WARMUP_EPISODE_ID]
+    assert warm == [(RouteMpcAgent.WARMUP_EPISODE_ID, k) for k in range(1, agent.warmup_steps + 1)]
+    assert seen[: len(warm)] == warm  # before anything of the first episode, and only then
+    assert len(seen) == len(warm) + first.steps + second.steps
+    assert first.deadline_misses == 0 and second.deadline_misses == 0
 
 
 def test_route_goals_follow_the_route_ahead():

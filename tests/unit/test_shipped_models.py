@@ -65,3 +65,65 @@ def test_the_shipped_cil_head_was_trained_on_the_shipped_perception():
     assert head.config.embedding_dim == 256
     # the model card's claim: held-out steering well below repeating the previous command
     assert metrics["held_out"]["steer_mae"] < metrics["held_out"]["steer_mae_repeat"]
+
+
+def test_the_shipped_occupancy_network_loads_in_the_default_perception_config(monkeypatch):
+    """``DGP_PERCEPTION_OCCUPANCY`` unset: the perception service attaches the shipped network
+    to the shipped perception model; its version is the metrics file's and the card's."""
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionNet
+    from services.perception.occupancy import OccupancyNet
+    from services.perception.service import PerceptionSettings, load_occupancy
+
+    monkeypatch.chdir(MODELS.parent)  # the default path is relative to the repository root
+    monkeypatch.delenv("DGP_PERCEPTION_OCCUPANCY", raising=False)
+    runtime = PerceptionRuntime(
+        PerceptionNet.load(MODELS / "perception.safetensors"), precision="fp32", compile=False
+    )
+    load_occupancy(runtime, PerceptionSettings().occupancy)
+    net = runtime.occupancy_net
+    assert isinstance(net, OccupancyNet)
+    metrics = json.loads((MODELS / "occupancy.metrics.json").read_text())
+    assert net.model_version == metrics["model_version"]
+    card = (MODELS / "README.md").read_text()
+    assert net.model_version in card
+    # the card quotes the held-out figures of the metrics file
+    assert f"{metrics['iou'][0]:.3f}" in card and f"{metrics['recall'][0]:.3f}" in card
+
+
+@pytest.mark.slow
+def test_the_shipped_occupancy_network_finds_the_traffic_of_fresh_town01_episodes():
+    """On two expert episodes with route seeds outside the training collection (seeds 0-119),
+    the shipped network's t + 0 occupancy at p >= 0.5 overlaps the ground truth as the card
+    says: IoU and recall within a margin of the held-out figures (few frames, so the margin is
+    wide; a broken camera model, label frame or weight file scores near 0)."""
+    import tempfile
+
+    import torch
+
+    from clients.harness.collect import collect_episode
+    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+    from services.perception.occupancy import OccupancyNet
+    from training.occupancy import build_cache, evaluate
+
+    net = OccupancyNet.load(MODELS / "occupancy.safetensors").eval()
+    metrics = json.loads((MODELS / "occupancy.metrics.json").read_text())
+    with tempfile.TemporaryDirectory() as root:
+        episodes = []
+        for seed in (900, 901):
+            arrays, meta = collect_episode("town01", seed, max_steps=600)
+            name = f"town01_{seed:05d}"
+            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
+            episodes.append({"name": name, "route_seed": seed, **meta})
+        write_manifest(Path(root), {"format_version": FORMAT_VERSION, "town": "town01", "episodes": episodes})
+        plan = [(e["name"], t) for e in episodes for t in range(0, int(e["steps"]), 10)]
+        cache = build_cache(root, plan, net.config.spec)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fresh = evaluate(net, cache, net.config.spec)
+    finally:
+        torch.set_num_threads(previous)
+    assert fresh["occupied_fraction_t0"] > 0.001  # the episodes do have traffic in view
+    assert fresh["iou"][0] >= 0.5 * metrics["iou"][0]
+    assert fresh["recall"][0] >= 0.5 * metrics["recall"][0]
