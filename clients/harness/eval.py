@@ -6,9 +6,10 @@ geometry, stuck intervals, fail-safe streaks; a rerun skips finished episodes), 
 ``DIR/results.json``, ``DIR/summary.png``, ``DIR/report.md`` (results, failure causes, one line
 per failed episode, deadline misses and latency), one GIF per suite
 (``DIR/videos/<suite>.gif``, the first episode run of the suite in this invocation) and a clip
-of the last 6 s of every failed episode (``DIR/clips/<key>.gif``), and prints the paper-style
-table. ``--no-video`` skips the GIFs and clips (report.md is still written);
-``--report-only`` only rewrites report.md from the episodes already in ``--out``.
+of the 6 s before the failure of every failed episode (``DIR/clips/<key>.gif``: the last 6 s, or the
+stop and 5 s of standing when the car stopped for good), and prints the paper-style table.
+``--no-video`` skips the GIFs and clips (report.md is still written); ``--report-only`` only
+rewrites report.md from the episodes already in ``--out``.
 
 Examples::
 
@@ -238,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is not None:
                 recorded.add(suite)
             if clip is not None and not record.success:
-                clip.save_gif(clip_path)
+                clip.save_gif(clip_path, failure_step=record.failure_step)
             bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
     wanted = {(s, r, sd) for s, r, sd in plan}
     records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]

@@ -9,7 +9,12 @@ recorder whose frames are never saved costs little. Two modes:
 * from the start (default): the first ``max_frames`` snapshots (the per-suite videos);
 * ring (``ring=True``, :meth:`EpisodeRecorder.clip`): only the last ``max_frames``, e.g. the
   last 6 s before a failure at every 2nd step (60 frames), plus the final state when the
-  episode ends (:meth:`EpisodeRecorder.on_end`).
+  episode ends (:meth:`EpisodeRecorder.on_end`). A failure need not be at the end: a car that
+  stops for good fails where it stopped (the diagnosis's ``failure_step``), minutes before the
+  timeout. So the ring also freezes a copy of itself each time the ego has been below
+  ``STUCK_SPEED_MPS`` for ``STUCK_MIN_STEPS`` (the diagnosis's stuck definition): about 1 s
+  before the stop and 5 s of standing. ``save_gif(path, failure_step=k)`` writes the copy that
+  covers step ``k`` (the ring when it covers it or no copy does).
 
 Drawing: in the top-down view the ego's body is outlined in white, the route is blue, candidate trajectories grey and the chosen
 one red; goals are coloured by their log-probability with matplotlib's *viridis* map over the
@@ -122,6 +127,8 @@ class EpisodeRecorder:
         self._step = 0
         self._last: AgentStep | None = None
         self._frames: list[np.ndarray] | None = None
+        self._slow_steps = 0
+        self._frozen: deque[list[_Snapshot]] = deque(maxlen=4)
 
     @classmethod
     def clip(cls, seconds: float = 6.0, every: int = 2, topdown_extent_m: float = 50.0) -> EpisodeRecorder:
@@ -131,13 +138,20 @@ class EpisodeRecorder:
 
     # ------------------------------------------------------------------ hook
     def __call__(self, env, obs, answer: AgentStep) -> None:
+        from clients.harness.diagnosis import STUCK_MIN_STEPS, STUCK_SPEED_MPS
+
         step = self._step
         self._step += 1
         self._last = answer
-        if step % self.every or (not self.ring and len(self._snaps) >= self.max_frames):
-            return
-        self._snaps.append(_Snapshot(env.scene_description(), obs, answer))
-        self._frames = None
+        if self.ring:
+            ego = getattr(obs, "ego", None)  # observations without an ego state never count as stopped
+            slow = ego is not None and ego.speed_mps < STUCK_SPEED_MPS
+            self._slow_steps = self._slow_steps + 1 if slow else 0
+        if not (step % self.every or (not self.ring and len(self._snaps) >= self.max_frames)):
+            self._snaps.append(_Snapshot(env.scene_description(), obs, answer))
+            self._frames = None
+        if self.ring and self._slow_steps == STUCK_MIN_STEPS + 1:
+            self._frozen.append(list(self._snaps))
 
     def on_end(self, env, obs) -> None:
         """Keep the final state (e.g. the collision) with the last answer (ring mode only)."""
@@ -254,9 +268,22 @@ class EpisodeRecorder:
             frame[:4, : camera.shape[1]] = SERVICE_FAIL_SAFE_RGB
         return frame
 
-    def save_gif(self, path: Path | str, fps: float = 10.0) -> Path | None:
-        """Write the kept frames as an animated GIF; returns the path, or None without frames."""
-        frames = self.frames
+    def _covering(self, failure_step: int | None) -> list[_Snapshot] | None:
+        """The frozen copy whose steps cover ``failure_step`` when the ring does not (module docstring)."""
+        if failure_step is None or not self._snaps or self._snaps[0].obs.step <= failure_step:
+            return None
+        for snaps in reversed(self._frozen):
+            if snaps and snaps[0].obs.step <= failure_step <= snaps[-1].obs.step:
+                return snaps
+        return None
+
+    def save_gif(self, path: Path | str, fps: float = 10.0, failure_step: int | None = None) -> Path | None:
+        """Write the kept frames as an animated GIF; returns the path, or None without frames.
+
+        ``failure_step``: the step the clip should show (ring mode): the frozen stuck copy that
+        covers it if the ring has moved past it."""
+        covering = self._covering(failure_step)
+        frames = self.frames if covering is None else [self.compose_snapshot(s) for s in covering]
         if not frames:
             return None
         from PIL import Image

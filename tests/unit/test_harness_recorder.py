@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -35,6 +37,31 @@ def test_clip_keeps_the_last_six_seconds_at_every_second_step():
     assert steps == list(range(500 - 120, 500, 2))
     rec.on_end(env, SimpleNamespace(step=500))
     assert len(rec) == 60 and rec._snaps[-1].obs.step == 500
+
+
+def _obs(step: int, speed_mps: float) -> SimpleNamespace:
+    return SimpleNamespace(step=step, ego=SimpleNamespace(speed_mps=speed_mps))
+
+
+def test_a_clip_of_a_car_that_stopped_for_good_shows_the_stop_not_the_timeout(monkeypatch):
+    rec = EpisodeRecorder.clip()
+    env = FakeEnv()
+    # drives until step 300, stands still from 300 to the timeout at 1500
+    for step in range(1500):
+        rec(env, _obs(step, 5.0 if step < 300 else 0.0), AgentStep(control=FAIL_SAFE))
+    composed = []
+    monkeypatch.setattr(
+        rec, "compose_snapshot", lambda snap: composed.append(snap.obs.step) or np.zeros((4, 4, 3), np.uint8)
+    )
+    # the stuck interval starts at 300 (the diagnosis's failure step): the frozen copy covers it
+    assert rec._covering(300) is not None
+    rec.save_gif(tmp := Path(tempfile.mkdtemp()) / "c.gif", failure_step=300)
+    assert tmp.exists() and composed[0] <= 300 - 10 and 300 + 90 <= composed[-1] <= 302 + 100
+    # a failure inside the ring (e.g. the last step) uses the ring
+    assert rec._covering(1490) is None and rec._covering(None) is None
+    composed.clear()
+    rec.save_gif(tmp, failure_step=1490)
+    assert composed == list(range(1500 - 120, 1500, 2))
 
 
 def test_default_recorder_keeps_the_first_frames():
