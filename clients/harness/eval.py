@@ -78,7 +78,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         + "; ".join(f"{k}: {v}" for k, v in AGENTS.items())
         + ".\n\nWrites to --out: episodes/<key>.json (one per episode, with its diagnosis), results.json,"
         " summary.png, report.md (results, failure causes, failed episodes, deadline misses and latency),"
-        " videos/<suite>.gif and clips/<key>.gif (the last 6 s of each failed episode).",
+        " videos/<suite>.gif and clips/<key>.gif (the 6 s before each failure).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     choices = ["carnovel-lite", *[s for s in SUITE_NAMES if s != "town01"]]
