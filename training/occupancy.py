@@ -24,7 +24,6 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -43,62 +42,49 @@ RANGES_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0))
 
 @dataclass
 class Args:
-    """Arguments of ``dgp train occupancy`` (saved as ``<out stem>.args.json``)."""
+    """Arguments of ``dgp train occupancy`` (saved as ``<out stem>.args.json``; each is a
+    ``--flag`` of the same name, ``_`` -> ``-``)."""
 
     data: str = "data/town01"
+    """data set folder written by ``dgp collect`` (episodes with ``actors``)"""
     out: str = "models/occupancy.safetensors"
+    """checkpoint to write (float16 safetensors); args and metrics JSON go beside it"""
     steps: int = 3000
+    """optimiser steps"""
     batch_size: int = 24
+    """frames per minibatch"""
     lr: float = 3e-3
+    """peak AdamW learning rate (after warm-up, cosine decay to 0)"""
     weight_decay: float = 1e-4
+    """AdamW weight decay"""
     warmup_steps: int = 50
+    """linear warm-up steps"""
     pos_weight: float = 4.0
+    """BCE weight of occupied cells (they are a few percent of the grid)"""
     stride: int = 8
+    """use every stride-th frame of the training episodes"""
     max_frames: int = 8000
+    """at most this many training frames held in memory (uint8)"""
     eval_stride: int = 20
+    """evaluate every eval-stride-th frame of the held-out episodes"""
     eval_episodes: int = 24
+    """held-out episodes evaluated"""
     checkpoint_every: int = 250
+    """write a resumable checkpoint every this many steps"""
     threads: int = 1
+    """torch threads (1 is fastest when anything else runs on a 2-core machine)"""
     seed: int = 0
+    """random seed of the minibatch draw and the initialisation"""
     resume: bool = False
-
-
-HELP = {
-    "data": "data set folder written by `dgp collect` (episodes with `actors`)",
-    "out": "checkpoint to write (float16 safetensors); args and metrics JSON go beside it",
-    "steps": "optimiser steps",
-    "batch_size": "frames per minibatch",
-    "lr": "peak AdamW learning rate (after warm-up, cosine decay to 0)",
-    "weight_decay": "AdamW weight decay",
-    "warmup_steps": "linear warm-up steps",
-    "pos_weight": "BCE weight of occupied cells (they are a few percent of the grid)",
-    "stride": "use every N-th frame of the training episodes",
-    "max_frames": "at most this many training frames held in memory (uint8)",
-    "eval_stride": "evaluate every N-th frame of the held-out episodes",
-    "eval_episodes": "held-out episodes evaluated",
-    "checkpoint_every": "write a resumable checkpoint every N steps",
-    "threads": "torch threads (1 is fastest when anything else runs on a 2-core machine)",
-    "seed": "random seed of the minibatch draw and the initialisation",
-    "resume": "continue from <out stem>.train.pt",
-}
-"""``--help`` text of each argument."""
+    """continue from <out stem>.train.pt"""
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
-    p = argparse.ArgumentParser(
-        prog="dgp train occupancy",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    defaults = Args()
-    for name, value in asdict(defaults).items():
-        flag = "--" + name.replace("_", "-")
-        if isinstance(value, bool):
-            p.add_argument(flag, action="store_true", help=HELP[name])
-        else:
-            p.add_argument(flag, type=type(value), default=value, help=HELP[name])
-    ns = p.parse_args(argv)
-    args = Args(**vars(ns))
+    """:class:`Args` from the command line (one flag per field, help from the field docs)."""
+    from training.cli import dataclass_parser
+
+    p = dataclass_parser(Args, "dgp train occupancy", __doc__.split("\n\n")[0])
+    args = Args(**vars(p.parse_args(argv)))
     if args.steps < 1 or args.batch_size < 1:
         p.error("--steps and --batch-size must be >= 1")
     return args

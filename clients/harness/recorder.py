@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from clients.harness.agents import AgentStep
+from clients.harness.diagnosis import STUCK_MIN_STEPS, STUCK_SPEED_MPS
 
 __all__ = ["EpisodeRecorder", "goal_colours"]
 
@@ -138,8 +139,6 @@ class EpisodeRecorder:
 
     # ------------------------------------------------------------------ hook
     def __call__(self, env, obs, answer: AgentStep) -> None:
-        from clients.harness.diagnosis import STUCK_MIN_STEPS, STUCK_SPEED_MPS
-
         step = self._step
         self._step += 1
         self._last = answer
