@@ -59,6 +59,8 @@ class Obs:
         ego_z_m, ego_pitch_rad: ground height under the rear axle [m] and body pitch (positive nose down).
         last_control: the command :meth:`SimEnv.step` applied to reach this state (``None``
             after a reset).
+        road_half_width_m: half the width of the lane the ego drives in [m] (map knowledge:
+            the band around the route centre line the body may use without a lane invasion).
     """
 
     step: int
@@ -72,11 +74,12 @@ class Obs:
     ego_z_m: float = 0.0
     ego_pitch_rad: float = 0.0
     last_control: NormalisedControl | None = None
+    road_half_width_m: float = 1.75
 
     @property
     def route(self) -> Route:
-        """The waypoints as a :class:`services.core.types.Route`."""
-        return Route(self.waypoints_xy_m)
+        """The waypoints and the lane's half width as a :class:`services.core.types.Route`."""
+        return Route(self.waypoints_xy_m, road_half_width_m=self.road_half_width_m)
 
 
 @dataclass(frozen=True)
@@ -297,4 +300,6 @@ class SimEnv:
             ego_z_m=float(w.town.terrain.height(ego.x, ego.y)),
             ego_pitch_rad=ego.pitch(),
             last_control=self._last_control,
+            road_half_width_m=0.5
+            * float(w.town.network.lanes[w.route.lanes[w.route.lane_index_at(w.route_s)]].width_m),
         )

@@ -46,7 +46,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["DEFAULT_SPEC", "EgoFootprint", "OccupancyGrid", "OccupancySpec", "rasterize_boxes"]
+__all__ = [
+    "DEFAULT_SPEC",
+    "EgoFootprint",
+    "NearRangeMemory",
+    "OccupancyGrid",
+    "OccupancySpec",
+    "rasterize_boxes",
+]
 
 
 @dataclass(frozen=True)
@@ -246,3 +253,130 @@ class OccupancyGrid:
         d[inside] = dist[ch[inside], i[inside], j[inside]]
         gap = d - fp.radius_m - spec.resolution_m / 2.0
         return gap.reshape(k_count, -1).min(axis=1) if gap.size else np.full(k_count, np.inf)
+
+
+@dataclass
+class NearRangeMemory:
+    r"""Keeps what the camera saw of the road just ahead after it can no longer see it.
+
+    Why. The camera cannot see the ground closer than about 4 m ahead of the rear axle (the
+    built-in simulator's camera: 1.4 m high, 29 degrees below the horizon at the image's bottom
+    row). On held-out town01 frames the occupancy network's recall at ``p >= 0.5`` is 0.28 at
+    0-5 m ahead against 0.83 at 5-8 m (models/README.md), and a standing car the ego closes in
+    on fades and recedes in the prediction: seen at 7 m with its rear edge half a metre too
+    far, at 5 m it is placed 1-2 m too far at ``p ~ 0.4``, then not at all, and the planner
+    crawls into it. What was seen further out is still there.
+
+    Rule, one call per grid ``P`` (channel 0, the present). The *zone* is
+    ``Z = {x < near_m, |y| < corridor_half_width_m}`` of the vehicle frame (the road just ahead).
+    The memory is a set of world-frame points, one per zone cell the network saw with
+    ``P >= support_p`` at some call: the cell centre's world position, its probability and the
+    time it was seen (kept in the world frame, never resampled, so a car closing in at a
+    centimetre per step moves through the grid as it should). At each call a remembered point
+    counts when
+
+    * it lies in the zone (points that fall behind the ego or out of the corridor are dropped),
+    * the new grid still sees something near it, ``P >= support_p`` within
+      ``support_radius_m`` (a car or pedestrian that has gone leaves no support and is forgotten
+      at once), and
+    * it is younger than ``max_hold_s`` (a hallucination that the network keeps half-seeing
+      cannot block the road for good);
+
+    the remembered grid ``M`` is the largest probability of the counting points per cell, and
+    every time channel of the fused grid is ``max(P_c, M)`` (what is remembered is taken to stand
+    still over the grid's 2 s). Then the zone cells of ``P`` with ``P >= support_p`` join the
+    memory (at most ``max_points`` points, the oldest dropped first). A gap of more than
+    ``max_gap_s`` between grids, or time going backwards, restarts the memory.
+
+    ``near_m = 0`` turns it off (the grid passes through unchanged).
+    """
+
+    near_m: float = 8.0
+    corridor_half_width_m: float = 2.0
+    support_p: float = 0.2
+    support_radius_m: float = 2.0
+    max_hold_s: float = 10.0
+    max_gap_s: float = 0.5
+    max_points: int = 20000
+    _points: np.ndarray | None = field(default=None, repr=False)  # (n, 4) [x_m, y_m, p, seen_s], world
+    _time_s: float | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "near_m",
+            "corridor_half_width_m",
+            "support_p",
+            "support_radius_m",
+            "max_hold_s",
+            "max_gap_s",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+
+    def reset(self) -> None:
+        """Forget everything (a new episode)."""
+        self._points, self._time_s = None, None
+
+    def fuse(self, grid: OccupancyGrid, time_s: float | None) -> OccupancyGrid:
+        """The grid with the remembered zone added (see the class docstring).
+
+        ``time_s``: the grid's time [s]; ``None`` uses no memory (and keeps none).
+        """
+        if self.near_m <= 0.0 or time_s is None:
+            self.reset()
+            return grid
+        spec = grid.spec
+        res = spec.resolution_m
+        xc, yc = spec.cell_centres()
+        rows = np.flatnonzero(xc < self.near_m)
+        cols = np.flatnonzero(np.abs(yc) < self.corridor_half_width_m)
+        if not len(rows) or not len(cols):
+            self.reset()
+            return grid
+        now = grid.probs[0]
+        zone = np.ix_(rows, cols)
+        remembered = np.zeros((len(rows), len(cols)), dtype=np.float32)
+        points = self._points
+        fresh = (
+            points is not None and self._time_s is not None and 0.0 <= time_s - self._time_s <= self.max_gap_s
+        )
+        seen = now >= self.support_p
+        if fresh and points is not None and len(points) and seen.any():
+            from scipy.ndimage import distance_transform_edt
+
+            local = _world_to_vehicle(points[:, :2], grid.pose)
+            i = np.floor((local[:, 0] - spec.x_min_m) / res).astype(np.int64)
+            j = np.floor((local[:, 1] - spec.y_min_m) / res).astype(np.int64)
+            inside = (i >= rows[0]) & (i <= rows[-1]) & (j >= cols[0]) & (j <= cols[-1])
+            young = time_s - points[:, 3] <= self.max_hold_s
+            keep = inside & young
+            if keep.any():
+                gap_m = distance_transform_edt(~seen) * res
+                keep[keep] &= gap_m[i[keep], j[keep]] <= self.support_radius_m
+            points = points[keep]
+            np.maximum.at(remembered, (i[keep] - rows[0], j[keep] - cols[0]), points[:, 2].astype(np.float32))
+        else:
+            points = np.zeros((0, 4))
+        # what the network sees now in the zone joins the memory, at its world position
+        block = now[zone]
+        ii, jj = np.nonzero(block >= self.support_p)
+        if len(ii):
+            x0, y0, yaw = grid.pose
+            c, s = math.cos(yaw), math.sin(yaw)
+            lx, ly = xc[rows[ii]], yc[cols[jj]]
+            added = np.column_stack(
+                [x0 + c * lx - s * ly, y0 + s * lx + c * ly, block[ii, jj], np.full(len(ii), float(time_s))]
+            )
+            points = np.concatenate([points, added])[-self.max_points :]
+        self._points, self._time_s = points, float(time_s)
+        if not remembered.any():
+            return grid
+        probs = grid.probs.copy()
+        channels = np.ix_(np.arange(probs.shape[0]), rows, cols)
+        probs[channels] = np.maximum(probs[channels], remembered[None])
+        return OccupancyGrid(spec=spec, probs=probs, pose=grid.pose)
+
+    def remembered_points(self) -> int:
+        """How many remembered cell observations the memory holds."""
+        return 0 if self._points is None else len(self._points)

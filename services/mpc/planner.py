@@ -4,13 +4,18 @@
 from the ego state, measures every candidate's lateral offset from the route (closest-point
 Frenet projection of all ``K * (N + 1)`` states on the route's cubic spline), and chooses.
 
-Choice rule. A candidate is *admissible* when ``max_k |d_k| <= max(road_half_width_m, |d_0|)``
-along its states (it stays on the road, or, when the ego is already off it, gets no further off:
-a car that left the road may still plan its way back) and its clearance is at least
+Choice rule. A candidate is *admissible* when its body stays in the road band,
+``max_k b_k <= max(road_half_width_m, b_0)`` with ``b_k`` the largest ``|d|`` of the body's four
+corners at state ``k`` (``body_*`` settings; the rear axle alone lets the front corners cut a
+bend off the road), or, when the ego is already out of the band, gets no further out than
+``b_0 + recovery_slack_m`` (a car that left the road may still plan its way back; its rear
+swings out a little as it turns), and its clearance is at least
 ``min_clearance_m``: the clearance against the predicted
 occupancy grid the goal set carries (:meth:`services.core.occupancy.OccupancyGrid.clearance`:
 the smallest gap between the ego's footprint discs and an occupied cell of the channel nearest
-in time, over the horizon), and against an optional static clearance hook. Among the
+in time, over the horizon), after the near-range memory has added what the camera saw of the
+near range and can no longer see (:class:`services.core.occupancy.NearRangeMemory`, one per
+planner, i.e. per vehicle), and against an optional static clearance hook. Among the
 admissible candidates the planner picks the maximiser of::
 
     score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k| + w_progress * s_N
@@ -63,7 +68,7 @@ import numpy as np
 from services.core.actuation import ActuationMap
 from services.core.bicycle import rollout
 from services.core.frenet import frenet_to_states
-from services.core.occupancy import EgoFootprint, OccupancyGrid
+from services.core.occupancy import EgoFootprint, NearRangeMemory, OccupancyGrid
 from services.core.spline import CubicSplinePath
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.mpc import ilqr
@@ -91,11 +96,28 @@ class PlannerConfig:
         clearance_fn: optional static obstacle clearance hook (:data:`ClearanceFn`).
         min_clearance_m: candidates whose clearance is below this [m] are inadmissible.
         occupancy_threshold: probability from which an occupancy cell counts as occupied.
+        near_range_m, near_occupancy_threshold: closer than ``near_range_m`` ahead [m] a cell
+            counts as occupied from ``near_occupancy_threshold`` on (:meth:`Planner._near_boosted`);
+            a threshold >= ``occupancy_threshold`` turns this off.
         clearance_extension_s: the clearance check continues each candidate past its horizon
             for this long at its final speed and heading [s] (only as far as the occupancy grid
             has time channels): a candidate that ends at speed in front of a crossing car is not
             safe just because the horizon ends first.
         footprint: the ego's discs for the occupancy clearance.
+        body_front_m, body_rear_m, body_half_width_m: the body corners checked against the road
+            band, from the rear axle: ``body_front_m`` ahead, ``body_rear_m`` behind,
+            ``body_half_width_m`` to each side [m] (the built-in simulator's 4.6 m x 1.9 m ego,
+            less the 0.1 m its lane-invasion detector insets the corners); all 0 checks the rear
+            axle alone.
+        front_margin_m: the clearance also holds for a disc reaching this far past the front
+            bumper [m] (:meth:`Planner._clearance`); 0 turns it off.
+        recovery_slack_m: out of the road band, a candidate may take its corners this much
+            further out than they are now [m] (the rear swings out while the car turns back).
+        memory_near_m, memory_corridor_half_width_m, memory_support_p, memory_support_radius_m,
+            memory_max_hold_s: the near-range occupancy memory
+            (:class:`services.core.occupancy.NearRangeMemory`: its ``near_m``,
+            ``corridor_half_width_m``, ``support_p``, ``support_radius_m``, ``max_hold_s``);
+            ``memory_near_m = 0`` turns it off.
         fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
         stop_lookahead_min_m, stop_lookahead_s: pure-pursuit lookahead of the fail-safe stop,
             ``max(min, s * speed)`` [m], [s].
@@ -114,8 +136,20 @@ class PlannerConfig:
     clearance_fn: ClearanceFn | None = None
     min_clearance_m: float = 0.3
     occupancy_threshold: float = 0.5
+    near_range_m: float = 8.0
+    near_occupancy_threshold: float = 0.5
     clearance_extension_s: float = 1.0
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
+    body_front_m: float = 3.55
+    body_rear_m: float = 0.85
+    body_half_width_m: float = 0.85
+    recovery_slack_m: float = 0.3
+    front_margin_m: float = 1.0
+    memory_near_m: float = 0.0
+    memory_support_p: float = 0.2
+    memory_support_radius_m: float = 2.0
+    memory_corridor_half_width_m: float = 2.0
+    memory_max_hold_s: float = 10.0
     fail_safe_decel_mps2: float = 2.5
     stop_lookahead_min_m: float = 4.0
     stop_lookahead_s: float = 1.0
@@ -125,8 +159,10 @@ class PlannerConfig:
     warm_start: bool = True
 
     def __post_init__(self) -> None:
-        if not (0.0 < self.occupancy_threshold <= 1.0):
-            raise ValueError(f"occupancy_threshold must be in (0, 1], got {self.occupancy_threshold}")
+        for name in ("occupancy_threshold", "near_occupancy_threshold"):
+            value = getattr(self, name)
+            if not (0.0 < value <= 1.0):
+                raise ValueError(f"{name} must be in (0, 1], got {value}")
         if not (math.isfinite(self.fail_safe_decel_mps2) and self.fail_safe_decel_mps2 > 0.0):
             raise ValueError(f"fail_safe_decel_mps2 must be positive, got {self.fail_safe_decel_mps2}")
         for name in (
@@ -136,6 +172,17 @@ class PlannerConfig:
             "w_progress",
             "min_clearance_m",
             "clearance_extension_s",
+            "body_front_m",
+            "body_rear_m",
+            "body_half_width_m",
+            "recovery_slack_m",
+            "front_margin_m",
+            "near_range_m",
+            "memory_near_m",
+            "memory_support_p",
+            "memory_support_radius_m",
+            "memory_corridor_half_width_m",
+            "memory_max_hold_s",
             "stop_lookahead_min_m",
             "stop_lookahead_s",
             "stopped_speed_mps",
@@ -190,6 +237,13 @@ class Planner:
         self._stopped_s = 0.0
         self._creeping = False
         self._last_time_s: float | None = None
+        self._memory = NearRangeMemory(
+            near_m=self.config.memory_near_m,
+            support_p=self.config.memory_support_p,
+            support_radius_m=self.config.memory_support_radius_m,
+            corridor_half_width_m=self.config.memory_corridor_half_width_m,
+            max_hold_s=self.config.memory_max_hold_s,
+        )
 
     @property
     def actuation(self) -> ActuationMap:
@@ -207,8 +261,9 @@ class Planner:
         self._previous_controls, self._stopped_s, self._creeping, self._last_time_s = saved
 
     def reset(self) -> None:
-        """Forget the warm start and the stop timer (e.g. at a new episode)."""
+        """Forget the warm start, the stop timer and the occupancy memory (e.g. at a new episode)."""
         self._previous_controls = None
+        self._memory.reset()
         self._stopped_s = 0.0
         self._creeping = False
         self._last_time_s = None
@@ -279,15 +334,13 @@ class Planner:
         mean_offset = abs_d.mean(axis=1)
         progress = s_along.reshape(k, -1)[:, -1] - s_along.reshape(k, -1)[:, 0]
         half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
-        admissible = max_offset <= np.maximum(half_width, abs_d[:, 0] + 1e-6)
+        body = self._body_offsets(sol.states, path)  # (K, N + 1): max |d| over the body corners
+        body_max = body.max(axis=1)
+        admissible = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
         clearance = np.full(k, np.inf)
         if occupancy is not None:
-            clearance = occupancy.clearance(
-                self._extended(sol.states),
-                cfg.ilqr.dt_s,
-                threshold=cfg.occupancy_threshold,
-                footprint=cfg.footprint,
-            )
+            occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
+            clearance = self._clearance(self._extended(sol.states), occupancy)
         if cfg.clearance_fn is not None:
             static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
             if static.shape != (k,):
@@ -313,7 +366,7 @@ class Planner:
             else:
                 chosen = int(candidates[np.argmax(scores[candidates])])
         else:
-            chosen = int(np.lexsort((max_offset, -np.minimum(clearance, 1e9)))[0])
+            chosen = int(np.lexsort((body_max, -np.minimum(clearance, 1e9)))[0])
 
         if fail_safe:
             self._previous_controls = None  # the stop is not a candidate: the next solve starts cold
@@ -338,6 +391,52 @@ class Planner:
             stop_steer_rad=stop_steer,
             creeping=creeping and not fail_safe,
         )
+
+    def _near_boosted(self, occupancy: OccupancyGrid) -> OccupancyGrid:
+        """``occupancy`` with the cells closer than ``near_range_m`` ahead counting as occupied
+        from ``near_occupancy_threshold`` on: ``p' = min(1, p * occupancy_threshold /
+        near_occupancy_threshold)`` there (the network's recall is lowest at short range)."""
+        cfg = self.config
+        if cfg.near_range_m <= 0.0 or cfg.near_occupancy_threshold >= cfg.occupancy_threshold:
+            return occupancy
+        xc, _ = occupancy.spec.cell_centres()
+        rows = xc < cfg.near_range_m
+        if not rows.any():
+            return occupancy
+        probs = occupancy.probs.copy()
+        gain = cfg.occupancy_threshold / cfg.near_occupancy_threshold
+        probs[:, rows] = np.minimum(1.0, probs[:, rows] * gain)
+        return OccupancyGrid(spec=occupancy.spec, probs=probs, pose=occupancy.pose)
+
+    def _clearance(self, states: np.ndarray, occupancy: OccupancyGrid) -> np.ndarray:
+        """``(K,)`` clearance [m] of ``states (K, n, 4)`` against ``occupancy``: the footprint's,
+        and, with ``front_margin_m > 0``, that of a disc of radius ``body_half_width_m`` whose
+        front reaches ``front_margin_m`` past the bumper (``body_front_m``): the occupancy network
+        places a car closer than ~8 m about a metre too far away."""
+        cfg = self.config
+        clear = occupancy.clearance(
+            states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
+        )
+        if cfg.front_margin_m > 0.0:
+            radius = max(cfg.body_half_width_m, 0.1)
+            front = EgoFootprint(offsets_m=(cfg.body_front_m + cfg.front_margin_m - radius,), radius_m=radius)
+            ahead = occupancy.clearance(
+                states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=front
+            )
+            clear = np.minimum(clear, ahead)
+        return clear
+
+    def _body_offsets(self, states: np.ndarray, path: CubicSplinePath) -> np.ndarray:
+        """``(K, N + 1)`` largest ``|d|`` [m] of the body's four corners (``body_*`` settings) at
+        each state ``(K, N + 1, 4)``, by closest-point projection on the route."""
+        cfg = self.config
+        along = np.array([cfg.body_front_m, cfg.body_front_m, -cfg.body_rear_m, -cfg.body_rear_m])
+        across = np.array([cfg.body_half_width_m, -cfg.body_half_width_m] * 2)
+        c, s = np.cos(states[..., 3:4]), np.sin(states[..., 3:4])
+        x = states[..., 0:1] + along * c - across * s
+        y = states[..., 1:2] + along * s + across * c
+        _, d = path.to_frenet(np.stack([x, y], axis=-1))
+        return np.abs(d).max(axis=-1)
 
     def _extended(self, states: np.ndarray) -> np.ndarray:
         """``states (K, N + 1, 4)`` continued for ``clearance_extension_s`` at the final speed and
@@ -411,9 +510,7 @@ class Planner:
             controls = np.zeros((1, n, 2))
             controls[0, :, 0] = np.diff(speeds) / dt
             states = rollout(x0, controls, cfg.ilqr.wheelbase_m, dt)
-        clear = occupancy.clearance(
-            states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
-        )[0]
+        clear = self._clearance(states, occupancy)[0]
         return decel if clear >= cfg.min_clearance_m else max(decel, -cfg.ilqr.u_min[0])
 
     def act(self, plan: Plan, speed_mps: float) -> tuple[NormalisedControl, float, float]:

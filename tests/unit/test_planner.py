@@ -101,7 +101,7 @@ def test_warm_start_shifts_previous_plan_and_reset_clears_it() -> None:
 def test_act_maps_first_control_to_normalised_range() -> None:
     amap = ActuationMap(ActuationParams())
     planner = Planner(actuation=amap)
-    for frenet in ([25.0, 1.0, 12.0, 0.1], [5.0, -1.5, 0.5, -0.2]):  # accelerate-left, brake-right
+    for frenet in ([25.0, 1.0, 12.0, 0.1], [5.0, -1.0, 0.5, -0.1]):  # accelerate-left, brake-right
         plan = planner.plan(EGO, STRAIGHT, _goals(STRAIGHT, [frenet], [0.0]))
         cmd, accel, steer = planner.act(plan, EGO.speed_mps)
         assert (accel, steer) == tuple(plan.controls[plan.chosen, 0])

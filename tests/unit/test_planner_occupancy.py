@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.core.actuation import ActuationMap, ActuationParams
-from services.core.occupancy import DEFAULT_SPEC, OccupancyGrid, rasterize_boxes
+from services.core.occupancy import DEFAULT_SPEC, EgoFootprint, OccupancyGrid, rasterize_boxes
 from services.core.types import EgoState, NormalisedControl, Route
 from services.mpc.ilqr import ILQRConfig
 from services.mpc.planner import Planner, PlannerConfig, goal_set_from_frenet
@@ -21,6 +21,15 @@ AMAP = ActuationMap(ActuationParams())
 
 def _planner(config: PlannerConfig | None = None) -> Planner:
     return Planner(config, actuation=AMAP)
+
+
+def _clearance(occupancy: OccupancyGrid, states: np.ndarray, dt_s: float) -> np.ndarray:
+    """The planner's clearance rule from the grid itself: the footprint's, and that of the disc
+    reaching ``front_margin_m`` past the front bumper."""
+    cfg = PlannerConfig()
+    radius = cfg.body_half_width_m
+    front = EgoFootprint(offsets_m=(cfg.body_front_m + cfg.front_margin_m - radius,), radius_m=radius)
+    return np.minimum(occupancy.clearance(states, dt_s), occupancy.clearance(states, dt_s, footprint=front))
 
 
 def _goals(frenet: list[list[float]], log_prob: list[float]):
@@ -54,7 +63,7 @@ def test_a_car_on_the_route_rules_out_the_fast_candidates_and_a_slower_one_is_ch
     assert plan.admissible[plan.chosen] and plan.chosen in (2, 3)
     assert plan.clearance_m[plan.chosen] >= PlannerConfig().min_clearance_m
     # admissible exactly where the clearance (from the grid itself) reaches the minimum
-    expected = occupancy.clearance(plan.states, plan.dt_s)
+    expected = _clearance(occupancy, plan.states, plan.dt_s)
     np.testing.assert_allclose(plan.clearance_m, expected)
     np.testing.assert_array_equal(plan.admissible, expected >= PlannerConfig().min_clearance_m)
     # the chosen candidate ends slower and shorter than the fast one, and stays clear of the car
@@ -201,7 +210,7 @@ def test_static_clearance_hook_and_occupancy_combine_by_minimum() -> None:
     cfg = PlannerConfig(clearance_fn=lambda states: np.full(states.shape[0], hook_value))
     plan = _planner(cfg).plan(EGO, STRAIGHT, goals, occupancy)
     np.testing.assert_allclose(
-        plan.clearance_m, np.minimum(occupancy.clearance(plan.states, plan.dt_s), hook_value)
+        plan.clearance_m, np.minimum(_clearance(occupancy, plan.states, plan.dt_s), hook_value)
     )
     assert plan.admissible[plan.chosen] and plan.chosen in (2, 3)
     with pytest.raises(ValueError):

@@ -132,8 +132,9 @@ def test_without_time_stamps_each_call_counts_one_ilqr_step() -> None:
 
 def test_creeping_never_overrides_the_occupancy_or_runs_when_disabled() -> None:
     stopped = EgoState(0.0, 0.0, 0.0, 0.0)
-    # a parked car 6 m ahead: the go candidate would hit it, the stay candidate is clear
-    box = np.array([[7.5, 0.0, 0.0, 4.5, 2.0, 0.0, 1.0]])
+    # a parked car 2.7 m ahead of the front bumper: the go candidate would hit it, the stay
+    # candidate keeps the clearance and the front margin
+    box = np.array([[8.5, 0.0, 0.0, 4.5, 2.0, 0.0, 1.0]])
     parked = rasterize_boxes(DEFAULT_SPEC, (0.0, 0.0, 0.0), [box] * len(DEFAULT_SPEC.times_s))
     planner = _planner(creep_after_s=0.5)
     for k in range(20):
