@@ -14,6 +14,7 @@ command                                runs ``main(argv)`` of
 ``dgp bench <name>``                   ``bench.<name>``
 ``dgp eval``                           ``clients.harness.eval``
 ``dgp collect``                        ``clients.harness.collect``
+``dgp trace``                          ``clients.harness.trace``
 ``dgp train <perception|perception-``  ``training.<name>``
 ``decoder|occupancy|goal-flow|``
 ``actuation|cil>``
@@ -41,6 +42,10 @@ _PASS_THROUGH = {
     "up": ("services.runtime.supervisor", "run the local stack: router + services as supervised processes"),
     "eval": ("clients.harness.eval", "evaluate an agent on the built-in simulator's suites"),
     "collect": ("clients.harness.collect", "collect expert demonstrations for training"),
+    "trace": (
+        "clients.harness.trace",
+        "drive one episode in one process and log the planner's view per step",
+    ),
     "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
 }
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_-]*$")

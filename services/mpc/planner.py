@@ -13,9 +13,12 @@ swings out a little as it turns), and its clearance is at least
 ``min_clearance_m``: the clearance against the predicted
 occupancy grid the goal set carries (:meth:`services.core.occupancy.OccupancyGrid.clearance`:
 the smallest gap between the ego's footprint discs and an occupied cell of the channel nearest
-in time, over the horizon), after the near-range memory has added what the camera saw of the
-near range and can no longer see (:class:`services.core.occupancy.NearRangeMemory`, one per
-planner, i.e. per vehicle), and against an optional static clearance hook. Among the
+in time, over the horizon; also for a disc reaching ``front_margin_m`` past the front bumper,
+since the occupancy network places a car closer than ~8 m about a metre too far away), after
+the near-range memory, when it is on (``memory_near_m > 0``; off by default, see
+models/README.md), has added what the camera saw of the near range and can no longer see
+(:class:`services.core.occupancy.NearRangeMemory`, one per planner, i.e. per vehicle), and
+against an optional static clearance hook. Among the
 admissible candidates the planner picks the maximiser of::
 
     score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k| + w_progress * s_N
@@ -37,7 +40,12 @@ the road ahead is free. Once the ego has been below ``stopped_speed_mps`` for ``
 the planner *creeps*: among the admissible candidates it picks the one with the most route
 progress ``s_N - s_0`` (the score breaks ties) until the ego is faster than
 ``creep_release_speed_mps``. Admissibility, i.e. the predicted occupancy, still decides what is
-safe, and with nothing admissible the plan is the fail-safe stop as always.
+safe, and with nothing admissible the plan is the fail-safe stop as always. A stopped car
+that already stands within ``min_clearance_m`` of an occupied cell (a pedestrian beside it, a
+hallucinated blob at its side) would find nothing admissible for as long as the cell stays,
+since every candidate starts where the car stands; while stopped, a candidate is therefore also
+admissible when it gets no closer to any occupied cell than standing still
+(``release_hold_m``, :meth:`Planner._hold_clearance`).
 ``creep_after_s = 0`` turns this off. Time comes from :meth:`Planner.plan`'s ``time_s`` (the
 observation's simulation time), else one ``ilqr.dt_s`` per call.
 
@@ -122,6 +130,10 @@ class PlannerConfig:
         stop_lookahead_min_m, stop_lookahead_s: pure-pursuit lookahead of the fail-safe stop,
             ``max(min, s * speed)`` [m], [s].
         stopped_speed_mps: below this speed the ego counts as stopped [m/s].
+        release_hold_m: while stopped, a candidate whose occupancy clearance is below
+            ``min_clearance_m`` is still admissible when it gets no closer to an occupied cell
+            than standing still would, less this tolerance [m] (:meth:`Planner._hold_clearance`);
+            a negative value turns the release off.
         creep_after_s: stopped this long, the planner creeps (module docstring) [s]; 0: never.
         creep_release_speed_mps: creeping ends above this speed [m/s].
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
@@ -154,6 +166,7 @@ class PlannerConfig:
     stop_lookahead_min_m: float = 4.0
     stop_lookahead_s: float = 1.0
     stopped_speed_mps: float = 0.3
+    release_hold_m: float = -1.0
     creep_after_s: float = 2.0
     creep_release_speed_mps: float = 2.0
     warm_start: bool = True
@@ -192,6 +205,8 @@ class PlannerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if not math.isfinite(self.release_hold_m):
+            raise ValueError(f"release_hold_m must be finite, got {self.release_hold_m}")
         if self.road_half_width_m is not None and not (
             math.isfinite(self.road_half_width_m) and self.road_half_width_m > 0.0
         ):
@@ -341,12 +356,13 @@ class Planner:
         if occupancy is not None:
             occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
             clearance = self._clearance(self._extended(sol.states), occupancy)
+            admissible &= clearance >= self._hold_clearance(x0, occupancy)
         if cfg.clearance_fn is not None:
             static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
             if static.shape != (k,):
                 raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
+            admissible &= static >= cfg.min_clearance_m
             clearance = np.minimum(clearance, static)
-        admissible &= clearance >= cfg.min_clearance_m
         scores = (
             cfg.w_log_prob * goals.log_prob
             - cfg.w_cost * sol.costs
@@ -391,6 +407,26 @@ class Planner:
             stop_steer_rad=stop_steer,
             creeping=creeping and not fail_safe,
         )
+
+    def _hold_clearance(self, x0: np.ndarray, occupancy: OccupancyGrid) -> float:
+        """The occupancy clearance [m] a candidate needs: ``min_clearance_m``, except while the ego
+        is stopped (``speed < stopped_speed_mps``) with less than that around it already, where it
+        is ``c_stand - release_hold_m``, ``c_stand`` the clearance of standing still at ``x0``
+        over the horizon (the same check as the candidates', future channels included).
+
+        Every candidate starts at ``x0``, so a stopped car whose own position is within
+        ``min_clearance_m`` of an occupied cell (a pedestrian beside it, a car that pulled in
+        behind, a hallucinated blob at the side) would otherwise find nothing admissible for as
+        long as that cell stays: a fail-safe hold that never ends. A candidate that never gets
+        closer to any occupied cell than standing still is no less safe than the hold."""
+        cfg = self.config
+        if cfg.release_hold_m < 0.0 or x0[2] >= cfg.stopped_speed_mps:
+            return cfg.min_clearance_m
+        n = cfg.ilqr.horizon + int(round(cfg.clearance_extension_s / cfg.ilqr.dt_s))
+        standing = np.repeat(np.asarray(x0, dtype=float)[None, None, :], n + 1, axis=1)
+        standing[..., 2] = 0.0
+        stand = float(self._clearance(standing, occupancy)[0])
+        return min(cfg.min_clearance_m, stand - cfg.release_hold_m - 1e-9)
 
     def _near_boosted(self, occupancy: OccupancyGrid) -> OccupancyGrid:
         """``occupancy`` with the cells closer than ``near_range_m`` ahead counting as occupied

@@ -34,7 +34,7 @@ def run_dgp(*args: str) -> subprocess.CompletedProcess:
 def test_help_lists_every_command():
     done = run_dgp("--help")
     assert done.returncode == 0
-    for command in ("serve", "up", "bench", "eval", "collect", "train", "predict-goals"):
+    for command in ("serve", "up", "bench", "eval", "collect", "trace", "train", "predict-goals"):
         assert command in done.stdout
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from protos.dgp.v1 import error_pb2
 from services.core.types import EgoState, Route
@@ -160,9 +161,14 @@ def test_checkpointed_service_matches_local_inference_in_the_vehicle_frame(
     )
     try:
         payload = observation(sim_obs, "it-perc-4", 12).SerializeToString()
-        replies = list(zclient.get(RPC("perception").key, payload=payload, timeout=30.0))
-        assert len(replies) == 1 and replies[0].ok is not None
-        out = codec.decode_embedding(replies[0].ok.payload.to_bytes())
+        # the module's untrained perception may answer the same queryable: ask every instance
+        replies = list(
+            zclient.get(RPC("perception").key, payload=payload, timeout=30.0, target=zenoh.QueryTarget.ALL)
+        )
+        answers = [codec.decode_embedding(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+        mine = [a for a in answers if a.model_version == version]
+        assert len(mine) == 1, [a.model_version for a in answers]
+        out = mine[0]
     finally:
         stop_process(proc)
     assert out.model_version == version and version in log_path.read_text()

@@ -1,0 +1,262 @@
+"""``dgp trace``: one episode of the DGP pipeline in one process, the planner's view logged per step.
+
+``dgp eval`` says *that* an episode failed and what the ground truth shows at the failure
+(:mod:`clients.harness.diagnosis`); this says *why the agent did it*. It drives the services'
+own classes in one process, with no bus and no deadline: perception's
+:class:`services.perception.service.Perceiver`, goal flow's sampler
+(:func:`services.goal_flow.service.load_sampler`) and the mpc's
+:class:`services.mpc.service.VehiclePlanners`, encoding and decoding every message exactly as
+the services do, so the decisions are those of the served stack (up to the samples' random
+draws and the absence of deadline misses). Planner settings can be overridden
+(``--planner front_margin_m=0``) to measure a lever on one episode before an evaluation.
+
+Output: one JSON object per step (``--out``, JSON lines), then a summary line on stdout:
+
+* ``step``, ``time_s``, ``speed_mps``, ``target_speed_mps``;
+* the plan: ``fail_safe``, ``creeping``, ``admissible`` (how many of the K candidates),
+  ``chosen``, ``chosen_clearance_m`` (capped at 99), ``chosen_score``, ``chosen_log_prob``,
+  ``chosen_max_offset_m`` (rear axle), ``accel_mps2``, ``steer_rad``, ``goal_speed_median_mps``;
+* perception: ``occupied_cells`` per time channel at the planner's threshold;
+* ground truth (privileged, for the diagnosis only; the agent never sees it): ``gt_ahead_cells``,
+  the cells of other road users in the corridor ``0 <= x < 12 m``, ``|y| < 1.6 m`` of the vehicle
+  frame now, ``gt_ahead_x_m`` the nearest one's ``x``, and ``predicted_p_on_gt`` the network's
+  largest probability on them;
+* ``lane_invasion``: the kind when one starts at this step.
+
+Example::
+
+    dgp trace --suite busy_town --route 9 --seed 32 --out results/trace-busy9.jsonl
+    dgp trace --suite busy_town --route 9 --seed 32 --planner front_margin_m=0 memory_near_m=8
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "parse_planner_overrides", "trace_episode"]
+
+CORRIDOR_X_M = 12.0
+"""Forward extent of the ground-truth corridor [m]."""
+CORRIDOR_HALF_WIDTH_M = 1.6
+"""Half width of the ground-truth corridor [m]."""
+
+
+def parse_planner_overrides(items: Sequence[str]) -> dict[str, float]:
+    """``["front_margin_m=0", ...]`` -> ``{"front_margin_m": 0.0}`` for the float fields of
+    :class:`services.mpc.planner.PlannerConfig`; ``ValueError`` naming them for anything else."""
+    from services.mpc.planner import PlannerConfig
+
+    numeric = {f.name for f in dataclasses.fields(PlannerConfig) if f.type in ("float", float)}
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in numeric:
+            raise ValueError(f"--planner {item!r}: expected NAME=NUMBER with NAME one of {sorted(numeric)}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--planner {item!r}: {value!r} is not a number") from None
+    return out
+
+
+def trace_episode(
+    suite: str,
+    route: int,
+    seed: int,
+    *,
+    max_steps: int = 1500,
+    num_goals: int = 64,
+    planner_overrides: dict[str, float] | None = None,
+    out: Any = None,
+) -> dict[str, Any]:
+    """Drive one episode and write one JSON line per step to ``out`` (a text file, or None);
+    returns the summary (``reason``, ``steps``, ``distance_m``, ``route_progress``,
+    ``lane_invasions`` as ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
+    import torch
+
+    from clients.sim.env import SimEnv
+    from services.core.occupancy import OccupancySpec, rasterize_boxes
+    from services.core.types import EgoState
+    from services.goal_flow.service import load_sampler
+    from services.mpc.service import MpcSettings, VehiclePlanners
+    from services.perception.service import Perceiver, PerceptionSettings, load_runtime
+    from services.runtime import codec
+
+    torch.set_num_threads(1)
+    runtime, version, _ = load_runtime(PerceptionSettings())
+    perceiver = Perceiver(runtime, version)
+    sampler = load_sampler(None, num_goals=num_goals, seed=0)
+    config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
+    planners = VehiclePlanners(config)
+    env = SimEnv(suite, route, seed, render=True, max_steps=max_steps)
+    obs = env.reset()
+    present = OccupancySpec(times_s=(0.0,))
+    xc, yc = present.cell_centres()
+    corridor = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
+    invasions: list[list[Any]] = []
+    fail_safe_steps = creeping_steps = 0
+    t0 = time.perf_counter()
+    sequence = 0
+    while True:
+        sequence += 1
+        header = codec.make_header("ego", episode_id="trace", sequence=sequence, sim_time_s=obs.sim_time_s)
+        history = [EgoState.from_array(s) for s in obs.ego_history]
+        observation = codec.encode_observation(
+            header,
+            obs.image,
+            obs.camera,
+            obs.route,
+            obs.ego,
+            history,
+            target_speed_mps=obs.target_speed_mps,
+            last_control=obs.last_control,
+        )
+        msg = codec.decode_observation(observation.SerializeToString())
+        perceived = perceiver.compute(msg)
+        embedding = codec.decode_embedding(
+            next(iter(perceiver.encode(msg, perceived).values())).SerializeToString()
+        )
+        goals = sampler.sample_goals(embedding)
+        goal_msg = codec.decode_goal_set(
+            next(iter(sampler.encode(embedding, goals).values())).SerializeToString()
+        )
+        result = planners.compute(goal_msg)
+        plan = result.plan
+        row: dict[str, Any] = {
+            "step": obs.step,
+            "time_s": round(obs.sim_time_s, 3),
+            "speed_mps": round(obs.ego.speed_mps, 3),
+            "target_speed_mps": round(obs.target_speed_mps, 3),
+            "fail_safe": bool(plan.fail_safe),
+            "creeping": bool(plan.creeping),
+            "admissible": int(plan.admissible.sum()),
+            "chosen": int(plan.chosen),
+            "chosen_clearance_m": round(float(min(plan.clearance_m[plan.chosen], 99.0)), 3),
+            "chosen_score": round(float(plan.scores[plan.chosen]), 3),
+            "chosen_log_prob": round(float(plan.goal_log_prob[plan.chosen]), 3),
+            "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
+            "accel_mps2": round(result.accel_mps2, 3),
+            "steer_rad": round(result.steer_rad, 4),
+            "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
+        }
+        occupancy = perceived.occupancy
+        if occupancy is not None:
+            row["occupied_cells"] = [
+                int(n) for n in (occupancy.probs >= config.occupancy_threshold).sum(axis=(1, 2))
+            ]
+        truth = rasterize_boxes(present, (obs.ego.x_m, obs.ego.y_m, obs.ego.yaw_rad), [env.actor_boxes()])
+        ahead = (truth.probs[0] > 0.5) & corridor
+        row["gt_ahead_cells"] = int(ahead.sum())
+        row["gt_ahead_x_m"] = (
+            round(float(np.broadcast_to(xc[:, None], ahead.shape)[ahead].min()), 2) if ahead.any() else None
+        )
+        row["predicted_p_on_gt"] = (
+            round(float(occupancy.probs[0][ahead].max()), 3)
+            if occupancy is not None and ahead.any()
+            else None
+        )
+        fail_safe_steps += int(plan.fail_safe)
+        creeping_steps += int(plan.creeping)
+        obs, info = env.step(result.control)
+        kind = info.events.lane_invasion
+        row["lane_invasion"] = kind or None
+        if kind:
+            invasions.append([obs.step, kind])
+        if out is not None:
+            out.write(json.dumps(row) + "\n")
+        if info.done:
+            break
+    return {
+        "suite": suite,
+        "route": route,
+        "seed": seed,
+        "reason": info.reason,
+        "steps": obs.step,
+        "distance_m": round(info.distance_m, 2),
+        "route_progress": round(info.route_progress, 4),
+        "lane_invasions": invasions,
+        "fail_safe_steps": fail_safe_steps,
+        "creeping_steps": creeping_steps,
+        "planner_overrides": planner_overrides or {},
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``dgp trace`` argument parser."""
+    from clients.sim.suites import SUITES
+
+    parser = argparse.ArgumentParser(
+        prog="dgp trace",
+        description="Drive one episode with the DGP pipeline in one process (the services' classes, no bus, "
+        "no deadline) and log the planner's view per step as JSON lines. See the module docstring of "
+        "clients/harness/trace.py for the fields.",
+    )
+    parser.add_argument("--suite", required=True, choices=sorted(SUITES), help="the suite")
+    parser.add_argument("--route", type=int, required=True, help="route index in the suite")
+    parser.add_argument("--seed", type=int, required=True, help="episode seed")
+    parser.add_argument("--max-steps", type=int, default=1500, help="step limit (default: 1500)")
+    parser.add_argument("--goals", type=int, default=64, help="goal samples per step (default: 64)")
+    parser.add_argument(
+        "--planner",
+        nargs="*",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override numeric PlannerConfig fields, e.g. front_margin_m=0 memory_near_m=8",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="JSON-lines file for the per-step log (default: none)"
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``dgp trace``; prints the summary as one JSON line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        overrides = parse_planner_overrides(args.planner)
+    except ValueError as exc:
+        parser.error(str(exc))
+    from clients.sim.suites import num_routes
+
+    if not 0 <= args.route < num_routes(args.suite):
+        parser.error(f"--route must be in [0, {num_routes(args.suite)}) for {args.suite}")
+    if args.max_steps < 1 or args.goals < 1:
+        parser.error("--max-steps and --goals must be positive")
+    if args.out is None:
+        summary = trace_episode(
+            args.suite,
+            args.route,
+            args.seed,
+            max_steps=args.max_steps,
+            num_goals=args.goals,
+            planner_overrides=overrides,
+        )
+    else:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        with args.out.open("w") as out:
+            summary = trace_episode(
+                args.suite,
+                args.route,
+                args.seed,
+                max_steps=args.max_steps,
+                num_goals=args.goals,
+                planner_overrides=overrides,
+                out=out,
+            )
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""``dgp trace``: the in-process episode log of the DGP pipeline."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import pytest
+
+from clients.harness.trace import main, parse_planner_overrides, trace_episode
+
+
+def test_planner_overrides_parse_float_fields_and_refuse_the_rest() -> None:
+    assert parse_planner_overrides(["front_margin_m=0", "memory_near_m=8.5"]) == {
+        "front_margin_m": 0.0,
+        "memory_near_m": 8.5,
+    }
+    for bad in (["front_margin_m"], ["no_such_field=1"], ["warm_start=1"], ["front_margin_m=fast"]):
+        with pytest.raises(ValueError, match="--planner"):
+            parse_planner_overrides(bad)
+
+
+def test_cli_refuses_a_route_out_of_range(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--suite", "hills", "--route", "99", "--seed", "1"])
+    assert "--route must be in" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_short_trace_logs_every_step_with_the_planner_view() -> None:
+    out = io.StringIO()
+    summary = trace_episode(
+        "busy_town", 0, 3, max_steps=30, num_goals=16, planner_overrides={"front_margin_m": 0.5}, out=out
+    )
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert summary["reason"] == "timeout" and summary["steps"] == 30 == len(rows)
+    assert [r["step"] for r in rows] == list(range(30))
+    assert summary["planner_overrides"] == {"front_margin_m": 0.5}
+    first = rows[0]
+    for key in (
+        "fail_safe",
+        "creeping",
+        "admissible",
+        "chosen_clearance_m",
+        "occupied_cells",
+        "gt_ahead_cells",
+    ):
+        assert key in first
+    assert 0 <= first["admissible"] <= 16 + 3  # the samples and the route proposals
+    assert len(first["occupied_cells"]) == 5
+    assert summary["fail_safe_steps"] == sum(r["fail_safe"] for r in rows)
+    assert summary["distance_m"] > 0.0  # it drove off
