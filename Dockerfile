@@ -31,7 +31,8 @@ COPY bench ./bench
 COPY models ./models
 RUN pip install -e . \
     && useradd --create-home --uid 10001 dgp \
-    && chown -R dgp:dgp /app
+    && mkdir -p /cache \
+    && chown -R dgp:dgp /app /cache
 
 USER dgp
 

@@ -100,9 +100,13 @@ services:
       DGP_PERCEPTION_LOG_LEVEL: INFO
       # models/perception.safetensors (baked into the image) if present, else an untrained model
       DGP_PERCEPTION_CHECKPOINT: ""
-      DGP_PERCEPTION_PRECISION: auto  # bf16 where the CPU has amx_bf16/avx512_bf16, else fp32
+      # bf16 where the CPU has amx_bf16/avx512_bf16, else int8 (AVX2/VNNI, ONNX Runtime), else fp32
+      DGP_PERCEPTION_PRECISION: auto
       DGP_PERCEPTION_COMPILE: "1"
       DGP_PERCEPTION_THREADS: "1"
+      DGP_CACHE_DIR: /cache  # the int8 models built at the first start are kept here
+    volumes:
+      - dgp-cache:/cache
     healthcheck:
       test:
         - CMD-SHELL
@@ -110,7 +114,7 @@ services:
       interval: 10s
       timeout: 8s
       retries: 5
-      start_period: 240s  # torch.compile of the model on first start
+      start_period: 240s  # torch.compile (or the int8 build) of the model on first start
 
   gateway:
     <<: *dgp-image
@@ -164,3 +168,6 @@ services:
         condition: service_healthy
     volumes:
       - ./results:/results
+
+volumes:
+  dgp-cache:

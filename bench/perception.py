@@ -11,10 +11,16 @@ worse than the code: with GNU OpenMP's default active waiting, 2 threads next to
 process can take ~400 ms a call; ``OMP_WAIT_POLICY=PASSIVE`` (set before torch is imported)
 avoids that, and its value is recorded.
 
-Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|fp32] [--repeats 200]
-[--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]`` (also ``dgp bench perception``).
-With several thread counts (``--threads 1,2``) each is measured and the fastest is reported at the
-top level. Budget (DESIGN.md §6): p50 <= 12 ms.
+With ``--occupancy`` (default: the shipped network when ``--checkpoint`` is given) the attached
+occupancy network is timed too (``occupancy_p50_ms``) and ``service_p50_ms`` is what the service
+computes per observation (embedding + occupancy). ``--reference fp32`` also measures the
+compiled float32 path in the same run and reports the speed-up of the chosen path over it.
+
+Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|int8|fp32]
+[--reference fp32] [--repeats 200] [--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]
+[--occupancy PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
+thread counts (``--threads 1,2``) each is measured and the fastest is reported at the top level.
+Budget (DESIGN.md §6): p50 <= 12 ms.
 """
 
 from __future__ import annotations
@@ -36,17 +42,27 @@ _POOL = 8
 
 
 def _measure(
-    precision: str, threads: int, compile_: bool, repeats: int, warmup: int, checkpoint: Path | None
+    precision: str,
+    threads: int,
+    compile_: bool,
+    repeats: int,
+    warmup: int,
+    checkpoint: Path | None,
+    occupancy: Path | None = None,
+    calibration: Path | None = None,
 ) -> dict[str, Any]:
     import torch
 
     from services.perception.inference import PerceptionRuntime
     from services.perception.model import PerceptionNet
+    from services.perception.occupancy import OccupancyNet
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = PerceptionNet.load(checkpoint) if checkpoint is not None else PerceptionNet()
-    runtime = PerceptionRuntime(model, precision=precision, compile=compile_)
+    runtime = PerceptionRuntime(model, precision=precision, compile=compile_, calibration=calibration)
+    if occupancy is not None:
+        runtime.attach_occupancy(OccupancyNet.load(occupancy))
     cfg = runtime.config
     camera = runtime.default_camera()
     gen = torch.Generator().manual_seed(1)
@@ -82,6 +98,19 @@ def _measure(
         ]
         stages["route_p50_ms"] = time_calls(lambda i: runtime.model.route_grid(route), n, w)["p50_ms"]
         stages["head_p50_ms"] = time_calls(head, n, w)["p50_ms"]
+        if runtime.occupancy_net is not None:
+            occ = runtime.occupancy_net
+            stages["occupancy_p50_ms"] = time_calls(lambda i: occ(images[i % _POOL], camera), n, w)["p50_ms"]
+    if runtime.occupancy_net is not None:
+        frames = [img[0].permute(1, 2, 0).numpy() for img in images]
+        wp = route[0].numpy()
+        service = time_calls(
+            lambda i: runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0),
+            repeats,
+            warmup,
+        )
+        stages["service_p50_ms"] = service["p50_ms"]
+        stages["service_p99_ms"] = service["p99_ms"]
     plan = runtime.model.oft.plan(camera, tuple(layers.shape[-2:]))
     info = runtime.describe()
     return {
@@ -91,6 +120,7 @@ def _measure(
         "precision_reason": runtime.precision_reason,
         "compiled": runtime.compiled,
         "fallback_reason": runtime.fallback_reason,
+        "int8_models": info["int8_models"],
         "threads": threads,
         "image": info["image"],
         "warmup_s": warmup_s,
@@ -99,6 +129,16 @@ def _measure(
         "load_average_1min": os.getloadavg()[0],
         "model_version": info["model_version"],
     }
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _threads(text: str) -> list[int]:
@@ -114,9 +154,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this path")
     parser.add_argument(
         "--precision",
-        choices=("auto", "bf16", "fp32"),
+        choices=("auto", "bf16", "int8", "fp32"),
         default="auto",
-        help="inference precision (default auto)",
+        help="inference precision (default auto: bf16 with AMX/AVX512-BF16, else int8, else fp32)",
+    )
+    parser.add_argument(
+        "--reference",
+        choices=("none", "bf16", "int8", "fp32"),
+        default="none",
+        help="also measure this path in the same run and report the speed-up over it (default none)",
+    )
+    parser.add_argument(
+        "--occupancy",
+        default="",
+        help="occupancy network to time with it, or none (default: models/occupancy.safetensors with --checkpoint)",
+    )
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="int8 calibration frames (default models/perception.calibration.npz)",
     )
     parser.add_argument("--repeats", type=int, default=200, help="timed calls (default 200)")
     parser.add_argument("--warmup", type=int, default=20, help="untimed calls after compilation (default 20)")
@@ -133,22 +190,63 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    previous = torch.get_num_threads()
-    try:
-        runs = [
-            _measure(args.precision, t, not args.no_compile, args.repeats, args.warmup, args.checkpoint)
+    from services.perception.inference import cpu_bf16_support
+    from services.perception.int8 import DEFAULT_CALIBRATION, cpu_int8_support
+
+    calibration = args.calibration if args.calibration is not None else DEFAULT_CALIBRATION
+    if args.occupancy.strip().lower() == "none":
+        occupancy = None
+    elif args.occupancy:
+        occupancy = Path(args.occupancy)
+    else:
+        shipped = Path("models/occupancy.safetensors")
+        occupancy = shipped if args.checkpoint is not None and shipped.is_file() else None
+
+    def measure_all(precision: str) -> list[dict[str, Any]]:
+        return [
+            _measure(
+                precision,
+                t,
+                not args.no_compile,
+                args.repeats,
+                args.warmup,
+                args.checkpoint,
+                occupancy,
+                calibration,
+            )
             for t in args.threads
         ]
+
+    previous = torch.get_num_threads()
+    try:
+        runs = measure_all(args.precision)
+        reference_runs = measure_all(args.reference) if args.reference != "none" else []
     finally:
         torch.set_num_threads(previous)
-    for r in runs:
+    for r in runs + reference_runs:
+        occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
+        svc = f"; with occupancy p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
         print(
             f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
             f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
-            f"{r['route_p50_ms']:.2f}, head {r['head_p50_ms']:.2f}; load avg {r['load_average_1min']:.2f})",
+            f"{r['route_p50_ms']:.2f}, head {r['head_p50_ms']:.2f}{occ}{svc}; load avg "
+            f"{r['load_average_1min']:.2f})",
             flush=True,
         )
     best = min(runs, key=lambda r: r["p50_ms"])
+    comparison: dict[str, Any] = {}
+    if reference_runs:
+        same = {r["threads"]: r for r in reference_runs}
+        comparison = {
+            "reference": args.reference,
+            "reference_runs": reference_runs,
+            "speedup_vs_reference_by_threads": {
+                str(r["threads"]): round(same[r["threads"]]["p50_ms"] / r["p50_ms"], 3) for r in runs
+            },
+        }
+        print(
+            f"speed-up over {args.reference} (p50 ratio, by threads): {comparison['speedup_vs_reference_by_threads']}"
+        )
     report = {
         "p50_ms": best["p50_ms"],
         "p99_ms": best["p99_ms"],
@@ -163,8 +261,14 @@ def main(argv: list[str] | None = None) -> int:
         "within_budget": best["p50_ms"] <= BUDGET_P50_MS,
         "repeats": args.repeats,
         "warmup": args.warmup,
+        "service_p50_ms": best.get("service_p50_ms"),
+        "precision_reason": best["precision_reason"],
         "runs": runs,
+        **comparison,
         "machine": {
+            "cpu_model": _cpu_model(),
+            "bf16": cpu_bf16_support()[1],
+            "int8": cpu_int8_support()[1],
             "python": platform.python_version(),
             "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(),

@@ -16,8 +16,8 @@ command                                runs ``main(argv)`` of
 ``dgp collect``                        ``clients.harness.collect``
 ``dgp trace``                          ``clients.harness.trace``
 ``dgp train <perception|perception-``  ``training.<name>``
-``decoder|occupancy|goal-flow|``
-``actuation|cil>``
+``decoder|perception-int8|``
+``occupancy|goal-flow|actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
 =====================================  ====================================
 """
@@ -35,7 +35,15 @@ __all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "m
 
 SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "cil", "gateway")
 """What ``dgp serve`` can run."""
-TRAIN_TARGETS = ("perception", "perception-decoder", "occupancy", "goal-flow", "actuation", "cil")
+TRAIN_TARGETS = (
+    "perception",
+    "perception-decoder",
+    "perception-int8",
+    "occupancy",
+    "goal-flow",
+    "actuation",
+    "cil",
+)
 """What ``dgp train`` can train."""
 
 _PASS_THROUGH = {

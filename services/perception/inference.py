@@ -1,15 +1,20 @@
 """Fast batch-1 CPU inference of the perception model: :class:`PerceptionRuntime`.
 
-Two paths, chosen automatically (``precision="auto"``) or by argument:
+Three paths, chosen automatically (``precision="auto"``) or by argument:
 
 * ``"bf16"`` — where the CPU has native bfloat16 arithmetic (``amx_bf16`` / ``avx512_bf16`` in
   ``/proc/cpuinfo``, or an ``AMX``/``AVX512_BF16`` capability reported by torch): the image front
   end and the BEV encoder run under ``torch.autocast("cpu", torch.bfloat16)``, compiled with
   ``torch.compile`` (Inductor, weights frozen as constants so convolution + batch-norm are
   folded and pre-packed for oneDNN).
-* ``"fp32"`` — everywhere else: the same compiled stages in float32.
+* ``"int8"`` — where there is no native bfloat16 but the CPU has AVX2 (or VNNI) and the
+  runtime is given calibration frames (``calibration=``; the service passes the shipped
+  ``models/perception.calibration.npz``): the front end and the BEV encoder run as statically
+  quantised ONNX Runtime models built from the loaded checkpoint (:mod:`services.perception.int8`,
+  cached after the first start).
+* ``"fp32"`` — everywhere else: the compiled stages in float32.
 
-The OFT between them (integral images + one ``embedding_bag`` over a cached per-camera plan)
+The OFT between the stages (integral images + one ``embedding_bag`` over a cached per-camera plan)
 always runs eagerly in float32: its gather depends on the camera, and a bfloat16 integral image
 would lose the small differences the box sums need. If compilation (or the first compiled
 call) fails the runtime falls back to eager float32 and records why in
@@ -44,7 +49,7 @@ from services.perception.oft import CameraBatch, as_camera_batch
 
 __all__ = ["PRECISIONS", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
 
-PRECISIONS = ("auto", "bf16", "fp32")
+PRECISIONS = ("auto", "bf16", "int8", "fp32")
 """Accepted values of the ``precision`` argument."""
 
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -73,16 +78,31 @@ def cpu_bf16_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> 
     return False, f"no cpuinfo flags; torch cpu capability {capability}"
 
 
-def resolve_precision(requested: str) -> tuple[str, str]:
-    """``("bf16" | "fp32", reason)`` for ``requested`` in :data:`PRECISIONS`. ``"auto"`` picks
-    bf16 where :func:`cpu_bf16_support` says so; an explicit ``"bf16"`` is honoured even without
-    native support (it then runs emulated and slowly)."""
+def resolve_precision(requested: str, calibration: str | os.PathLike[str] | None = None) -> tuple[str, str]:
+    """``("bf16" | "int8" | "fp32", reason)`` for ``requested`` in :data:`PRECISIONS`. ``"auto"``
+    picks bf16 where :func:`cpu_bf16_support` says so, else int8 where
+    :func:`~services.perception.int8.cpu_int8_support` says so and ``calibration`` (the int8
+    calibration frames) is an existing file, else fp32. An explicit ``"bf16"`` is honoured even
+    without native support (it then runs emulated and slowly); an explicit ``"int8"`` needs the
+    calibration file (``ValueError`` otherwise)."""
     if requested not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {requested!r}")
+    has_calibration = calibration is not None and Path(calibration).is_file()
+    if requested == "int8" and not has_calibration:
+        raise ValueError(f"precision int8 needs the calibration frames, not found: {calibration}")
     if requested != "auto":
         return requested, "requested"
     supported, why = cpu_bf16_support()
-    return ("bf16" if supported else "fp32"), f"auto: {why}"
+    if supported:
+        return "bf16", f"auto: {why}"
+    from services.perception.int8 import cpu_int8_support
+
+    int8, int8_why = cpu_int8_support()
+    if int8 and has_calibration:
+        return "int8", f"auto: {why}; {int8_why}"
+    if int8:
+        return "fp32", f"auto: {why}; no int8 calibration frames ({calibration})"
+    return "fp32", f"auto: {why}; {int8_why}"
 
 
 class PerceptionRuntime:
@@ -93,16 +113,21 @@ class PerceptionRuntime:
             afterwards, compiled stages hold its weights as constants). ``None`` builds an
             untrained model from ``config``.
         config: used when ``model`` is ``None``.
-        precision: ``"auto"``, ``"bf16"`` or ``"fp32"`` (``"auto"`` defers to
-            ``model.config.precision`` when that is not ``"auto"``).
-        compile: compile the front end and encoder with ``torch.compile``.
+        precision: ``"auto"``, ``"bf16"``, ``"int8"`` or ``"fp32"`` (``"auto"`` defers to
+            ``model.config.precision`` when that is not ``"auto"``; see :func:`resolve_precision`).
+        compile: compile the front end and encoder with ``torch.compile`` (bf16 and fp32 paths).
         num_threads: if given, ``torch.set_num_threads(num_threads)``.
+        calibration: the int8 calibration frames (:class:`~services.perception.int8.Calibration`
+            file), or None (no int8 path).
+        int8_cache_dir: where the int8 models are cached (default
+            :func:`~services.perception.int8.default_cache_dir`).
 
     Attributes:
-        precision: the precision in use, ``"bf16"`` or ``"fp32"``.
+        precision: the precision in use, ``"bf16"``, ``"int8"`` or ``"fp32"``.
         compiled: whether compiled stages are in use (``False`` after a fallback).
         precision_reason: why that precision was chosen.
-        fallback_reason: ``None``, or the error that made the runtime fall back to eager fp32.
+        fallback_reason: ``None``, or the error that made the runtime fall back to fp32.
+        int8_models: the directory of the int8 ONNX models in use, or None.
     """
 
     def __init__(
@@ -113,6 +138,8 @@ class PerceptionRuntime:
         precision: str = "auto",
         compile: bool = True,
         num_threads: int | None = None,
+        calibration: str | os.PathLike[str] | None = None,
+        int8_cache_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
@@ -123,7 +150,7 @@ class PerceptionRuntime:
         if precision == "auto" and self.model.config.precision != "auto":
             precision = self.model.config.precision
         self.requested_precision = precision
-        self.precision, self.precision_reason = resolve_precision(precision)
+        self.precision, self.precision_reason = resolve_precision(precision, calibration)
         self.compile_requested = bool(compile)
         self.compiled = False
         self.fallback_reason: str | None = None
@@ -132,7 +159,10 @@ class PerceptionRuntime:
         """The attached occupancy network (:meth:`attach_occupancy`), or None."""
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
-        if compile:
+        self.int8_models: Path | None = None
+        if self.precision == "int8":
+            self._build_int8(calibration, int8_cache_dir)
+        if compile and self.precision != "int8":
             self._build_compiled()
 
     @classmethod
@@ -160,6 +190,7 @@ class PerceptionRuntime:
             "precision_reason": self.precision_reason,
             "compiled": self.compiled,
             "fallback_reason": self.fallback_reason,
+            "int8_models": str(self.int8_models) if self.int8_models is not None else None,
             "threads": torch.get_num_threads(),
             "image": f"{self.config.image_height_px}x{self.config.image_width_px}",
             "model_version": self.model_version,
@@ -309,6 +340,28 @@ class PerceptionRuntime:
         if self.precision == "bf16":
             stack.enter_context(torch.autocast("cpu", dtype=torch.bfloat16))
         return stack
+
+    def _build_int8(
+        self, calibration: str | os.PathLike[str] | None, cache_dir: str | os.PathLike[str] | None
+    ) -> None:
+        """Load (or build and cache) the int8 stages; on any failure fall back to fp32 and say why."""
+        from services.perception.int8 import load_int8
+
+        try:
+            if calibration is None:
+                raise ValueError("no calibration frames")
+            stages, self.int8_models = load_int8(
+                self.model,
+                self.model_version,
+                calibration,
+                cache_dir=cache_dir,
+                threads=torch.get_num_threads(),
+            )
+        except Exception as exc:  # onnxruntime missing or failing, an unreadable file
+            self.fallback_reason = f"int8: {type(exc).__name__}: {exc}"[:500]
+            self.precision, self.precision_reason = "fp32", "fallback after the int8 path failed"
+            return
+        self._front, self._head = stages.front, stages.head
 
     def _build_compiled(self) -> None:
         try:

@@ -32,7 +32,7 @@ import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from google.protobuf.message import Message
@@ -79,7 +79,11 @@ class PerceptionSettings(ServiceSettings):
 
     Attributes:
         checkpoint: safetensors checkpoint path; empty = ``models/perception.safetensors`` if present.
-        precision: ``auto`` (bf16 where the CPU has it natively), ``bf16`` or ``fp32``.
+        precision: ``auto`` (bf16 where the CPU has it natively, else int8 where it has AVX2/VNNI and
+            there are calibration frames, else fp32), ``bf16``, ``int8`` or ``fp32``.
+        int8_calibration: the int8 calibration frames; empty = the shipped
+            ``models/perception.calibration.npz``. The int8 models built from them and the
+            checkpoint are cached in ``$DGP_CACHE_DIR`` (default ``~/.cache/dgp``).
         compile: compile the image front end and BEV encoder with ``torch.compile``.
         threads: torch intra-op threads (1: other services share the CPU).
         occupancy: occupancy network checkpoint; empty = ``models/occupancy.safetensors`` if
@@ -88,7 +92,8 @@ class PerceptionSettings(ServiceSettings):
 
     checkpoint: str = ""
     occupancy: str = ""
-    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    precision: Literal["auto", "bf16", "int8", "fp32"] = "auto"
+    int8_calibration: str = ""
     compile: bool = True
     threads: int = 1
 
@@ -97,11 +102,15 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
     """``(runtime, model_version, source)`` for the settings. ``source`` is the checkpoint path or
     ``"untrained"``. A configured checkpoint that cannot be read raises (no silent fallback)."""
     from services.perception.inference import PerceptionRuntime
+    from services.perception.int8 import DEFAULT_CALIBRATION
 
-    kwargs = dict(precision=settings.precision, compile=settings.compile, num_threads=settings.threads)
+    kwargs: dict[str, Any] = dict(
+        precision=settings.precision, compile=settings.compile, num_threads=settings.threads
+    )
     path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
     if settings.checkpoint or path.is_file():
-        runtime = PerceptionRuntime.from_checkpoint(path, **kwargs)
+        calibration = Path(settings.int8_calibration) if settings.int8_calibration else DEFAULT_CALIBRATION
+        runtime = PerceptionRuntime.from_checkpoint(path, calibration=calibration, **kwargs)
         load_occupancy(runtime, settings.occupancy)
         return runtime, runtime.model_version, str(path)
     log.warning(
@@ -110,6 +119,8 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
         DEFAULT_CHECKPOINT,
         env_prefix(SERVICE),
     )
+    if kwargs["precision"] == "int8":
+        raise ValueError("precision int8 needs a checkpoint (an untrained model is not quantised)")
     return PerceptionRuntime(**kwargs), UNTRAINED_VERSION, UNTRAINED_VERSION
 
 
@@ -258,14 +269,15 @@ def main(argv: list[str] | None = None) -> int:
         "warmed up.",
         extra_env=(
             ("CHECKPOINT", f"model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained)"),
-            ("PRECISION", "auto | bf16 | fp32 (default auto: bf16 where the CPU has it)"),
+            ("PRECISION", "auto | bf16 | int8 | fp32 (default auto: bf16 where the CPU has it, else int8)"),
+            ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("THREADS", "torch threads (default 1)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
     )
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
-    parser.add_argument("--precision", choices=("auto", "bf16", "fp32"), help="inference precision")
+    parser.add_argument("--precision", choices=("auto", "bf16", "int8", "fp32"), help="inference precision")
     parser.add_argument(
         "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
     )
@@ -287,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot load the perception checkpoint: %s", exc)
         return 2
     info = runtime.describe()
-    if runtime.compiled:
+    if runtime.precision == "int8":
+        compiled = f"int8 ONNX Runtime models in {runtime.int8_models}"
+    elif runtime.compiled:
         compiled = "compiled (torch.compile, Inductor)"
     elif settings.compile:
         compiled = f"NOT compiled (fell back: {runtime.fallback_reason})"
