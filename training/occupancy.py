@@ -9,12 +9,16 @@ masked out. The same episode split as perception (``split_episodes``, seed 0).
 Training: every ``--stride``-th frame of the training episodes (at most ``--max-frames``, drawn
 evenly over the episodes) is loaded once with its camera and labels into memory (uint8), then
 the network is fitted on random minibatches by binary cross-entropy with ``pos_weight``
-(occupied cells are a few percent of the grid), AdamW with warm-up and cosine decay
+(occupied cells are a few percent of the grid; a pedestrian's cells count ``--ped-weight``
+times more, since they are about 4 % of the occupied cells and the planner needs them most),
+AdamW with warm-up and cosine decay
 (:mod:`training.schedule`). Checkpoints every ``--checkpoint-every`` steps; ``--resume``
-continues from ``<out stem>.train.pt``.
+continues from ``<out stem>.train.pt``; ``--init`` starts from the weights of another network
+(fine-tuning).
 
 Evaluation on held-out episodes (every ``--eval-stride``-th frame): per channel IoU, precision and
-recall of the cells at ``p >= 0.5``, and the recall by forward range (0-10, 10-20, 20-40 m), written
+recall of the cells at ``p >= 0.5``, and the recall by forward range (0-10, 10-20, 20-40 m), for
+all cells and for the pedestrians' alone, written
 to ``<out stem>.metrics.json`` (the written float16 file is what is evaluated).
 
 Example::
@@ -77,6 +81,13 @@ class Args:
     """random seed of the minibatch draw and the initialisation"""
     resume: bool = False
     """continue from <out stem>.train.pt"""
+    ped_weight: float = 1.0
+    """extra BCE weight of the cells a pedestrian covers (on top of pos-weight)"""
+    init: str = ""
+    """start from the weights of this occupancy checkpoint (fine-tuning); empty: random"""
+    held_out: str = ""
+    """comma-separated held-out episodes, overriding the split (e.g. those a checkpoint being
+    fine-tuned was not trained on); the other episodes train"""
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -90,19 +101,24 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     return args
 
 
+PEDESTRIAN_KIND = 2
+"""``kind`` of a pedestrian in the ``actors`` array (:meth:`clients.sim.env.SimEnv.actor_boxes`)."""
+
+
 def frame_labels(
-    actors: np.ndarray, ego_states: np.ndarray, t: int, spec: Any, dt_s: float
+    actors: np.ndarray, ego_states: np.ndarray, t: int, spec: Any, dt_s: float, kind: int | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(labels (C, X, Y), valid (C,))`` of frame ``t``: channel ``c`` rasterises the actors of
-    step ``t + round(times_s[c] / dt_s)`` in the vehicle frame of ``t``; steps past the episode's
-    end are invalid (all-zero labels)."""
+    step ``t + round(times_s[c] / dt_s)`` (only those of ``kind`` when given) in the vehicle frame
+    of ``t``; steps past the episode's end are invalid (all-zero labels)."""
     from services.core.occupancy import rasterize_boxes
 
     pose = tuple(float(v) for v in ego_states[t, [0, 1, 3]])
     steps = [t + round(tc / dt_s) for tc in spec.times_s]
     valid = np.array([k < len(actors) for k in steps])
+    keep = (lambda a: a[:, 6] > 0) if kind is None else (lambda a: a[:, 6] == kind)
     sets = [
-        actors[k][actors[k][:, 6] > 0] if ok else np.zeros((0, 7)) for k, ok in zip(steps, valid, strict=True)
+        actors[k][keep(actors[k])] if ok else np.zeros((0, 7)) for k, ok in zip(steps, valid, strict=True)
     ]
     return rasterize_boxes(spec, pose, sets).probs, valid
 
@@ -130,7 +146,8 @@ def _frame_plan(root: str, names: list[str], stride: int, max_frames: int) -> li
 
 
 def build_cache(root: str, plan: list[tuple[str, int]], spec: Any) -> dict:
-    """Images ``(N, 3, H, W)`` uint8, per-frame camera dicts, uint8 labels and validity of ``plan``."""
+    """Images ``(N, 3, H, W)`` uint8, per-frame camera dicts, uint8 labels (0 free, 1 a vehicle's
+    cell, 2 a pedestrian's) and validity of ``plan``."""
     import torch
     from tqdm import tqdm
 
@@ -151,7 +168,8 @@ def build_cache(root: str, plan: list[tuple[str, int]], spec: Any) -> dict:
         images.append(torch.from_numpy(ep["images"][ts]).permute(0, 3, 1, 2).contiguous())
         for t in ts:
             lab, ok = frame_labels(ep["actors"], ep["ego_states"], t, spec, dts[name])
-            labels.append(torch.from_numpy(lab.astype(np.uint8)))
+            ped, _ = frame_labels(ep["actors"], ep["ego_states"], t, spec, dts[name], kind=PEDESTRIAN_KIND)
+            labels.append(torch.from_numpy((lab + ped).astype(np.uint8)))  # 0 free, 1 vehicle, 2 pedestrian
             valid.append(torch.from_numpy(ok))
             cams.append(cameras[name])
         bar.update(len(ts))
@@ -170,16 +188,20 @@ def _camera_batch(cache: dict, index: Any) -> Any:
     return CameraBatch.from_infos([cache["cameras"][int(i)] for i in index])
 
 
-def _loss(net: Any, cache: dict, index: Any, pos_weight: float) -> Any:
+def _loss(net: Any, cache: dict, index: Any, pos_weight: float, ped_weight: float = 1.0) -> Any:
+    """Masked BCE: ``pos_weight`` on occupied cells, times ``ped_weight`` on a pedestrian's."""
     import torch
     import torch.nn.functional as F
 
     logits = net(cache["images"][index], _camera_batch(cache, index))
-    labels = cache["labels"][index].float()
+    kinds = cache["labels"][index]
+    labels = (kinds >= 1).float()
     mask = cache["valid"][index][:, :, None, None].float().expand_as(logits)
     per_cell = F.binary_cross_entropy_with_logits(
         logits, labels, pos_weight=torch.tensor(pos_weight), reduction="none"
     )
+    if ped_weight != 1.0:
+        per_cell = per_cell * torch.where(kinds == PEDESTRIAN_KIND, ped_weight, 1.0)
     return (per_cell * mask).sum() / mask.sum().clamp_min(1.0)
 
 
@@ -192,6 +214,7 @@ def evaluate(net: Any, cache: dict, spec: Any, limit: int | None = None) -> dict
     tp, fp, fn = np.zeros(c), np.zeros(c), np.zeros(c)
     x_centres, _ = spec.cell_centres()
     range_hits, range_total = np.zeros(len(RANGES_M)), np.zeros(len(RANGES_M))
+    ped_hits, ped_total = np.zeros(len(RANGES_M)), np.zeros(len(RANGES_M))
     n = len(cache["labels"]) if limit is None else min(limit, len(cache["labels"]))
     was_training = net.training
     net.eval()
@@ -212,6 +235,9 @@ def evaluate(net: Any, cache: dict, spec: Any, limit: int | None = None) -> dict
             y = lab[:, 0, rows]
             range_hits[r] += np.sum(pred[:, 0, rows] & y)
             range_total[r] += np.sum(y)
+            ped = cache["labels"][index].numpy()[:, 0, rows] == PEDESTRIAN_KIND
+            ped_hits[r] += np.sum(pred[:, 0, rows] & ped)
+            ped_total[r] += np.sum(ped)
     net.train(was_training)
     return {
         "frames": n,
@@ -223,6 +249,11 @@ def evaluate(net: Any, cache: dict, spec: Any, limit: int | None = None) -> dict
             f"{lo:.0f}-{hi:.0f} m": round(float(h / max(m, 1)), 4)
             for (lo, hi), h, m in zip(RANGES_M, range_hits, range_total, strict=True)
         },
+        "pedestrian_recall_by_range_t0": {
+            f"{lo:.0f}-{hi:.0f} m": round(float(h / max(m, 1)), 4)
+            for (lo, hi), h, m in zip(RANGES_M, ped_hits, ped_total, strict=True)
+        },
+        "pedestrian_cells_t0": int(ped_total.sum()),
         "occupied_fraction_t0": round(float((tp[0] + fn[0]) / max(n * spec.nx * spec.ny, 1)), 5),
     }
 
@@ -245,8 +276,17 @@ def train(args: Args) -> dict[str, Any]:
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path = Path(f"{stem}.train.pt")
     net = OccupancyNet(OccupancyNetConfig())
+    if args.init:
+        net.load_state_dict(OccupancyNet.load(args.init).state_dict())
+        print(f"initialised from {args.init}")
     spec = net.config.spec
     train_names, held_out = split_episodes(read_manifest(args.data))
+    if args.held_out:
+        named = [n for n in args.held_out.split(",") if n]
+        missing = set(named) - set(train_names) - set(held_out)
+        if missing:
+            raise ValueError(f"--held-out names episodes not in the data set: {sorted(missing)}")
+        train_names, held_out = sorted(set(train_names + held_out) - set(named)), sorted(named)
     held_out = held_out[: args.eval_episodes]
     t0 = time.perf_counter()
     cache = build_cache(args.data, _frame_plan(args.data, train_names, args.stride, args.max_frames), spec)
@@ -271,7 +311,7 @@ def train(args: Args) -> dict[str, Any]:
     bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
     for step in bar:
         index = torch.from_numpy(rng.integers(0, n, args.batch_size))
-        loss = _loss(net, cache, index, args.pos_weight)
+        loss = _loss(net, cache, index, args.pos_weight, args.ped_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

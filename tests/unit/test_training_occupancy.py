@@ -64,6 +64,29 @@ def test_frame_labels_rasterise_later_steps_in_the_frame_of_t() -> None:
         assert not np.array_equal(labels[0], labels[2])
 
 
+def test_pedestrian_cells_weigh_more_in_the_loss() -> None:
+    class Constant(torch.nn.Module):
+        def forward(self, images, cameras):
+            return torch.zeros(len(images), 1, 2, 2)
+
+    cache = {
+        "images": torch.zeros(1, 3, 4, 4),
+        "cameras": [{}],
+        "labels": torch.tensor([[[[0, 1], [2, 0]]]], dtype=torch.uint8),
+        "valid": torch.ones(1, 1, dtype=torch.bool),
+    }
+    index = torch.tensor([0])
+    import math
+    import unittest.mock
+
+    with unittest.mock.patch.object(to, "_camera_batch", lambda c, i: None):
+        plain = float(to._loss(Constant(), cache, index, pos_weight=1.0))
+        weighted = float(to._loss(Constant(), cache, index, pos_weight=1.0, ped_weight=5.0))
+    # logits 0: every cell costs log 2; the pedestrian's cell counts 5 times
+    assert plain == pytest.approx(math.log(2.0))
+    assert weighted == pytest.approx(math.log(2.0) * (3 + 5) / 4)
+
+
 def test_frame_labels_past_the_end_are_invalid_and_empty() -> None:
     actors, ego = _synthetic(12)
     labels, valid = to.frame_labels(actors, ego, 9, SPEC, DT)  # steps 9, 11, 14
@@ -145,7 +168,10 @@ def test_build_cache_holds_the_planned_frames_cameras_and_labels(dataset: Path) 
         np.testing.assert_array_equal(cache["images"][i].permute(1, 2, 0).numpy(), ep["images"][t])
         assert cache["cameras"][i] == cameras[name]
         labels, valid = to.frame_labels(ep["actors"], ep["ego_states"], t, spec, 0.05)
-        np.testing.assert_array_equal(cache["labels"][i].numpy(), labels.astype(np.uint8))
+        peds, _ = to.frame_labels(ep["actors"], ep["ego_states"], t, spec, 0.05, kind=to.PEDESTRIAN_KIND)
+        # 0 free, 1 a vehicle's cell, 2 a pedestrian's
+        np.testing.assert_array_equal(cache["labels"][i].numpy(), (labels + peds).astype(np.uint8))
+        assert np.all(peds <= labels)
         np.testing.assert_array_equal(cache["valid"][i].numpy(), valid)
     assert cache["labels"][:, 0].sum() > 0  # there is something to learn
 
