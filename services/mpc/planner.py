@@ -45,7 +45,7 @@ that already stands within ``min_clearance_m`` of an occupied cell (a pedestrian
 hallucinated blob at its side) would find nothing admissible for as long as the cell stays,
 since every candidate starts where the car stands; while stopped, a candidate is therefore also
 admissible when it gets no closer to any occupied cell than standing still
-(``release_hold_m``, :meth:`Planner._hold_clearance`).
+(``release_hold_m``, :meth:`Planner._hold_clearance`; off by default, since it measured worse).
 ``creep_after_s = 0`` turns this off. Time comes from :meth:`Planner.plan`'s ``time_s`` (the
 observation's simulation time), else one ``ilqr.dt_s`` per call.
 
@@ -133,7 +133,9 @@ class PlannerConfig:
         release_hold_m: while stopped, a candidate whose occupancy clearance is below
             ``min_clearance_m`` is still admissible when it gets no closer to an occupied cell
             than standing still would, less this tolerance [m] (:meth:`Planner._hold_clearance`);
-            a negative value turns the release off.
+            a negative value (the default) turns the release off. It is off because it measured
+            worse: it turned held stops into collisions (the camera sees nothing closer than
+            ~4 m, so "no closer to what is seen" is not "safe"; models/README.md).
         creep_after_s: stopped this long, the planner creeps (module docstring) [s]; 0: never.
         creep_release_speed_mps: creeping ends above this speed [m/s].
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
