@@ -151,3 +151,31 @@ def test_the_runtime_serves_the_int8_path_end_to_end(shipped_int8) -> None:
     m32 = reference.embed_one(frame, reference.default_camera(), wp, float(cal.speed_mps[5]), 8.0)
     cos = float(np.dot(m8, m32) / np.linalg.norm(m8) / np.linalg.norm(m32))
     assert cos > 0.99
+
+
+@pytest.mark.slow
+def test_the_service_default_configuration_picks_the_path_auto_says(tmp_path, monkeypatch) -> None:
+    """``load_runtime`` with the default settings and an empty cache: the shipped checkpoint on
+    the path :func:`resolve_precision` picks here, int8 models built into ``$DGP_CACHE_DIR``; the
+    model card's int8 metrics belong to the shipped checkpoint and the shipped frames."""
+    import json
+    from pathlib import Path
+
+    from services.perception.service import PerceptionSettings, load_runtime
+
+    repo = Path(__file__).resolve().parents[2]
+    monkeypatch.chdir(repo)
+    monkeypatch.setenv("DGP_CACHE_DIR", str(tmp_path))
+    for name in ("DGP_PERCEPTION_PRECISION", "DGP_PERCEPTION_CHECKPOINT", "DGP_PERCEPTION_INT8_CALIBRATION"):
+        monkeypatch.delenv(name, raising=False)
+    runtime, version, _ = load_runtime(PerceptionSettings(compile=False))
+    expected, _ = resolve_precision("auto", DEFAULT_CALIBRATION)
+    assert runtime.precision == expected and runtime.fallback_reason is None
+    if expected == "int8":
+        assert runtime.int8_models is not None and tmp_path in runtime.int8_models.parents
+    metrics = json.loads((repo / "models" / "perception.int8.metrics.json").read_text())
+    assert metrics["model_version"] == version
+    from services.perception.int8 import _file_hash
+
+    assert metrics["calibration_sha256_12"] == _file_hash(DEFAULT_CALIBRATION)
+    assert metrics["embedding_cosine_mean"] > 0.999  # the card's figure for the shipped files
