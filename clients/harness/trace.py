@@ -79,8 +79,9 @@ def trace_episode(
     out: Any = None,
 ) -> dict[str, Any]:
     """Drive one episode and write one JSON line per step to ``out`` (a text file, or None);
-    returns the summary (``reason``, ``steps``, ``distance_m``, ``route_progress``,
-    ``lane_invasions`` as ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
+    returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
+    without a collision, ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
+    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
     import torch
 
     from clients.sim.env import SimEnv
@@ -174,12 +175,14 @@ def trace_episode(
         if out is not None:
             out.write(json.dumps(row) + "\n")
         if info.done:
+            collision_with = sorted({hit.kind for hit in info.events.collisions})
             break
     return {
         "suite": suite,
         "route": route,
         "seed": seed,
         "reason": info.reason,
+        "collision_with": collision_with,
         "steps": obs.step,
         "distance_m": round(info.distance_m, 2),
         "route_progress": round(info.route_progress, 4),

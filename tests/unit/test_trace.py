@@ -34,6 +34,7 @@ def test_a_short_trace_logs_every_step_with_the_planner_view() -> None:
     )
     rows = [json.loads(line) for line in out.getvalue().splitlines()]
     assert summary["reason"] == "timeout" and summary["steps"] == 30 == len(rows)
+    assert summary["collision_with"] == []
     assert [r["step"] for r in rows] == list(range(30))
     assert summary["planner_overrides"] == {"front_margin_m": 0.5}
     first = rows[0]
