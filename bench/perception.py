@@ -131,16 +131,6 @@ def _measure(
     }
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _threads(text: str) -> list[int]:
     values = [int(t) for t in text.split(",") if t.strip()]
     if not values or min(values) < 1:
@@ -190,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
+    from services.perception.cpu import cpu_model
     from services.perception.inference import cpu_bf16_support
     from services.perception.int8 import DEFAULT_CALIBRATION, cpu_int8_support
 
@@ -266,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs,
         **comparison,
         "machine": {
-            "cpu_model": _cpu_model(),
+            "cpu_model": cpu_model() or platform.processor() or platform.machine(),
             "bf16": cpu_bf16_support()[1],
             "int8": cpu_int8_support()[1],
             "python": platform.python_version(),

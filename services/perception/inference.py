@@ -61,17 +61,14 @@ def cpu_bf16_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> 
     Reads the ``flags`` line of ``cpuinfo_path`` for ``amx_bf16`` / ``avx512_bf16``; where that
     file does not exist, asks ``torch.backends.cpu.get_cpu_capability()`` (``"AMX"``/``"BF16"``).
     """
-    try:
-        text = Path(cpuinfo_path).read_text()
-    except OSError:
-        text = ""
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags = set(line.split(":", 1)[-1].split())
-            found = [f for f in _BF16_FLAGS if f in flags]
-            if found:
-                return True, f"cpu flags: {' '.join(found)}"
-            return False, "cpu flags lack amx_bf16/avx512_bf16"
+    from services.perception.cpu import cpu_flags
+
+    flags = cpu_flags(cpuinfo_path)
+    if flags is not None:
+        found = [f for f in _BF16_FLAGS if f in flags]
+        if found:
+            return True, f"cpu flags: {' '.join(found)}"
+        return False, "cpu flags lack amx_bf16/avx512_bf16"
     capability = str(torch.backends.cpu.get_cpu_capability())
     if "AMX" in capability.upper() or "BF16" in capability.upper():
         return True, f"torch cpu capability {capability}"

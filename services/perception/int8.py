@@ -72,11 +72,9 @@ def cpu_int8_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> 
         import onnxruntime  # noqa: F401
     except ImportError as exc:  # pragma: no cover - a dependency of the project
         return False, f"onnxruntime not importable ({exc})"
-    try:
-        with open(cpuinfo_path) as fh:
-            flags = next((line.split(":", 1)[1].split() for line in fh if line.startswith("flags")), [])
-    except OSError:
-        flags = []
+    from services.perception.cpu import cpu_flags
+
+    flags = cpu_flags(cpuinfo_path) or frozenset()
     for flag, what in (("avx512_vnni", "AVX512-VNNI"), ("avx_vnni", "AVX-VNNI"), ("avx2", "AVX2")):
         if flag in flags:
             return True, f"cpu has {what} int8 (onnxruntime)"
