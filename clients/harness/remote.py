@@ -26,9 +26,31 @@ from services.core.route_goals import route_goals
 from services.core.types import EgoState, GoalSet
 from services.runtime import codec, topics
 
-__all__ = ["RemoteAgent", "PipelineAgent", "CilAgent", "RouteMpcAgent", "route_goals"]
+__all__ = [
+    "RemoteAgent",
+    "PipelineAgent",
+    "CilAgent",
+    "RouteMpcAgent",
+    "encode_sim_observation",
+    "route_goals",
+]
 
 log = logging.getLogger(__name__)
+
+
+def encode_sim_observation(header: object, obs: object) -> object:
+    """The wire ``Observation`` of a simulator observation (:class:`clients.sim.env.Obs`): its
+    camera frame and parameters, route, ego state and history, target speed and last command."""
+    return codec.encode_observation(
+        header,
+        obs.image,
+        obs.camera,
+        obs.route,
+        obs.ego,
+        [EgoState.from_array(s) for s in obs.ego_history],
+        target_speed_mps=obs.target_speed_mps,
+        last_control=obs.last_control,
+    )
 
 
 class RemoteAgent:
@@ -211,19 +233,7 @@ class PipelineAgent(RemoteAgent):
         return drawn
 
     def _request(self, obs) -> tuple[object, bytes]:
-        header = self._header(obs)
-        history = [EgoState.from_array(s) for s in obs.ego_history]
-        msg = codec.encode_observation(
-            header,
-            obs.image,
-            obs.camera,
-            obs.route,
-            obs.ego,
-            history,
-            target_speed_mps=obs.target_speed_mps,
-            last_control=obs.last_control,
-        )
-        return topics.OBS, msg.SerializeToString()
+        return topics.OBS, encode_sim_observation(self._header(obs), obs).SerializeToString()
 
 
 class CilAgent(PipelineAgent):

@@ -32,6 +32,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
@@ -84,9 +85,9 @@ def trace_episode(
     ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
     import torch
 
+    from clients.harness.remote import encode_sim_observation
     from clients.sim.env import SimEnv
     from services.core.occupancy import OccupancySpec, rasterize_boxes
-    from services.core.types import EgoState
     from services.goal_flow.service import load_sampler
     from services.mpc.service import MpcSettings, VehiclePlanners
     from services.perception.service import Perceiver, PerceptionSettings, load_runtime
@@ -110,17 +111,7 @@ def trace_episode(
     while True:
         sequence += 1
         header = codec.make_header("ego", episode_id="trace", sequence=sequence, sim_time_s=obs.sim_time_s)
-        history = [EgoState.from_array(s) for s in obs.ego_history]
-        observation = codec.encode_observation(
-            header,
-            obs.image,
-            obs.camera,
-            obs.route,
-            obs.ego,
-            history,
-            target_speed_mps=obs.target_speed_mps,
-            last_control=obs.last_control,
-        )
+        observation = encode_sim_observation(header, obs)
         msg = codec.decode_observation(observation.SerializeToString())
         perceived = perceiver.compute(msg)
         embedding = codec.decode_embedding(
@@ -236,7 +227,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--route must be in [0, {num_routes(args.suite)}) for {args.suite}")
     if args.max_steps < 1 or args.goals < 1:
         parser.error("--max-steps and --goals must be positive")
-    if args.out is None:
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+    with args.out.open("w") if args.out is not None else contextlib.nullcontext() as out:
         summary = trace_episode(
             args.suite,
             args.route,
@@ -244,19 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_steps=args.max_steps,
             num_goals=args.goals,
             planner_overrides=overrides,
+            out=out,
         )
-    else:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        with args.out.open("w") as out:
-            summary = trace_episode(
-                args.suite,
-                args.route,
-                args.seed,
-                max_steps=args.max_steps,
-                num_goals=args.goals,
-                planner_overrides=overrides,
-                out=out,
-            )
     print(json.dumps(summary))
     return 0
 
