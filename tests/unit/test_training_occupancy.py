@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from clients.harness import collect
 from clients.harness.collect import collect_episode
 from clients.harness.dataset import (
     FORMAT_VERSION,
@@ -125,16 +126,19 @@ TINY_PERCEPTION = dict(
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("occdata")
-    manifest = {"format_version": FORMAT_VERSION, "town": "town01", "episodes": []}
-    for seed in (0, 1):
-        name = f"town01_{seed:05d}"
-        arrays, meta = collect_episode("town01", seed, images=True, max_steps=STEPS_PER_EPISODE)
-        write_episode(root / "episodes" / f"{name}.npz", arrays)
-        manifest["episodes"].append(
-            {"name": name, "route_seed": seed, "noise_std": 0.0, "images": True, **meta}
-        )
-    write_manifest(root, manifest)
+    root = tmp_path_factory.mktemp("occdata")  # route seeds 0 and 1
+    argv = [
+        "--episodes",
+        "2",
+        "--max-steps",
+        str(STEPS_PER_EPISODE),
+        "--noise-std",
+        "0",
+        "--out",
+        str(root),
+        "--quiet",
+    ]
+    assert collect.main(argv) == 0
     return root
 
 

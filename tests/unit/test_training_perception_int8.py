@@ -10,13 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.harness.collect import collect_episode
+from clients.harness import collect
 from clients.harness.dataset import (
-    FORMAT_VERSION,
     read_manifest,
     split_episodes,
-    write_episode,
-    write_manifest,
 )
 from services.perception.int8 import Calibration
 from services.perception.model import PerceptionConfig, PerceptionNet
@@ -43,15 +40,8 @@ TINY = PerceptionConfig(
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("int8data")
-    manifest = {"format_version": FORMAT_VERSION, "town": "town01", "episodes": []}
-    for seed in (0, 1, 2):
-        name = f"town01_{seed:05d}"
-        arrays, meta = collect_episode("town01", seed, images=True, max_steps=20)
-        write_episode(root / "episodes" / f"{name}.npz", arrays)
-        manifest["episodes"].append(
-            {"name": name, "route_seed": seed, "noise_std": 0.0, "images": True, **meta}
-        )
-    write_manifest(root, manifest)
+    argv = ["--episodes", "3", "--max-steps", "20", "--noise-std", "0", "--out", str(root), "--quiet"]
+    assert collect.main(argv) == 0
     return root
 
 
