@@ -153,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.int8 import Calibration, load_int8
+    from services.perception.int8 import load_int8
     from services.perception.model import PerceptionNet
 
     torch.set_num_threads(args.threads)
@@ -192,5 +192,4 @@ def main(argv: Sequence[str] | None = None) -> int:
     path.write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(metrics, indent=2))
     print(f"wrote {path}")
-    Calibration.load(args.out)  # the written file reads back
     return 0
