@@ -15,6 +15,7 @@ command                                runs ``main(argv)`` of
 ``dgp eval``                           ``clients.harness.eval``
 ``dgp collect``                        ``clients.harness.collect``
 ``dgp trace``                          ``clients.harness.trace``
+``dgp trace-suite``                    ``clients.harness.trace_suite``
 ``dgp train <perception|perception-``  ``training.<name>``
 ``decoder|perception-int8|``
 ``occupancy|goal-flow|actuation|cil>``
@@ -53,6 +54,10 @@ _PASS_THROUGH = {
     "trace": (
         "clients.harness.trace",
         "drive one episode in one process and log the planner's view per step",
+    ),
+    "trace-suite": (
+        "clients.harness.trace_suite",
+        "drive every route of the suites in process for several seeds, in parallel, with a results table",
     ),
     "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
 }

@@ -88,6 +88,14 @@ class Args:
     held_out: str = ""
     """comma-separated held-out episodes, overriding the split (e.g. those a checkpoint being
     fine-tuned was not trained on); the other episodes train"""
+    input_pool: int = 2
+    """network: mean pooling of the image before the convolutions (1: full resolution)"""
+    conv_channels: str = "16,32,48,48"
+    """network: output channels of the four image convolutions"""
+    conv_strides: str = "2,2,1,1"
+    """network: strides of the four image convolutions"""
+    head_hidden: int = 16
+    """network: channels of the BEV head's blocks"""
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -98,7 +106,34 @@ def parse_args(argv: Sequence[str] | None = None) -> Args:
     args = Args(**vars(p.parse_args(argv)))
     if args.steps < 1 or args.batch_size < 1:
         p.error("--steps and --batch-size must be >= 1")
+    try:
+        net_config(args)
+    except ValueError as exc:
+        p.error(f"network options: {exc}")
     return args
+
+
+def _ints(text: str, name: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--{name} {text!r} is not a comma-separated list of integers") from None
+
+
+def net_config(args: Args) -> Any:
+    """The :class:`~services.perception.occupancy.OccupancyNetConfig` the network options ask for
+    (``ValueError`` if they do not make one)."""
+    from dataclasses import replace
+
+    from services.perception.occupancy import OccupancyNetConfig
+
+    base = OccupancyNetConfig()
+    return OccupancyNetConfig(
+        channels=_ints(args.conv_channels, "conv-channels"),
+        strides=_ints(args.conv_strides, "conv-strides"),
+        input_pool=args.input_pool,
+        head=replace(base.head, hidden=args.head_hidden),
+    )
 
 
 PEDESTRIAN_KIND = 2
@@ -264,7 +299,7 @@ def train(args: Args) -> dict[str, Any]:
     from tqdm import tqdm
 
     from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.occupancy import OccupancyNet, OccupancyNetConfig
+    from services.perception.occupancy import OccupancyNet
     from services.runtime.checkpoints import atomic_write_bytes
     from training.schedule import warmup_cosine_lr
 
@@ -275,9 +310,14 @@ def train(args: Args) -> dict[str, Any]:
     stem = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path = Path(f"{stem}.train.pt")
-    net = OccupancyNet(OccupancyNetConfig())
+    net = OccupancyNet(net_config(args))
     if args.init:
-        net.load_state_dict(OccupancyNet.load(args.init).state_dict())
+        init = OccupancyNet.load(args.init)
+        if init.config != net.config:
+            raise ValueError(
+                f"--init {args.init}: its network {init.config} differs from the options' {net.config}"
+            )
+        net.load_state_dict(init.state_dict())
         print(f"initialised from {args.init}")
     spec = net.config.spec
     train_names, held_out = split_episodes(read_manifest(args.data))

@@ -8,9 +8,11 @@ because the shipped perception's features, trained to reconstruct the next frame
 localise other road users: a head on those frozen BEV features reached a held-out IoU below
 0.1 (models/README.md). Architecture:
 
-1. **Image** ``(B, 3, H, W)`` -> ``2 x 2`` mean pooling -> four 3x3 conv/BN/ReLU layers
-   (stride 2, 2, 1, 1; ``channels``) -> features at stride 8 of the input, ``(H/8, W/8)``
-   (the ground from 10 to 40 m ahead spans only ~13 image rows: depth needs a fine map),
+1. **Image** ``(B, 3, H, W)`` -> ``input_pool x input_pool`` mean pooling (2 by default, 1:
+   the full image) -> four 3x3 conv/BN/ReLU layers (``strides``, default 2, 2, 1, 1;
+   ``channels``) -> features at stride ``input_pool * prod(strides)`` of the input (8 by
+   default, ``(H/8, W/8)``; the ground from 10 to 40 m ahead spans only ~13 rows of that map:
+   depth needs a fine map; a pedestrian 30 m ahead is ~2.5 px wide in the full image),
    -> a 1x1 convolution to ``N_z x C_o`` per-height-layer features ``W_k f``.
 2. **OFT** (:class:`services.perception.oft.OrthographicFeatureTransform`) with the
    observation's camera onto the BEV grid, height layers over 0..3 m: ``h (B, C_o, X, Y)``.
@@ -135,7 +137,9 @@ class OccupancyNetConfig:
 
     Attributes:
         image_height_px, image_width_px: input image size [px].
+        input_pool: side of the mean pooling applied to the normalised image first (1: none).
         channels: output channels of the four image conv layers.
+        strides: strides of the four image conv layers.
         layer_channels: ``C_o``, features per height layer (and BEV channels).
         voxel_z_max_m, voxel_layers: the OFT's height range 0..z_max [m] and its layers.
         min_depth_m: voxels nearer than this to the camera plane are invisible [m].
@@ -145,6 +149,8 @@ class OccupancyNetConfig:
     image_height_px: int = 144
     image_width_px: int = 256
     channels: tuple[int, int, int, int] = (16, 32, 48, 48)
+    input_pool: int = 2
+    strides: tuple[int, int, int, int] = (2, 2, 1, 1)
     layer_channels: int = 24
     voxel_z_max_m: float = 3.0
     voxel_layers: int = 4
@@ -158,6 +164,12 @@ class OccupancyNetConfig:
             )
         if self.image_height_px % 16 or self.image_width_px % 16:
             raise ValueError("image sides must be multiples of 16")
+        if self.input_pool < 1 or len(self.strides) != 4 or min(self.strides) < 1:
+            raise ValueError(
+                f"input_pool {self.input_pool} must be >= 1 and strides {self.strides} four values >= 1"
+            )
+        if len(self.channels) != 4:
+            raise ValueError(f"channels {self.channels} must be four values")
 
     @property
     def spec(self) -> OccupancySpec:
@@ -167,13 +179,19 @@ class OccupancyNetConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["channels"] = list(self.channels)
+        d["strides"] = list(self.strides)
         d["head"] = self.head.to_dict()
+        # The first networks had neither field (2 x 2 pooling, strides 2, 2, 1, 1): leave them
+        # out at those values, so that the content hash of such a network stays what it was.
+        if d["input_pool"] == 2 and d["strides"] == [2, 2, 1, 1]:
+            del d["input_pool"], d["strides"]
         return d
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> OccupancyNetConfig:
         d = dict(data)
         d["channels"] = tuple(int(c) for c in d["channels"])
+        d["strides"] = tuple(int(c) for c in d.get("strides", cls.strides))
         d["head"] = OccupancyHeadConfig.from_dict(d["head"])
         return cls(**d)
 
@@ -200,9 +218,12 @@ class OccupancyNet(nn.Module):
     def __init__(self, config: OccupancyNetConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config or OccupancyNetConfig()
-        c = cfg.channels
+        c, st = cfg.channels, cfg.strides
         self.image = nn.Sequential(
-            _conv(3, c[0], 2), _conv(c[0], c[1], 2), _conv(c[1], c[2], 1), _conv(c[2], c[3], 1)
+            _conv(3, c[0], st[0]),
+            _conv(c[0], c[1], st[1]),
+            _conv(c[1], c[2], st[2]),
+            _conv(c[2], c[3], st[3]),
         )
         self.layers = nn.Conv2d(c[3], cfg.voxel_layers * cfg.layer_channels, 1)
         h = cfg.head
@@ -219,7 +240,9 @@ class OccupancyNet(nn.Module):
     def bev(self, image: Tensor, camera: Any) -> Tensor:
         """``(B, C_o, X, Y)`` top-down features of ``image`` (uint8 or [0, 1] float)."""
         x = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
-        x = F.avg_pool2d((x - self._mean) / self._std, 2)
+        x = (x - self._mean) / self._std
+        if self.config.input_pool > 1:
+            x = F.avg_pool2d(x, self.config.input_pool)
         f = self.layers(self.image(x))
         cfg = self.config
         return self.oft(f.unflatten(1, (cfg.voxel_layers, cfg.layer_channels)), camera)

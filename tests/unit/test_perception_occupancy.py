@@ -126,6 +126,27 @@ def test_config_checks_and_dict_round_trip() -> None:
         _config(height=72)
 
 
+def test_full_resolution_variant_and_the_first_networks_config_dict() -> None:
+    # the first networks' dict has neither input_pool nor strides (their content hash keeps)
+    legacy = OccupancyNetConfig().to_dict()
+    assert "input_pool" not in legacy and "strides" not in legacy
+    assert OccupancyNetConfig.from_dict(legacy) == OccupancyNetConfig()
+    full = OccupancyNetConfig(input_pool=1, strides=(2, 2, 1, 1))
+    assert full.to_dict()["input_pool"] == 1
+    assert OccupancyNetConfig.from_dict(json.loads(json.dumps(full.to_dict()))) == full
+    cam = CameraBatch.from_infos([CameraInfo.from_fov(width_px=256, height_px=144, hfov_deg=90.0)])
+    net = OccupancyNet(full).eval()
+    image = torch.randint(0, 255, (1, 3, 144, 256), dtype=torch.uint8)
+    with torch.no_grad():
+        feats = net.layers(net.image(torch.zeros(1, 3, 144, 256)))
+        assert feats.shape[-2:] == (36, 64)  # stride 4 of the full image: twice the rows
+        assert net(image, cam).shape == (1, 5, 80, 80)
+    with pytest.raises(ValueError, match="input_pool"):
+        OccupancyNetConfig(input_pool=0)
+    with pytest.raises(ValueError, match="strides"):
+        OccupancyNetConfig(strides=(2, 2, 1))
+
+
 def test_attach_refuses_a_network_for_another_image_size(fresh: PerceptionRuntime) -> None:
     other = _net(height=144, width=256)
     with pytest.raises(ValueError, match="256x144") as info:

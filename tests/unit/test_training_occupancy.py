@@ -340,3 +340,16 @@ def test_rejects_a_data_set_without_actors(tmp_path: Path, capsys) -> None:
 def test_the_perception_argument_is_gone() -> None:
     with pytest.raises(SystemExit):
         to.parse_args(["--perception", "models/perception.safetensors"])
+
+
+def test_network_options_make_the_config_and_bad_ones_are_refused(capsys) -> None:
+    from services.perception.occupancy import OccupancyNetConfig
+
+    args = to.parse_args(["--input-pool", "1", "--conv-channels", "8,8,16,16", "--head-hidden", "8"])
+    cfg = to.net_config(args)
+    assert cfg.input_pool == 1 and cfg.channels == (8, 8, 16, 16) and cfg.head.hidden == 8
+    assert to.net_config(to.parse_args([])) == OccupancyNetConfig()  # the defaults: the first network's
+    for bad in (["--conv-strides", "2,2,x,1"], ["--conv-strides", "2,2,1"], ["--input-pool", "0"]):
+        with pytest.raises(SystemExit):
+            to.parse_args(bad)
+        assert "network options" in capsys.readouterr().err

@@ -1,0 +1,101 @@
+"""``dgp trace-suite``: the episode plan, the table's arithmetic, resume and the settings guard."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from clients.harness import trace_suite as ts
+from clients.sim.suites import num_routes
+
+
+def _row(suite: str, route: int, seed: int, reason: str, kinds=(), fail_safe: int = 0) -> dict:
+    return {
+        "suite": suite,
+        "route": route,
+        "seed": seed,
+        "reason": reason,
+        "collision_with": list(kinds),
+        "fail_safe_steps": fail_safe,
+    }
+
+
+def test_plan_covers_every_route_of_every_suite_seed_major() -> None:
+    plan = ts.plan_episodes(["hills", "roundabouts"], [7, 8])
+    per_seed = num_routes("hills") + num_routes("roundabouts")
+    assert len(plan) == 2 * per_seed == len(set(plan))
+    assert {seed for _, _, seed in plan[:per_seed]} == {7}  # whole seeds first
+    assert ("hills", num_routes("hills") - 1, 8) in plan
+
+
+def test_summary_rates_are_per_seed_means_with_population_std() -> None:
+    rows = [
+        _row("hills", 0, 1, "success"),
+        _row("hills", 1, 1, "success"),
+        _row("hills", 0, 2, "collision", ["pedestrian"], fail_safe=3),
+        _row("hills", 1, 2, "success"),
+        _row("busy_town", 0, 1, "timeout", fail_safe=10),
+        _row("busy_town", 0, 2, "collision", ["pedestrian", "vehicle"]),
+        _row("busy_town", 1, 2, "off_route"),
+    ]
+    table = ts.summarise(rows)
+    hills = table["hills"]
+    assert hills["success_mean"] == pytest.approx(0.75) and hills["success_std"] == pytest.approx(0.25)
+    assert hills["collisions"] == {"pedestrian": 1} and hills["fail_safe_steps"] == 3
+    busy = table["busy_town"]
+    assert busy["successes"] == 0 and busy["timeouts"] == 1 and busy["other"] == {"off_route": 1}
+    assert busy["collision_episodes"] == 1 and busy["collisions"] == {"pedestrian": 1, "vehicle": 1}
+    everything = table["all"]
+    assert everything["episodes"] == 7 and everything["successes"] == 3
+    # seed 1: 2 of 3 succeeded, seed 2: 1 of 4
+    assert everything["success_mean"] == pytest.approx((2 / 3 + 1 / 4) / 2, abs=1e-4)
+    # the failures add up: collisions + timeouts + other == episodes - successes
+    for b in table.values():
+        assert (
+            b["collision_episodes"] + b["timeouts"] + sum(b["other"].values())
+            == b["episodes"] - b["successes"]
+        )
+    assert "| hills | 4 | 75.0 ± 25.0 % | 1: 1 pedestrian | 0 | 0 | 3 |" in ts.format_table(table)
+
+
+def test_resume_skips_stored_episodes_and_other_settings_are_refused(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    out = tmp_path / "ab"
+    driven: list[tuple] = []
+
+    class InlinePool:  # the worker in this process, so that the test sees what was driven
+        def __init__(self, *a, **k) -> None:
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc) -> None:
+            return None
+
+        def submit(self, fn, job):
+            from concurrent.futures import Future
+
+            driven.append(job[:3])
+            suite, route, seed = job[:3]
+            f: Future = Future()
+            row = _row(suite, route, seed, "success" if route % 2 == 0 else "timeout")
+            (Path(job[-1]) / ts.episode_path(Path(""), suite, route, seed).name).write_text(json.dumps(row))
+            f.set_result(row)
+            return f
+
+    monkeypatch.setattr(ts, "ProcessPoolExecutor", InlinePool)
+    argv = ["--suite", "hills", "--seeds", "1", "--seed-start", "5", "--out", str(out)]
+    assert ts.main(argv) == 0
+    assert len(driven) == num_routes("hills")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["hills"]["episodes"] == num_routes("hills")
+    driven.clear()
+    assert ts.main(argv) == 0 and driven == []  # everything stored: nothing driven again
+    assert ts.main([*argv, "--seeds", "2"]) == 0 and {s for _, _, s in driven} == {6}
+    capsys.readouterr()
+    assert ts.main([*argv, "--planner", "front_margin_m=0"]) == 2
+    assert "other settings" in capsys.readouterr().err
