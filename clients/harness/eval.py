@@ -8,6 +8,9 @@ per failed episode, deadline misses and latency), one GIF per suite
 (``DIR/videos/<suite>.gif``, the first episode run of the suite in this invocation) and a clip
 of the 6 s before the failure of every failed episode (``DIR/clips/<key>.gif``: the last 6 s, or the
 stop and 5 s of standing when the car stopped for good), and prints the paper-style table.
+``--parallel N`` drives N episodes at once as N vehicles (``<vehicle>-0`` ..) of the same
+services, each lock-stepped to its own simulator; the records are those of a serial run up to
+the non-determinism of remote agents (README, "Reproducibility").
 ``--no-video`` skips the GIFs and clips (report.md is still written); ``--report-only`` only
 rewrites report.md from the episodes already in ``--out``.
 
@@ -18,6 +21,8 @@ Examples::
     dgp eval --suite busy_town --agent route-mpc --router tcp/127.0.0.1:7447
     dgp eval --suite hills --agent cil --seeds 1                  # perception + cil services
     dgp eval --report-only --out results/expert                  # report.md, no episodes run
+    dgp eval --agent dgp --seeds 3 --parallel 2                  # two episodes at a time, as two
+                                                                 # vehicles of one stack
 """
 
 from __future__ import annotations
@@ -25,7 +30,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import queue
 import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from clients.harness.metrics import (
@@ -109,11 +117,23 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         help="zenoh router endpoint for remote agents (default: start a local stack)",
     )
     p.add_argument("--deadline-ms", type=float, default=100.0, help="control deadline of remote agents [ms]")
-    p.add_argument("--vehicle", default="ego", help="vehicle id used on the bus")
+    p.add_argument(
+        "--vehicle",
+        default="ego",
+        help="vehicle id used on the bus (with --parallel N: <vehicle>-0 .. <vehicle>-<N-1>)",
+    )
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=1,
+        help="episodes driven at once, as that many vehicles of the same services (default 1)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.seeds < 1:
         p.error("--seeds must be >= 1")
+    if args.parallel < 1:
+        p.error("--parallel must be >= 1")
     if args.out is None:
         args.out = Path("results") / f"eval-{args.agent}"
     return args
@@ -202,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from clients.harness.episode import Hooks, run_episode
-    from clients.harness.factory import make_agent
+    from clients.harness.factory import make_agents
     from clients.harness.recorder import EpisodeRecorder
 
     suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
@@ -213,34 +233,67 @@ def main(argv: list[str] | None = None) -> int:
         f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
     )
     recorded: set[str] = set()
-    with make_agent(
-        args.agent, router=args.router, deadline_ms=args.deadline_ms, vehicle_id=args.vehicle
-    ) as agent:
-        bar = tqdm(todo, unit="ep", disable=args.quiet, dynamic_ncols=True)
-        for suite, route, seed in bar:
-            bar.set_description(f"{suite} r{route} s{seed}")
-            clip_path = args.out / "clips" / f"{episode_key(suite, route, seed)}.gif"
-            clip_path.unlink(missing_ok=True)  # a stale clip of an earlier run of this episode
-            recorder = clip = None
-            if not args.no_video:
-                clip = EpisodeRecorder.clip()
+    lock = threading.Lock()
+
+    def drive(agent, vehicle_id: str, suite: str, route: int, seed: int) -> EpisodeRecord:
+        """One episode with one agent; the per-suite GIF goes to the first episode of a suite."""
+        clip_path = args.out / "clips" / f"{episode_key(suite, route, seed)}.gif"
+        clip_path.unlink(missing_ok=True)  # a stale clip of an earlier run of this episode
+        recorder = clip = None
+        if not args.no_video:
+            clip = EpisodeRecorder.clip()
+            with lock:
                 if suite not in recorded:
+                    recorded.add(suite)  # claimed; released if the GIF is not written
                     recorder = EpisodeRecorder()
-            record = run_episode(
-                suite,
-                route,
-                seed,
-                agent,
-                max_steps=args.max_steps,
-                hook=Hooks(recorder, clip) if clip is not None else None,
-                vehicle_id=args.vehicle,
-            )
-            store.write(record)
-            if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is not None:
-                recorded.add(suite)
-            if clip is not None and not record.success:
-                clip.save_gif(clip_path, failure_step=record.failure_step)
-            bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+        record = run_episode(
+            suite,
+            route,
+            seed,
+            agent,
+            max_steps=args.max_steps,
+            hook=Hooks(recorder, clip) if clip is not None else None,
+            vehicle_id=vehicle_id,
+        )
+        store.write(record)
+        if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is None:
+            with lock:
+                recorded.discard(suite)
+        if clip is not None and not record.success:
+            clip.save_gif(clip_path, failure_step=record.failure_step)
+        return record
+
+    parallel = min(args.parallel, max(len(todo), 1))
+    vehicles = [args.vehicle] if parallel == 1 else [f"{args.vehicle}-{i}" for i in range(parallel)]
+    with make_agents(args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms) as agents:
+        bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
+        if parallel == 1:
+            for suite, route, seed in todo:
+                bar.set_description(f"{suite} r{route} s{seed}")
+                record = drive(agents[0], vehicles[0], suite, route, seed)
+                bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+                bar.update()
+        else:
+            free: queue.Queue = queue.Queue()
+            for pair in zip(agents, vehicles, strict=True):
+                free.put(pair)
+
+            def job(suite: str, route: int, seed: int) -> EpisodeRecord:
+                agent, vehicle_id = free.get()
+                try:
+                    return drive(agent, vehicle_id, suite, route, seed)
+                finally:
+                    free.put((agent, vehicle_id))
+
+            with ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="episode") as pool:
+                futures = {pool.submit(job, *e): e for e in todo}
+                for future in as_completed(futures):
+                    suite, route, seed = futures[future]
+                    record = future.result()
+                    bar.set_description(f"{suite} r{route} s{seed}")
+                    bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+                    bar.update()
+        bar.close()
     wanted = {(s, r, sd) for s, r, sd in plan}
     records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]
     if not records:

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 
 from clients.harness.agents import Agent, ExpertAgent
 
-__all__ = ["make_agent", "LocalStack", "REMOTE_AGENT_SERVICES"]
+__all__ = ["make_agent", "make_agents", "LocalStack", "REMOTE_AGENT_SERVICES"]
 
 REMOTE_AGENT_SERVICES = {
     "route-mpc": ("mpc",),
@@ -105,12 +105,32 @@ def make_agent(
     start_timeout_s: float = 90.0,
 ) -> Iterator[Agent]:
     """The agent called ``name`` (see :data:`clients.harness.eval.AGENTS`), ready to drive."""
+    with make_agents(
+        name, [vehicle_id], router=router, deadline_ms=deadline_ms, start_timeout_s=start_timeout_s
+    ) as (agent,):
+        yield agent
+
+
+@contextlib.contextmanager
+def make_agents(
+    name: str,
+    vehicle_ids: list[str],
+    *,
+    router: str | None = None,
+    deadline_ms: float = 100.0,
+    start_timeout_s: float = 90.0,
+) -> Iterator[list[Agent]]:
+    """One agent called ``name`` per vehicle id, sharing one bus session and stack: remote
+    agents are vehicles of the same services, each with its own topics (``dgp eval --parallel``)."""
+    if len(set(vehicle_ids)) != len(vehicle_ids) or not vehicle_ids:
+        raise ValueError(f"need distinct vehicle ids, got {vehicle_ids}")
     if name == "expert":
-        agent = ExpertAgent()
+        agents: list[Agent] = [ExpertAgent() for _ in vehicle_ids]
         try:
-            yield agent
+            yield agents
         finally:
-            agent.close()
+            for agent in agents:
+                agent.close()
         return
     if name not in REMOTE_AGENT_SERVICES:
         raise ValueError(f"unknown agent {name!r}; known: expert, {', '.join(REMOTE_AGENT_SERVICES)}")
@@ -129,6 +149,9 @@ def make_agent(
         stack.callback(session.close)
         _wait_services(session, needed, start_timeout_s, local)
         cls = {"route-mpc": RouteMpcAgent, "cil": CilAgent, "dgp": PipelineAgent}[name]
-        agent = cls(session, vehicle_id=vehicle_id, deadline_ms=deadline_ms)
-        stack.callback(agent.close)
-        yield agent
+        agents = []
+        for vehicle_id in vehicle_ids:
+            agent = cls(session, vehicle_id=vehicle_id, deadline_ms=deadline_ms)
+            stack.callback(agent.close)
+            agents.append(agent)
+        yield agents

@@ -316,6 +316,19 @@ class PerceptionRuntime:
             probs = torch.sigmoid(self.occupancy_net(batch, as_camera_batch(camera, 1)))[0].numpy()
         return m, probs
 
+    def embed_batch_with_occupancy(
+        self, images: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`embed` of a batch ``(B, 3, H, W)`` plus the attached occupancy network's
+        probabilities ``(B, C, X, Y)`` float32 for the same frames and cameras (``None`` without
+        one)."""
+        m = self.embed(images, camera, waypoints_vehicle, speed_mps, target_speed_mps).numpy()
+        if self.occupancy_net is None:
+            return m, None
+        with torch.inference_mode():
+            probs = torch.sigmoid(self.occupancy_net(images, as_camera_batch(camera, len(m)))).numpy()
+        return m, probs
+
     # ------------------------------------------------------------------------------ internals
     def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> Tensor:
         with self._autocast():

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -88,6 +89,7 @@ class PerceptionSettings(ServiceSettings):
         threads: torch intra-op threads (1: other services share the CPU).
         occupancy: occupancy network checkpoint; empty = ``models/occupancy.safetensors`` if
             present; ``none`` = no occupancy.
+        max_batch: most vehicles embedded in one forward pass (1: one at a time).
     """
 
     checkpoint: str = ""
@@ -96,6 +98,7 @@ class PerceptionSettings(ServiceSettings):
     int8_calibration: str = ""
     compile: bool = True
     threads: int = 1
+    max_batch: int = 8
 
 
 def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
@@ -162,10 +165,12 @@ class Perceiver:
     Args:
         runtime: the prepared model.
         model_version: published in every ``SceneEmbedding``.
+        max_batch: most observations :meth:`compute_batch` gets from the service loop.
     """
 
     runtime: PerceptionRuntime
     model_version: str
+    max_batch: int = 8
 
     def compute(self, msg: codec.ObservationMessage) -> Perception:
         """Embedding ``(embedding_dim,)`` float32 (and occupancy) of one decoded observation: route waypoints
@@ -174,6 +179,33 @@ class Perceiver:
 
         Raises ``DecodeError`` (reported with the observation's header) when the image is not the
         model's ``H x W``, the route is not finite or the speeds are not finite."""
+        image, local, speeds = self._prepare(msg)
+        m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
+        return self._result(msg, m, probs)
+
+    def compute_batch(self, msgs: Sequence[codec.ObservationMessage]) -> list[Perception]:
+        """:meth:`compute` of several vehicles' observations in one forward pass of each network
+        (each with its own camera); equal to computing each alone up to floating-point
+        reassociation in the batched kernels. Any bad input raises (the service loop then
+        computes each alone, so that only that vehicle gets the error)."""
+        import torch
+
+        from services.perception.oft import CameraBatch
+
+        if len(msgs) == 1:
+            return [self.compute(msgs[0])]
+        prepared = [self._prepare(msg) for msg in msgs]
+        images = torch.stack([torch.from_numpy(img).permute(2, 0, 1) for img, _, _ in prepared])
+        waypoints = torch.from_numpy(np.stack([wp for _, wp, _ in prepared]))
+        speed = torch.tensor([s[0] for _, _, s in prepared], dtype=torch.float32)
+        target = torch.tensor([s[1] for _, _, s in prepared], dtype=torch.float32)
+        cameras = CameraBatch.from_infos([msg.camera for msg in msgs])
+        ms, probs = self.runtime.embed_batch_with_occupancy(images, cameras, waypoints, speed, target)
+        return [self._result(msg, ms[i], None if probs is None else probs[i]) for i, msg in enumerate(msgs)]
+
+    def _prepare(self, msg: codec.ObservationMessage) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+        """Check one observation; ``(image (H, W, 3) uint8 writable, waypoints (P, 2) float32 in
+        the vehicle frame, (speed, target speed))`` (``DecodeError`` as in :meth:`compute`)."""
         from services.perception.waypoints import waypoints_to_vehicle
 
         cfg = self.runtime.config
@@ -194,11 +226,14 @@ class Perceiver:
             )
         local = waypoints_to_vehicle(wp, np.array([ego.x_m, ego.y_m]), ego.yaw_rad).float().numpy()
         image = np.array(msg.image_rgb)  # the decoded RGB8 view is read-only; torch wants writable
-        m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
+        return image, local, speeds
+
+    def _result(self, msg: codec.ObservationMessage, m: np.ndarray, probs: np.ndarray | None) -> Perception:
         if not np.isfinite(m).all():
             raise ValueError("perception produced a non-finite embedding")
         grid = None
         if probs is not None:
+            ego = msg.ego
             net = self.runtime.occupancy_net
             grid = OccupancyGrid(spec=net.config.spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
         return Perception(m, grid)
@@ -225,6 +260,8 @@ class Perceiver:
         """Compile (if enabled) and run the model on synthetic default-camera frames: batched
         (``runtime.warmup``), then twice through :meth:`compute`'s own path (an ``(H, W, 3)``
         frame, so the compiled graphs are specialised for the input layout the service sees)."""
+        import torch
+
         seconds = self.runtime.warmup(iterations=3)
         cfg = self.runtime.config
         frame = np.random.default_rng(0).integers(
@@ -233,6 +270,15 @@ class Perceiver:
         route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
         for _ in range(2):
             self.runtime.embed_one_with_occupancy(frame, self.runtime.default_camera(), route, 5.0, 9.0)
+        if self.max_batch > 1:
+            # a second batch size makes torch.compile build its dynamic-batch graph now, not at the
+            # first two vehicles (the batch-1 graph stays cached beside it)
+            frames = torch.from_numpy(np.stack([frame, frame])).permute(0, 3, 1, 2)
+            routes = torch.from_numpy(np.stack([route, route]).astype(np.float32))
+            speeds = torch.tensor([5.0, 5.0])
+            self.runtime.embed_batch_with_occupancy(
+                frames, self.runtime.default_camera(), routes, speeds, speeds + 4
+            )
         info = self.runtime.describe()
         log.info(
             "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",
@@ -253,6 +299,8 @@ def build_spec(perceiver: Perceiver) -> ServiceSpec:
         compute=perceiver.compute,
         encode=perceiver.encode,
         warmup=perceiver.warmup,
+        compute_batch=perceiver.compute_batch if perceiver.max_batch > 1 else None,
+        max_batch=max(perceiver.max_batch, 1),
     )
 
 
@@ -273,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("THREADS", "torch threads (default 1)"),
+            ("MAX_BATCH", "most vehicles embedded in one forward pass (default 8; 1 = one at a time)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
     )
@@ -286,9 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
     if settings is None:
         return 2
-    if settings.threads < 1:
+    if settings.threads < 1 or settings.max_batch < 1:
         print(
-            f"dgp serve perception: bad settings: threads must be >= 1, got {settings.threads}",
+            f"dgp serve perception: bad settings: threads and max_batch must be >= 1, got "
+            f"{settings.threads} and {settings.max_batch}",
             file=sys.stderr,
         )
         return 2
@@ -322,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
         settings.instance_id,
         settings.metrics_port,
     )
-    return run_service(build_spec(Perceiver(runtime, version)), settings)
+    return run_service(build_spec(Perceiver(runtime, version, settings.max_batch)), settings)
 
 
 if __name__ == "__main__":

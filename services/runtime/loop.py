@@ -7,6 +7,10 @@ topic) and, for request/reply, how to build the reply. The shell does the rest:
 * **latest-only intake**: the zenoh callback (:meth:`ServiceLoop.offer`) keeps only the newest
   unprocessed sample per vehicle; a sample replaced before the worker took it is counted as
   dropped. Vehicles are served in the order they first became pending (no starvation).
+* **batches**: a service with ``compute_batch`` takes up to ``max_batch`` pending vehicles at
+  once and computes them in one call (one forward pass for several vehicles); each still gets
+  its own outputs, errors and timings (``<name>/compute`` is the batch's duration). If the batch
+  call raises, each input is computed alone, so one bad input costs only its own vehicle.
 * **one worker thread** decodes, computes, encodes and publishes. Queries on ``RPC(name)`` go
   through the same worker (before stream samples; bounded queue, ``CODE_OVERLOADED`` when
   full), so ``compute`` never runs concurrently and may keep per-vehicle state. Queries are
@@ -32,7 +36,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, Protocol, TypeVar
 
@@ -87,6 +91,9 @@ class ServiceSpec(Generic[InT, OutT]):
         rpc: whether to serve ``RPC(name)``.
         warmup: called once before the service subscribes and declares itself alive (e.g. to
             compile a solver).
+        compute_batch: optional; typed inputs of several vehicles -> their results, in order
+            (what ``compute`` would give each, up to floating-point reassociation).
+        max_batch: most stream samples one ``compute_batch`` call takes.
     """
 
     name: str
@@ -98,10 +105,14 @@ class ServiceSpec(Generic[InT, OutT]):
     reply: Callable[[Mapping[Topic, Message]], Message] | None = None
     rpc: bool = True
     warmup: Callable[[], None] | None = None
+    compute_batch: Callable[[Sequence[InT]], Sequence[OutT]] | None = None
+    max_batch: int = 8
 
     def __post_init__(self) -> None:
         if self.rpc and self.reply is None and len(self.outputs) != 1:
             raise ValueError(f"{self.name}: a reply builder is needed with {len(self.outputs)} outputs")
+        if self.max_batch < 1:
+            raise ValueError(f"{self.name}: max_batch must be >= 1, got {self.max_batch}")
 
 
 @dataclass
@@ -217,15 +228,22 @@ class ServiceLoop(Generic[InT, OutT]):
                 self._lock.wait_for(
                     lambda: self._queries or self._pending or self._stop.is_set(), timeout=timeout_s
                 )
+            batch: list[_StreamItem] = []
             if self._queries:
                 item: _StreamItem | _QueryItem = self._queries.popleft()
             elif self._pending:
                 _vehicle, item = self._pending.popitem(last=False)
+                if self.spec.compute_batch is not None:
+                    batch.append(item)
+                    while self._pending and len(batch) < self.spec.max_batch:
+                        batch.append(self._pending.popitem(last=False)[1])
             else:
                 return False
         try:
             if isinstance(item, _QueryItem):
                 self._handle_query(item)
+            elif len(batch) > 1:
+                self._handle_streams(batch)
             else:
                 self._handle_stream(item)
         except Exception:  # the loop must survive anything, including a broken transport
@@ -259,28 +277,45 @@ class ServiceLoop(Generic[InT, OutT]):
 
     # ------------------------------------------------------------------ processing
 
+    def _decode(self, payload: bytes, expected_vehicle: str | None) -> InT:
+        """decode, and check the header's vehicle against the key's (``DecodeError``; the input
+        attached as ``exc.dgp_input``)."""
+        inp = self.spec.decode(payload)
+        if expected_vehicle is not None and inp.header.vehicle_id != expected_vehicle:
+            exc = _errors.DecodeError(
+                f"header.vehicle_id {inp.header.vehicle_id!r} does not match the key's vehicle "
+                f"{expected_vehicle!r}"
+            )
+            exc.dgp_input = inp  # type: ignore[attr-defined]
+            raise exc
+        return inp
+
     def _process(
         self, payload: bytes, arrival_unix_s: float, expected_vehicle: str | None = None
     ) -> tuple[InT, dict[Topic, Message]]:
         """decode -> compute -> encode -> stamp headers; exceptions propagate (with the input
         attached as ``exc.dgp_input`` once decoded)."""
-        name = self.spec.name
         t_start = self._clock()
-        inp = self.spec.decode(payload)
+        inp = self._decode(payload, expected_vehicle)
         t_decoded = self._clock()
         try:
-            if expected_vehicle is not None and inp.header.vehicle_id != expected_vehicle:
-                raise _errors.DecodeError(
-                    f"header.vehicle_id {inp.header.vehicle_id!r} does not match the key's vehicle "
-                    f"{expected_vehicle!r}"
-                )
             out = self.spec.compute(inp)
-            t_computed = self._clock()
-            messages = dict(self.spec.encode(inp, out))
-            t_encoded = self._clock()
         except Exception as exc:
             exc.dgp_input = inp  # type: ignore[attr-defined]
             raise
+        t_computed = self._clock()
+        return inp, self._encode(inp, out, (arrival_unix_s, t_start, t_decoded, t_computed))
+
+    def _encode(self, inp: InT, out: OutT, times: tuple[float, float, float, float]) -> dict[Topic, Message]:
+        """encode -> stamp headers; ``times`` = (arrival, decode start, decode end, compute end)."""
+        name = self.spec.name
+        arrival_unix_s, t_start, t_decoded, t_computed = times
+        try:
+            messages = dict(self.spec.encode(inp, out))
+        except Exception as exc:
+            exc.dgp_input = inp  # type: ignore[attr-defined]
+            raise
+        t_encoded = self._clock()
         missing = [t.name for t in self.spec.outputs if t not in messages]
         if missing:
             raise RuntimeError(f"{name}: encode returned no message for {missing}")
@@ -305,7 +340,46 @@ class ServiceLoop(Generic[InT, OutT]):
         header.send_time_unix_s = now
         for msg in messages.values():
             msg.header.CopyFrom(header)  # type: ignore[attr-defined]
-        return inp, messages
+        return messages
+
+    def _handle_streams(self, items: list[_StreamItem]) -> None:
+        """Several vehicles' samples: decode each, one ``compute_batch`` call (each alone if it
+        raises), then encode and publish each; errors are reported per vehicle."""
+        assert self.spec.compute_batch is not None
+        decoded: list[tuple[_StreamItem, InT, float, float]] = []
+        for item in items:
+            t_start = self._clock()
+            try:
+                inp = self._decode(item.payload, self._vehicle_of_key(item.key_expr))
+            except Exception as exc:
+                self._report(exc, item.key_expr, vehicle=self._vehicle_of_key(item.key_expr))
+                continue
+            decoded.append((item, inp, t_start, self._clock()))
+        if not decoded:
+            return
+        t_batch = self._clock()
+        try:
+            outs = list(self.spec.compute_batch([inp for _, inp, _, _ in decoded]))
+            if len(outs) != len(decoded):
+                raise RuntimeError(f"compute_batch returned {len(outs)} results for {len(decoded)} inputs")
+        except Exception as exc:
+            log.debug("%s: batch of %d failed (%s); computing each alone", self.spec.name, len(decoded), exc)
+            for item, _inp, _t0, _t1 in decoded:
+                self._handle_stream(item)
+            return
+        t_computed = self._clock()
+        for (item, inp, t_start, t_decoded), out in zip(decoded, outs, strict=True):
+            # every input waited for the batch: its compute stage is the batch's
+            compute_start = max(t_decoded, t_batch)
+            try:
+                messages = self._encode(inp, out, (item.arrival_unix_s, t_start, compute_start, t_computed))
+            except Exception as exc:
+                self._report(exc, item.key_expr, vehicle=inp.header.vehicle_id)
+                continue
+            vehicle = inp.header.vehicle_id
+            for topic in self.spec.outputs:
+                self._publish(topic, topic.key(vehicle), messages[topic].SerializeToString())
+            self._count("processed", "stream")
 
     def _handle_stream(self, item: _StreamItem) -> None:
         vehicle_of_key = self._vehicle_of_key(item.key_expr)

@@ -84,3 +84,24 @@ def test_expert_drives_every_suite():
             (r.route_index, r.seed, r.termination) for r in records if r.suite == suite and not r.success
         ]
         assert summary.success_rate >= 0.95, f"{suite}: {summary.success_rate:.0%} success, failed {failed}"
+
+
+def test_parallel_eval_gives_the_serial_records(tmp_path):
+    """Three episodes two at a time give the same records as one at a time (the expert is
+    deterministic per seed; only the wall-clock fields differ)."""
+    args = ["--suite", "hills", "--agent", "expert", "--seeds", "1", "--routes", "0", "1", "2"]
+    args += ["--max-steps", "80", "--quiet", "--no-video"]
+    assert main([*args, "--out", str(tmp_path / "serial")]) == 0
+    assert main([*args, "--out", str(tmp_path / "parallel"), "--parallel", "2"]) == 0
+
+    def records(folder):
+        rows = {}
+        for path in sorted((folder / "episodes").glob("*.json")):
+            row = json.loads(path.read_text())
+            for key in ("wall_time_s",):
+                row.pop(key, None)
+            rows[path.name] = row
+        return rows
+
+    serial, parallel = records(tmp_path / "serial"), records(tmp_path / "parallel")
+    assert len(serial) == 3 and serial == parallel

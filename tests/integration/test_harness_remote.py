@@ -76,3 +76,36 @@ def test_route_goals_follow_the_route_ahead():
     assert s == pytest.approx(2.0 * (5.0 + 8.0) / 2)
     np.testing.assert_allclose(goals.cartesian[nominal, :2], [s, 0.0], atol=1e-6)
     assert FAIL_SAFE.brake == 1.0 and FAIL_SAFE.throttle == 0.0
+
+
+def test_parallel_eval_drives_two_vehicles_through_one_mpc_as_a_serial_run_does(
+    zclient, mpc_service, router_endpoint, tmp_path
+):
+    """``dgp eval --parallel 2``: two episodes at once as vehicles ``it-par-0`` / ``it-par-1`` of
+    the same mpc service; each gets its own controls (no deadline miss: a vehicle answered with
+    another's control would drive another route), and the records equal the serial run's except
+    for the timing fields."""
+    import json
+
+    from clients.harness.eval import main
+
+    args = ["--suite", "hills", "--agent", "route-mpc", "--seeds", "1", "--routes", "0", "1"]
+    args += ["--max-steps", "60", "--quiet", "--no-video", "--router", router_endpoint]
+    args += ["--deadline-ms", "2000", "--vehicle", "it-par"]
+    assert main([*args, "--out", str(tmp_path / "serial")]) == 0
+    assert main([*args, "--out", str(tmp_path / "parallel"), "--parallel", "2"]) == 0
+    timing = ("wall_time_s", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "stage_ms")
+
+    def records(folder):
+        rows = {}
+        for path in sorted((folder / "episodes").glob("*.json")):
+            row = json.loads(path.read_text())
+            assert row["deadline_misses"] == 0
+            rows[path.name] = {k: v for k, v in row.items() if k not in timing}
+        return rows
+
+    serial, parallel = records(tmp_path / "serial"), records(tmp_path / "parallel")
+    assert len(serial) == 2 and serial.keys() == parallel.keys()
+    for name in serial:
+        for key in serial[name]:
+            assert serial[name][key] == parallel[name][key], (name, key)

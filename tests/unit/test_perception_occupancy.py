@@ -260,8 +260,14 @@ def test_a_tampered_foreign_or_old_format_file_is_refused(tmp_path, runtime: Per
         OccupancyNet.load(perception)
 
 
-def _observation(ego: EgoState, target: float = 8.5) -> codec.ObservationMessage:
-    header = codec.make_header("veh-1", episode_id="ep", sequence=12, sim_time_s=3.5)
+def _observation(
+    ego: EgoState,
+    target: float = 8.5,
+    image_seed: int = 7,
+    camera: CameraInfo = CAMERA,
+    vehicle: str = "veh-1",
+) -> codec.ObservationMessage:
+    header = codec.make_header(vehicle, episode_id="ep", sequence=12, sim_time_s=3.5)
     c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
     route = Route(
         np.column_stack(
@@ -273,9 +279,50 @@ def _observation(ego: EgoState, target: float = 8.5) -> codec.ObservationMessage
     )
     history = [EgoState(ego.x_m - 1.0, ego.y_m, ego.speed_mps, ego.yaw_rad)]
     payload = codec.encode_observation(
-        header, _image(7), CAMERA, route, ego, history, target_speed_mps=target
+        header, _image(image_seed), camera, route, ego, history, target_speed_mps=target
     )
     return codec.decode_observation(payload.SerializeToString())
+
+
+def test_a_batch_of_vehicles_gets_what_each_would_get_alone(fresh: PerceptionRuntime) -> None:
+    import dataclasses
+
+    fresh.attach_occupancy(_net())
+    pitched = dataclasses.replace(CAMERA, mount_pitch_rad=0.05)
+    msgs = [
+        _observation(EgoState(57.0, -21.5, 4.0, 0.9), 8.5, 7, CAMERA, "veh-1"),
+        _observation(EgoState(-3.0, 10.0, 0.0, -2.0), 5.0, 8, pitched, "veh-2"),
+        _observation(EgoState(100.0, 4.0, 9.0, 3.0), 12.0, 9, CAMERA, "veh-3"),
+    ]
+    perceiver = Perceiver(fresh, "perception-test")
+    batch = perceiver.compute_batch(msgs)
+    assert len(batch) == 3
+    for msg, got in zip(msgs, batch, strict=True):
+        alone = perceiver.compute(msg)
+        np.testing.assert_allclose(got.embedding, alone.embedding, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got.occupancy.probs, alone.occupancy.probs, atol=1e-5)
+        assert got.occupancy.pose == (msg.ego.x_m, msg.ego.y_m, msg.ego.yaw_rad)
+    # the inputs differ, and so do the outputs: nothing of one vehicle leaks into another's
+    assert np.abs(batch[0].embedding - batch[1].embedding).max() > 1e-3
+    # one observation with an image of the wrong size: the batch raises (the loop then computes
+    # each alone and reports that one)
+    wrong = codec.decode_observation(
+        codec.encode_observation(
+            codec.make_header("veh-4", sequence=1),
+            np.zeros((32, 64, 3), np.uint8),
+            CameraInfo.from_fov(width_px=64, height_px=32, hfov_deg=90.0),
+            Route(np.column_stack([np.arange(20) * 2.0, np.zeros(20)])),
+            EgoState(0.0, 0.0, 1.0, 0.0),
+            [],
+        ).SerializeToString()
+    )
+    with pytest.raises(codec.DecodeError, match="expects"):
+        perceiver.compute_batch([msgs[0], wrong])
+    # the service batches only with max_batch > 1
+    from services.perception.service import build_spec
+
+    assert build_spec(perceiver).compute_batch is not None
+    assert build_spec(Perceiver(fresh, "perception-test", max_batch=1)).compute_batch is None
 
 
 def test_perceiver_puts_the_occupancy_in_the_ego_frame_into_the_scene_embedding(

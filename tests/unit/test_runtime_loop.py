@@ -209,3 +209,74 @@ def test_spec_with_several_outputs_needs_a_reply_builder():
             compute=len,
             encode=lambda i, o: {},
         )
+
+
+def make_batch_loop(fail_on: int | None = None, max_batch: int = 8):
+    """A batching service: ``compute_batch`` answers each goal set like ``compute`` and records
+    the batches it got; ``fail_on`` makes any batch (and ``compute``) with that sequence raise."""
+    batches: list[list[int]] = []
+    alone: list[int] = []
+
+    def compute(inp: codec.GoalSetMessage) -> int:
+        alone.append(inp.header.sequence)
+        if inp.header.sequence == fail_on:
+            raise ValueError("bad goal set")
+        return len(inp.goals)
+
+    def compute_batch(inps) -> list[int]:
+        batches.append([i.header.sequence for i in inps])
+        if any(i.header.sequence == fail_on for i in inps):
+            raise ValueError("bad goal set in the batch")
+        return [len(i.goals) for i in inps]
+
+    spec = ServiceSpec(
+        name="mpc",
+        input=GOALS,
+        outputs=(CONTROL,),
+        decode=codec.decode_goal_set,
+        compute=compute,
+        encode=lambda inp, k: {
+            CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0.0, 0.0))
+        },
+        compute_batch=compute_batch,
+        max_batch=max_batch,
+    )
+    recorder = Recorder()
+    return ServiceLoop(spec, recorder, ServiceMetrics("mpc")), recorder, batches, alone
+
+
+def test_pending_vehicles_are_computed_in_one_batch_each_with_its_own_output():
+    loop, rec, batches, alone = make_batch_loop(max_batch=3)
+    for i in range(4):
+        loop.offer(GOALS.key(f"ego-{i}"), goals_payload(f"ego-{i}", sequence=10 + i, k=i + 1))
+    assert loop.process_once() and batches == [[10, 11, 12]] and alone == []
+    assert loop.process_once() and batches == [[10, 11, 12]] and alone == [13]  # one left: compute
+    controls = {k: codec.decode_control(p) for k, p in rec.on("control")}
+    assert set(controls) == {CONTROL.key(f"ego-{i}") for i in range(4)}
+    for i in range(4):
+        out = controls[CONTROL.key(f"ego-{i}")]
+        assert out.header.vehicle_id == f"ego-{i}" and out.header.sequence == 10 + i
+        assert out.control.throttle == pytest.approx((i + 1) / 10)  # its own result, not a neighbour's
+        assert [t.stage for t in out.header.timings][-2:] == ["mpc/compute", "mpc/encode"]
+
+
+def test_a_bad_input_in_a_batch_costs_only_its_own_vehicle():
+    loop, rec, batches, alone = make_batch_loop(fail_on=21)
+    loop.offer(GOALS.key("ego-0"), goals_payload("ego-0", sequence=20))
+    loop.offer(GOALS.key("ego-1"), goals_payload("ego-1", sequence=21))
+    loop.offer(GOALS.key("ego-2"), b"\xff\x00garbage")  # fails to decode: never reaches the batch
+    loop.offer(GOALS.key("ego-3"), goals_payload("ego-3", sequence=23))
+    assert loop.process_once()
+    assert batches == [[20, 21, 23]] and alone == [20, 21, 23]  # the batch raised: each alone
+    assert {k for k, _ in rec.on("control")} == {CONTROL.key("ego-0"), CONTROL.key("ego-3")}
+    errors = {k: codec.decode_error(p) for k, p in rec.on("error/mpc")}
+    assert set(errors) == {ERROR("mpc").key("ego-1"), ERROR("mpc").key("ego-2")}
+    assert errors[ERROR("mpc").key("ego-2")].code == error_pb2.Error.CODE_MALFORMED
+
+
+def test_max_batch_must_be_positive():
+    with pytest.raises(ValueError, match="max_batch"):
+        ServiceSpec(
+            name="x", input=GOALS, outputs=(CONTROL,), decode=codec.decode_goal_set,
+            compute=len, encode=lambda i, o: {}, max_batch=0,
+        )  # fmt: skip
