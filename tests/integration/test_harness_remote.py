@@ -109,3 +109,21 @@ def test_parallel_eval_drives_two_vehicles_through_one_mpc_as_a_serial_run_does(
     for name in serial:
         for key in serial[name]:
             assert serial[name][key] == parallel[name][key], (name, key)
+
+
+def test_bench_pipeline_measures_one_and_two_vehicles_on_one_stack(zclient, mpc_service, router_endpoint):
+    from bench.pipeline import run
+
+    report = run(
+        "route-mpc", steps=10, rate_hz=20.0, router=router_endpoint, deadline_ms=2000.0, vehicles=(1, 2)
+    )
+    assert [r["vehicles"] for r in report["runs"]] == [1, 2]
+    one, two = report["runs"]
+    assert one["steps"] == 10 and two["steps"] == 20  # every vehicle's timed requests
+    assert one["deadline_misses"] == 0 and two["deadline_misses"] == 0
+    # paced at 20 Hz per vehicle: two vehicles do about twice the vehicle-steps per second
+    assert 12.0 < one["throughput_vehicle_steps_per_s"] <= 21.0
+    assert 24.0 < two["throughput_vehicle_steps_per_s"] <= 42.0
+    assert "mpc/compute" in two["stages_p50_ms"] and report["p50_ms"] == one["p50_ms"]
+    assert report["perception_precision"]["path"] in ("bf16", "int8", "fp32")
+    assert isinstance(report["cpu"]["features"], list)
