@@ -38,8 +38,9 @@ test: $(STAMP) lint check-protos  ## lint + the whole test suite (what CI runs)
 test-fast: $(STAMP)  ## the suite without slow end-to-end tests
 	$(PY) -m pytest -q -m "not slow"
 
-eval: $(STAMP)  ## quick evaluation on the built-in simulator with the shipped models
-	$(VENV)/bin/dgp eval --suite carnovel-lite --agent route-mpc --seeds 1 --out results/eval
+EVAL_AGENT ?= dgp
+eval: $(STAMP)  ## one seed per route of every suite with the shipped models (EVAL_AGENT=dgp|cil|route-mpc|expert)
+	$(VENV)/bin/dgp eval --suite carnovel-lite --agent $(EVAL_AGENT) --seeds 1 --out results/eval-$(EVAL_AGENT)
 
 bench: $(STAMP)  ## planner benchmark against mpc.pytorch (quick)
 	$(VENV)/bin/dgp bench mpc --quick --json results/bench-mpc.json
