@@ -96,6 +96,9 @@ class Args:
     """network: strides of the four image convolutions"""
     head_hidden: int = 16
     """network: channels of the BEV head's blocks"""
+    evaluate: str = ""
+    """only evaluate this occupancy checkpoint on the held-out episodes (no training; the metrics
+    JSON goes to stdout and to <out stem>.metrics.json)"""
 
 
 def parse_args(argv: Sequence[str] | None = None) -> Args:
@@ -390,8 +393,44 @@ def train(args: Args) -> dict[str, Any]:
     return metrics
 
 
+def evaluate_checkpoint(args: Args) -> dict[str, Any]:
+    """The held-out metrics of the checkpoint ``args.evaluate`` (same split and frames as training
+    would use), written to ``<out stem>.metrics.json``."""
+    import torch
+
+    from clients.harness.dataset import read_manifest, split_episodes
+    from services.perception.occupancy import OccupancyNet
+    from services.runtime.checkpoints import atomic_write_bytes
+
+    torch.set_num_threads(args.threads)
+    net = OccupancyNet.load(args.evaluate)
+    _train_names, held_out = split_episodes(read_manifest(args.data))
+    if args.held_out:
+        held_out = sorted(n for n in args.held_out.split(",") if n)
+    held_out = held_out[: args.eval_episodes]
+    spec = net.config.spec
+    cache = build_cache(args.data, _frame_plan(args.data, held_out, args.eval_stride, 10**9), spec)
+    metrics = evaluate(net, cache, spec) | {
+        "model_version": net.model_version,
+        "checkpoint": args.evaluate,
+        "held_out_episodes": len(held_out),
+    }
+    out = Path(args.out).with_suffix("")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(Path(f"{out}.metrics.json"), json.dumps(metrics, indent=2).encode())
+    return metrics
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.evaluate:
+        try:
+            metrics = evaluate_checkpoint(args)
+        except (OSError, ValueError) as exc:
+            print(f"dgp train occupancy: {exc}")
+            return 2
+        print(json.dumps(metrics, indent=1))
+        return 0
     try:
         metrics = train(args)
     except ValueError as exc:

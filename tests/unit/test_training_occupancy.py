@@ -353,3 +353,36 @@ def test_network_options_make_the_config_and_bad_ones_are_refused(capsys) -> Non
         with pytest.raises(SystemExit):
             to.parse_args(bad)
         assert "network options" in capsys.readouterr().err
+
+
+def test_evaluate_only_scores_a_checkpoint_on_the_held_out_split(
+    dataset: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "occ.safetensors"
+    argv = ["--data", str(dataset), "--out", str(out), "--steps", "2", "--batch-size", "2"]
+    argv += [
+        "--stride",
+        "5",
+        "--max-frames",
+        "4",
+        "--eval-stride",
+        "10",
+        "--threads",
+        "1",
+        "--warmup-steps",
+        "1",
+    ]
+    assert to.main(argv) == 0
+    trained = json.loads((tmp_path / "occ.metrics.json").read_text())
+    capsys.readouterr()
+    other = tmp_path / "eval" / "scored.safetensors"
+    assert (
+        to.main(["--data", str(dataset), "--eval-stride", "10", "--evaluate", str(out), "--out", str(other)])
+        == 0
+    )
+    scored = json.loads((tmp_path / "eval" / "scored.metrics.json").read_text())
+    assert json.loads(capsys.readouterr().out) == scored
+    assert scored["model_version"] == trained["model_version"] and scored["checkpoint"] == str(out)
+    for key in ("frames", "iou", "recall", "precision", "pedestrian_recall_by_range_t0"):
+        assert scored[key] == trained[key], key
+    assert to.main(["--data", str(dataset), "--evaluate", str(tmp_path / "missing.safetensors")]) == 2
