@@ -224,11 +224,17 @@ class OccupancyGrid:
         threshold: float = 0.5,
         footprint: EgoFootprint | None = None,
         horizon_s: float | None = None,
+        speed_margin_s: float = 0.0,
     ) -> np.ndarray:
         """Clearance [m] of each candidate ``states (K, N + 1, >=4)`` (world ``[x, y, v, yaw]``,
         ``dt_s`` apart from the observation's time) against the cells with ``p >= threshold``
         (see the module docstring); ``inf`` when nothing occupied is near. Only states up to
-        ``horizon_s`` (default: the last channel's time) are checked."""
+        ``horizon_s`` (default: the last channel's time) are checked.
+
+        ``speed_margin_s`` > 0 charges each state its speed: the clearance is
+        ``min_k (gap_k - speed_margin_s * max(v_k, 0))``, so that passing an occupied cell at speed
+        ``v`` needs ``speed_margin_s * v`` metres more room than passing it slowly (the distance
+        covered in that reaction time; a near miss at 7 m/s is not as safe as one at 1 m/s)."""
         fp = footprint or EgoFootprint()
         spec = self.spec
         st = np.asarray(states, dtype=float)
@@ -252,6 +258,8 @@ class OccupancyGrid:
         d = np.full(i.shape, np.inf)
         d[inside] = dist[ch[inside], i[inside], j[inside]]
         gap = d - fp.radius_m - spec.resolution_m / 2.0
+        if speed_margin_s > 0.0:
+            gap = gap - speed_margin_s * np.maximum(st[..., 2:3], 0.0)
         return gap.reshape(k_count, -1).min(axis=1) if gap.size else np.full(k_count, np.inf)
 
 

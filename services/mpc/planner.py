@@ -111,6 +111,9 @@ class PlannerConfig:
             for this long at its final speed and heading [s] (only as far as the occupancy grid
             has time channels): a candidate that ends at speed in front of a crossing car is not
             safe just because the horizon ends first.
+        clearance_speed_margin_s: each state's occupancy clearance is reduced by this times its
+            speed [s] (:meth:`services.core.occupancy.OccupancyGrid.clearance`): passing close
+            to predicted occupancy is admissible only slowly (0: off).
         footprint: the ego's discs for the occupancy clearance.
         body_front_m, body_rear_m, body_half_width_m: the body corners checked against the road
             band, from the rear axle: ``body_front_m`` ahead, ``body_rear_m`` behind,
@@ -153,6 +156,7 @@ class PlannerConfig:
     near_range_m: float = 8.0
     near_occupancy_threshold: float = 0.5
     clearance_extension_s: float = 1.0
+    clearance_speed_margin_s: float = 0.0
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
     body_front_m: float = 3.55
     body_rear_m: float = 0.85
@@ -452,14 +456,23 @@ class Planner:
         front reaches ``front_margin_m`` past the bumper (``body_front_m``): the occupancy network
         places a car closer than ~8 m about a metre too far away."""
         cfg = self.config
+        margin = cfg.clearance_speed_margin_s
         clear = occupancy.clearance(
-            states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=cfg.footprint
+            states,
+            cfg.ilqr.dt_s,
+            threshold=cfg.occupancy_threshold,
+            footprint=cfg.footprint,
+            speed_margin_s=margin,
         )
         if cfg.front_margin_m > 0.0:
             radius = max(cfg.body_half_width_m, 0.1)
             front = EgoFootprint(offsets_m=(cfg.body_front_m + cfg.front_margin_m - radius,), radius_m=radius)
             ahead = occupancy.clearance(
-                states, cfg.ilqr.dt_s, threshold=cfg.occupancy_threshold, footprint=front
+                states,
+                cfg.ilqr.dt_s,
+                threshold=cfg.occupancy_threshold,
+                footprint=front,
+                speed_margin_s=margin,
             )
             clear = np.minimum(clear, ahead)
         return clear

@@ -135,6 +135,21 @@ def test_zero_length_padding_rows_and_empty_sets_mark_nothing() -> None:
 # ------------------------------------------------------------------------------ clearance
 
 
+def _brute_clearance_with_speed(grid, states, dt, threshold, fp, horizon, margin_s) -> np.ndarray:
+    """The brute force of :func:`_brute_clearance`, one state at a time, each gap less
+    ``margin_s * max(v, 0)``."""
+    out = []
+    for cand in states:
+        best = math.inf
+        for n in range(cand.shape[0]):
+            one = np.repeat(cand[n : n + 1], 1, axis=0)[None]  # the state alone, at its own time
+            shifted = np.concatenate([np.full((1, n, cand.shape[1]), 1e6), one], axis=1)  # far away before
+            gap = float(_brute_clearance(grid, shifted, dt, threshold, fp, horizon)[0])
+            best = min(best, gap - margin_s * max(cand[n, 2], 0.0))
+        out.append(best)
+    return np.array(out)
+
+
 def _brute_clearance(grid: OccupancyGrid, states, dt, threshold, fp: EgoFootprint, horizon) -> np.ndarray:
     """Min over states (t <= horizon) and discs of |disc's cell centre - occupied cell centre|
     - radius - half a cell, with the channel nearest in time; inf outside the grid / without any."""
@@ -192,6 +207,30 @@ def test_clearance_equals_the_brute_force_minimum_over_discs_and_occupied_cells(
     # the explicit horizon and the default footprint follow the same rule
     got = grid.clearance(states, 0.3, threshold=0.2, horizon_s=1.5)
     np.testing.assert_allclose(got, _brute_clearance(grid, states, 0.3, 0.2, EgoFootprint(), 1.5), atol=1e-4)
+
+
+def test_speed_margin_charges_every_state_its_speed() -> None:
+    rng = np.random.default_rng(5)
+    spec = OccupancySpec(
+        x_min_m=-1.0, x_max_m=11.0, y_min_m=-5.0, y_max_m=5.0, resolution_m=0.5, times_s=(0.0, 0.5, 1.0)
+    )
+    probs = (rng.random(spec.shape) < 0.03).astype(np.float32)
+    grid = OccupancyGrid(spec=spec, probs=probs, pose=POSE)
+    fp = EgoFootprint(offsets_m=(0.0, 1.5), radius_m=0.7)
+    states = _random_states(rng, POSE, k=5, n=4)
+    got = grid.clearance(states, 0.3, threshold=0.5, footprint=fp, speed_margin_s=0.2)
+    expected = _brute_clearance_with_speed(grid, states, 0.3, 0.5, fp, 1.0, 0.2)
+    assert np.isfinite(expected).sum() >= 3
+    np.testing.assert_allclose(got, expected, atol=1e-4)
+    plain = grid.clearance(states, 0.3, threshold=0.5, footprint=fp)
+    assert np.all(got <= plain + 1e-9)  # the margin only takes room away
+    # standing still costs nothing: the clearance of zero-speed states is unchanged
+    still = states.copy()
+    still[..., 2] = 0.0
+    np.testing.assert_allclose(
+        grid.clearance(still, 0.3, threshold=0.5, footprint=fp, speed_margin_s=0.5),
+        grid.clearance(still, 0.3, threshold=0.5, footprint=fp),
+    )
 
 
 def test_distance_maps_are_distances_to_the_nearest_occupied_cell_centre() -> None:
