@@ -259,6 +259,13 @@ class GoalFlow(nn.Module):
         return ConditionedGoalFlow(self, self.encode(c))
 
     @torch.inference_mode()
+    def condition_batch(self, contexts: Tensor | np.ndarray) -> ConditionedGoalFlow:
+        """:meth:`condition` for ``B`` contexts ``(B, context_dim)`` at once: its :meth:`sample`
+        draws ``(B, K, goal_dim)`` goals, row ``b`` from ``p(. | contexts[b])``."""
+        c = _checked(contexts, "contexts", (None, self.config.context_dim)).to(self._dtype())
+        return ConditionedGoalFlow(self, self.encode(c), batched=True)
+
+    @torch.inference_mode()
     def sample(
         self, context: Tensor | np.ndarray, num_goals: int, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor]:
@@ -349,23 +356,33 @@ class ConditionedGoalFlow:
     snapshotted: build a new one after the model changes.
     """
 
-    def __init__(self, model: GoalFlow, encoded_context: Tensor) -> None:
+    def __init__(self, model: GoalFlow, encoded_context: Tensor, batched: bool = False) -> None:
         self._normaliser_mean = model.normaliser.mean.clone()
         self._normaliser_std = model.normaliser.std.clone()
         self._normaliser_ladj = model.normaliser.log_abs_det()
         self._dim = model.config.goal_dim
-        h = encoded_context.reshape(-1)
+        h = encoded_context if batched else encoded_context.reshape(-1)
+        self._batch = int(h.shape[0]) if batched else None
         self._stages = [_Stage(t, h) for t in model.flow.transform.transforms]
 
     def sample(self, num_goals: int, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-        """``num_goals`` goals ``(K, goal_dim)`` in original units and their ``log_prob`` ``(K,)``."""
+        """``num_goals`` goals ``(K, goal_dim)`` in original units and their ``log_prob`` ``(K,)``;
+        for a batch of ``B`` contexts (:meth:`GoalFlow.condition_batch`) ``(B, K, goal_dim)`` and
+        ``(B, K)``, the base noise drawn as one ``(B, K, goal_dim)`` tensor (with torch's CPU
+        generator, the numbers ``B`` draws of ``(K, goal_dim)`` would give in turn when
+        ``K * goal_dim`` is a multiple of 16)."""
         if isinstance(num_goals, bool) or not isinstance(num_goals, int | np.integer):
             raise ValueError(f"num_goals must be an int, got {type(num_goals).__name__}")
         if not 1 <= num_goals <= _MAX_NUM_GOALS:
             raise ValueError(f"num_goals must be in [1, {_MAX_NUM_GOALS}], got {num_goals}")
         with torch.inference_mode():
             mean = self._normaliser_mean
-            z = torch.randn(int(num_goals), self._dim, generator=generator, dtype=mean.dtype)
+            shape = (
+                (int(num_goals), self._dim)
+                if self._batch is None
+                else (self._batch, int(num_goals), self._dim)
+            )
+            z = torch.randn(*shape, generator=generator, dtype=mean.dtype)
             log_prob = _std_normal_log_prob(z) + self._normaliser_ladj
             y = z
             for stage in reversed(self._stages):
@@ -389,9 +406,12 @@ class _Stage:
         if not isinstance(first, MaskedLinear):
             raise TypeError("expected a MaskedLinear first hyper-network layer")
         w = first.weight * first.mask
-        features = first.in_features - h.shape[0]
+        features = first.in_features - h.shape[-1]
         self.w_in = w[:, :features].contiguous()
+        # one context: (hidden,); B contexts: (B, 1, hidden), broadcast over each one's K samples
         self.b_in = F.linear(h, w[:, features:], first.bias)
+        if h.ndim == 2:
+            self.b_in = self.b_in[:, None, :]
         self.rest: list[Callable[[Tensor], Tensor]] = []
         for layer in layers[1:]:
             if isinstance(layer, MaskedLinear):
@@ -401,8 +421,8 @@ class _Stage:
                 self.rest.append(layer)
 
     def _params(self, x: Tensor) -> Tensor:
-        """Hyper-network output ``(K, features, total)`` for inputs ``x`` ``(K, features)``."""
-        phi = F.linear(x, self.w_in, self.b_in)
+        """Hyper-network output ``(..., K, features, total)`` for inputs ``x`` ``(..., K, features)``."""
+        phi = F.linear(x, self.w_in, self.b_in) if self.b_in.ndim == 1 else F.linear(x, self.w_in) + self.b_in
         for layer in self.rest:
             phi = layer(phi)
         return phi.unflatten(-1, (-1, self.total))

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -92,6 +93,7 @@ class GoalFlowSettings(ServiceSettings):
         torch_threads: intra-op threads torch may use (1: the other services share the cores).
         seed: seed of the sampling generator; ``None`` = nondeterministic.
         route_proposals: add the route proposals (module docstring).
+        max_batch: most vehicles sampled in one pass of the flow (1: one at a time).
     """
 
     num_goals: int = Field(default=64, ge=1, le=codec.MAX_GOALS - 8)
@@ -99,6 +101,7 @@ class GoalFlowSettings(ServiceSettings):
     checkpoint: str = ""
     torch_threads: int = Field(default=1, ge=1, le=256)
     seed: int | None = None
+    max_batch: int = Field(default=8, ge=1, le=256)
 
 
 @dataclass
@@ -143,19 +146,43 @@ class GoalSampler:
         :attr:`context_dim`, ``ValueError`` if the route cannot carry a spline or the flow
         produced non-finite goals.
         """
-        from services.core.frenet import frenet_to_states
-        from services.core.route_goals import route_goals
-        from services.core.spline import CubicSplinePath
+        values = self._values(msg)
+        goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
+        return self._goal_set(msg, values, goals.double().numpy(), log_prob.double().numpy())
 
+    def sample_goals_batch(self, msgs: Sequence[codec.EmbeddingMessage]) -> list[GoalSet]:
+        """:meth:`sample_goals` of several vehicles' embeddings with one conditioning and one
+        sampling pass of the flow (``(B, K)`` goals); with the service's generator the draws are
+        those the vehicles would get one after another in this order. Any bad input raises (the
+        service loop then computes each alone)."""
+        if len(msgs) == 1:
+            return [self.sample_goals(msgs[0])]
+        values = [self._values(msg) for msg in msgs]
+        goals, log_prob = self.flow.condition_batch(np.stack(values)).sample(self.num_goals, self.generator)
+        frenet, lp = goals.double().numpy(), log_prob.double().numpy()
+        return [
+            self._goal_set(msg, v, frenet[b], lp[b])
+            for b, (msg, v) in enumerate(zip(msgs, values, strict=True))
+        ]
+
+    def _values(self, msg: codec.EmbeddingMessage) -> np.ndarray:
+        """The embedding ``(context_dim,)`` float32 (``DecodeError`` for another length)."""
         values = np.asarray(msg.values, dtype=np.float32).reshape(-1)
         if values.shape[0] != self.context_dim:
             raise DecodeError(
                 f"SceneEmbedding.values: dim {values.shape[0]}, the goal-flow model expects {self.context_dim}"
             )
         self._check_perception_version(msg.model_version)
-        goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
-        frenet = goals.double().numpy()
-        lp = log_prob.double().numpy()
+        return values
+
+    def _goal_set(
+        self, msg: codec.EmbeddingMessage, values: np.ndarray, frenet: np.ndarray, lp: np.ndarray
+    ) -> GoalSet:
+        """The samples plus the route proposals, as world states on the message's route."""
+        from services.core.frenet import frenet_to_states
+        from services.core.route_goals import route_goals
+        from services.core.spline import CubicSplinePath
+
         try:
             path = CubicSplinePath(msg.route.waypoints_xy_m)
         except ValueError as exc:
@@ -290,7 +317,7 @@ def warmup_embedding(dim: int = 256, vehicle: str = "warmup") -> bytes:
     return msg.SerializeToString()
 
 
-def build_spec(sampler: GoalSampler) -> ServiceSpec:
+def build_spec(sampler: GoalSampler, max_batch: int = 8) -> ServiceSpec:
     """The goal-flow :class:`~services.runtime.loop.ServiceSpec` (EMBEDDING -> GOALS, RPC -> GoalSet)."""
 
     def warmup() -> None:
@@ -298,6 +325,8 @@ def build_spec(sampler: GoalSampler) -> ServiceSpec:
         msg = codec.decode_embedding(warmup_embedding(sampler.context_dim))
         for _ in range(2):
             sampler.encode(msg, sampler.sample_goals(msg))
+        if max_batch > 1:
+            sampler.sample_goals_batch([msg, msg])
 
     return ServiceSpec(
         name=SERVICE,
@@ -307,6 +336,8 @@ def build_spec(sampler: GoalSampler) -> ServiceSpec:
         compute=sampler.sample_goals,
         encode=sampler.encode,
         warmup=warmup,
+        compute_batch=sampler.sample_goals_batch if max_batch > 1 else None,
+        max_batch=max_batch,
     )
 
 
@@ -328,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
             ("TORCH_THREADS", "torch intra-op threads (default 1)"),
             ("SEED", "sampling seed (default: nondeterministic)"),
             ("ROUTE_PROPOSALS", "1 | 0: add route proposals scored by the flow (default 1)"),
+            ("MAX_BATCH", "most vehicles sampled in one pass of the flow (default 8; 1 = one at a time)"),
         ),
     )
     parser.add_argument("--checkpoint", help="goal-flow checkpoint (.safetensors)")
@@ -360,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
         sampler.horizon_s,
         settings.torch_threads,
     )
-    return run_service(build_spec(sampler), settings)
+    return run_service(build_spec(sampler, settings.max_batch), settings)
 
 
 if __name__ == "__main__":

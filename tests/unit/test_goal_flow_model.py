@@ -85,6 +85,25 @@ def test_fast_sampler_matches_zuko_inverse(flow: str) -> None:
     torch.testing.assert_close(z_back, z, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("flow", FLOWS)
+def test_batched_sampling_gives_each_context_its_own_serial_draws(flow: str) -> None:
+    """condition_batch(B contexts).sample(K) == B calls of condition(c_b).sample(K) in turn on
+    one generator: same base noise (K x 4 = 64 numbers, a multiple of 16), same goals and
+    log-densities; and each row is a draw of its own context, not a neighbour's."""
+    model = _random_model(flow)
+    contexts = torch.randn(3, 256, generator=torch.Generator().manual_seed(2))
+    batch_goals, batch_lp = model.condition_batch(contexts).sample(16, torch.Generator().manual_seed(9))
+    assert batch_goals.shape == (3, 16, 4) and batch_lp.shape == (3, 16)
+    serial = torch.Generator().manual_seed(9)
+    for b in range(3):
+        goals, lp = model.condition(contexts[b]).sample(16, serial)
+        torch.testing.assert_close(batch_goals[b], goals, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(batch_lp[b], lp, atol=1e-4, rtol=1e-5)
+        with torch.no_grad():
+            torch.testing.assert_close(model.log_prob(batch_goals[b], contexts[b]), lp, atol=1e-3, rtol=1e-4)
+    assert not torch.allclose(batch_goals[0], batch_goals[1], atol=1e-2)
+
+
 # ------------------------------------------------------------------- (b) log-det vs autograd
 @pytest.mark.parametrize("flow", FLOWS)
 def test_log_det_matches_autograd_jacobian(flow: str) -> None:

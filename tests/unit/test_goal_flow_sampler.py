@@ -101,3 +101,37 @@ def test_the_occupancy_grid_is_forwarded_in_the_goal_set() -> None:
     assert goals.occupancy is not None
     np.testing.assert_array_equal(goals.occupancy.probs, probs)
     assert goals.occupancy.pose == (1.0, 2.0, 0.3)
+
+
+def test_a_batch_of_vehicles_gets_the_goal_sets_of_one_after_another() -> None:
+    """sample_goals_batch on three embeddings (other routes, speeds and values) equals three
+    sample_goals calls in turn on an equally seeded generator; a bad one raises."""
+
+    def sampler() -> GoalSampler:
+        torch.manual_seed(0)
+        flow = GoalFlow(GoalFlowConfig()).eval()
+        return GoalSampler(flow, "goal-flow-test", num_goals=16, generator=torch.Generator().manual_seed(3))
+
+    base = codec.decode_embedding(warmup_embedding(256))
+    rng = np.random.default_rng(1)
+    msgs = []
+    for b in range(3):
+        yaw = 0.4 * b
+        pts = np.column_stack([np.arange(20) * 2.0, 0.02 * np.arange(20) ** 2 * (b - 1)])
+        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        route = dataclasses.replace(base.route, waypoints_xy_m=pts @ rot.T + [10.0 * b, -3.0])
+        ego = dataclasses.replace(base.ego, x_m=10.0 * b, y_m=-3.0, yaw_rad=yaw, speed_mps=2.0 + b)
+        values = rng.normal(size=256).astype(np.float32)
+        msgs.append(dataclasses.replace(base, values=values, route=route, ego=ego, target_speed_mps=6.0 + b))
+    batched = sampler().sample_goals_batch(msgs)
+    one_by_one = sampler()
+    for msg, got in zip(msgs, batched, strict=True):
+        want = one_by_one.sample_goals(msg)
+        np.testing.assert_allclose(got.frenet, want.frenet, atol=1e-5)
+        np.testing.assert_allclose(got.cartesian, want.cartesian, atol=1e-4)
+        np.testing.assert_allclose(got.log_prob, want.log_prob, atol=1e-4)
+        assert len(got.frenet) == 16 + 3  # the samples and this vehicle's route proposals
+    assert not np.allclose(batched[0].cartesian[:, :2], batched[1].cartesian[:, :2], atol=0.5)
+    bad = dataclasses.replace(msgs[1], values=np.zeros(10, np.float32))
+    with pytest.raises(codec.DecodeError, match="dim 10"):
+        sampler().sample_goals_batch([msgs[0], bad])
