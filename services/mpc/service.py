@@ -3,7 +3,8 @@
 Subscribes to ``GOALS`` (every vehicle, or ``DGP_MPC_VEHICLE``), and for each goal set runs
 ``Planner.plan`` + ``Planner.act`` with one :class:`~services.mpc.planner.Planner` per vehicle
 (warm-started from its previous plan; reset when the header's ``episode_id`` changes), then
-publishes ``CONTROL`` (first) and ``PLAN`` for that vehicle with the goal set's sequence number.
+publishes ``CONTROL`` and then, encoded only after the control has been sent, ``PLAN`` for that
+vehicle with the goal set's sequence number.
 The goal set's predicted occupancy (if perception predicted one) makes candidates that come
 closer than ``DGP_MPC_MIN_CLEARANCE_M`` to occupied cells inadmissible; with no admissible
 candidate the control is the planner's fail-safe stop, flagged ``Control.fail_safe``
@@ -205,6 +206,7 @@ class VehiclePlanners:
 
 
 def _encode(msg: codec.GoalSetMessage, result: MpcResult) -> dict[Topic, Message]:
+    """The control, published before the plan is encoded (:func:`_encode_plan`, a few ms)."""
     return {
         CONTROL: codec.encode_control(
             msg.header,
@@ -212,9 +214,13 @@ def _encode(msg: codec.GoalSetMessage, result: MpcResult) -> dict[Topic, Message
             accel_mps2=result.accel_mps2,
             steer_rad=result.steer_rad,
             fail_safe=result.plan.fail_safe,
-        ),
-        PLAN: codec.encode_plan(msg.header, result.plan),
+        )
     }
+
+
+def _encode_plan(msg: codec.GoalSetMessage, result: MpcResult) -> dict[Topic, Message]:
+    """The plan (every candidate trajectory): encoded after the control has gone out."""
+    return {PLAN: codec.encode_plan(msg.header, result.plan)}
 
 
 def _reply(messages: Mapping[Topic, Message]) -> Message:
@@ -241,7 +247,8 @@ def build_spec(planners: VehiclePlanners | None = None) -> ServiceSpec:
         # Compile the solver and load the actuation map, end to end through the codec.
         msg = codec.decode_goal_set(warmup_goal_set())
         for _ in range(2):  # cold start, then warm start
-            _encode(msg, planners.compute(msg))
+            result = planners.compute(msg)
+            _encode(msg, result), _encode_plan(msg, result)
         planners.forget(msg.header.vehicle_id)
 
     return ServiceSpec(
@@ -253,6 +260,8 @@ def build_spec(planners: VehiclePlanners | None = None) -> ServiceSpec:
         encode=_encode,
         reply=_reply,
         warmup=warmup,
+        encode_late=_encode_plan,
+        late_outputs=(PLAN,),
     )
 
 

@@ -94,6 +94,11 @@ class ServiceSpec(Generic[InT, OutT]):
         compute_batch: optional; typed inputs of several vehicles -> their results, in order
             (what ``compute`` would give each, up to floating-point reassociation).
         max_batch: most stream samples one ``compute_batch`` call takes.
+        encode_late: optional; ``(input, result)`` -> the messages of ``late_outputs``, encoded
+            and published only after ``encode``'s have been sent (the mpc's plan, whose encoding
+            costs milliseconds the control should not wait for). They carry the same header as
+            the early outputs. An RPC reply waits for both.
+        late_outputs: the topics ``encode_late`` returns (a subset of ``outputs``).
     """
 
     name: str
@@ -107,8 +112,14 @@ class ServiceSpec(Generic[InT, OutT]):
     warmup: Callable[[], None] | None = None
     compute_batch: Callable[[Sequence[InT]], Sequence[OutT]] | None = None
     max_batch: int = 8
+    encode_late: Callable[[InT, OutT], Mapping[Topic, Message]] | None = None
+    late_outputs: tuple[Topic, ...] = ()
 
     def __post_init__(self) -> None:
+        if (self.encode_late is None) != (not self.late_outputs) or not set(self.late_outputs) <= set(
+            self.outputs
+        ):
+            raise ValueError(f"{self.name}: encode_late and late_outputs (a subset of outputs) go together")
         if self.rpc and self.reply is None and len(self.outputs) != 1:
             raise ValueError(f"{self.name}: a reply builder is needed with {len(self.outputs)} outputs")
         if self.max_batch < 1:
@@ -292,9 +303,9 @@ class ServiceLoop(Generic[InT, OutT]):
 
     def _process(
         self, payload: bytes, arrival_unix_s: float, expected_vehicle: str | None = None
-    ) -> tuple[InT, dict[Topic, Message]]:
-        """decode -> compute -> encode -> stamp headers; exceptions propagate (with the input
-        attached as ``exc.dgp_input`` once decoded)."""
+    ) -> tuple[InT, OutT, dict[Topic, Message]]:
+        """decode -> compute -> encode -> stamp headers (the early outputs); exceptions propagate
+        (with the input attached as ``exc.dgp_input`` once decoded)."""
         t_start = self._clock()
         inp = self._decode(payload, expected_vehicle)
         t_decoded = self._clock()
@@ -304,7 +315,26 @@ class ServiceLoop(Generic[InT, OutT]):
             exc.dgp_input = inp  # type: ignore[attr-defined]
             raise
         t_computed = self._clock()
-        return inp, self._encode(inp, out, (arrival_unix_s, t_start, t_decoded, t_computed))
+        return inp, out, self._encode(inp, out, (arrival_unix_s, t_start, t_decoded, t_computed))
+
+    def _late(self, inp: InT, out: OutT, messages: Mapping[Topic, Message]) -> dict[Topic, Message]:
+        """``encode_late``'s messages with the header of the early ``messages`` (send time now)."""
+        if self.spec.encode_late is None:
+            return {}
+        try:
+            late = dict(self.spec.encode_late(inp, out))
+        except Exception as exc:
+            exc.dgp_input = inp  # type: ignore[attr-defined]
+            raise
+        missing = [t.name for t in self.spec.late_outputs if t not in late]
+        if missing:
+            raise RuntimeError(f"{self.spec.name}: encode_late returned no message for {missing}")
+        header = header_pb2.Header()
+        header.CopyFrom(next(iter(messages.values())).header)  # type: ignore[attr-defined]
+        header.send_time_unix_s = self._clock()
+        for msg in late.values():
+            msg.header.CopyFrom(header)  # type: ignore[attr-defined]
+        return late
 
     def _encode(self, inp: InT, out: OutT, times: tuple[float, float, float, float]) -> dict[Topic, Message]:
         """encode -> stamp headers; ``times`` = (arrival, decode start, decode end, compute end)."""
@@ -316,7 +346,7 @@ class ServiceLoop(Generic[InT, OutT]):
             exc.dgp_input = inp  # type: ignore[attr-defined]
             raise
         t_encoded = self._clock()
-        missing = [t.name for t in self.spec.outputs if t not in messages]
+        missing = [t.name for t in self.spec.outputs if t not in messages and t not in self.spec.late_outputs]
         if missing:
             raise RuntimeError(f"{name}: encode returned no message for {missing}")
         header = header_pb2.Header()
@@ -376,26 +406,39 @@ class ServiceLoop(Generic[InT, OutT]):
             except Exception as exc:
                 self._report(exc, item.key_expr, vehicle=inp.header.vehicle_id)
                 continue
-            vehicle = inp.header.vehicle_id
-            for topic in self.spec.outputs:
-                self._publish(topic, topic.key(vehicle), messages[topic].SerializeToString())
-            self._count("processed", "stream")
+            self._publish_stream(item, inp, out, messages)
 
     def _handle_stream(self, item: _StreamItem) -> None:
         vehicle_of_key = self._vehicle_of_key(item.key_expr)
         try:
-            inp, messages = self._process(item.payload, item.arrival_unix_s, vehicle_of_key)
+            inp, out, messages = self._process(item.payload, item.arrival_unix_s, vehicle_of_key)
         except Exception as exc:
             self._report(exc, item.key_expr, vehicle=vehicle_of_key)
             return
+        self._publish_stream(item, inp, out, messages)
+
+    def _publish_stream(
+        self, item: _StreamItem, inp: InT, out: OutT, messages: Mapping[Topic, Message]
+    ) -> None:
+        """Publish the early messages, then encode and publish the late ones (an error there is
+        reported; the early ones are already out)."""
         vehicle = inp.header.vehicle_id
         for topic in self.spec.outputs:
-            self._publish(topic, topic.key(vehicle), messages[topic].SerializeToString())
+            if topic in messages:
+                self._publish(topic, topic.key(vehicle), messages[topic].SerializeToString())
+        try:
+            late = self._late(inp, out, messages)
+        except Exception as exc:
+            self._report(exc, item.key_expr, vehicle=vehicle)
+            return
+        for topic, msg in late.items():
+            self._publish(topic, topic.key(vehicle), msg.SerializeToString())
         self._count("processed", "stream")
 
     def _handle_query(self, item: _QueryItem) -> None:
         try:
-            _inp, messages = self._process(item.payload, item.arrival_unix_s)
+            inp, out, messages = self._process(item.payload, item.arrival_unix_s)
+            messages |= self._late(inp, out, messages)
             if self.spec.reply is not None:
                 reply = self.spec.reply(messages)
             else:

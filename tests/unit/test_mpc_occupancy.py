@@ -56,7 +56,7 @@ def test_an_occupancy_that_blocks_every_candidate_gives_a_fail_safe_control() ->
     assert msg.occupancy is not None
     result = spec.compute(msg)
     assert result.plan.fail_safe and not result.plan.admissible.any()
-    out = spec.encode(msg, result)
+    out = {**spec.encode(msg, result), **spec.encode_late(msg, result)}
     control = codec.decode_control(out[CONTROL].SerializeToString())
     assert control.fail_safe
     assert control.accel_mps2 < 0.0 and control.steer_rad == 0.0
@@ -76,7 +76,7 @@ def test_an_occupancy_that_blocks_nothing_keeps_the_plan(monkeypatch) -> None:
     for occupancy, sequence in ((None, 1), (aside, 2)):
         msg = spec.decode(_payload(occupancy, sequence))
         result = spec.compute(msg)
-        out = spec.encode(msg, result)
+        out = {**spec.encode(msg, result), **spec.encode_late(msg, result)}
         control = codec.decode_control(out[CONTROL].SerializeToString())
         assert not control.fail_safe and not result.plan.fail_safe
         assert result.plan.chosen == 1 and result.plan.admissible.all()

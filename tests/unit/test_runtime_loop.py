@@ -13,7 +13,7 @@ from services.core.types import EgoState, GoalSet, NormalisedControl, Route
 from services.runtime import codec
 from services.runtime.loop import ServiceLoop, ServiceSpec
 from services.runtime.metrics import ServiceMetrics
-from services.runtime.topics import CONTROL, ERROR, GOALS, RPC
+from services.runtime.topics import CONTROL, ERROR, GOALS, PLAN, RPC
 
 
 def goals_payload(vehicle: str = "ego-1", sequence: int = 0, k: int = 3, episode: str = "ep-1") -> bytes:
@@ -279,4 +279,81 @@ def test_max_batch_must_be_positive():
         ServiceSpec(
             name="x", input=GOALS, outputs=(CONTROL,), decode=codec.decode_goal_set,
             compute=len, encode=lambda i, o: {}, max_batch=0,
+        )  # fmt: skip
+
+
+def _tiny_plan():
+    from services.core.types import Plan
+
+    k, n = 2, 3
+    return Plan(
+        states=np.zeros((k, n + 1, 4)),
+        controls=np.zeros((k, n, 2)),
+        costs=np.zeros(k),
+        goal_log_prob=np.zeros(k),
+        max_route_offset_m=np.zeros(k),
+        admissible=np.ones(k, bool),
+        chosen=0,
+        iterations=1,
+        converged=True,
+        solve_time_ms=1.0,
+        dt_s=0.05,
+        scores=np.zeros(k),
+    )
+
+
+def test_late_outputs_are_encoded_only_after_the_early_ones_are_sent():
+    """encode_late runs after the early messages are published (the mpc's plan after its
+    control); both carry the input's header; an RPC reply waits for both; a failing late
+    encode is reported without taking back the early message."""
+    events: list[str] = []
+
+    class Ordered(Recorder):
+        def __call__(self, topic, key, payload) -> None:
+            events.append(f"publish {topic.name}")
+            super().__call__(topic, key, payload)
+
+    def late(inp, k):
+        events.append("encode_late")
+        if inp.header.sequence == 99:
+            raise ValueError("plan encoding failed")
+        return {PLAN: codec.encode_plan(inp.header, _tiny_plan())}
+
+    spec = ServiceSpec(
+        name="mpc",
+        input=GOALS,
+        outputs=(CONTROL, PLAN),
+        decode=codec.decode_goal_set,
+        compute=lambda inp: len(inp.goals),
+        encode=lambda inp, k: {
+            CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0.0, 0.0))
+        },
+        reply=lambda m: codec.encode_planner_output(m[CONTROL], m[PLAN]),
+        encode_late=late,
+        late_outputs=(PLAN,),
+    )
+    rec = Ordered()
+    loop = ServiceLoop(spec, rec, ServiceMetrics("mpc"))
+    loop.offer(GOALS.key("ego-1"), goals_payload(sequence=5))
+    loop.process_once()
+    assert events == ["publish control", "encode_late", "publish plan"]
+    control = codec.decode_control(rec.on("control")[0][1])
+    plan = codec.parse(codec.plan_pb2.Plan, rec.on("plan")[0][1])
+    assert plan.header.sequence == control.header.sequence == 5
+    assert [t.stage for t in plan.header.timings] == [t.stage for t in control.header.timings]
+
+    events.clear()
+    loop.offer(GOALS.key("ego-1"), goals_payload(sequence=99))
+    loop.process_once()
+    assert events == ["publish control", "encode_late", "publish error/mpc"]
+
+    replies: list[bytes] = []
+    loop.offer_query(goals_payload(sequence=7), replies.append, replies.append)
+    loop.process_once()
+    out = codec.parse(codec.control_pb2.PlannerOutput, replies[0])
+    assert out.control.header.sequence == 7 and out.plan.header.sequence == 7
+    with pytest.raises(ValueError, match="encode_late"):
+        ServiceSpec(
+            name="x", input=GOALS, outputs=(CONTROL,), decode=codec.decode_goal_set,
+            compute=len, encode=lambda i, o: {}, late_outputs=(PLAN,),
         )  # fmt: skip
