@@ -75,9 +75,12 @@ class RemoteAgent:
     warmup_steps = 5
     warmup_timeout_s = 30.0
     WARMUP_EPISODE_ID = "warmup"
+    PLAN_WAIT_S = 0.02
+    """How long ``act`` waits, after the control, for the plan of the same step (drawing only)."""
 
     def __init__(self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0) -> None:
         self._warmed_up = False
+        self._expects_plan = True
         self.session = session
         self.vehicle_id = topics.validate_id(vehicle_id, "vehicle id")
         self.deadline_s = deadline_ms / 1000.0
@@ -92,6 +95,9 @@ class RemoteAgent:
         self.last_control: codec.ControlMessage | None = None
         """The control that answered the last step (None after a miss); its header's timings
         show where the pipeline's latency went."""
+        self.last_plan: codec.PlanMessage | None = None
+        """The newest plan when the last step was answered (that step's, unless it came more
+        than ``PLAN_WAIT_S`` after the control)."""
         self._subs = [
             session.declare_subscriber(topics.CONTROL.key(self.vehicle_id), self._on_control),
             session.declare_subscriber(topics.PLAN.key(self.vehicle_id), self._on_plan),
@@ -114,9 +120,10 @@ class RemoteAgent:
             msg = codec.decode_plan(bytes(sample.payload))
         except codec.DecodeError:
             return
-        with self._lock:
+        with self._answered:
             if msg.header.episode_id == self._episode_id:
                 self._plan = msg
+                self._answered.notify_all()
 
     # ------------------------------------------------------------------ agent protocol
     def reset(self, env, context: EpisodeContext) -> None:
@@ -172,10 +179,23 @@ class RemoteAgent:
                 left = deadline - time.perf_counter()
                 if left <= 0 or not self._answered.wait(left):
                     break
-            control, plan = self._control, self._plan
+            control = self._control
             self._waiting_for = -1
-        self.last_control = control
         latency_ms = (time.perf_counter() - start) * 1000.0
+        with self._answered:
+            # the mpc publishes the plan just after the control (only for drawing: the latency
+            # above is the control's); wait a little for the one of this step
+            plan_deadline = time.perf_counter() + self.PLAN_WAIT_S
+            while control is not None and self._expects_plan:
+                plan = self._plan
+                if plan is not None and plan.header.sequence >= control.header.sequence:
+                    break
+                left = plan_deadline - time.perf_counter()
+                if left <= 0 or not self._answered.wait(left):
+                    break
+            plan = self._plan
+        self.last_control = control
+        self.last_plan = plan
         drawn = self._drawn(plan)
         if control is None:
             return AgentStep(control=FAIL_SAFE, fail_safe=True, latency_ms=latency_ms, **drawn)
@@ -242,6 +262,10 @@ class CilAgent(PipelineAgent):
     goals or plan are published, so nothing is drawn beyond the camera."""
 
     name = "cil"
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._expects_plan = False  # the cil service publishes no plan: nothing to wait for
 
 
 class RouteMpcAgent(RemoteAgent):

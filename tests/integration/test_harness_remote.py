@@ -32,6 +32,8 @@ def test_route_mpc_closes_the_loop_through_the_mpc_service(zclient, mpc_service)
     try:
         record = run_episode("hills", 0, 0, agent, max_steps=120)
         stages = {t.stage for t in agent.last_control.header.timings}
+        # the plan is published after the control, and the agent draws the one of the same step
+        assert agent.last_plan.header.sequence == agent.last_control.header.sequence
     finally:
         agent.close()
     assert {"mpc/transport", "mpc/decode", "mpc/compute", "mpc/encode"} <= stages
