@@ -569,6 +569,9 @@ class Service(Generic[InT, OutT]):
     ``start()``: open the session (unless one is given), start the metrics exporter, run
     ``spec.warmup``, start the worker, subscribe to ``spec.input`` for ``settings.vehicle``,
     declare the ``RPC(name)`` queryable, then the liveliness token ``ALIVE(name, instance_id)``.
+    With ``settings.replica_group`` it also watches and joins that replica group and computes
+    only the samples of the vehicles the group assigns to it (:mod:`services.runtime.partition`;
+    RPC queries are answered by any instance).
     ``stop()`` undoes it in reverse order and closes the session it opened.
 
     Args:
@@ -591,6 +594,8 @@ class Service(Generic[InT, OutT]):
         self._publisher: ZenohPublisher | None = None
         self._declared: list[Any] = []
         self._started = False
+        self.partition: Any = None
+        """The :class:`~services.runtime.partition.VehiclePartition` of a replica, else None."""
 
     def start(self) -> Service[InT, OutT]:
         """Bring the service up (see the class docstring); returns ``self``."""
@@ -611,26 +616,51 @@ class Service(Generic[InT, OutT]):
             self.loop = ServiceLoop(self.spec, self._publisher, self.metrics)
             self.loop.start()
             loop = self.loop
+            group = getattr(self.settings, "replica_group", "")
+            if group:
+                from services.runtime.partition import VehiclePartition, replica_key, watch_members
+
+                self.partition = partition = VehiclePartition(self.settings.instance_id)
+                self._declared.append(watch_members(self.session, self.spec.name, group, partition))
+                topic = self.spec.input
+
+                def on_sample(sample: zenoh.Sample) -> None:
+                    key = str(sample.key_expr)
+                    try:
+                        vehicle = topic.vehicle_of(key)
+                    except ValueError:
+                        vehicle = key
+                    if partition.owns(vehicle):
+                        loop.offer(key, sample.payload.to_bytes())
+
+            else:
+
+                def on_sample(sample: zenoh.Sample) -> None:
+                    loop.offer(str(sample.key_expr), sample.payload.to_bytes())
+
             self._declared.append(
-                self.session.declare_subscriber(
-                    self.spec.input.wildcard(self.settings.vehicle),
-                    lambda sample: loop.offer(str(sample.key_expr), sample.payload.to_bytes()),
-                )
+                self.session.declare_subscriber(self.spec.input.wildcard(self.settings.vehicle), on_sample)
             )
             if self.spec.rpc:
                 self._declared.append(self.session.declare_queryable(RPC(self.spec.name).key, self._on_query))
+            if group:
+                token = replica_key(self.spec.name, group, self.settings.instance_id)
+                self._declared.append(self.session.liveliness().declare_token(token))
             self._declared.append(declare_alive(self.session, self.spec.name, self.settings.instance_id))
         except BaseException:
             self.stop()
             raise
         self._started = True
         log.info(
-            "%s: serving %s for vehicle %r as instance %r (rpc %s)",
+            "%s: serving %s for vehicle %r as instance %r (rpc %s%s)",
             self.spec.name,
             self.spec.input.wildcard(self.settings.vehicle),
             self.settings.vehicle,
             self.settings.instance_id,
             RPC(self.spec.name).key if self.spec.rpc else "off",
+            f"; replica group {group!r}, members {', '.join(sorted(self.partition.members))}"
+            if group
+            else "",
         )
         return self
 

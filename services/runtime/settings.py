@@ -71,6 +71,8 @@ class ServiceSettings(BaseSettings):
         zenoh_listen: endpoints to listen on (used in router/peer mode).
         vehicle: vehicle id to serve, or ``"*"`` for every vehicle.
         instance_id: name of this instance in its liveliness token.
+        replica_group: empty: serve every vehicle; else share the vehicles with the other live
+            instances of this service in the same group (:mod:`services.runtime.partition`).
         metrics_port: TCP port of the Prometheus exporter; 0 disables it.
         metrics_host: address the exporter binds to (localhost unless told otherwise).
         log_level: Python logging level name.
@@ -83,6 +85,7 @@ class ServiceSettings(BaseSettings):
     zenoh_listen: Annotated[list[str], NoDecode] = Field(default_factory=list)
     vehicle: str = "*"
     instance_id: str = Field(default_factory=default_instance_id)
+    replica_group: str = ""
     metrics_port: int = Field(default=0, ge=0, le=65535)
     metrics_host: str = "127.0.0.1"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
@@ -109,6 +112,11 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _check_instance(cls, value: str) -> str:
         return validate_id(value, "instance_id")
+
+    @field_validator("replica_group")
+    @classmethod
+    def _check_group(cls, value: str) -> str:
+        return value if value == "" else validate_id(value, "replica_group")
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -7,7 +7,9 @@ goal-flow, mpc, gateway; or the ``--services`` list), each as ``python -m client
 runs. The opt-in services (``cil``, the conditional-imitation baseline) start only when named
 in ``--services``: cil publishes controls for the vehicle, as the mpc does. A child that exits
 is restarted after a back-off (1 s doubling to 30 s, reset once it has run for 30 s) unless
-``--no-restart``. Liveliness tokens are watched and printed, so the status
+``--no-restart``. ``--replicas perception=2`` runs two perception instances in one replica
+group: they share the vehicles, and when one dies the other takes its vehicles over until it is
+restarted (:mod:`services.runtime.partition`). Liveliness tokens are watched and printed, so the status
 lines say when each service is *ready*, not just started. SIGINT/SIGTERM stop the services
 (SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
 """
@@ -119,6 +121,12 @@ class Child:
     backoff_s: float = BACKOFF_INITIAL_S
     next_start: float | None = 0.0
     ready: set[str] = field(default_factory=set)
+    label: str = ""
+    """The name in status lines (``perception-1`` for a replica); empty: ``name``."""
+
+    @property
+    def shown(self) -> str:
+        return self.label or self.name
 
     def start(self) -> None:
         # Same process group as the supervisor: Ctrl-C in a terminal reaches every child, and
@@ -157,6 +165,7 @@ class Supervisor:
         restart: bool = True,
         stop_timeout_s: float = 10.0,
         out=None,
+        replicas: dict[str, int] | None = None,
     ) -> None:
         self.endpoint = router or listen
         self.restart = restart
@@ -174,10 +183,22 @@ class Supervisor:
             env[env_prefix("router") + "ZENOH_LISTEN"] = listen
             self.router = Child("router", [python, "-m", "clients.cli", "serve", "router"], env)
         self.services: list[Child] = []
+        replicas = replicas or {}
         for name in services:
-            env = dict(base_env)
-            env[env_prefix(name) + "ZENOH_CONNECT"] = self.endpoint
-            self.services.append(Child(name, [python, "-m", "clients.cli", "serve", name], env))
+            count = replicas.get(name, 1)
+            for index in range(count):
+                env = dict(base_env)
+                prefix = env_prefix(name)
+                env[prefix + "ZENOH_CONNECT"] = self.endpoint
+                if count > 1:  # one replica group: the instances share the vehicles
+                    env[prefix + "REPLICA_GROUP"] = env.get(prefix + "REPLICA_GROUP", "up")
+                    env[prefix + "INSTANCE_ID"] = f"{name}-{index}"
+                    port = int(env.get(prefix + "METRICS_PORT", "0") or 0)
+                    if port:  # every replica its own exporter port
+                        env[prefix + "METRICS_PORT"] = str(port + index)
+                child = Child(name, [python, "-m", "clients.cli", "serve", name], env)
+                child.label = f"{name}-{index}" if count > 1 else name
+                self.services.append(child)
         self._watch_session = None
         self._watcher = None
 
@@ -191,7 +212,7 @@ class Supervisor:
         child.start()
         assert child.proc is not None
         again = f" (restart {child.restarts})" if child.restarts else ""
-        self.say(f"{child.name}: started, pid {child.proc.pid}{again}")
+        self.say(f"{child.shown}: started, pid {child.proc.pid}{again}")
 
     def _watch_liveliness(self) -> None:
         """Print when a service declares or loses its liveliness token (best effort)."""
@@ -208,9 +229,10 @@ class Supervisor:
             self.say(f"cannot watch liveliness on {self.endpoint}: {exc}")
             return
         by_name = {c.name: c for c in self.services}
+        by_label = {c.shown: c for c in self.services}
 
         def on_change(service: str, instance: str, alive: bool) -> None:
-            child = by_name.get(service)
+            child = by_label.get(instance) or by_name.get(service)
             if child is not None:
                 (child.ready.add if alive else child.ready.discard)(instance)
             self.say(f"{service}: {'ready' if alive else 'gone'} (instance {instance})")
@@ -232,7 +254,9 @@ class Supervisor:
             self._watch_liveliness()
             for child in self.services:
                 self._start(child)
-            self.say(f"supervising {', '.join(c.name for c in self.services) or 'no services'}; Ctrl-C stops")
+            self.say(
+                f"supervising {', '.join(c.shown for c in self.services) or 'no services'}; Ctrl-C stops"
+            )
             while not self.stop_event.wait(0.2):
                 for child in ([self.router] if self.router else []) + self.services:
                     self._check(child)
@@ -250,11 +274,11 @@ class Supervisor:
             code = child.proc.returncode
             child.ready.clear()
             if not self.restart:
-                self.say(f"{child.name}: exited with status {code}; not restarting (--no-restart)")
+                self.say(f"{child.shown}: exited with status {code}; not restarting (--no-restart)")
                 child.proc = None
                 child.next_start = float("inf")
                 return
-            self.say(f"{child.name}: exited with status {code}; restarting in {child.backoff_s:.0f} s")
+            self.say(f"{child.shown}: exited with status {code}; restarting in {child.backoff_s:.0f} s")
             child.next_start = now + child.backoff_s
             child.backoff_s = min(child.backoff_s * 2.0, BACKOFF_MAX_S)
             child.proc = None
@@ -266,10 +290,10 @@ class Supervisor:
         """Stop services (in reverse start order), then the router; idempotent."""
         for child in reversed(self.services):
             if child.running():
-                self.say(f"{child.name}: stopping")
+                self.say(f"{child.shown}: stopping")
             code = child.stop(self.stop_timeout_s)
             if code is not None:
-                self.say(f"{child.name}: stopped (status {code})")
+                self.say(f"{child.shown}: stopped (status {code})")
             child.proc = None
         if self._watcher is not None:
             self._watcher.undeclare()
@@ -310,6 +334,14 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_ROUTER_ENDPOINT,
         help=f"where the started router listens (default {DEFAULT_ROUTER_ENDPOINT})",
     )
+    parser.add_argument(
+        "--replicas",
+        metavar="NAME=N",
+        nargs="*",
+        default=[],
+        help="run N instances of a service that share the vehicles (replica group 'up', instance ids "
+        "<name>-0 .. <name>-<N-1>), e.g. --replicas perception=2",
+    )
     parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
     parser.add_argument(
         "--stop-timeout",
@@ -332,12 +364,21 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             print(f"dgp up: service(s) {', '.join(missing)} not implemented yet", file=sys.stderr)
             return 2
+    replicas: dict[str, int] = {}
+    for item in args.replicas:
+        name, _, count = item.partition("=")
+        if name not in services or not count.isdigit() or int(count) < 1:
+            parser.error(f"--replicas {item!r}: expected NAME=N with N >= 1 for a service that runs here")
+        if name == "gateway":
+            parser.error("--replicas: the gateway listens on one HTTP port; run more behind a proxy instead")
+        replicas[name] = int(count)
     supervisor = Supervisor(
         services,
         router=args.router,
         listen=args.listen,
         restart=not args.no_restart,
         stop_timeout_s=args.stop_timeout,
+        replicas=replicas,
     )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: supervisor.stop_event.set())
