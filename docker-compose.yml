@@ -87,14 +87,17 @@ services:
 
   perception:
     <<: *dgp-image
-    command: ["dgp", "serve", "perception"]
+    # The instance id is the container's hostname, so that `docker compose up --scale
+    # perception=2` gives two members of the replica group "compose": they share the vehicles
+    # (services/runtime/partition.py), and when one stops the other serves its vehicles.
+    command: ["sh", "-c", "DGP_PERCEPTION_INSTANCE_ID=perception-$$(hostname) exec dgp serve perception"]
     restart: unless-stopped
     depends_on:
       router:
         condition: service_healthy
     environment:
       DGP_PERCEPTION_ZENOH_CONNECT: tcp/router:7447
-      DGP_PERCEPTION_INSTANCE_ID: perception-1
+      DGP_PERCEPTION_REPLICA_GROUP: compose
       DGP_PERCEPTION_METRICS_PORT: "9101"
       DGP_PERCEPTION_METRICS_HOST: 0.0.0.0
       DGP_PERCEPTION_LOG_LEVEL: INFO
@@ -110,7 +113,7 @@ services:
     healthcheck:
       test:
         - CMD-SHELL
-        - python -m services.runtime.liveliness perception --connect "$$DGP_PERCEPTION_ZENOH_CONNECT" --instance "$$DGP_PERCEPTION_INSTANCE_ID"
+        - python -m services.runtime.liveliness perception --connect "$$DGP_PERCEPTION_ZENOH_CONNECT" --instance "perception-$$(hostname)"
       interval: 10s
       timeout: 8s
       retries: 5
