@@ -89,7 +89,9 @@ class PerceptionSettings(ServiceSettings):
         threads: torch intra-op threads (1: other services share the CPU).
         occupancy: occupancy network checkpoint; empty = ``models/occupancy.safetensors`` if
             present; ``none`` = no occupancy.
-        max_batch: most vehicles embedded in one forward pass (1: one at a time).
+        max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
+            8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
+            second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
     """
 
     checkpoint: str = ""
@@ -98,7 +100,7 @@ class PerceptionSettings(ServiceSettings):
     int8_calibration: str = ""
     compile: bool = True
     threads: int = 1
-    max_batch: int = 8
+    max_batch: int = 0
 
 
 def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("THREADS", "torch threads (default 1)"),
-            ("MAX_BATCH", "most vehicles embedded in one forward pass (default 8; 1 = one at a time)"),
+            ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
     )
@@ -335,9 +337,9 @@ def main(argv: list[str] | None = None) -> int:
     settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
     if settings is None:
         return 2
-    if settings.threads < 1 or settings.max_batch < 1:
+    if settings.threads < 1 or settings.max_batch < 0:
         print(
-            f"dgp serve perception: bad settings: threads and max_batch must be >= 1, got "
+            f"dgp serve perception: bad settings: threads must be >= 1 and max_batch >= 0, got "
             f"{settings.threads} and {settings.max_batch}",
             file=sys.stderr,
         )
@@ -372,7 +374,9 @@ def main(argv: list[str] | None = None) -> int:
         settings.instance_id,
         settings.metrics_port,
     )
-    return run_service(build_spec(Perceiver(runtime, version, settings.max_batch)), settings)
+    max_batch = settings.max_batch or (1 if runtime.compiled else 8)
+    log.info("perception: up to %d vehicle(s) per forward pass", max_batch)
+    return run_service(build_spec(Perceiver(runtime, version, max_batch)), settings)
 
 
 if __name__ == "__main__":
