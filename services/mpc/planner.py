@@ -111,6 +111,10 @@ class PlannerConfig:
             for this long at its final speed and heading [s] (only as far as the occupancy grid
             has time channels): a candidate that ends at speed in front of a crossing car is not
             safe just because the horizon ends first.
+        clearance_horizon_s: check the (extended) candidates' states up to this time [s] against
+            the occupancy, those later than the grid's last channel against that channel (a
+            standing car stays where it is); 0: up to the last channel only, so that the
+            ``clearance_extension_s`` states past it are not checked.
         clearance_speed_margin_s: each state's occupancy clearance is reduced by this times its
             speed [s] (:meth:`services.core.occupancy.OccupancyGrid.clearance`): passing close
             to predicted occupancy is admissible only slowly (0: off).
@@ -157,6 +161,7 @@ class PlannerConfig:
     near_occupancy_threshold: float = 0.5
     clearance_extension_s: float = 1.0
     clearance_speed_margin_s: float = 0.0
+    clearance_horizon_s: float = 0.0
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
     body_front_m: float = 3.55
     body_rear_m: float = 0.85
@@ -457,12 +462,14 @@ class Planner:
         places a car closer than ~8 m about a metre too far away."""
         cfg = self.config
         margin = cfg.clearance_speed_margin_s
+        horizon = cfg.clearance_horizon_s if cfg.clearance_horizon_s > 0.0 else None
         clear = occupancy.clearance(
             states,
             cfg.ilqr.dt_s,
             threshold=cfg.occupancy_threshold,
             footprint=cfg.footprint,
             speed_margin_s=margin,
+            horizon_s=horizon,
         )
         if cfg.front_margin_m > 0.0:
             radius = max(cfg.body_half_width_m, 0.1)
@@ -473,6 +480,7 @@ class Planner:
                 threshold=cfg.occupancy_threshold,
                 footprint=front,
                 speed_margin_s=margin,
+                horizon_s=horizon,
             )
             clear = np.minimum(clear, ahead)
         return clear

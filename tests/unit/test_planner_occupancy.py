@@ -219,3 +219,32 @@ def test_static_clearance_hook_and_occupancy_combine_by_minimum() -> None:
         PlannerConfig(fail_safe_decel_mps2=0.0)
     with pytest.raises(ValueError):
         PlannerConfig(w_progress=-1.0)
+
+
+def test_the_clearance_horizon_checks_the_extension_against_the_last_channel() -> None:
+    """A candidate that ends its 2 s at speed just short of a standing car is admissible when
+    only the horizon is checked, and not when its 1 s extension at that speed is too."""
+    goals = _goals([[13.0, 0.0, 6.5, 0.0], [6.0, 0.0, 0.0, 0.0]], [2.0, 0.0])
+    free = _planner().plan(EGO, STRAIGHT, goals)
+    end_x = float(free.states[0, -1, 0])
+    # a standing car whose rear bumper is 1.5 m past where the fast candidate's front disc ends
+    cfg = PlannerConfig()
+    occupancy = _parked_car(end_x + cfg.body_front_m + cfg.front_margin_m + 1.5 + 2.25)
+    plain = _planner().plan(EGO, STRAIGHT, goals, occupancy)
+    assert plain.admissible[0] and plain.chosen == 0
+    horizon = _planner(PlannerConfig(clearance_horizon_s=3.0)).plan(EGO, STRAIGHT, goals, occupancy)
+    assert not horizon.admissible[0] and horizon.admissible[1] and horizon.chosen == 1
+    # the slow candidate's extension reaches only as far as its final speed carries it in 1 s
+    v_end = float(horizon.states[1, -1, 2])
+    assert 0.0 <= plain.clearance_m[1] - horizon.clearance_m[1] <= v_end * cfg.clearance_extension_s + 0.5
+
+
+def test_the_speed_margin_takes_room_from_fast_passes_only() -> None:
+    goals = _goals(FAST_TO_STOP, [2.0, 0.0, 0.0, 0.0])
+    occupancy = _parked_car(14.0, y_m=3.2)  # beside the route, in the next lane
+    plain = _planner().plan(EGO, STRAIGHT, goals, occupancy)
+    margin = _planner(PlannerConfig(clearance_speed_margin_s=0.3)).plan(EGO, STRAIGHT, goals, occupancy)
+    assert np.all(margin.clearance_m <= plain.clearance_m + 1e-9)
+    fast, stop = 0, 3
+    lost = plain.clearance_m - margin.clearance_m
+    assert lost[fast] > lost[stop] >= 0.0  # the faster pass loses more room
