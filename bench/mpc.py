@@ -28,13 +28,10 @@ Usage: ``python -m bench.mpc [--quick] [--json PATH] [--seed S] [--repeats R]`` 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import os
 import platform
 import sys
 import time
-import warnings
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +41,7 @@ import numpy as np
 from bench.timing import write_report
 from services.core.types import wrap_angle
 from services.mpc import ilqr
+from services.mpc.reference import solve_reference
 
 __all__ = ["main", "make_problems", "solve_reference"]
 
@@ -91,84 +89,6 @@ def make_problems(
     x0 = np.column_stack([wx0, wy0, v0, wrap_angle(yaw0 + theta)])
     goals = np.column_stack([wgx, wgy, vg, wrap_angle(yawg + theta)])
     return x0, goals
-
-
-def _torch_bicycle(wheelbase_m: float, dt_s: float) -> Any:
-    import torch
-
-    class EulerBicycle(torch.nn.Module):
-        """Explicit-Euler kinematic bicycle for mpc.pytorch, with analytic ``grad_input``."""
-
-        def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-            v, yaw = x[:, 2], x[:, 3]
-            return torch.stack(
-                [
-                    x[:, 0] + dt_s * v * torch.cos(yaw),
-                    x[:, 1] + dt_s * v * torch.sin(yaw),
-                    v + dt_s * u[:, 0],
-                    yaw + dt_s * v * torch.tan(u[:, 1]) / wheelbase_m,
-                ],
-                dim=1,
-            )
-
-        def grad_input(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            n = x.shape[0]
-            v, yaw = x[:, 2], x[:, 3]
-            A = torch.eye(4, dtype=x.dtype).repeat(n, 1, 1)
-            A[:, 0, 2] = dt_s * torch.cos(yaw)
-            A[:, 0, 3] = -dt_s * v * torch.sin(yaw)
-            A[:, 1, 2] = dt_s * torch.sin(yaw)
-            A[:, 1, 3] = dt_s * v * torch.cos(yaw)
-            A[:, 3, 2] = dt_s * torch.tan(u[:, 1]) / wheelbase_m
-            B = torch.zeros(n, 4, 2, dtype=x.dtype)
-            B[:, 2, 0] = dt_s
-            B[:, 3, 1] = dt_s * v / (wheelbase_m * torch.cos(u[:, 1]) ** 2)
-            return A, B
-
-    return EulerBicycle()
-
-
-def solve_reference(x0: np.ndarray, goals: np.ndarray, cfg: ilqr.ILQRConfig) -> tuple[np.ndarray, float, int]:
-    """Solve with mpc.pytorch; returns ``(controls (K, N, 2), wall_ms, warnings_printed)``.
-
-    ``goals`` must already have their yaw unwrapped relative to ``x0`` (:func:`ilqr.prepare_goals`).
-    """
-    import torch
-    from mpc import mpc
-
-    k, n = goals.shape[0], cfg.horizon
-    t = n + 1
-    dt = torch.float64
-    q = torch.tensor(cfg.q_diag, dtype=dt)
-    r = torch.tensor(cfg.r_diag, dtype=dt)
-    C = torch.zeros(t, k, 6, 6, dtype=dt)
-    C[:, :, 4:, 4:] = torch.diag(2.0 * r)
-    C[-1, :, :4, :4] = torch.diag(2.0 * q)
-    c = torch.zeros(t, k, 6, dtype=dt)
-    c[-1, :, :4] = -2.0 * q * torch.as_tensor(goals, dtype=dt)
-    u_lower = torch.tensor(cfg.u_min, dtype=dt).expand(t, k, 2).contiguous()
-    u_upper = torch.tensor(cfg.u_max, dtype=dt).expand(t, k, 2).contiguous()
-    dynamics = _torch_bicycle(cfg.wheelbase_m, cfg.dt_s)
-    x_init = torch.as_tensor(x0, dtype=dt)
-    controller = mpc.MPC(
-        n_state=4,
-        n_ctrl=2,
-        T=t,
-        u_lower=u_lower,
-        u_upper=u_upper,
-        lqr_iter=50,
-        grad_method=mpc.GradMethods.ANALYTIC,
-        exit_unconverged=False,
-        verbose=0,
-    )
-    captured = io.StringIO()
-    t0 = time.perf_counter()
-    with contextlib.redirect_stdout(captured), warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # torch.lu deprecation inside mpc.pytorch
-        _, u, _ = controller(x_init, mpc.QuadCost(C, c), dynamics)
-    wall_ms = (time.perf_counter() - t0) * 1e3
-    controls = u.detach().numpy().transpose(1, 0, 2)[:, :n].copy()
-    return controls, wall_ms, captured.getvalue().count("LQR Warning")
 
 
 def _machine(cfg: ilqr.ILQRConfig) -> dict[str, Any]:

@@ -12,6 +12,10 @@ agent each, all on the same services): the services then serve N vehicles per 50
 report gives, per N, the latency over all vehicles' requests, the deadline misses and the
 throughput in vehicle-steps per second of wall time (N x 20 Hz when the stack keeps up).
 
+``--reference-solver mpc-pytorch`` then drives one vehicle through a second local stack whose
+mpc plans with the paper's solver (``DGP_MPC_SOLVER=mpc-pytorch``, :mod:`services.mpc.reference`)
+and reports ``reference`` and the ratios of the end-to-end and mpc-compute medians.
+
 Writes ``{"agent", "cpu", "perception_precision", "runs": [{"vehicles", "steps", "rate_hz",
 "p50_ms", "p99_ms", "deadline_misses", "throughput_vehicle_steps_per_s", "stages_p50_ms"}]}``
 plus the first run's fields at the top level. ``perception_precision`` is the path the
@@ -116,8 +120,11 @@ def run(
     router: str | None = None,
     deadline_ms: float = 100.0,
     vehicles: tuple[int, ...] = (1,),
+    reference_solver: str | None = None,
 ) -> dict:
-    """Drive ``steps`` paced requests per vehicle through one stack for each vehicle count."""
+    """Drive ``steps`` paced requests per vehicle through one stack for each vehicle count; with
+    ``reference_solver``, then the same single-vehicle run through a second local stack whose mpc
+    plans with that solver (``DGP_MPC_SOLVER``), and the ratio of the latencies."""
     from clients.harness.factory import make_agents
     from services.perception.cpu import cpu_flags, cpu_model
     from services.perception.inference import resolve_precision
@@ -137,13 +144,35 @@ def run(
     with make_agents(agent_name, ids, router=router, deadline_ms=deadline_ms) as agents:
         for n in vehicles:
             runs.append(run_vehicles(agents[:n], steps, rate_hz, deadline_ms))
-    return {
+    report = {
         "agent": agent_name,
         "cpu": {"model": cpu_model(), "features": features},
         "perception_precision": {"path": precision, "reason": reason},
         **runs[0],
         "runs": runs,
     }
+    if reference_solver:
+        if router is not None:
+            raise ValueError("--reference-solver starts its own stack: it cannot be used with --router")
+        import os
+
+        saved = os.environ.get("DGP_MPC_SOLVER")
+        os.environ["DGP_MPC_SOLVER"] = reference_solver
+        try:
+            with make_agents(agent_name, ids[:1], deadline_ms=deadline_ms, start_timeout_s=180.0) as agents:
+                reference = run_vehicles(agents, steps, rate_hz, deadline_ms)
+        finally:
+            if saved is None:
+                os.environ.pop("DGP_MPC_SOLVER", None)
+            else:
+                os.environ["DGP_MPC_SOLVER"] = saved
+        report["reference"] = {"solver": reference_solver, **reference}
+        report["ratio_p50_reference_over_ours"] = round(reference["p50_ms"] / runs[0]["p50_ms"], 2)
+        mpc_ours = runs[0]["stages_p50_ms"].get("mpc/compute")
+        mpc_ref = reference["stages_p50_ms"].get("mpc/compute")
+        if mpc_ours and mpc_ref:
+            report["ratio_mpc_compute_p50_reference_over_ours"] = round(mpc_ref / mpc_ours, 2)
+    return report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -162,15 +191,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--router", default=None, help="use this router and its services (default: start a local stack)"
     )
+    p.add_argument(
+        "--reference-solver",
+        choices=("mpc-pytorch",),
+        default=None,
+        help="also run one vehicle through a second local stack whose mpc uses the paper's solver, "
+        "and report the latency ratio",
+    )
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
+    if args.reference_solver and args.router:
+        p.error("--reference-solver starts its own stack; leave out --router")
     try:
         vehicles = tuple(int(v) for v in args.vehicles.split(","))
     except ValueError:
         p.error(f"--vehicles {args.vehicles!r}: comma-separated integers")
     if not vehicles or min(vehicles) < 1 or args.steps < 1:
         p.error("--vehicles counts and --steps must be >= 1")
-    result = run(args.agent, args.steps, args.rate_hz, args.router, args.deadline_ms, vehicles)
+    result = run(
+        args.agent, args.steps, args.rate_hz, args.router, args.deadline_ms, vehicles, args.reference_solver
+    )
     write_report(result, args.json, echo=True)
     return 0
 

@@ -146,6 +146,8 @@ class PlannerConfig:
         creep_after_s: stopped this long, the planner creeps (module docstring) [s]; 0: never.
         creep_release_speed_mps: creeping ends above this speed [m/s].
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
+        solver: ``"ilqr"`` (ours, :func:`services.mpc.ilqr.solve`) or ``"mpc-pytorch"`` (the
+            paper's, :func:`services.mpc.reference.solve`; slow, for side-by-side benchmarks).
     """
 
     ilqr: ILQRConfig = field(default_factory=ILQRConfig)
@@ -181,8 +183,11 @@ class PlannerConfig:
     creep_after_s: float = 2.0
     creep_release_speed_mps: float = 2.0
     warm_start: bool = True
+    solver: str = "ilqr"
 
     def __post_init__(self) -> None:
+        if self.solver not in ("ilqr", "mpc-pytorch"):
+            raise ValueError(f"solver must be 'ilqr' or 'mpc-pytorch', got {self.solver!r}")
         for name in ("occupancy_threshold", "near_occupancy_threshold"):
             value = getattr(self, name)
             if not (0.0 < value <= 1.0):
@@ -350,7 +355,12 @@ class Planner:
         if not np.all(np.isfinite(goals.log_prob)):
             raise ValueError("goal log-probabilities must be finite")
         x0 = ego.as_array()
-        sol = ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
+        if cfg.solver == "mpc-pytorch":
+            from services.mpc import reference
+
+            sol = reference.solve(x0, goals.cartesian, cfg.ilqr)
+        else:
+            sol = ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
 
         k = sol.states.shape[0]
         path = self._route_path(route)

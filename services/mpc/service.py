@@ -29,7 +29,7 @@ import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from google.protobuf.message import Message
@@ -71,17 +71,22 @@ class MpcSettings(ServiceSettings):
             exists, else the uncalibrated ``models/actuation_default.json``.
         min_clearance_m: smallest admissible gap to predicted occupancy [m].
         w_progress: weight of the route progress in the choice rule [1/m].
+        solver: ``ilqr`` (ours) or ``mpc-pytorch`` (the paper's; slow, for
+            ``dgp bench pipeline --reference-solver``).
     """
 
     actuation: str = ""
     min_clearance_m: float = Field(default=0.3, ge=0.0, le=10.0)
     w_progress: float = Field(default=0.1, ge=0.0, le=10.0)
+    solver: Literal["ilqr", "mpc-pytorch"] = "ilqr"
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`PlannerConfig` these settings select."""
         from services.mpc.planner import PlannerConfig
 
-        return PlannerConfig(min_clearance_m=self.min_clearance_m, w_progress=self.w_progress)
+        return PlannerConfig(
+            min_clearance_m=self.min_clearance_m, w_progress=self.w_progress, solver=self.solver
+        )
 
 
 def load_actuation(
@@ -278,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
             ("ACTUATION", "actuation-map JSON (default models/actuation.json, else actuation_default.json)"),
             ("MIN_CLEARANCE_M", "smallest admissible gap to predicted occupancy [m] (default 0.3)"),
             ("W_PROGRESS", "weight of route progress in the choice rule [1/m] (default 0.1)"),
+            (
+                "SOLVER",
+                "ilqr | mpc-pytorch: the trajectory solver (default ilqr; mpc-pytorch is the paper's, slow)",
+            ),
         ),
     )
     parser.add_argument("--actuation", help="actuation-map parameters file (JSON)")
@@ -291,7 +300,9 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot load the actuation map: %s", exc)
         return 2
     log.info(
-        "mpc starting: actuation map %s (source: %s); connect %s, vehicle %r, instance %r, metrics port %d",
+        "mpc starting: solver %s, actuation map %s (source: %s); connect %s, vehicle %r, instance %r, "
+        "metrics port %d",
+        settings.solver,
         actuation_path,
         actuation.params.source,
         ",".join(settings.zenoh_connect),

@@ -129,3 +129,16 @@ def test_bench_pipeline_measures_one_and_two_vehicles_on_one_stack(zclient, mpc_
     assert "mpc/compute" in two["stages_p50_ms"] and report["p50_ms"] == one["p50_ms"]
     assert report["perception_precision"]["path"] in ("bf16", "int8", "fp32")
     assert isinstance(report["cpu"]["features"], list)
+
+
+@pytest.mark.slow
+def test_bench_pipeline_reference_solver_runs_a_second_stack_with_the_papers_solver():
+    from bench.pipeline import run
+
+    report = run("route-mpc", steps=8, rate_hz=20.0, deadline_ms=5000.0, reference_solver="mpc-pytorch")
+    ref = report["reference"]
+    assert ref["solver"] == "mpc-pytorch" and ref["steps"] == 8 and ref["deadline_misses"] == 0
+    assert ref["stages_p50_ms"]["mpc/compute"] > 0.0
+    assert report["ratio_mpc_compute_p50_reference_over_ours"] == pytest.approx(
+        ref["stages_p50_ms"]["mpc/compute"] / report["stages_p50_ms"]["mpc/compute"], rel=0.01
+    )

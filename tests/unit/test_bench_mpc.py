@@ -33,3 +33,26 @@ def test_problem_generator_is_realistic() -> None:
     mean_speed = 0.5 * (x0[:, 2] + goals[:, 2])
     assert np.all(dist <= 1.25 * mean_speed * 2.0 + 4.0)  # about 2 s ahead, plus lateral offsets
     assert np.all(np.abs(x0[:, 3]) <= np.pi) and np.all(np.abs(goals[:, 3]) <= np.pi)
+
+
+def test_the_planner_plans_with_the_papers_solver_as_with_ours() -> None:
+    """PlannerConfig(solver="mpc-pytorch"): the same candidates (states and costs on our dynamics)
+    as our iLQR on easy problems, so the pipeline bench's reference differs only in the solver."""
+    import numpy as np
+    import pytest
+
+    from services.core.types import EgoState, Route
+    from services.mpc.planner import Planner, PlannerConfig, goal_set_from_frenet
+
+    route = Route(np.column_stack([np.arange(0.0, 60.0, 2.0), np.zeros(30)]), road_half_width_m=3.5)
+    goals = goal_set_from_frenet(
+        route, np.array([[13.0, 0.0, 6.5, 0.0], [10.0, 0.5, 3.5, 0.0]]), np.array([0.0, -1.0])
+    )
+    ego = EgoState(0.0, 0.0, 6.0, 0.0)
+    ours = Planner(PlannerConfig()).plan(ego, route, goals)
+    paper = Planner(PlannerConfig(solver="mpc-pytorch")).plan(ego, route, goals)
+    np.testing.assert_allclose(paper.states, ours.states, atol=0.05)
+    np.testing.assert_allclose(paper.costs, ours.costs, rtol=0.02, atol=1e-3)
+    assert paper.chosen == ours.chosen
+    with pytest.raises(ValueError, match="solver"):
+        PlannerConfig(solver="casadi")
