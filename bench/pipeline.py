@@ -130,12 +130,13 @@ def run(
     from services.perception.inference import resolve_precision
     from services.perception.int8 import DEFAULT_CALIBRATION
     from services.perception.service import PerceptionSettings
+    from services.runtime.settings import load_settings
 
     flags = cpu_flags() or frozenset()
     features = sorted(
         f for f in flags if f in {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "avx_vnni"}
     )
-    settings = PerceptionSettings()
+    settings = load_settings("perception", PerceptionSettings)
     precision, reason = resolve_precision(
         settings.precision, settings.int8_calibration or DEFAULT_CALIBRATION
     )

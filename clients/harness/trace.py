@@ -92,9 +92,10 @@ def trace_episode(
     from services.mpc.service import MpcSettings, VehiclePlanners
     from services.perception.service import Perceiver, PerceptionSettings, load_runtime
     from services.runtime import codec
+    from services.runtime.settings import load_settings
 
     torch.set_num_threads(1)
-    runtime, version, _ = load_runtime(PerceptionSettings())
+    runtime, version, _ = load_runtime(load_settings("perception", PerceptionSettings))
     perceiver = Perceiver(runtime, version)
     sampler = load_sampler(None, num_goals=num_goals, seed=0)
     config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))

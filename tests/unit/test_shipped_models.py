@@ -74,13 +74,14 @@ def test_the_shipped_occupancy_network_loads_in_the_default_perception_config(mo
     from services.perception.model import PerceptionNet
     from services.perception.occupancy import OccupancyNet
     from services.perception.service import PerceptionSettings, load_occupancy
+    from services.runtime.settings import load_settings
 
     monkeypatch.chdir(MODELS.parent)  # the default path is relative to the repository root
     monkeypatch.delenv("DGP_PERCEPTION_OCCUPANCY", raising=False)
     runtime = PerceptionRuntime(
         PerceptionNet.load(MODELS / "perception.safetensors"), precision="fp32", compile=False
     )
-    load_occupancy(runtime, PerceptionSettings().occupancy)
+    load_occupancy(runtime, load_settings("perception", PerceptionSettings).occupancy)
     net = runtime.occupancy_net
     assert isinstance(net, OccupancyNet)
     metrics = json.loads((MODELS / "occupancy.metrics.json").read_text())
