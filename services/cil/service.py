@@ -33,13 +33,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from google.protobuf.message import Message
 from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
 from services.core.types import EgoState, NormalisedControl, Route
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.errors import DecodeError
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings
+from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import CONTROL, EMBEDDING, Topic
 
 if TYPE_CHECKING:
@@ -71,6 +72,8 @@ class CilSettings(ServiceSettings):
         checkpoint: safetensors checkpoint path; empty = ``models/cil.safetensors``.
         torch_threads: intra-op threads torch may use (1: the other services share the cores).
     """
+
+    model_config = SettingsConfigDict(env_prefix=env_prefix("cil"))  # CilSettings() reads DGP_CIL_*
 
     checkpoint: str = ""
     torch_threads: int = Field(default=1, ge=1, le=256)

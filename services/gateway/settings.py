@@ -20,8 +20,9 @@ from __future__ import annotations
 from typing import Any
 
 from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import SettingsConfigDict
 
-from services.runtime.settings import ServiceSettings, load_settings
+from services.runtime.settings import ServiceSettings, env_prefix, load_settings
 
 __all__ = ["SERVICE", "REQUIRED_SERVICES", "GatewaySettings", "load_settings"]
 
@@ -50,6 +51,10 @@ class GatewaySettings(ServiceSettings):
         max_concurrency: connections/requests uvicorn serves at once (503 beyond).
         docs: serve the OpenAPI UI at ``/docs`` (``/openapi.json`` is always served).
     """
+
+    model_config = SettingsConfigDict(
+        env_prefix=env_prefix("gateway")
+    )  # GatewaySettings() reads DGP_GATEWAY_*
 
     host: str = "127.0.0.1"
     port: int = Field(default=8080, ge=0, le=65535)

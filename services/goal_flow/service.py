@@ -42,13 +42,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from google.protobuf.message import Message
 from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
 from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.errors import DecodeError
 from services.runtime.loop import ServiceSpec, run_service
-from services.runtime.settings import ServiceSettings
+from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import EMBEDDING, GOALS, Topic
 
 if TYPE_CHECKING:
@@ -95,6 +96,10 @@ class GoalFlowSettings(ServiceSettings):
         route_proposals: add the route proposals (module docstring).
         max_batch: most vehicles sampled in one pass of the flow (1: one at a time).
     """
+
+    model_config = SettingsConfigDict(
+        env_prefix=env_prefix("goal-flow")
+    )  # GoalFlowSettings() reads DGP_GOAL_FLOW_*
 
     num_goals: int = Field(default=64, ge=1, le=codec.MAX_GOALS - 8)
     route_proposals: bool = True

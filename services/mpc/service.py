@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from google.protobuf.message import Message
 from pydantic import Field
+from pydantic_settings import SettingsConfigDict
 
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime import codec
@@ -74,6 +75,8 @@ class MpcSettings(ServiceSettings):
         solver: ``ilqr`` (ours) or ``mpc-pytorch`` (the paper's; slow, for
             ``dgp bench pipeline --reference-solver``).
     """
+
+    model_config = SettingsConfigDict(env_prefix=env_prefix("mpc"))  # MpcSettings() reads DGP_MPC_*
 
     actuation: str = ""
     min_clearance_m: float = Field(default=0.3, ge=0.0, le=10.0)

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from google.protobuf.message import Message
+from pydantic_settings import SettingsConfigDict
 
 from services.core.occupancy import OccupancyGrid
 from services.runtime import codec
@@ -93,6 +94,10 @@ class PerceptionSettings(ServiceSettings):
             8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
             second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
     """
+
+    model_config = SettingsConfigDict(
+        env_prefix=env_prefix("perception")
+    )  # PerceptionSettings() reads DGP_PERCEPTION_*
 
     checkpoint: str = ""
     occupancy: str = ""

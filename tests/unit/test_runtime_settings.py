@@ -99,3 +99,24 @@ def test_exceptions_map_to_error_codes():
     assert errors.code_name(error_pb2.Error.CODE_INVALID_ARGUMENT) == "invalid_argument"
     err = errors.make_error("mpc", error_pb2.Error.CODE_MALFORMED, "bad", vehicle_id="v", key_expr="k")
     assert err.header.vehicle_id == "v" and err.header.schema_version == 1 and err.header.send_time_unix_s > 0
+
+
+def test_each_services_settings_class_reads_its_own_prefix_when_built_directly(monkeypatch) -> None:
+    """``PerceptionSettings()`` (as dgp trace and the benches build it) reads DGP_PERCEPTION_*, not
+    the base class's DGP_SERVICE_*: a bug once made dgp trace ignore DGP_PERCEPTION_OCCUPANCY."""
+    from services.cil.service import CilSettings
+    from services.gateway.settings import GatewaySettings
+    from services.goal_flow.service import GoalFlowSettings
+    from services.mpc.service import MpcSettings
+    from services.perception.service import PerceptionSettings
+
+    monkeypatch.setenv("DGP_PERCEPTION_OCCUPANCY", "none")
+    monkeypatch.setenv("DGP_MPC_MIN_CLEARANCE_M", "0.7")
+    monkeypatch.setenv("DGP_GOAL_FLOW_NUM_GOALS", "5")
+    monkeypatch.setenv("DGP_CIL_LOG_LEVEL", "DEBUG")
+    monkeypatch.setenv("DGP_GATEWAY_LOG_LEVEL", "WARNING")
+    assert PerceptionSettings().occupancy == "none"
+    assert MpcSettings().min_clearance_m == 0.7
+    assert GoalFlowSettings().num_goals == 5
+    assert CilSettings().log_level == "DEBUG"
+    assert GatewaySettings().log_level == "WARNING"
