@@ -17,7 +17,8 @@ mpc plans with the paper's solver (``DGP_MPC_SOLVER=mpc-pytorch``, :mod:`service
 and reports ``reference`` and the ratios of the end-to-end and mpc-compute medians.
 
 Writes ``{"agent", "cpu", "perception_precision", "runs": [{"vehicles", "steps", "rate_hz",
-"p50_ms", "p99_ms", "deadline_misses", "throughput_vehicle_steps_per_s", "stages_p50_ms"}]}``
+"p50_ms", "p99_ms", "deadline_misses", "throughput_vehicle_steps_per_s",
+"on_time_vehicle_steps_per_s", "stages_p50_ms"}]}``
 plus the first run's fields at the top level. ``perception_precision`` is the path the
 perception settings of this environment resolve to (what a local stack started from it takes).
 """
@@ -109,6 +110,7 @@ def run_vehicles(agents: list, steps: int, rate_hz: float, deadline_ms: float) -
         "deadline_ms": deadline_ms,
         "deadline_misses": int(sum(r["misses"] for r in results)),
         "throughput_vehicle_steps_per_s": round(len(lat) / wall_s, 2),
+        "on_time_vehicle_steps_per_s": round((len(lat) - sum(r["misses"] for r in results)) / wall_s, 2),
         "stages_p50_ms": {k: float(np.median(v)) for k, v in sorted(stages.items())},
     }
 

@@ -126,6 +126,7 @@ def test_bench_pipeline_measures_one_and_two_vehicles_on_one_stack(zclient, mpc_
     # paced at 20 Hz per vehicle: two vehicles do about twice the vehicle-steps per second
     assert 12.0 < one["throughput_vehicle_steps_per_s"] <= 21.0
     assert 24.0 < two["throughput_vehicle_steps_per_s"] <= 42.0
+    assert two["on_time_vehicle_steps_per_s"] == two["throughput_vehicle_steps_per_s"]  # no misses
     assert "mpc/compute" in two["stages_p50_ms"] and report["p50_ms"] == one["p50_ms"]
     assert report["perception_precision"]["path"] in ("bf16", "int8", "fp32")
     assert isinstance(report["cpu"]["features"], list)
