@@ -301,7 +301,6 @@ def train(args: Args) -> dict[str, Any]:
     import torch
     from tqdm import tqdm
 
-    from clients.harness.dataset import read_manifest, split_episodes
     from services.perception.occupancy import OccupancyNet
     from services.runtime.checkpoints import atomic_write_bytes
     from training.schedule import warmup_cosine_lr
@@ -323,14 +322,7 @@ def train(args: Args) -> dict[str, Any]:
         net.load_state_dict(init.state_dict())
         print(f"initialised from {args.init}")
     spec = net.config.spec
-    train_names, held_out = split_episodes(read_manifest(args.data))
-    if args.held_out:
-        named = [n for n in args.held_out.split(",") if n]
-        missing = set(named) - set(train_names) - set(held_out)
-        if missing:
-            raise ValueError(f"--held-out names episodes not in the data set: {sorted(missing)}")
-        train_names, held_out = sorted(set(train_names + held_out) - set(named)), sorted(named)
-    held_out = held_out[: args.eval_episodes]
+    train_names, held_out = split(args)
     t0 = time.perf_counter()
     cache = build_cache(args.data, _frame_plan(args.data, train_names, args.stride, args.max_frames), spec)
     eval_cache = build_cache(args.data, _frame_plan(args.data, held_out, args.eval_stride, 10**9), spec)
@@ -393,21 +385,32 @@ def train(args: Args) -> dict[str, Any]:
     return metrics
 
 
+def split(args: Args) -> tuple[list[str], list[str]]:
+    """``(training, held-out)`` episode names: the shared split (``split_episodes``), or
+    ``--held-out`` and the rest; the held-out list cut to ``--eval-episodes``."""
+    from clients.harness.dataset import read_manifest, split_episodes
+
+    train_names, held_out = split_episodes(read_manifest(args.data))
+    if args.held_out:
+        named = [n for n in args.held_out.split(",") if n]
+        missing = set(named) - set(train_names) - set(held_out)
+        if missing:
+            raise ValueError(f"--held-out names episodes not in the data set: {sorted(missing)}")
+        train_names, held_out = sorted(set(train_names + held_out) - set(named)), sorted(named)
+    return train_names, held_out[: args.eval_episodes]
+
+
 def evaluate_checkpoint(args: Args) -> dict[str, Any]:
     """The held-out metrics of the checkpoint ``args.evaluate`` (same split and frames as training
     would use), written to ``<out stem>.metrics.json``."""
     import torch
 
-    from clients.harness.dataset import read_manifest, split_episodes
     from services.perception.occupancy import OccupancyNet
     from services.runtime.checkpoints import atomic_write_bytes
 
     torch.set_num_threads(args.threads)
     net = OccupancyNet.load(args.evaluate)
-    _train_names, held_out = split_episodes(read_manifest(args.data))
-    if args.held_out:
-        held_out = sorted(n for n in args.held_out.split(",") if n)
-    held_out = held_out[: args.eval_episodes]
+    _train_names, held_out = split(args)
     spec = net.config.spec
     cache = build_cache(args.data, _frame_plan(args.data, held_out, args.eval_stride, 10**9), spec)
     metrics = evaluate(net, cache, spec) | {
