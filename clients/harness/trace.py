@@ -81,10 +81,12 @@ def trace_episode(
 ) -> dict[str, Any]:
     """Drive one episode and write one JSON line per step to ``out`` (a text file, or None);
     returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
-    without a collision, ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
+    without a collision, ``collision``: the first hit's geometry
+    (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
     ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
     import torch
 
+    from clients.harness.diagnosis import EpisodeDiagnosis
     from clients.harness.remote import encode_sim_observation
     from clients.sim.env import SimEnv
     from services.core.occupancy import OccupancySpec, rasterize_boxes
@@ -107,6 +109,7 @@ def trace_episode(
     corridor = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
     invasions: list[list[Any]] = []
     fail_safe_steps = creeping_steps = 0
+    collision: dict[str, Any] | None = None
     t0 = time.perf_counter()
     sequence = 0
     while True:
@@ -168,6 +171,8 @@ def trace_episode(
             out.write(json.dumps(row) + "\n")
         if info.done:
             collision_with = sorted({hit.kind for hit in info.events.collisions})
+            if info.events.collisions:
+                collision = EpisodeDiagnosis._collision(env.world, info.events.collisions)
             break
     return {
         "suite": suite,
@@ -175,6 +180,7 @@ def trace_episode(
         "seed": seed,
         "reason": info.reason,
         "collision_with": collision_with,
+        "collision": collision,
         "steps": obs.step,
         "distance_m": round(info.distance_m, 2),
         "route_progress": round(info.route_progress, 4),

@@ -34,7 +34,13 @@ __all__ = ["DT_S", "StepEvents", "World"]
 DT_S = 0.05
 """Simulation step [s] (20 Hz)."""
 EGO_LANE_RADIUS_M = 2.1
-"""The ego blocks an NPC lane when its centre is within this of the lane centre line [m]."""
+"""The ego blocks an NPC lane when one of its body points (:data:`EGO_BODY_POINTS_M`) is within
+this of the lane centre line [m]: a 1.2 m disc around the point meets a 1.9 m wide NPC."""
+EGO_BODY_POINTS_M = (-1.35, 0.0, 1.35)
+"""Points along the ego's axis, from its body centre [m], that stand for the body when NPC lanes
+are checked (rear, centre, front); each covers a disc of :data:`EGO_BODY_DISC_M`."""
+EGO_BODY_DISC_M = 1.2
+"""Radius of the body discs around :data:`EGO_BODY_POINTS_M` along a lane [m]."""
 
 
 @dataclass(frozen=True)
@@ -124,15 +130,7 @@ class World:
         """Route tracking, the lanes the ego body blocks, and its junction window/ticket request."""
         ego = self.ego
         self.route_s, self.route_d, _ = self.route.project((ego.x, ego.y), self.route_s, (-3.0, 12.0))
-        cx, cy = ego.center()
-        lanes, s, _, _ = self.net.lanes_near((cx, cy), EGO_LANE_RADIUS_M)
-        self.ego_objects = []
-        if len(lanes):
-            _, hdg = self.net.polys.sample(lanes, s)
-            v_along = ego.v * np.cos(ego.yaw - hdg)
-            self.ego_objects = [
-                (int(a), float(b), float(c), ego.length_m) for a, b, c in zip(lanes, s, v_along, strict=True)
-            ]
+        self.ego_objects = self._blocked_lanes()
         self.stationary_s = self.stationary_s + DT_S if ego.v < 0.1 else 0.0
         window: set[int] = set()
         rear_on: dict[int, float] = {}
@@ -160,6 +158,38 @@ class World:
             ego.length_m,
             ego.v,
         )
+
+    def _blocked_lanes(self) -> list[tuple[int, float, float, float]]:
+        """``(lane, s, speed along the lane, length)`` of every NPC lane the ego's body blocks.
+
+        The body is three points on its axis (:data:`EGO_BODY_POINTS_M`); a lane is blocked when
+        one of them is within :data:`EGO_LANE_RADIUS_M` of its centre line. The object spans the
+        hitting points' arc lengths ``[s_min - r, s_max + r]`` on that lane (``r`` =
+        :data:`EGO_BODY_DISC_M`), so an ego standing across a lane with only its front or rear
+        in it still stops the NPCs there (its centre alone is not enough: a car turning left that
+        waits with its nose in the oncoming lane was rammed)."""
+        ego = self.ego
+        cx, cy = ego.center()
+        c, sn = math.cos(ego.yaw), math.sin(ego.yaw)
+        spans: dict[int, list[float]] = {}
+        for offset in EGO_BODY_POINTS_M:
+            lanes, s, _, _ = self.net.lanes_near((cx + offset * c, cy + offset * sn), EGO_LANE_RADIUS_M)
+            for lane, s_m in zip(lanes, s, strict=True):
+                span = spans.setdefault(int(lane), [float(s_m), float(s_m)])
+                span[0], span[1] = min(span[0], float(s_m)), max(span[1], float(s_m))
+        if not spans:
+            return []
+        lanes = np.fromiter(spans, dtype=np.int64)
+        lo = np.array([spans[int(k)][0] for k in lanes])
+        hi = np.array([spans[int(k)][1] for k in lanes])
+        mid = (lo + hi) / 2.0
+        _, hdg = self.net.polys.sample(lanes, mid)
+        v_along = ego.v * np.cos(ego.yaw - hdg)
+        length = hi - lo + 2.0 * EGO_BODY_DISC_M
+        return [
+            (int(a), float(b), float(v), float(n))
+            for a, b, v, n in zip(lanes, mid, v_along, length, strict=True)
+        ]
 
     def _first_in_queue(self, front_s: float, stop_s: float) -> bool:
         """No NPC on the route between the ego's front and the junction start."""

@@ -22,11 +22,15 @@ against an optional static clearance hook. Among the
 admissible candidates the planner picks the maximiser of::
 
     score = w_log_prob * log_prob - w_cost * cost - w_route_offset * mean_k |d_k| + w_progress * s_N
+            - w_clearance * max(0, comfort_clearance_m - c_soft)
 
 (``log_prob`` of the goal under the goal model [nats], ``cost`` the iLQR objective, ``d`` in
 metres, ``s_N`` the arc length along the route of the candidate's final state [m]: with
 obstacles in view the goal model alone does not say how far is safe, and among the safe
-candidates the one that gets on with the route is preferred). If no candidate is admissible
+candidates the one that gets on with the route is preferred; ``c_soft`` the candidate's occupancy
+clearance with every state charged ``comfort_time_gap_s`` times its speed: a soft cost that
+prefers keeping one's distance, and passing slowly, without making anything inadmissible; off by
+default, ``w_clearance = 0``). If no candidate is admissible
 the plan is a **fail-safe**: ``Planner.act`` answers a controlled stop (``fail_safe_decel_mps2``)
 instead of a candidate's first action, and ``chosen`` is only the least-bad candidate to draw
 (largest clearance, then smallest ``max |d|``). The stop follows the route: each step steers by
@@ -118,6 +122,13 @@ class PlannerConfig:
         clearance_speed_margin_s: each state's occupancy clearance is reduced by this times its
             speed [s] (:meth:`services.core.occupancy.OccupancyGrid.clearance`): passing close
             to predicted occupancy is admissible only slowly (0: off).
+        w_clearance, comfort_clearance_m, comfort_time_gap_s: a soft clearance cost in the
+            score (it never changes admissibility): ``- w_clearance * max(0, comfort_clearance_m
+            - c_soft)`` [1/m], where ``c_soft`` is the occupancy clearance with each state charged
+            ``comfort_time_gap_s`` times its speed (:meth:`Planner._soft_clearance_penalty`). Among the
+            admissible candidates it prefers those that keep their distance, and slower ones
+            near predicted occupancy, without the fail-safe holds a hard margin causes
+            (``w_clearance = 0``: off).
         footprint: the ego's discs for the occupancy clearance.
         body_front_m, body_rear_m, body_half_width_m: the body corners checked against the road
             band, from the rear axle: ``body_front_m`` ahead, ``body_rear_m`` behind,
@@ -164,6 +175,9 @@ class PlannerConfig:
     clearance_extension_s: float = 1.0
     clearance_speed_margin_s: float = 0.0
     clearance_horizon_s: float = 0.0
+    w_clearance: float = 0.0
+    comfort_clearance_m: float = 2.0
+    comfort_time_gap_s: float = 0.5
     footprint: EgoFootprint = field(default_factory=EgoFootprint)
     body_front_m: float = 3.55
     body_rear_m: float = 0.85
@@ -199,6 +213,9 @@ class PlannerConfig:
             "w_cost",
             "w_route_offset",
             "w_progress",
+            "w_clearance",
+            "comfort_clearance_m",
+            "comfort_time_gap_s",
             "min_clearance_m",
             "clearance_extension_s",
             "body_front_m",
@@ -374,10 +391,13 @@ class Planner:
         body_max = body.max(axis=1)
         admissible = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
         clearance = np.full(k, np.inf)
+        soft_penalty = np.zeros(k)
         if occupancy is not None:
             occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
-            clearance = self._clearance(self._extended(sol.states), occupancy)
+            extended = self._extended(sol.states)
+            clearance = self._clearance(extended, occupancy)
             admissible &= clearance >= self._hold_clearance(x0, occupancy)
+            soft_penalty = self._soft_clearance_penalty(extended, occupancy)
         if cfg.clearance_fn is not None:
             static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
             if static.shape != (k,):
@@ -389,6 +409,7 @@ class Planner:
             - cfg.w_cost * sol.costs
             - cfg.w_route_offset * mean_offset
             + cfg.w_progress * progress
+            - soft_penalty
         )
         creeping = self._update_creep(ego.speed_mps, time_s)
         fail_safe = not admissible.any()
@@ -465,13 +486,26 @@ class Planner:
         probs[:, rows] = np.minimum(1.0, probs[:, rows] * gain)
         return OccupancyGrid(spec=occupancy.spec, probs=probs, pose=occupancy.pose)
 
-    def _clearance(self, states: np.ndarray, occupancy: OccupancyGrid) -> np.ndarray:
+    def _soft_clearance_penalty(self, states: np.ndarray, occupancy: OccupancyGrid) -> np.ndarray:
+        """``(K,)`` soft clearance cost ``w_clearance * max(0, comfort_clearance_m - c_soft)``
+        of ``states (K, n, 4)``, with ``c_soft`` the clearance (:meth:`_clearance`) whose states
+        are each charged ``comfort_time_gap_s * v`` [m]; zeros when ``w_clearance = 0``."""
+        cfg = self.config
+        if cfg.w_clearance <= 0.0:
+            return np.zeros(states.shape[0])
+        soft = self._clearance(states, occupancy, speed_margin_s=cfg.comfort_time_gap_s)
+        return cfg.w_clearance * np.maximum(0.0, cfg.comfort_clearance_m - soft)
+
+    def _clearance(
+        self, states: np.ndarray, occupancy: OccupancyGrid, *, speed_margin_s: float | None = None
+    ) -> np.ndarray:
         """``(K,)`` clearance [m] of ``states (K, n, 4)`` against ``occupancy``: the footprint's,
         and, with ``front_margin_m > 0``, that of a disc of radius ``body_half_width_m`` whose
         front reaches ``front_margin_m`` past the bumper (``body_front_m``): the occupancy network
-        places a car closer than ~8 m about a metre too far away."""
+        places a car closer than ~8 m about a metre too far away. ``speed_margin_s``: the
+        per-state speed charge [s] (default ``clearance_speed_margin_s``)."""
         cfg = self.config
-        margin = cfg.clearance_speed_margin_s
+        margin = cfg.clearance_speed_margin_s if speed_margin_s is None else speed_margin_s
         horizon = cfg.clearance_horizon_s if cfg.clearance_horizon_s > 0.0 else None
         clear = occupancy.clearance(
             states,

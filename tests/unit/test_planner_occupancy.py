@@ -248,3 +248,36 @@ def test_the_speed_margin_takes_room_from_fast_passes_only() -> None:
     fast, stop = 0, 3
     lost = plain.clearance_m - margin.clearance_m
     assert lost[fast] > lost[stop] >= 0.0  # the faster pass loses more room
+
+
+def test_the_soft_clearance_cost_prefers_the_slower_pass_and_never_changes_admissibility() -> None:
+    """A car in the next lane: every candidate is admissible; with the soft cost the fast pass
+    (closest, at speed) pays most and a slower candidate wins; its score drop is exactly the
+    deficit of the speed-charged clearance below the comfort distance."""
+    goals = _goals(FAST_TO_STOP, [2.0, 0.0, 0.0, 0.0])
+    occupancy = _parked_car(14.0, y_m=3.2)
+    plain = _planner().plan(EGO, STRAIGHT, goals, occupancy)
+    assert plain.admissible.all() and plain.chosen == 0
+    cfg = PlannerConfig(w_clearance=2.0, comfort_clearance_m=2.5, comfort_time_gap_s=0.5)
+    soft = _planner(cfg).plan(EGO, STRAIGHT, goals, occupancy)
+    np.testing.assert_array_equal(soft.admissible, plain.admissible)
+    np.testing.assert_allclose(soft.clearance_m, plain.clearance_m)
+    charged = _planner(PlannerConfig(clearance_speed_margin_s=cfg.comfort_time_gap_s)).plan(
+        EGO, STRAIGHT, goals, occupancy
+    )
+    deficit = np.maximum(0.0, cfg.comfort_clearance_m - charged.clearance_m)
+    np.testing.assert_allclose(plain.scores - soft.scores, cfg.w_clearance * deficit, atol=1e-9)
+    assert deficit[0] > deficit[3] and soft.chosen != 0
+    # far from everything the cost is zero and the choice is the plain one
+    far = _parked_car(40.0, y_m=12.0)
+    assert (
+        _planner(cfg).plan(EGO, STRAIGHT, goals, far).chosen
+        == _planner().plan(EGO, STRAIGHT, goals, far).chosen
+    )
+
+
+def test_the_soft_clearance_settings_are_validated() -> None:
+    with pytest.raises(ValueError, match="w_clearance"):
+        PlannerConfig(w_clearance=-1.0)
+    with pytest.raises(ValueError, match="comfort_time_gap_s"):
+        PlannerConfig(comfort_time_gap_s=math.nan)

@@ -91,6 +91,48 @@ def test_npc_follows_and_stops_behind_the_parked_ego():
     assert 1.0 < gap < 4.0
 
 
+def test_npc_stops_for_an_ego_standing_across_its_lane_with_only_its_nose_in_it():
+    """The ego stands at right angles to the route's first lane, its centre 2.6 m from the lane's
+    centre line (beyond the 2.1 m a centre-only test would catch) and its front bumper 0.3 m past
+    it: an NPC coming down that lane at 8 m/s stops short of the body instead of ramming it."""
+    import math
+
+    from clients.sim.world import EGO_LANE_RADIUS_M
+
+    env = SimEnv("town01", 0, 0, render=False)
+    env.reset()
+    w = env.world
+    tr = w.traffic
+    lane = w.route.lanes[0]
+    s_ego = float(w.route_s - w.route.lane_start_s[0])
+    (px, py), hdg = (v[0] for v in w.net.polys.sample(np.array([lane]), np.array([s_ego])))
+    nx, ny = -math.sin(hdg), math.cos(hdg)  # left of the lane
+    centre = np.array([px + 2.6 * nx, py + 2.6 * ny])
+    ego = w.ego
+    ego.yaw, ego.v = float(hdg - math.pi / 2.0), 0.0  # nose pointing at the lane
+    ego.x, ego.y = float(centre[0] + 1.35 * nx), float(centre[1] + 1.35 * ny)
+    np.testing.assert_allclose(ego.center(), centre, atol=1e-9)
+    lanes_c, *_ = w.net.lanes_near(centre, EGO_LANE_RADIUS_M)
+    assert lane not in lanes_c  # the centre alone would not block the lane
+    w._update_ego_context()
+    assert lane in [obj[0] for obj in w.ego_objects]
+    # clear the lane of other NPCs behind, then send one down it
+    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_ego - 25.0, 0.5), 8.0, -1
+    nxt = tr.net.lanes[lane].successors[0]
+    tr.path[0, 1:] = [
+        nxt,
+        tr.net.lanes[nxt].successors[0],
+        tr.net.lanes[tr.net.lanes[nxt].successors[0]].successors[0],
+    ]
+    for _ in range(300):
+        _, info = env.step(BRAKE)
+        assert not any(hit.kind == "vehicle" and hit.index == 0 for hit in info.events.collisions)
+        if info.done:
+            break
+    assert tr.lane[0] == lane and tr.v[0] < 0.05
+    assert tr.s[0] + tr.length[0] / 2.0 < s_ego - 0.3
+
+
 def test_vehicles_stop_for_an_occupied_crosswalk_and_pedestrians_stay_off_the_road():
     w = World("town01", 1, 2)
     tr, pd = w.traffic, w.pedestrians
