@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["episode_path", "main", "plan_episodes", "summarise"]
+__all__ = ["collision_mode", "episode_path", "main", "plan_episodes", "summarise"]
 
 SUITE_GROUPS = {"carnovel-lite": ("abnormal_turns", "busy_town", "hills", "roundabouts")}
 """Names that stand for several suites."""
@@ -74,11 +74,30 @@ def _run_one(job: tuple[str, int, int, int, int, dict[str, float], str]) -> dict
     return summary
 
 
+MOVING_MPS = 0.5
+"""Speed from which a party of a collision counts as moving [m/s]."""
+
+
+def collision_mode(geometry: dict[str, Any] | None) -> str:
+    """How a collision happened, from its geometry (:func:`clients.harness.diagnosis.collision_geometry`):
+    ``"ego_stopped"`` (the ego below :data:`MOVING_MPS`: it was hit), ``"into_standing"`` (the ego
+    moving, the other party not: it drove into it), ``"both_moving"``, or ``"unknown"`` (no
+    geometry, e.g. a summary written before it was recorded)."""
+    if not geometry:
+        return "unknown"
+    if float(geometry["ego_speed_mps"]) < MOVING_MPS:
+        return "ego_stopped"
+    if abs(float(geometry["other_speed_mps"])) < MOVING_MPS:
+        return "into_standing"
+    return "both_moving"
+
+
 def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Per suite and over all: ``episodes``, ``successes``, ``success_mean`` / ``success_std``
     (population std over the seeds of each seed's success rate), ``collisions`` by the other
     party's kind (``collision_with``; ``"unknown"`` when empty), ``timeouts``, ``other`` failures
-    by reason, ``fail_safe_steps``."""
+    by reason, ``fail_safe_steps``, and ``collision_modes``: the collisions by motion, from the
+    summaries' ``collision`` geometry (:func:`collision_mode`)."""
 
     def block(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         by_seed: dict[int, list[bool]] = {}
@@ -86,11 +105,14 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             by_seed.setdefault(int(r["seed"]), []).append(r["reason"] == "success")
         rates = [float(np.mean(v)) for _, v in sorted(by_seed.items())]
         collisions: dict[str, int] = {}
+        modes: dict[str, int] = {}
         other: dict[str, int] = {}
         for r in rows:
             if r["reason"] == "collision":
                 for kind in r.get("collision_with") or ["unknown"]:
                     collisions[kind] = collisions.get(kind, 0) + 1
+                mode = collision_mode(r.get("collision"))
+                modes[mode] = modes.get(mode, 0) + 1
             elif r["reason"] not in ("success", "timeout"):
                 other[r["reason"]] = other.get(r["reason"], 0) + 1
         return {
@@ -101,6 +123,7 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "success_std": round(float(np.std(rates)), 4) if rates else None,
             "collisions": dict(sorted(collisions.items())),
             "collision_episodes": sum(r["reason"] == "collision" for r in rows),
+            "collision_modes": dict(sorted(modes.items())),
             "timeouts": sum(r["reason"] == "timeout" for r in rows),
             "other": dict(sorted(other.items())),
             "fail_safe_steps": int(sum(r.get("fail_safe_steps", 0) for r in rows)),
@@ -115,8 +138,9 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def format_table(table: dict[str, Any]) -> str:
     """The summary as a Markdown table."""
     lines = [
-        "| suite | episodes | success (mean ± std over seeds) | collisions (by party) | timeouts | other | fail-safe controls |",
-        "|---|---|---|---|---|---|---|",
+        "| suite | episodes | success (mean ± std over seeds) | collisions (by party) | collisions (by motion) "
+        "| timeouts | other | fail-safe controls |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for suite, b in table.items():
         rate = (
@@ -126,8 +150,10 @@ def format_table(table: dict[str, Any]) -> str:
         )
         coll = ", ".join(f"{n} {k}" for k, n in b["collisions"].items()) or "0"
         other = ", ".join(f"{n} {k}" for k, n in b["other"].items()) or "0"
+        modes = ", ".join(f"{n} {k}" for k, n in b["collision_modes"].items()) or "0"
         lines.append(
-            f"| {suite} | {b['episodes']} | {rate} | {b['collision_episodes']}: {coll} | {b['timeouts']} | {other} "
+            f"| {suite} | {b['episodes']} | {rate} | {b['collision_episodes']}: {coll} | {modes} | {b['timeouts']} "
+            f"| {other} "
             f"| {b['fail_safe_steps']} |"
         )
     return "\n".join(lines)

@@ -57,7 +57,19 @@ def test_summary_rates_are_per_seed_means_with_population_std() -> None:
             b["collision_episodes"] + b["timeouts"] + sum(b["other"].values())
             == b["episodes"] - b["successes"]
         )
-    assert "| hills | 4 | 75.0 ± 25.0 % | 1: 1 pedestrian | 0 | 0 | 3 |" in ts.format_table(table)
+    assert "| hills | 4 | 75.0 ± 25.0 % | 1: 1 pedestrian | 1 unknown | 0 | 0 | 3 |" in ts.format_table(table)
+
+
+def test_collisions_are_told_apart_by_who_was_moving() -> None:
+    def hit(ego_mps: float, other_mps: float) -> dict:
+        row = _row("busy_town", 0, 1, "collision", ["vehicle"])
+        row["collision"] = {"ego_speed_mps": ego_mps, "other_speed_mps": other_mps}
+        return row
+
+    rows = [hit(0.0, 2.6), hit(0.2, 0.0), hit(2.4, 0.0), hit(6.5, 7.4), _row("busy_town", 1, 1, "collision")]
+    modes = ts.summarise(rows)["busy_town"]["collision_modes"]
+    assert modes == {"both_moving": 1, "ego_stopped": 2, "into_standing": 1, "unknown": 1}
+    assert sum(modes.values()) == 5
 
 
 def test_resume_skips_stored_episodes_and_other_settings_are_refused(
