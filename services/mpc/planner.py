@@ -81,6 +81,7 @@ from services.core.actuation import ActuationMap
 from services.core.bicycle import rollout
 from services.core.frenet import frenet_to_states
 from services.core.occupancy import EgoFootprint, NearRangeMemory, OccupancyGrid
+from services.core.occupancy_motion import OccupancyMotion
 from services.core.spline import CubicSplinePath
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.mpc import ilqr
@@ -144,6 +145,10 @@ class PlannerConfig:
             (:class:`services.core.occupancy.NearRangeMemory`: its ``near_m``,
             ``corridor_half_width_m``, ``support_p``, ``support_radius_m``, ``max_hold_s``);
             ``memory_near_m = 0`` turns it off.
+        motion_min_speed_mps: the occupancy blob tracker
+            (:class:`services.core.occupancy_motion.OccupancyMotion`, one per planner): blobs of the
+            present channel moving at least this fast [m/s] are extrapolated at constant velocity
+            into the future channels before the clearance check; 0 (the default) turns it off.
         fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
         stop_lookahead_min_m, stop_lookahead_s: pure-pursuit lookahead of the fail-safe stop,
             ``max(min, s * speed)`` [m], [s].
@@ -189,6 +194,7 @@ class PlannerConfig:
     memory_support_radius_m: float = 2.0
     memory_corridor_half_width_m: float = 2.0
     memory_max_hold_s: float = 10.0
+    motion_min_speed_mps: float = 0.0
     fail_safe_decel_mps2: float = 2.5
     stop_lookahead_min_m: float = 4.0
     stop_lookahead_s: float = 1.0
@@ -229,6 +235,7 @@ class PlannerConfig:
             "memory_support_radius_m",
             "memory_corridor_half_width_m",
             "memory_max_hold_s",
+            "motion_min_speed_mps",
             "stop_lookahead_min_m",
             "stop_lookahead_s",
             "stopped_speed_mps",
@@ -292,6 +299,9 @@ class Planner:
             corridor_half_width_m=self.config.memory_corridor_half_width_m,
             max_hold_s=self.config.memory_max_hold_s,
         )
+        self._motion = OccupancyMotion(
+            threshold=self.config.occupancy_threshold, min_speed_mps=self.config.motion_min_speed_mps
+        )
 
     @property
     def actuation(self) -> ActuationMap:
@@ -312,6 +322,7 @@ class Planner:
         """Forget the warm start, the stop timer and the occupancy memory (e.g. at a new episode)."""
         self._previous_controls = None
         self._memory.reset()
+        self._motion.reset()
         self._stopped_s = 0.0
         self._creeping = False
         self._last_time_s = None
@@ -393,6 +404,7 @@ class Planner:
         clearance = np.full(k, np.inf)
         soft_penalty = np.zeros(k)
         if occupancy is not None:
+            occupancy = self._motion.update(occupancy, time_s)
             occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
             extended = self._extended(sol.states)
             clearance = self._clearance(extended, occupancy)

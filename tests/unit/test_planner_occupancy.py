@@ -281,3 +281,28 @@ def test_the_soft_clearance_settings_are_validated() -> None:
         PlannerConfig(w_clearance=-1.0)
     with pytest.raises(ValueError, match="comfort_time_gap_s"):
         PlannerConfig(comfort_time_gap_s=math.nan)
+
+
+def test_the_motion_tracker_rules_out_crossing_in_front_of_a_car_the_network_sees_only_now() -> None:
+    """A car crossing from the left at 7 m/s, seen in the present channel only (empty future
+    channels): without the tracker the fast candidate, which reaches the crossing point when
+    the car does, is admissible; with it (0.5 s of history) it is not, and a slower one wins."""
+    goals = _goals(FAST_TO_STOP, [2.0, 0.0, 0.0, 0.0])
+    empty = [np.zeros((0, 7))] * (len(DEFAULT_SPEC.times_s) - 1)
+
+    def seen_at(t_s: float) -> OccupancyGrid:
+        car = np.array([[14.0, 12.0 - 7.0 * t_s, -math.pi / 2, 4.5, 2.0, 0.0, 1.0]])  # on the route 1.2 s on
+        return rasterize_boxes(DEFAULT_SPEC, (0.0, 0.0, 0.0), [car, *empty])
+
+    plain, tracked = _planner(), _planner(PlannerConfig(motion_min_speed_mps=1.0))
+    for k in range(11):
+        t = 0.05 * k
+        without = plain.plan(EGO, STRAIGHT, goals, seen_at(t), time_s=t)
+        with_motion = tracked.plan(EGO, STRAIGHT, goals, seen_at(t), time_s=t)
+    assert without.admissible[0] and without.chosen == 0
+    assert not with_motion.admissible[0] and not with_motion.fail_safe
+    assert (
+        with_motion.chosen != 0 and with_motion.states[with_motion.chosen, -1, 2] < without.states[0, -1, 2]
+    )
+    tracked.reset()  # a new episode forgets the tracks
+    assert tracked.plan(EGO, STRAIGHT, goals, seen_at(0.5), time_s=0.5).admissible[0]
