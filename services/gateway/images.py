@@ -19,10 +19,11 @@ import re
 
 import numpy as np
 
+from services.runtime import codec
+from services.runtime.codec import sniff_encoding
+
 __all__ = ["ImageError", "decode_base64", "sniff_encoding", "decode_image"]
 
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_JPEG_MAGIC = b"\xff\xd8\xff"
 _DATA_URL_RE = re.compile(r"^data:[\w.+/-]*;base64,", re.IGNORECASE)
 _WHITESPACE_RE = re.compile(r"\s+")
 
@@ -54,22 +55,13 @@ def decode_base64(text: str, where: str = "image.data") -> bytes:
         raise ImageError(f"{where}: not valid base64 ({exc})", malformed=True) from None
 
 
-def sniff_encoding(data: bytes) -> str | None:
-    """``"png"`` or ``"jpeg"`` from the file's magic bytes; ``None`` for anything else."""
-    if data.startswith(_PNG_MAGIC):
-        return "png"
-    if data.startswith(_JPEG_MAGIC):
-        return "jpeg"
-    return None
-
-
 def decode_image(
     data: bytes,
     encoding: str = "auto",
     *,
     width_px: int | None = None,
     height_px: int | None = None,
-    max_pixels: int = 4_194_304,
+    max_pixels: int = codec.MAX_IMAGE_PIXELS,
     where: str = "image",
 ) -> np.ndarray:
     """Decode ``data`` to a C-contiguous ``(H, W, 3)`` uint8 RGB array.

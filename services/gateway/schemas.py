@@ -140,7 +140,8 @@ class PredictGoalsOptions(BaseModel):
 
     Attributes:
         waypoints: route ahead ``[[x_m, y_m], ...]``, ordered along the route, at least 2,
-            consecutive points distinct, in the frame of ``ego``.
+            consecutive points distinct, at most ``codec.MAX_ROUTE_LENGTH_M`` (2 km) long in all,
+            in the frame of ``ego``.
         speed_mps: current ego speed [m/s].
         target_speed_mps: speed the route asks for [m/s]; default ``speed_mps``.
         ego: ego pose in the waypoints' frame (default: the vehicle frame).
@@ -170,7 +171,15 @@ class PredictGoalsOptions(BaseModel):
         },
     )
 
-    waypoints: list[tuple[float, float]] = Field(..., min_length=2, max_length=codec.MAX_ROUTE_POINTS)
+    waypoints: list[tuple[float, float]] = Field(
+        ...,
+        min_length=2,
+        max_length=codec.MAX_ROUTE_POINTS,
+        description=(
+            f"route ahead [[x_m, y_m], ...]: consecutive points distinct, at most "
+            f"{codec.MAX_ROUTE_LENGTH_M:g} m long in all"
+        ),
+    )
     speed_mps: float = Field(..., ge=0.0, le=codec.SPEED_LIMIT_MPS)
     target_speed_mps: float | None = Field(None, ge=0.0, le=codec.SPEED_LIMIT_MPS)
     ego: EgoPose = Field(default_factory=EgoPose)
@@ -192,6 +201,9 @@ class PredictGoalsOptions(BaseModel):
         if np.any(steps <= 0.0):
             i = int(np.flatnonzero(steps <= 0.0)[0])
             raise ValueError(f"waypoints {i} and {i + 1} coincide; consecutive waypoints must differ")
+        length = float(steps.sum())
+        if not length <= codec.MAX_ROUTE_LENGTH_M:
+            raise ValueError(f"the route is {length:.6g} m long; at most {codec.MAX_ROUTE_LENGTH_M:g} m")
         return value
 
     @field_validator("history")

@@ -22,6 +22,7 @@ from typing import Any
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import SettingsConfigDict
 
+from services.runtime import codec
 from services.runtime.settings import ServiceSettings, env_prefix, load_settings
 
 __all__ = ["SERVICE", "REQUIRED_SERVICES", "GatewaySettings", "load_settings"]
@@ -44,7 +45,8 @@ class GatewaySettings(ServiceSettings):
         max_num_goals: largest ``num_goals`` a request may ask for (422 beyond).
         default_num_goals: ``num_goals`` when a request does not say.
         max_waypoints: largest number of route waypoints in a request.
-        max_image_pixels: largest decoded image (width x height) [px].
+        max_image_pixels: largest decoded image (width x height) [px], at most the bus's
+            ``codec.MAX_IMAGE_PIXELS``.
         perception_timeout_s, goal_flow_timeout_s, mpc_timeout_s: how long one zenoh query to
             that service may take [s] before the request fails with 504.
         ready_timeout_s: how long the readiness check waits for liveliness answers [s].
@@ -63,7 +65,7 @@ class GatewaySettings(ServiceSettings):
     max_num_goals: int = Field(default=256, ge=1, le=1024)
     default_num_goals: int = Field(default=16, ge=1, le=1024)
     max_waypoints: int = Field(default=1000, ge=2, le=10_000)
-    max_image_pixels: int = Field(default=4_194_304, ge=1)
+    max_image_pixels: int = Field(default=codec.MAX_IMAGE_PIXELS, ge=1, le=codec.MAX_IMAGE_PIXELS)
     perception_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
     goal_flow_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
     mpc_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)

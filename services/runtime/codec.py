@@ -78,6 +78,7 @@ __all__ = [
     "decode_ego_state",
     "encode_route",
     "decode_route",
+    "sniff_encoding",
     "encode_goal_set",
     "decode_goal_set",
     "encode_plan",
@@ -113,6 +114,17 @@ MAX_EMBEDDING_DIM = 65_536
 """Largest embedding dimension."""
 MAX_IMAGE_SIDE_PX = 8192
 """Largest image width or height [px]."""
+MAX_IMAGE_PIXELS = 4_194_304
+"""Largest image area, width x height [px] (2048 x 2048; 12 MiB of RGB). Checked against the
+declared size and, for PNG/JPEG, against the file's header before anything is decoded."""
+MAX_ROUTE_LENGTH_M = 2_000.0
+"""Largest total length of a route's polyline [m]. The services densify a route (perception's
+rasteriser every 0.25 m, the splines' knots about every 0.5 m), so its length, not its point
+count, sets their work: 2 km is 8 000 points at most. A route ahead is tens of metres."""
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+"""The first bytes of every PNG file."""
+JPEG_MAGIC = b"\xff\xd8\xff"
+"""The first bytes of every JPEG file."""
 MAX_OCCUPANCY_CHANNELS = 16
 """Largest number of time channels of an ``OccupancyGrid``."""
 MAX_OCCUPANCY_SIDE = 512
@@ -275,7 +287,7 @@ def encode_route(route: Route, out: state_pb2.Route | None = None) -> state_pb2.
 
 def decode_route(msg: state_pb2.Route, where: str = "Route") -> Route:
     """``dgp.v1.Route`` -> ``Route``: ``2 <= P <= MAX_ROUTE_POINTS`` finite waypoints, consecutive
-    points distinct, ``road_half_width_m > 0``."""
+    points distinct, total length at most ``MAX_ROUTE_LENGTH_M``, ``road_half_width_m > 0``."""
     n = _count(f"{where}.x_m", len(msg.x_m), 2, MAX_ROUTE_POINTS)
     if len(msg.y_m) != n:
         raise DecodeError(f"{where}: x_m has {n} values but y_m has {len(msg.y_m)}")
@@ -286,6 +298,9 @@ def decode_route(msg: state_pb2.Route, where: str = "Route") -> Route:
     if np.any(steps <= 0.0):
         i = int(np.flatnonzero(steps <= 0.0)[0])
         raise DecodeError(f"{where}: waypoints {i} and {i + 1} coincide")
+    length = float(steps.sum())
+    if length > MAX_ROUTE_LENGTH_M:
+        raise DecodeError(f"{where}: the route is {length:.6g} m long; at most {MAX_ROUTE_LENGTH_M:g} m")
     half = _finite(f"{where}.road_half_width_m", msg.road_half_width_m)
     if half <= 0.0:
         raise DecodeError(f"{where}.road_half_width_m: {half} must be > 0")
@@ -673,10 +688,26 @@ def encode_image(
     return msg
 
 
+def sniff_encoding(data: bytes) -> str | None:
+    """``"png"`` or ``"jpeg"`` from a file's magic bytes; ``None`` for anything else."""
+    if data.startswith(PNG_MAGIC):
+        return "png"
+    if data.startswith(JPEG_MAGIC):
+        return "jpeg"
+    return None
+
+
 def decode_image(msg: sensors_pb2.Image, where: str = "Image") -> np.ndarray:
-    """``dgp.v1.Image`` -> ``(H, W, 3)`` uint8 RGB array (a read-only view for ``RGB8``)."""
+    """``dgp.v1.Image`` -> ``(H, W, 3)`` uint8 RGB array (a read-only view for ``RGB8``).
+
+    The declared size must be within ``MAX_IMAGE_SIDE_PX`` and ``MAX_IMAGE_PIXELS``. A PNG or JPEG
+    must be that format by its magic bytes (PIL is asked for that decoder only, so BMP bytes do
+    not pass as PNG) and its header's size must equal the declared one, both checked before a
+    pixel is decoded: a small file that would decode to gigabytes is refused unread."""
     w = _int_range(f"{where}.width_px", msg.width_px, 1, MAX_IMAGE_SIDE_PX)
     h = _int_range(f"{where}.height_px", msg.height_px, 1, MAX_IMAGE_SIDE_PX)
+    if w * h > MAX_IMAGE_PIXELS:
+        raise DecodeError(f"{where}: {w}x{h} px exceeds the limit of {MAX_IMAGE_PIXELS} pixels")
     if msg.encoding == sensors_pb2.Image.ENCODING_RGB8:
         step = msg.step_bytes
         if step < 3 * w:
@@ -690,9 +721,22 @@ def decode_image(msg: sensors_pb2.Image, where: str = "Image") -> np.ndarray:
     if msg.encoding in (sensors_pb2.Image.ENCODING_PNG, sensors_pb2.Image.ENCODING_JPEG):
         from PIL import Image as PILImage
 
+        declared = "png" if msg.encoding == sensors_pb2.Image.ENCODING_PNG else "jpeg"
+        sniffed = sniff_encoding(msg.data)
+        if sniffed != declared:
+            raise DecodeError(
+                f"{where}.data: declared {declared} but the bytes are {sniffed or 'neither PNG nor JPEG'}",
+                malformed=True,
+            )
         try:
-            with PILImage.open(io.BytesIO(msg.data)) as pil:
+            with PILImage.open(io.BytesIO(msg.data), formats=[declared.upper()]) as pil:
+                if pil.size != (w, h):
+                    raise DecodeError(
+                        f"{where}: the {declared} file is {pil.size[0]}x{pil.size[1]} px, declared {w}x{h}"
+                    )
                 img = np.asarray(pil.convert("RGB"))
+        except DecodeError:
+            raise
         except Exception as exc:  # PIL raises several types for corrupt files
             raise DecodeError(f"{where}.data: cannot decode compressed image: {exc}", malformed=True) from exc
         if img.shape[:2] != (h, w):

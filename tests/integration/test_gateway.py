@@ -329,6 +329,13 @@ BAD_JSON_REQUESTS = [
         "waypoints 1 and 2 coincide",
     ),
     (
+        "route bomb",
+        body(waypoints=[[0.0, 0.0], [1e8, 0.0]]),
+        422,
+        "invalid_argument",
+        "the route is 1e+08 m long; at most 2000 m",
+    ),
+    (
         "num_goals over limit",
         body(num_goals=MAX_NUM_GOALS + 1),
         422,

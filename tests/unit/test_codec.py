@@ -401,10 +401,65 @@ def test_observation_out_of_contract_is_rejected(edit, match):
 def test_corrupt_png_is_malformed():
     msg = obs_msg()
     msg.camera.image.encoding = msg.camera.image.ENCODING_PNG
-    msg.camera.image.data = b"\x89PNG not really"
+    msg.camera.image.data = codec.PNG_MAGIC + b" not really"
     with pytest.raises(DecodeError, match="cannot decode compressed image") as info:
         codec.decode_observation(msg)
     assert info.value.code == error_pb2.Error.CODE_MALFORMED
+
+
+def _png_bytes(width_px: int, height_px: int, mode: str = "1", fmt: str = "PNG") -> bytes:
+    import io
+
+    from PIL import Image as PILImage
+
+    buf = io.BytesIO()
+    PILImage.new(mode, (width_px, height_px)).save(buf, format=fmt)
+    return buf.getvalue()
+
+
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")
+def test_a_png_bomb_is_refused_from_its_header_before_decoding(monkeypatch):
+    """A ~20 KB PNG of 13000 x 13000 px (it would decode to ~500 MB of RGB): declared at its
+    size it is over the limits; declared as the camera's 8 x 6 the header's size disagrees. In
+    neither case does PIL decode a pixel (``convert`` is never called)."""
+    from PIL import Image as PILImage
+
+    bomb = _png_bytes(13_000, 13_000)
+    assert len(bomb) < 100_000
+    calls = []
+    monkeypatch.setattr(PILImage.Image, "convert", lambda self, *a, **k: calls.append(a))
+    msg = obs_msg()
+    msg.camera.image.encoding = msg.camera.image.ENCODING_PNG
+    msg.camera.image.data = bomb
+    with pytest.raises(DecodeError, match=r"png file is 13000x13000 px, declared 8x6"):
+        codec.decode_observation(msg)
+    big = obs_msg()
+    big.camera.image.encoding = big.camera.image.ENCODING_PNG
+    big.camera.image.data = bomb
+    big.camera.image.width_px = big.camera.info.width_px = 4096
+    big.camera.image.height_px = big.camera.info.height_px = 4096
+    with pytest.raises(DecodeError, match="exceeds the limit of 4194304 pixels"):
+        codec.decode_observation(big)
+    assert calls == []
+
+
+@pytest.mark.parametrize(("fmt", "declared"), [("BMP", "ENCODING_PNG"), ("TIFF", "ENCODING_JPEG")])
+def test_other_formats_do_not_pass_as_png_or_jpeg(fmt, declared):
+    msg = obs_msg()
+    msg.camera.image.encoding = getattr(msg.camera.image, declared)
+    msg.camera.image.data = _png_bytes(8, 6, "RGB", fmt)
+    with pytest.raises(DecodeError, match="neither PNG nor JPEG") as info:
+        codec.decode_observation(msg)
+    assert info.value.code == error_pb2.Error.CODE_MALFORMED
+
+
+def test_a_route_bomb_is_refused():
+    """Two waypoints 10^8 m apart: the services would densify it into ~10^9 points."""
+    msg = codec.encode_route(Route(np.array([[0.0, 0.0], [1e8, 0.0]])))
+    with pytest.raises(DecodeError, match=r"Route: the route is 1e\+08 m long; at most 2000 m"):
+        codec.decode_route(msg)
+    ok = codec.encode_route(Route(np.array([[0.0, 0.0], [codec.MAX_ROUTE_LENGTH_M, 0.0]])))
+    assert codec.decode_route(ok).waypoints_xy_m.shape == (2, 2)
 
 
 def test_embedding_dim_must_match():
