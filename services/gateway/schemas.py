@@ -20,7 +20,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.core.types import NormalisedControl
 from services.runtime import codec
@@ -78,6 +78,13 @@ class CameraIn(BaseModel):
     mount_yaw_rad: float = Field(0.0, description="camera yaw relative to the vehicle [rad]")
     mount_pitch_rad: float = Field(0.0, description="camera pitch, positive looks down [rad]")
     mount_roll_rad: float = Field(0.0, description="camera roll [rad]")
+
+    @model_validator(mode="after")
+    def _within_bounds(self) -> CameraIn:
+        problem = codec.camera_problem(self.model_dump())
+        if problem is not None:
+            raise ValueError(problem)
+        return self
 
     def to_model(self) -> codec.CameraModel:
         """The codec's :class:`~services.runtime.codec.CameraModel` with these values."""

@@ -22,7 +22,7 @@ from __future__ import annotations
 import io
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Protocol, TypeVar
 
@@ -49,6 +49,7 @@ from services.runtime.topics import validate_id
 
 __all__ = [
     "CAMERA_FIELDS",
+    "camera_problem",
     "DecodeError",
     "SCHEMA_VERSION",
     "SPEED_LIMIT_MPS",
@@ -637,18 +638,47 @@ def encode_camera_info(
     return msg
 
 
+MAX_FOCAL_PX = 100_000.0
+"""Largest focal length [px] (a 0.15 degree field of view across 256 px)."""
+MAX_MOUNT_OFFSET_M = 10.0
+"""Largest |camera mount position| along each vehicle axis [m]."""
+
+
+def camera_problem(values: Mapping[str, float | int]) -> str | None:
+    """What is wrong with camera parameters (the :data:`CAMERA_FIELDS`), or None: focal lengths
+    in ``(0, MAX_FOCAL_PX]``, the principal point within the image (``0 <= cx <= width``,
+    ``0 <= cy <= height``), the mount within ``MAX_MOUNT_OFFSET_M`` along each axis and above
+    the ground (``z > 0``), angles within ``[-pi, pi]``. One rule for the bus and the HTTP schema
+    (a principal point of 10^300 would give an empty bird's-eye view, not an error)."""
+    for name in ("fx_px", "fy_px"):
+        if not 0.0 < values[name] <= MAX_FOCAL_PX:
+            return f"{name}: {values[name]} must be in (0, {MAX_FOCAL_PX:g}]"
+    for name, side in (("cx_px", "width_px"), ("cy_px", "height_px")):
+        if not 0.0 <= values[name] <= values[side]:
+            return f"{name}: {values[name]} must be within the image, [0, {side} = {values[side]}]"
+    for name in ("mount_x_m", "mount_y_m", "mount_z_m"):
+        if not abs(values[name]) <= MAX_MOUNT_OFFSET_M:
+            return f"{name}: {values[name]} must be within +-{MAX_MOUNT_OFFSET_M:g} m"
+    if not values["mount_z_m"] > 0.0:
+        return f"mount_z_m: {values['mount_z_m']} must be > 0 (above the ground)"
+    for name in ("mount_yaw_rad", "mount_pitch_rad", "mount_roll_rad"):
+        if not abs(values[name]) <= math.pi:
+            return f"{name}: {values[name]} must be within [-pi, pi]"
+    return None
+
+
 def decode_camera_info(msg: sensors_pb2.CameraInfo, where: str = "CameraInfo") -> CameraModel:
     """``dgp.v1.CameraInfo`` -> :class:`CameraModel`: sizes in ``1..MAX_IMAGE_SIDE_PX``,
-    focal lengths > 0, everything finite."""
+    everything finite and within :func:`camera_problem`'s bounds."""
     values: dict[str, float | int] = {}
     for name in CAMERA_FIELDS:
         if name in ("width_px", "height_px"):
             values[name] = _int_range(f"{where}.{name}", getattr(msg, name), 1, MAX_IMAGE_SIDE_PX)
         else:
             values[name] = _finite(f"{where}.{name}", getattr(msg, name))
-    for name in ("fx_px", "fy_px"):
-        if values[name] <= 0.0:
-            raise DecodeError(f"{where}.{name}: {values[name]} must be > 0")
+    problem = camera_problem(values)
+    if problem is not None:
+        raise DecodeError(f"{where}.{problem}")
     return CameraModel(**values)  # type: ignore[arg-type]
 
 

@@ -385,7 +385,7 @@ def obs_msg() -> observation_pb2.Observation:
         (lambda m: setattr(m.camera.image, "step_bytes", 3), r"step_bytes: 3 < 3 \* width_px"),
         (lambda m: setattr(m.camera.image, "width_px", 0), r"width_px: 0 outside"),
         (lambda m: setattr(m.camera.image, "encoding", 0), r"encoding: unsupported"),
-        (lambda m: setattr(m.camera.info, "fx_px", 0.0), r"fx_px: 0.0 must be > 0"),
+        (lambda m: setattr(m.camera.info, "fx_px", 0.0), r"fx_px: 0.0 must be in \(0, "),
         (lambda m: setattr(m.camera.info, "width_px", 9), r"image is 8x6 but camera info says 9x6"),
         (lambda m: setattr(m, "target_speed_mps", -1.0), r"target_speed_mps"),
         (lambda m: setattr(m.history.add(), "x_m", float("nan")), r"history\[0\]\.x_m"),
@@ -471,3 +471,29 @@ def test_embedding_dim_must_match():
     msg.values[2] = float("nan")
     with pytest.raises(DecodeError, match=r"values\[2\]"):
         codec.decode_embedding(msg)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("cx_px", 1e300, r"cx_px: 1e\+300 must be within the image"),
+        ("cy_px", -1.0, r"cy_px: -1.0 must be within the image"),
+        ("fx_px", 1e9, r"fx_px: 1000000000.0 must be in \(0, 100000\]"),
+        ("mount_z_m", -0.5, r"mount_z_m: -0.5 must be > 0"),
+        ("mount_x_m", 50.0, r"mount_x_m: 50.0 must be within"),
+        ("mount_pitch_rad", 7.0, r"mount_pitch_rad: 7.0 must be within \[-pi, pi\]"),
+    ],
+)
+def test_camera_parameters_out_of_bounds_are_rejected(field, value, match):
+    msg = obs_msg()
+    setattr(msg.camera.info, field, value)
+    with pytest.raises(DecodeError, match=r"Observation\.camera\.info\." + match):
+        codec.decode_observation(msg.SerializeToString())
+
+
+def test_the_simulators_camera_is_within_bounds():
+    import dataclasses as dc
+
+    from clients.sim.scene import CameraInfo
+
+    assert codec.camera_problem(dc.asdict(CameraInfo())) is None
