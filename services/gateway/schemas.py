@@ -198,8 +198,8 @@ class PredictGoalsOptions(BaseModel):
     num_goals: int | None = Field(None, ge=1, description="default: the gateway's default_num_goals")
     plan: bool = False
     road_half_width_m: float = Field(3.5, gt=0.0, le=100.0)
-    vehicle_id: str = Field("http", pattern=ID_PATTERN, max_length=64)
-    episode_id: str | None = Field(None, pattern=ID_PATTERN, max_length=128)
+    vehicle_id: str = Field("http", pattern=ID_PATTERN, max_length=codec.MAX_VEHICLE_ID_CHARS)
+    episode_id: str | None = Field(None, pattern=ID_PATTERN, max_length=codec.MAX_EPISODE_ID_CHARS)
 
     @field_validator("waypoints")
     @classmethod

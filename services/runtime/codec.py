@@ -115,6 +115,14 @@ MAX_EMBEDDING_DIM = 65_536
 """Largest embedding dimension."""
 MAX_IMAGE_SIDE_PX = 8192
 """Largest image width or height [px]."""
+MAX_VEHICLE_ID_CHARS = 64
+"""Longest ``Header.vehicle_id`` (the HTTP schema's limit too)."""
+MAX_EPISODE_ID_CHARS = 128
+"""Longest ``Header.episode_id``."""
+MAX_TIMINGS = 64
+"""Most ``Header.timings`` entries (a full pipeline adds about 15; every answer copies them)."""
+MAX_STAGE_CHARS = 64
+"""Longest ``StageTiming.stage`` name."""
 MAX_IMAGE_PIXELS = 4_194_304
 """Largest image area, width x height [px] (2048 x 2048; 12 MiB of RGB). Checked against the
 declared size and, for PNG/JPEG, against the file's header before anything is decoded."""
@@ -231,7 +239,9 @@ def add_timing(header: header_pb2.Header, stage: str, start_unix_s: float, durat
 
 
 def validate_header(header: header_pb2.Header, where: str = "header") -> header_pb2.Header:
-    """Check schema version, vehicle id and that all times are finite; returns ``header``."""
+    """Check schema version, vehicle id, the lengths of the ids and of the timings (they are copied
+    into every answer: ``MAX_VEHICLE_ID_CHARS``, ``MAX_EPISODE_ID_CHARS``, ``MAX_TIMINGS``,
+    ``MAX_STAGE_CHARS``) and that all times are finite; returns ``header``."""
     if header.schema_version != SCHEMA_VERSION:
         raise DecodeError(
             f"{where}.schema_version: {header.schema_version} is not supported (this build reads "
@@ -241,9 +251,18 @@ def validate_header(header: header_pb2.Header, where: str = "header") -> header_
         validate_id(header.vehicle_id, "vehicle id")
     except ValueError as exc:
         raise DecodeError(f"{where}.vehicle_id: {exc}") from None
+    for name, limit in (("vehicle_id", MAX_VEHICLE_ID_CHARS), ("episode_id", MAX_EPISODE_ID_CHARS)):
+        if len(getattr(header, name)) > limit:
+            raise DecodeError(f"{where}.{name}: {len(getattr(header, name))} characters; at most {limit}")
+    if len(header.timings) > MAX_TIMINGS:
+        raise DecodeError(f"{where}.timings: {len(header.timings)} entries; at most {MAX_TIMINGS}")
     _finite(f"{where}.sim_time_s", header.sim_time_s)
     _finite(f"{where}.send_time_unix_s", header.send_time_unix_s)
     for i, t in enumerate(header.timings):
+        if len(t.stage) > MAX_STAGE_CHARS:
+            raise DecodeError(
+                f"{where}.timings[{i}].stage: {len(t.stage)} characters; at most {MAX_STAGE_CHARS}"
+            )
         _finite(f"{where}.timings[{i}].start_unix_s", t.start_unix_s)
         _finite(f"{where}.timings[{i}].duration_ms", t.duration_ms)
     return header

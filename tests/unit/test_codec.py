@@ -497,3 +497,19 @@ def test_the_simulators_camera_is_within_bounds():
     from clients.sim.scene import CameraInfo
 
     assert codec.camera_problem(dc.asdict(CameraInfo())) is None
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda h: setattr(h, "episode_id", "e" * 129), r"episode_id: 129 characters; at most 128"),
+        (lambda h: setattr(h, "vehicle_id", "v" * 65), r"vehicle_id: 65 characters; at most 64"),
+        (lambda h: [h.timings.add(stage="s") for _ in range(65)], r"timings: 65 entries; at most 64"),
+        (lambda h: h.timings.add(stage="x" * 65), r"timings\[0\]\.stage: 65 characters"),
+    ],
+)
+def test_header_fields_copied_into_every_answer_are_bounded(edit, match):
+    msg = obs_msg()
+    edit(msg.header)
+    with pytest.raises(DecodeError, match=match):
+        codec.decode_observation(msg.SerializeToString())
