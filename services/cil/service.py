@@ -42,6 +42,7 @@ from services.runtime.errors import DecodeError
 from services.runtime.loop import ServiceSpec, run_service
 from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import CONTROL, EMBEDDING, Topic
+from services.runtime.version_check import VersionWarner
 
 if TYPE_CHECKING:
     from services.cil.model import CilHead
@@ -94,7 +95,7 @@ class CilPolicy:
     head: CilHead
     model_version: str
     perception_model_version: str = ""
-    _warned_versions: set[str] = field(default_factory=set, repr=False)
+    _versions: VersionWarner | None = field(default=None, repr=False)
 
     @property
     def embedding_dim(self) -> int:
@@ -124,15 +125,9 @@ class CilPolicy:
         return command_from_output(steer, a)
 
     def _check_perception_version(self, version: str) -> None:
-        expected = self.perception_model_version
-        if expected and version and version != expected and version not in self._warned_versions:
-            self._warned_versions.add(version)
-            log.warning(
-                "embedding from perception %s, but this cil head was trained on %s embeddings: its commands "
-                "do not follow this embedding (serve the matching perception checkpoint)",
-                version,
-                expected,
-            )
+        if self._versions is None:
+            self._versions = VersionWarner(self.perception_model_version, "this cil head", log)
+        self._versions.check(version)
 
     def encode(self, msg: codec.EmbeddingMessage, control: NormalisedControl) -> dict[Topic, Message]:
         """The ``CONTROL`` message answering ``msg`` (its header, hence its sequence number)."""

@@ -51,6 +51,7 @@ from services.runtime.errors import DecodeError
 from services.runtime.loop import ServiceSpec, run_service
 from services.runtime.settings import ServiceSettings, env_prefix
 from services.runtime.topics import EMBEDDING, GOALS, Topic
+from services.runtime.version_check import VersionWarner
 
 if TYPE_CHECKING:
     import torch
@@ -132,7 +133,7 @@ class GoalSampler:
     generator: torch.Generator | None = None
     perception_model_version: str = ""
     route_speed_factors: tuple[float, ...] = (1.0, 0.5, 0.0)
-    _warned_versions: set[str] = field(default_factory=set, repr=False)
+    _versions: VersionWarner | None = field(default=None, repr=False)
 
     @property
     def horizon_s(self) -> float:
@@ -218,15 +219,9 @@ class GoalSampler:
             return self.flow.log_prob(goals, context).double().numpy()
 
     def _check_perception_version(self, version: str) -> None:
-        expected = self.perception_model_version
-        if expected and version and version != expected and version not in self._warned_versions:
-            self._warned_versions.add(version)
-            log.warning(
-                "embedding from perception %s, but this goal flow was trained on %s embeddings: its goals "
-                "do not follow this embedding (serve the matching perception checkpoint)",
-                version,
-                expected,
-            )
+        if self._versions is None:
+            self._versions = VersionWarner(self.perception_model_version, "this goal flow", log)
+        self._versions.check(version)
 
     def encode(self, msg: codec.EmbeddingMessage, goals: GoalSet) -> dict[Topic, Message]:
         """The ``GOALS`` message answering ``msg``."""
