@@ -40,7 +40,7 @@ bend leaves the road, and then nothing is admissible again).
 
 Creeping out of a stop. Imitation with speed inputs learns "stay stopped once stopped" (the
 inertia problem of behaviour cloning): the goal model's samples collapse onto "stop" although
-the road ahead is free. Once the ego has been below ``stopped_speed_mps`` for ``creep_after_s``
+the road ahead is free. Once the ego has been below ``creep_trigger_speed_mps`` (0.3 m/s) for ``creep_after_s``
 the planner *creeps*: among the admissible candidates it picks the one with the most route
 progress ``s_N - s_0`` (the score breaks ties) until the ego is faster than
 ``creep_release_speed_mps``. Admissibility, i.e. the predicted occupancy, still decides what is
@@ -160,6 +160,10 @@ class PlannerConfig:
             worse: it turned held stops into collisions (the camera sees nothing closer than
             ~4 m, so "no closer to what is seen" is not "safe"; models/README.md).
         creep_after_s: stopped this long, the planner creeps (module docstring) [s]; 0: never.
+        creep_trigger_speed_mps: the creep timer runs while the ego is slower than this [m/s]
+            (at most ``creep_release_speed_mps``); the default is ``stopped_speed_mps``'s 0.3.
+            Higher values also count a crawl: the goal flow's inertia can hold the car at
+            0.3-0.5 m/s on a free road, just fast enough never to count as stopped.
         creep_release_speed_mps: creeping ends above this speed [m/s].
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
         solver: ``"ilqr"`` (ours, :func:`services.mpc.ilqr.solve`) or ``"mpc-pytorch"`` (the
@@ -201,6 +205,7 @@ class PlannerConfig:
     stopped_speed_mps: float = 0.3
     release_hold_m: float = -1.0
     creep_after_s: float = 2.0
+    creep_trigger_speed_mps: float = 0.3
     creep_release_speed_mps: float = 2.0
     warm_start: bool = True
     solver: str = "ilqr"
@@ -240,11 +245,17 @@ class PlannerConfig:
             "stop_lookahead_s",
             "stopped_speed_mps",
             "creep_after_s",
+            "creep_trigger_speed_mps",
             "creep_release_speed_mps",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.creep_trigger_speed_mps > self.creep_release_speed_mps:
+            raise ValueError(
+                f"creep_trigger_speed_mps ({self.creep_trigger_speed_mps}) must not exceed "
+                f"creep_release_speed_mps ({self.creep_release_speed_mps})"
+            )
         if not math.isfinite(self.release_hold_m):
             raise ValueError(f"release_hold_m must be finite, got {self.release_hold_m}")
         if self.road_half_width_m is not None and not (
@@ -335,7 +346,7 @@ class Planner:
         else:
             elapsed = time_s - self._last_time_s
         self._last_time_s = time_s
-        if speed_mps < cfg.stopped_speed_mps:
+        if speed_mps < cfg.creep_trigger_speed_mps:
             self._stopped_s += elapsed
         else:
             self._stopped_s = 0.0

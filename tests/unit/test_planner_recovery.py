@@ -123,6 +123,21 @@ def test_a_stopped_car_creeps_off_after_creep_after_s_when_the_road_is_free() ->
     assert not planner.plan(stopped, STRAIGHT, goals, time_s=0.0).creeping
 
 
+def test_a_crawl_counts_as_stopped_only_with_a_higher_creep_trigger_speed() -> None:
+    """At 0.4 m/s (the goal flow's inertia holding the car in a crawl) the default timer never
+    runs; with ``creep_trigger_speed_mps = 1`` the crawl creeps after ``creep_after_s``."""
+    crawling = EgoState(0.0, 0.0, 0.4, 0.0)
+    goals = _stop_or_go()
+    default, crawl = _planner(creep_after_s=2.0), _planner(creep_after_s=2.0, creep_trigger_speed_mps=1.0)
+    for k in range(60):
+        plain = default.plan(crawling, STRAIGHT, goals, time_s=0.05 * k)
+        eager = crawl.plan(crawling, STRAIGHT, goals, time_s=0.05 * k)
+    assert not plain.creeping and plain.chosen == 0
+    assert eager.creeping and eager.chosen == 1
+    with pytest.raises(ValueError, match="must not exceed creep_release_speed_mps"):
+        PlannerConfig(creep_trigger_speed_mps=3.0)
+
+
 def test_without_time_stamps_each_call_counts_one_ilqr_step() -> None:
     planner = _planner(creep_after_s=1.0)  # 20 calls of 0.05 s
     stopped = EgoState(0.0, 0.0, 0.0, 0.0)
