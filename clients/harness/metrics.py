@@ -16,12 +16,15 @@ seeds (population std, 0 for a single seed):
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections import defaultdict
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 from services.runtime.checkpoints import atomic_write_bytes
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "EpisodeRecord",
@@ -201,7 +204,11 @@ def format_table(agent: str, summaries: dict[str, SuiteSummary]) -> str:
 
 class EpisodeStore:
     """One JSON file per finished episode under ``<root>/episodes/``, written atomically
-    (temporary file + ``os.replace``) so an interrupted evaluation resumes where it stopped."""
+    (temporary file + ``os.replace``) so an interrupted evaluation resumes where it stopped.
+
+    A file that cannot be read as a record (truncated by hand, edited, a disk error) does not
+    break the summary: it is renamed to ``<name>.json.corrupt`` (kept for inspection), logged,
+    and its episode counts as not done, so a resumed evaluation drives it again."""
 
     def __init__(self, root: Path | str) -> None:
         self.root = Path(root)
@@ -212,7 +219,9 @@ class EpisodeStore:
         return self.episodes_dir / f"{episode_key(suite, route_index, seed)}.json"
 
     def has(self, suite: str, route_index: int, seed: int) -> bool:
-        return self.path(suite, route_index, seed).exists()
+        """Whether a readable record of the episode is stored."""
+        path = self.path(suite, route_index, seed)
+        return path.exists() and self._read(path) is not None
 
     def write(self, record: EpisodeRecord) -> Path:
         target = self.path(record.suite, record.route_index, record.seed)
@@ -223,10 +232,29 @@ class EpisodeStore:
         """All stored records (optionally only those of ``agent``), sorted by key."""
         records = []
         for p in sorted(self.episodes_dir.glob("*.json")):
-            rec = EpisodeRecord.from_json(json.loads(p.read_text()))
-            if agent is None or rec.agent == agent:
+            rec = self._read(p)
+            if rec is not None and (agent is None or rec.agent == agent):
                 records.append(rec)
         return records
+
+    @staticmethod
+    def _read(path: Path) -> EpisodeRecord | None:
+        """The record in ``path``, or None (the file moved aside) when it cannot be read."""
+        try:
+            return EpisodeRecord.from_json(json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            aside = path.with_name(path.name + ".corrupt")
+            try:
+                path.replace(aside)
+            except OSError:
+                aside = path
+            log.warning(
+                "%s: not a readable episode record (%s); kept as %s, the episode counts as not done",
+                path,
+                exc,
+                aside.name,
+            )
+            return None
 
 
 def atomic_write_json(path: Path, data: dict) -> None:

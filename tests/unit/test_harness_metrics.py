@@ -129,3 +129,20 @@ def test_diagnosis_fields_round_trip(tmp_path):
     )
     EpisodeStore(tmp_path).write(r)
     assert EpisodeStore(tmp_path).load_all() == [r]
+
+
+def test_a_corrupt_episode_file_is_set_aside_and_the_episode_counts_as_not_done(tmp_path, caplog):
+    store = EpisodeStore(tmp_path)
+    good = rec(route=0, seed=1)
+    store.write(good)
+    bad_path = store.path("hills", 1, 1)
+    bad_path.write_text('{"suite": "hills", "route_ind')  # truncated
+    (store.episodes_dir / "busy_town__r00__s0001.json").write_text("[1, 2]")  # valid JSON, not a record
+    assert store.has("hills", 1, 1) is False
+    assert store.load_all() == [good]
+    assert not bad_path.exists() and (store.episodes_dir / (bad_path.name + ".corrupt")).exists()
+    assert sorted(p.name for p in store.episodes_dir.glob("*.corrupt")) == [
+        "busy_town__r00__s0001.json.corrupt",
+        bad_path.name + ".corrupt",
+    ]
+    assert "not a readable episode record" in caplog.text
