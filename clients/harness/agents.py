@@ -26,7 +26,12 @@ FAIL_SAFE = NormalisedControl(throttle=0.0, brake=1.0, steer=0.0)
 
 @dataclass(frozen=True)
 class EpisodeContext:
-    """What an agent learns at the start of an episode."""
+    """What an agent learns at the start of an episode.
+
+    ``episode_id`` is the episode's key (``hills__r00__s0000``) and a random suffix drawn per run
+    (``-1f2e3d4c``): two runs of one episode (a rerun, another evaluation on the same router) never
+    share an id, so the services reset their per-episode state and a harness never takes the
+    other run's controls for its own."""
 
     suite: str
     route_index: int

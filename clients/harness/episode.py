@@ -19,6 +19,7 @@ needs itself, so it does not turn on per-step camera rendering.
 from __future__ import annotations
 
 import logging
+import secrets
 import time
 from collections.abc import Callable
 
@@ -83,7 +84,7 @@ def run_episode(
         suite=suite,
         route_index=route_index,
         seed=seed,
-        episode_id=episode_key(suite, route_index, seed),
+        episode_id=f"{episode_key(suite, route_index, seed)}-{secrets.token_hex(4)}",
         vehicle_id=vehicle_id,
     )
     agent.reset(env, context)

@@ -13,16 +13,18 @@ from clients.harness.report import write_report
 
 
 class BrakeAgent:
-    """Stands still: full brake every step (flagged as a deadline miss when ``missed``)."""
+    """Stands still: full brake every step (flagged as a deadline miss when ``missed``); keeps
+    the episode ids it was given."""
 
     needs_camera = False
 
     def __init__(self, missed: bool = False) -> None:
         self.missed = missed
         self.name = "brake"
+        self.episode_ids: list[str] = []
 
     def reset(self, env, context) -> None:
-        pass
+        self.episode_ids.append(context.episode_id)
 
     def act(self, obs) -> AgentStep:
         return AgentStep(control=FAIL_SAFE, fail_safe=self.missed)
@@ -57,3 +59,11 @@ def test_timeouts_are_diagnosed_with_a_clip_and_a_report(tmp_path):
     assert "| hills | 3 | 0 | 0 | 0 | 1 | 1 | 1 | 0 | 0 |" in md  # failed, then CAUSES in order
     assert f"[clip](clips/{expert.key}.gif)" in md
     assert "**stuck_free** at step 1 (0.05 s)" in md and "free road ahead" in md
+
+
+def test_two_runs_of_one_episode_get_different_episode_ids():
+    agent = BrakeAgent()
+    first = run_episode("hills", 0, 0, agent, max_steps=2, render=False)
+    run_episode("hills", 0, 0, agent, max_steps=2, render=False)
+    a, b = agent.episode_ids
+    assert a != b and a.startswith(first.key + "-") and b.startswith(first.key + "-")
