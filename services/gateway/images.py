@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import base64
 import binascii
-import io
 import re
 
 import numpy as np
 
+from protos.dgp.v1 import error_pb2
 from services.runtime import codec
 from services.runtime.codec import sniff_encoding
+from services.runtime.errors import DecodeError
 
 __all__ = ["ImageError", "decode_base64", "sniff_encoding", "decode_image"]
 
@@ -116,30 +117,9 @@ def decode_image(
 def _decode_file(
     data: bytes, encoding: str, width_px: int | None, height_px: int | None, max_pixels: int, where: str
 ) -> np.ndarray:
-    from PIL import Image, UnidentifiedImageError
-
     try:
-        with Image.open(io.BytesIO(data), formats=[encoding.upper()]) as pil:
-            w, h = pil.size
-            if w * h > max_pixels:
-                raise ImageError(
-                    f"{where}: {w}x{h} px exceeds the limit of {max_pixels} pixels", malformed=False
-                )
-            if (width_px is not None and width_px != w) or (height_px is not None and height_px != h):
-                raise ImageError(
-                    f"{where}: the {encoding} file is {w}x{h} px but width_px x height_px says "
-                    f"{width_px}x{height_px}",
-                    malformed=False,
-                )
-            rgb = np.asarray(pil.convert("RGB"), dtype=np.uint8)
-    except ImageError:
-        raise
-    except Image.DecompressionBombError as exc:
-        raise ImageError(f"{where}: {exc}", malformed=False) from None
-    except UnidentifiedImageError:
-        raise ImageError(
-            f"{where}: not a readable {encoding} file (corrupt or truncated)", malformed=True
-        ) from None
-    except (OSError, ValueError, SyntaxError) as exc:  # PIL's corrupt-file errors
-        raise ImageError(f"{where}: cannot decode the {encoding} file: {exc}", malformed=True) from None
-    return np.ascontiguousarray(rgb)
+        return codec.decode_image_file(
+            data, encoding, width_px=width_px, height_px=height_px, max_pixels=max_pixels, where=where
+        )
+    except DecodeError as exc:
+        raise ImageError(str(exc), malformed=exc.code == error_pb2.Error.CODE_MALFORMED) from None

@@ -80,6 +80,7 @@ __all__ = [
     "encode_route",
     "decode_route",
     "sniff_encoding",
+    "decode_image_file",
     "encode_goal_set",
     "decode_goal_set",
     "encode_plan",
@@ -746,13 +747,60 @@ def sniff_encoding(data: bytes) -> str | None:
     return None
 
 
+def decode_image_file(
+    data: bytes,
+    encoding: str,
+    *,
+    width_px: int | None = None,
+    height_px: int | None = None,
+    max_pixels: int = MAX_IMAGE_PIXELS,
+    where: str = "image",
+) -> np.ndarray:
+    """PNG or JPEG file bytes -> C-contiguous ``(H, W, 3)`` uint8 RGB, for the bus and the gateway.
+
+    Before a pixel is decoded: the bytes must be ``encoding`` (``"png"`` / ``"jpeg"``) by their
+    magic bytes, PIL opens them with that decoder only (BMP bytes do not pass as PNG), and the
+    header's size must be within ``max_pixels`` and equal ``width_px`` x ``height_px`` where given,
+    so a small file that would decode to gigabytes is refused unread.
+
+    Raises:
+        DecodeError: ``MALFORMED`` for bytes that are not a readable file of that format,
+            ``INVALID_ARGUMENT`` for a size over the limit or other than the declared one.
+    """
+    from PIL import Image as PILImage
+
+    sniffed = sniff_encoding(data)
+    if sniffed != encoding:
+        raise DecodeError(
+            f"{where}: declared {encoding} but the bytes are {sniffed or 'neither PNG nor JPEG'}",
+            malformed=True,
+        )
+    try:
+        with PILImage.open(io.BytesIO(data), formats=[encoding.upper()]) as pil:
+            w, h = pil.size
+            if (width_px is not None and width_px != w) or (height_px is not None and height_px != h):
+                raise DecodeError(
+                    f"{where}: the {encoding} file is {w}x{h} px, declared {width_px}x{height_px}"
+                )
+            if w * h > max_pixels:
+                raise DecodeError(f"{where}: {w}x{h} px exceeds the limit of {max_pixels} pixels")
+            rgb = np.asarray(pil.convert("RGB"), dtype=np.uint8)
+    except DecodeError:
+        raise
+    except PILImage.DecompressionBombError as exc:
+        raise DecodeError(f"{where}: {exc}") from None
+    except Exception as exc:  # PIL raises several types for corrupt or truncated files
+        raise DecodeError(
+            f"{where}: cannot decode compressed image ({encoding}): {exc}", malformed=True
+        ) from None
+    return np.ascontiguousarray(rgb)
+
+
 def decode_image(msg: sensors_pb2.Image, where: str = "Image") -> np.ndarray:
     """``dgp.v1.Image`` -> ``(H, W, 3)`` uint8 RGB array (a read-only view for ``RGB8``).
 
-    The declared size must be within ``MAX_IMAGE_SIDE_PX`` and ``MAX_IMAGE_PIXELS``. A PNG or JPEG
-    must be that format by its magic bytes (PIL is asked for that decoder only, so BMP bytes do
-    not pass as PNG) and its header's size must equal the declared one, both checked before a
-    pixel is decoded: a small file that would decode to gigabytes is refused unread."""
+    The declared size must be within ``MAX_IMAGE_SIDE_PX`` and ``MAX_IMAGE_PIXELS``; a PNG or JPEG
+    goes through :func:`decode_image_file` with that size."""
     w = _int_range(f"{where}.width_px", msg.width_px, 1, MAX_IMAGE_SIDE_PX)
     h = _int_range(f"{where}.height_px", msg.height_px, 1, MAX_IMAGE_SIDE_PX)
     if w * h > MAX_IMAGE_PIXELS:
@@ -768,29 +816,8 @@ def decode_image(msg: sensors_pb2.Image, where: str = "Image") -> np.ndarray:
         rows = np.frombuffer(msg.data, dtype=np.uint8).reshape(h, step)
         return rows[:, : 3 * w].reshape(h, w, 3)
     if msg.encoding in (sensors_pb2.Image.ENCODING_PNG, sensors_pb2.Image.ENCODING_JPEG):
-        from PIL import Image as PILImage
-
         declared = "png" if msg.encoding == sensors_pb2.Image.ENCODING_PNG else "jpeg"
-        sniffed = sniff_encoding(msg.data)
-        if sniffed != declared:
-            raise DecodeError(
-                f"{where}.data: declared {declared} but the bytes are {sniffed or 'neither PNG nor JPEG'}",
-                malformed=True,
-            )
-        try:
-            with PILImage.open(io.BytesIO(msg.data), formats=[declared.upper()]) as pil:
-                if pil.size != (w, h):
-                    raise DecodeError(
-                        f"{where}: the {declared} file is {pil.size[0]}x{pil.size[1]} px, declared {w}x{h}"
-                    )
-                img = np.asarray(pil.convert("RGB"))
-        except DecodeError:
-            raise
-        except Exception as exc:  # PIL raises several types for corrupt files
-            raise DecodeError(f"{where}.data: cannot decode compressed image: {exc}", malformed=True) from exc
-        if img.shape[:2] != (h, w):
-            raise DecodeError(f"{where}: decoded size {img.shape[1]}x{img.shape[0]} != declared {w}x{h}")
-        return img
+        return decode_image_file(msg.data, declared, width_px=w, height_px=h, where=f"{where}.data")
     raise DecodeError(f"{where}.encoding: unsupported value {msg.encoding}")
 
 
