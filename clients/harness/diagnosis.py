@@ -85,6 +85,7 @@ __all__ = [
     "fail_safe_streaks",
     "stuck_intervals",
     "collision_geometry",
+    "world_collision",
     "hit_side",
     "nearest_blocker",
     "lane_blocker",
@@ -281,6 +282,30 @@ def collision_geometry(
     }
 
 
+def world_collision(world, hits) -> dict:
+    """:func:`collision_geometry` of the first of ``hits`` (the simulator's ``CollisionHit`` list of
+    one step) from the simulator's privileged ``world``, with ``others``: how many more actors the
+    ego overlapped at that step."""
+    from clients.sim.pedestrians import PED_LENGTH_M, PED_WIDTH_M, WAIT
+
+    ego = world.ego
+    hit = hits[0]
+    i = hit.index
+    if hit.kind == "pedestrian":
+        pd = world.pedestrians
+        xy, yaw, lw = pd.xy[i], float(pd.yaw[i]), (PED_LENGTH_M, PED_WIDTH_M)
+        v = 0.0 if pd.mode[i] == WAIT else float(pd.speed[i])
+    else:
+        tr = world.traffic
+        xy, yaw, v = tr.xy[i], float(tr.yaw[i]), float(tr.v[i])
+        lw = (float(tr.length[i]), float(tr.width[i]))
+    geo = collision_geometry(
+        hit.kind, i, ego.center(), ego.yaw, ego.v, (ego.length_m, ego.width_m), xy, yaw, v, lw
+    )
+    geo["others"] = len(hits) - 1
+    return geo
+
+
 def nearest_blocker(candidates: Sequence[tuple[float, str]], gap_m: float = BLOCK_GAP_M) -> str | None:
     """The label of the nearest candidate ``(gap ahead of the front bumper [m], label)`` with
     ``gap <= gap_m``, or None."""
@@ -454,28 +479,7 @@ class EpisodeDiagnosis:
                 }
             )
         if events.collisions and self.collision is None:
-            self.collision = self._collision(world, events.collisions)
-
-    @staticmethod
-    def _collision(world, hits) -> dict:
-        from clients.sim.pedestrians import PED_LENGTH_M, PED_WIDTH_M, WAIT
-
-        ego = world.ego
-        hit = hits[0]
-        i = hit.index
-        if hit.kind == "pedestrian":
-            pd = world.pedestrians
-            xy, yaw, lw = pd.xy[i], float(pd.yaw[i]), (PED_LENGTH_M, PED_WIDTH_M)
-            v = 0.0 if pd.mode[i] == WAIT else float(pd.speed[i])
-        else:
-            tr = world.traffic
-            xy, yaw, v = tr.xy[i], float(tr.yaw[i]), float(tr.v[i])
-            lw = (float(tr.length[i]), float(tr.width[i]))
-        geo = collision_geometry(
-            hit.kind, i, ego.center(), ego.yaw, ego.v, (ego.length_m, ego.width_m), xy, yaw, v, lw
-        )
-        geo["others"] = len(hits) - 1
-        return geo
+            self.collision = world_collision(world, events.collisions)
 
     def result(self, termination: str, steps: int) -> dict:
         """The diagnosis fields of :class:`~clients.harness.metrics.EpisodeRecord` (empty when

@@ -228,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
     plan = episode_plan(suites, args.seeds, args.seed_start, args.routes)
     store = EpisodeStore(args.out)
-    todo = [e for e in plan if args.fresh or not store.has(*e)]
+    done = set() if args.fresh else {(r.suite, r.route_index, r.seed) for r in store.load_all()}
+    todo = [e for e in plan if e not in done]
     print(
         f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
     )

@@ -86,7 +86,7 @@ def trace_episode(
     ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
     import torch
 
-    from clients.harness.diagnosis import EpisodeDiagnosis
+    from clients.harness.diagnosis import world_collision
     from clients.harness.remote import encode_sim_observation
     from clients.sim.env import SimEnv
     from services.core.occupancy import OccupancySpec, rasterize_boxes
@@ -172,7 +172,7 @@ def trace_episode(
         if info.done:
             collision_with = sorted({hit.kind for hit in info.events.collisions})
             if info.events.collisions:
-                collision = EpisodeDiagnosis._collision(env.world, info.events.collisions)
+                collision = world_collision(env.world, info.events.collisions)
             break
     return {
         "suite": suite,
