@@ -69,6 +69,15 @@ def test_no_npc_collisions_and_no_gridlock_in_busy_town_2000_steps():
     _run_busy_town(2000, 100.0)
 
 
+def _send_npc_down(tr, lane: int, s_m: float, speed_mps: float) -> None:
+    """Put NPC 0 on ``lane`` at arc length ``s_m`` driving ``speed_mps``, its path the lane's
+    first successors."""
+    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, s_m, speed_mps, -1
+    nxt = tr.net.lanes[lane].successors[0]
+    after = tr.net.lanes[nxt].successors[0]
+    tr.path[0, 1:] = [nxt, after, tr.net.lanes[after].successors[0]]
+
+
 def test_npc_follows_and_stops_behind_the_parked_ego():
     env = SimEnv("town01", 0, 0, render=False)
     env.reset()
@@ -76,13 +85,7 @@ def test_npc_follows_and_stops_behind_the_parked_ego():
     tr = w.traffic
     lane = w.route.lanes[0]
     s_ego = w.route_s - w.route.lane_start_s[0]
-    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_ego - 25.0, 0.5), 8.0, -1
-    nxt = tr.net.lanes[lane].successors[0]
-    tr.path[0, 1:] = [
-        nxt,
-        tr.net.lanes[nxt].successors[0],
-        tr.net.lanes[tr.net.lanes[nxt].successors[0]].successors[0],
-    ]
+    _send_npc_down(tr, lane, max(s_ego - 25.0, 0.5), 8.0)
     for _ in range(300):
         _, info = env.step(BRAKE)
         assert not info.done
@@ -116,14 +119,8 @@ def test_npc_stops_for_an_ego_standing_across_its_lane_with_only_its_nose_in_it(
     assert lane not in lanes_c  # the centre alone would not block the lane
     w._update_ego_context()
     assert lane in [obj[0] for obj in w.ego_objects]
-    # clear the lane of other NPCs behind, then send one down it
-    tr.lane[0], tr.path[0, 0], tr.s[0], tr.v[0], tr.prev[0] = lane, lane, max(s_ego - 25.0, 0.5), 8.0, -1
-    nxt = tr.net.lanes[lane].successors[0]
-    tr.path[0, 1:] = [
-        nxt,
-        tr.net.lanes[nxt].successors[0],
-        tr.net.lanes[tr.net.lanes[nxt].successors[0]].successors[0],
-    ]
+    # send an NPC down that lane
+    _send_npc_down(tr, lane, max(s_ego - 25.0, 0.5), 8.0)
     for _ in range(300):
         _, info = env.step(BRAKE)
         assert not any(hit.kind == "vehicle" and hit.index == 0 for hit in info.events.collisions)
