@@ -13,7 +13,7 @@ draws and the absence of deadline misses). Planner settings can be overridden
 Output: one JSON object per step (``--out``, JSON lines), then a summary line on stdout:
 
 * ``step``, ``time_s``, ``speed_mps``, ``target_speed_mps``;
-* the plan: ``fail_safe``, ``creeping``, ``admissible`` (how many of the K candidates),
+* the plan: ``fail_safe``, ``creeping``, ``patient``, ``admissible`` (how many of the K candidates),
   ``chosen``, ``chosen_clearance_m`` (capped at 99), ``chosen_score``, ``chosen_log_prob``,
   ``chosen_max_offset_m`` (rear axle), ``accel_mps2``, ``steer_rad``, ``goal_speed_median_mps``;
 * perception: ``occupied_cells`` per time channel at the planner's threshold;
@@ -83,7 +83,7 @@ def trace_episode(
     returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
     without a collision, ``collision``: the first hit's geometry
     (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
-    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``wall_s``)."""
+    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``wall_s``)."""
     import torch
 
     from clients.harness.diagnosis import world_collision
@@ -108,7 +108,7 @@ def trace_episode(
     xc, yc = present.cell_centres()
     corridor = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
     invasions: list[list[Any]] = []
-    fail_safe_steps = creeping_steps = 0
+    fail_safe_steps = creeping_steps = patient_steps = 0
     collision: dict[str, Any] | None = None
     t0 = time.perf_counter()
     sequence = 0
@@ -134,6 +134,7 @@ def trace_episode(
             "target_speed_mps": round(obs.target_speed_mps, 3),
             "fail_safe": bool(plan.fail_safe),
             "creeping": bool(plan.creeping),
+            "patient": bool(plan.patient),
             "admissible": int(plan.admissible.sum()),
             "chosen": int(plan.chosen),
             "chosen_clearance_m": round(float(min(plan.clearance_m[plan.chosen], 99.0)), 3),
@@ -162,6 +163,7 @@ def trace_episode(
         )
         fail_safe_steps += int(plan.fail_safe)
         creeping_steps += int(plan.creeping)
+        patient_steps += int(plan.patient)
         obs, info = env.step(result.control)
         kind = info.events.lane_invasion
         row["lane_invasion"] = kind or None
@@ -187,6 +189,7 @@ def trace_episode(
         "lane_invasions": invasions,
         "fail_safe_steps": fail_safe_steps,
         "creeping_steps": creeping_steps,
+        "patient_steps": patient_steps,
         "planner_overrides": planner_overrides or {},
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -178,6 +178,8 @@ class Plan:
         stop_steer_rad: the stop's first steering angle, along the route [rad].
         creeping: chosen by route progress: the ego had been stopped long enough to creep off
             (:mod:`services.mpc.planner`).
+        patient: admissible only under the patience rule's higher occupancy threshold: the ego
+            had been held by the fail-safe long enough (:mod:`services.mpc.planner`).
     """
 
     states: np.ndarray
@@ -197,6 +199,7 @@ class Plan:
     stop_decel_mps2: float = 0.0
     stop_steer_rad: float = 0.0
     creeping: bool = False
+    patient: bool = False
 
     @property
     def chosen_trajectory(self) -> Trajectory:

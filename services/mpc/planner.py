@@ -50,7 +50,21 @@ hallucinated blob at its side) would find nothing admissible for as long as the 
 since every candidate starts where the car stands; while stopped, a candidate is therefore also
 admissible when it gets no closer to any occupied cell than standing still
 (``release_hold_m``, :meth:`Planner._hold_clearance`; off by default, since it measured worse).
-``creep_after_s = 0`` turns this off. Time comes from :meth:`Planner.plan`'s ``time_s`` (the
+``creep_after_s = 0`` turns this off.
+
+Patience: breaking a deadlock. A car held by the fail-safe in a junction often waits for a
+car that waits for it: the other driver yields to the ego, stands a metre or two from its
+path, and the occupancy network's blob of it reaches further towards the ego than the car
+does (its edge cells sit just above ``occupancy_threshold``; the core of a car is at
+p > 0.9). Nothing is admissible for as long as both wait. Once the ego has been held (stopped,
+the last plan a fail-safe) for ``patience_after_s``, a plan with nothing admissible is
+re-judged against the cells with ``p >= patience_threshold`` only (the confident core; the
+road band and ``min_clearance_m`` unchanged), and a candidate admissible there is taken
+(``Plan.patient``; creeping chooses among them, by route progress). Patience lasts until the
+ego is faster than ``creep_release_speed_mps`` or a plan is admissible at the normal
+threshold. ``patience_after_s = 0`` turns it off.
+
+Time comes from :meth:`Planner.plan`'s ``time_s`` (the
 observation's simulation time), else one ``ilqr.dt_s`` per call.
 
 Warm start. The planner keeps the chosen control sequence of its last plan (one planner per
@@ -165,6 +179,11 @@ class PlannerConfig:
             Higher values also count a crawl: the goal flow's inertia can hold the car at
             0.3-0.5 m/s on a free road, just fast enough never to count as stopped.
         creep_release_speed_mps: creeping ends above this speed [m/s].
+        patience_after_s: held by the fail-safe while stopped this long, the planner re-judges
+            plans with nothing admissible at ``patience_threshold`` (module docstring) [s];
+            0 turns patience off.
+        patience_threshold: the occupancy probability from which a cell counts as occupied
+            for a patient plan (at least ``occupancy_threshold``).
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
         solver: ``"ilqr"`` (ours, :func:`services.mpc.ilqr.solve`) or ``"mpc-pytorch"`` (the
             paper's, :func:`services.mpc.reference.solve`; slow, for side-by-side benchmarks).
@@ -207,13 +226,15 @@ class PlannerConfig:
     creep_after_s: float = 2.0
     creep_trigger_speed_mps: float = 0.3
     creep_release_speed_mps: float = 2.0
+    patience_after_s: float = 0.0
+    patience_threshold: float = 0.8
     warm_start: bool = True
     solver: str = "ilqr"
 
     def __post_init__(self) -> None:
         if self.solver not in ("ilqr", "mpc-pytorch"):
             raise ValueError(f"solver must be 'ilqr' or 'mpc-pytorch', got {self.solver!r}")
-        for name in ("occupancy_threshold", "near_occupancy_threshold"):
+        for name in ("occupancy_threshold", "near_occupancy_threshold", "patience_threshold"):
             value = getattr(self, name)
             if not (0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be in (0, 1], got {value}")
@@ -247,6 +268,7 @@ class PlannerConfig:
             "creep_after_s",
             "creep_trigger_speed_mps",
             "creep_release_speed_mps",
+            "patience_after_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -255,6 +277,11 @@ class PlannerConfig:
             raise ValueError(
                 f"creep_trigger_speed_mps ({self.creep_trigger_speed_mps}) must not exceed "
                 f"creep_release_speed_mps ({self.creep_release_speed_mps})"
+            )
+        if self.patience_threshold < self.occupancy_threshold:
+            raise ValueError(
+                f"patience_threshold ({self.patience_threshold}) must not be below "
+                f"occupancy_threshold ({self.occupancy_threshold})"
             )
         if not math.isfinite(self.release_hold_m):
             raise ValueError(f"release_hold_m must be finite, got {self.release_hold_m}")
@@ -302,6 +329,8 @@ class Planner:
         self._path_waypoints: np.ndarray | None = None
         self._stopped_s = 0.0
         self._creeping = False
+        self._held_s = 0.0
+        self._last_fail_safe = False
         self._last_time_s: float | None = None
         self._memory = NearRangeMemory(
             near_m=self.config.memory_near_m,
@@ -325,9 +354,23 @@ class Planner:
         """Compile (or load from cache) the iLQR and spline kernels with one tiny plan; keeps no state."""
         route = Route(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
         goals = GoalSet(frenet=np.zeros((1, 4)), cartesian=[[5.0, 0.0, 2.0, 0.0]], log_prob=[0.0])
-        saved = (self._previous_controls, self._stopped_s, self._creeping, self._last_time_s)
+        saved = (
+            self._previous_controls,
+            self._stopped_s,
+            self._creeping,
+            self._held_s,
+            self._last_fail_safe,
+            self._last_time_s,
+        )
         self.plan(EgoState(0.0, 0.0, 2.0, 0.0), route, goals)
-        self._previous_controls, self._stopped_s, self._creeping, self._last_time_s = saved
+        (
+            self._previous_controls,
+            self._stopped_s,
+            self._creeping,
+            self._held_s,
+            self._last_fail_safe,
+            self._last_time_s,
+        ) = saved
 
     def reset(self) -> None:
         """Forget the warm start, the stop timer and the occupancy memory (e.g. at a new episode)."""
@@ -336,16 +379,22 @@ class Planner:
         self._motion.reset()
         self._stopped_s = 0.0
         self._creeping = False
+        self._held_s = 0.0
+        self._last_fail_safe = False
         self._last_time_s = None
 
     def _update_creep(self, speed_mps: float, time_s: float | None) -> bool:
-        """Advance the stop timer by the time since the last plan; True while creeping."""
+        """Advance the stop and hold timers by the time since the last plan; True while creeping."""
         cfg = self.config
         if time_s is None or self._last_time_s is None or time_s < self._last_time_s:
             elapsed = cfg.ilqr.dt_s
         else:
             elapsed = time_s - self._last_time_s
         self._last_time_s = time_s
+        if speed_mps > cfg.creep_release_speed_mps:
+            self._held_s = 0.0
+        elif speed_mps < cfg.stopped_speed_mps and self._last_fail_safe:
+            self._held_s += elapsed
         if speed_mps < cfg.creep_trigger_speed_mps:
             self._stopped_s += elapsed
         else:
@@ -411,9 +460,16 @@ class Planner:
         half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
         body = self._body_offsets(sol.states, path)  # (K, N + 1): max |d| over the body corners
         body_max = body.max(axis=1)
-        admissible = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
+        in_band = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
+        admissible = in_band.copy()
         clearance = np.full(k, np.inf)
         soft_penalty = np.zeros(k)
+        static_ok = np.ones(k, dtype=bool)
+        if cfg.clearance_fn is not None:
+            static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
+            if static.shape != (k,):
+                raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
+            static_ok = static >= cfg.min_clearance_m
         if occupancy is not None:
             occupancy = self._motion.update(occupancy, time_s)
             occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
@@ -421,11 +477,8 @@ class Planner:
             clearance = self._clearance(extended, occupancy)
             admissible &= clearance >= self._hold_clearance(x0, occupancy)
             soft_penalty = self._soft_clearance_penalty(extended, occupancy)
+        admissible &= static_ok
         if cfg.clearance_fn is not None:
-            static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
-            if static.shape != (k,):
-                raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
-            admissible &= static >= cfg.min_clearance_m
             clearance = np.minimum(clearance, static)
         scores = (
             cfg.w_log_prob * goals.log_prob
@@ -435,7 +488,15 @@ class Planner:
             - soft_penalty
         )
         creeping = self._update_creep(ego.speed_mps, time_s)
+        patient = False
+        if admissible.any():
+            self._held_s = 0.0
+        elif self._patient() and occupancy is not None:
+            lenient = self._clearance(extended, occupancy, threshold=cfg.patience_threshold)
+            admissible = in_band & static_ok & (lenient >= cfg.min_clearance_m)
+            patient = bool(admissible.any())
         fail_safe = not admissible.any()
+        self._last_fail_safe = fail_safe
         stop_decel, stop_steer = 0.0, 0.0
         if fail_safe:
             stop_decel, stop_steer = self._stop(x0, path, occupancy)
@@ -471,7 +532,13 @@ class Planner:
             stop_decel_mps2=stop_decel,
             stop_steer_rad=stop_steer,
             creeping=creeping and not fail_safe,
+            patient=patient,
         )
+
+    def _patient(self) -> bool:
+        """Whether the patience rule applies now (held by the fail-safe for ``patience_after_s``)."""
+        cfg = self.config
+        return cfg.patience_after_s > 0.0 and self._held_s >= cfg.patience_after_s
 
     def _hold_clearance(self, x0: np.ndarray, occupancy: OccupancyGrid) -> float:
         """The occupancy clearance [m] a candidate needs: ``min_clearance_m``, except while the ego
@@ -520,20 +587,27 @@ class Planner:
         return cfg.w_clearance * np.maximum(0.0, cfg.comfort_clearance_m - soft)
 
     def _clearance(
-        self, states: np.ndarray, occupancy: OccupancyGrid, *, speed_margin_s: float | None = None
+        self,
+        states: np.ndarray,
+        occupancy: OccupancyGrid,
+        *,
+        speed_margin_s: float | None = None,
+        threshold: float | None = None,
     ) -> np.ndarray:
         """``(K,)`` clearance [m] of ``states (K, n, 4)`` against ``occupancy``: the footprint's,
         and, with ``front_margin_m > 0``, that of a disc of radius ``body_half_width_m`` whose
         front reaches ``front_margin_m`` past the bumper (``body_front_m``): the occupancy network
         places a car closer than ~8 m about a metre too far away. ``speed_margin_s``: the
-        per-state speed charge [s] (default ``clearance_speed_margin_s``)."""
+        per-state speed charge [s] (default ``clearance_speed_margin_s``); ``threshold`` the
+        occupancy probability from which a cell counts (default ``occupancy_threshold``)."""
         cfg = self.config
+        threshold = cfg.occupancy_threshold if threshold is None else threshold
         margin = cfg.clearance_speed_margin_s if speed_margin_s is None else speed_margin_s
         horizon = cfg.clearance_horizon_s if cfg.clearance_horizon_s > 0.0 else None
         clear = occupancy.clearance(
             states,
             cfg.ilqr.dt_s,
-            threshold=cfg.occupancy_threshold,
+            threshold=threshold,
             footprint=cfg.footprint,
             speed_margin_s=margin,
             horizon_s=horizon,
@@ -544,7 +618,7 @@ class Planner:
             ahead = occupancy.clearance(
                 states,
                 cfg.ilqr.dt_s,
-                threshold=cfg.occupancy_threshold,
+                threshold=threshold,
                 footprint=front,
                 speed_margin_s=margin,
                 horizon_s=horizon,
