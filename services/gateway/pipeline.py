@@ -46,6 +46,7 @@ from services.gateway.schemas import (
     PlanOut,
     PredictGoalsOptions,
     PredictGoalsResponse,
+    bus_vehicle_id,
 )
 from services.gateway.settings import REQUIRED_SERVICES, GatewaySettings
 from services.runtime import codec
@@ -198,7 +199,7 @@ class Pipeline:
         ego = EgoState(options.ego.x_m, options.ego.y_m, options.speed_mps, options.ego.yaw_rad)
         history = [EgoState(x, y, v, yaw) for x, y, v, yaw in options.history]
         target = options.speed_mps if options.target_speed_mps is None else options.target_speed_mps
-        header = codec.make_header(options.vehicle_id, episode_id=episode_id)
+        header = codec.make_header(bus_vehicle_id(options.vehicle_id), episode_id=episode_id)
         last = options.last_control.to_model() if options.last_control is not None else None
         return codec.encode_observation(
             header, rgb, camera, route, ego, history, target_speed_mps=target, last_control=last

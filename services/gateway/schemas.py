@@ -27,7 +27,9 @@ from services.runtime import codec
 
 __all__ = [
     "DEFAULT_CAMERA",
+    "HTTP_VEHICLE_PREFIX",
     "ID_PATTERN",
+    "bus_vehicle_id",
     "CameraIn",
     "EgoPose",
     "ImageMeta",
@@ -49,6 +51,16 @@ __all__ = [
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
 """Vehicle and episode ids: one zenoh key-expression chunk."""
+
+
+HTTP_VEHICLE_PREFIX = codec.HTTP_VEHICLE_PREFIX
+"""See :data:`services.runtime.codec.HTTP_VEHICLE_PREFIX`."""
+
+
+def bus_vehicle_id(vehicle_id: str) -> str:
+    """The bus vehicle id of an HTTP request's ``vehicle_id`` (:data:`HTTP_VEHICLE_PREFIX` + it)."""
+    return HTTP_VEHICLE_PREFIX + vehicle_id
+
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -159,8 +171,9 @@ class PredictGoalsOptions(BaseModel):
         plan: also plan a trajectory to the goals with the MPC and return it.
         road_half_width_m: half the drivable width around the route [m] (the planner's
             admissibility bound).
-        vehicle_id, episode_id: ids on the bus. Requests with the same vehicle and episode
-            share the planner's warm start; the default episode is new for every request.
+        vehicle_id, episode_id: ids of the request; on the bus the vehicle is
+            ``http.<vehicle_id>`` (:func:`bus_vehicle_id`). Requests with the same vehicle and
+            episode share the planner's warm start; the default episode is new for every request.
     """
 
     model_config = ConfigDict(
@@ -198,7 +211,12 @@ class PredictGoalsOptions(BaseModel):
     num_goals: int | None = Field(None, ge=1, description="default: the gateway's default_num_goals")
     plan: bool = False
     road_half_width_m: float = Field(3.5, gt=0.0, le=100.0)
-    vehicle_id: str = Field("http", pattern=ID_PATTERN, max_length=codec.MAX_VEHICLE_ID_CHARS)
+    vehicle_id: str = Field(
+        "http",
+        pattern=ID_PATTERN,
+        max_length=codec.MAX_VEHICLE_ID_CHARS - len(HTTP_VEHICLE_PREFIX),
+        description=f"the bus sees '{HTTP_VEHICLE_PREFIX}<vehicle_id>' (HTTP never shares a bus vehicle's state)",
+    )
     episode_id: str | None = Field(None, pattern=ID_PATTERN, max_length=codec.MAX_EPISODE_ID_CHARS)
 
     @field_validator("waypoints")

@@ -145,11 +145,17 @@ class MpcResult:
 class VehiclePlanners:
     """One planner per vehicle (warm starts are per vehicle), reset on a new episode.
 
+    Two pools, each forgetting its least recently used planner beyond its size: the HTTP
+    gateway's vehicles (ids starting with :data:`services.runtime.codec.HTTP_VEHICLE_PREFIX`)
+    and every other vehicle, so that requests under many HTTP vehicle ids can never push a
+    live vehicle's planner (its warm start, stop and creep timers) out of the cache.
+
     Args:
         config: planner settings (default ``PlannerConfig()``).
         factory: makes a planner, ``factory() -> Planner``; default
             ``Planner(config, actuation=<the one shared actuation map>)``.
-        max_vehicles: planners kept; the least recently used is forgotten beyond it.
+        max_vehicles: planners kept for the vehicles on the bus.
+        max_http_vehicles: planners kept for the HTTP gateway's vehicles.
         actuation: the actuation map every planner shares (default ``ActuationMap.shipped()``,
             loaded on first use).
     """
@@ -160,13 +166,19 @@ class VehiclePlanners:
         *,
         factory: Callable[[], Planner] | None = None,
         max_vehicles: int = 64,
+        max_http_vehicles: int = 16,
         actuation: ActuationMap | None = None,
     ) -> None:
+        if max_vehicles < 1 or max_http_vehicles < 1:
+            raise ValueError(f"pool sizes must be positive, got {max_vehicles} and {max_http_vehicles}")
         self._factory = factory
         self._config = config
         self._actuation = actuation
-        self._max = max_vehicles
-        self._planners: collections.OrderedDict[str, tuple[str, Planner]] = collections.OrderedDict()
+        self._limits = {False: max_vehicles, True: max_http_vehicles}
+        self._pools: dict[bool, collections.OrderedDict[str, tuple[str, Planner]]] = {
+            False: collections.OrderedDict(),
+            True: collections.OrderedDict(),
+        }
         self._lock = threading.Lock()
 
     def _make(self) -> Planner:
@@ -181,29 +193,47 @@ class VehiclePlanners:
 
     def get(self, vehicle: str, episode: str) -> Planner:
         """The planner of ``vehicle``, reset first if ``episode`` differs from its last one."""
+        http = vehicle.startswith(codec.HTTP_VEHICLE_PREFIX)
+        pool = self._pools[http]
         with self._lock:
-            entry = self._planners.get(vehicle)
+            entry = pool.get(vehicle)
             if entry is None:
                 planner = self._make()
-                log.info("new planner for vehicle %r (episode %r)", vehicle, episode)
+                log.log(
+                    logging.DEBUG if http else logging.INFO,
+                    "new planner for vehicle %r (episode %r)",
+                    vehicle,
+                    episode,
+                )
             else:
                 last_episode, planner = entry
                 if last_episode != episode:
                     planner.reset()
-                    log.info("vehicle %r: new episode %r, planner reset", vehicle, episode)
-            self._planners[vehicle] = (episode, planner)
-            self._planners.move_to_end(vehicle)
-            while len(self._planners) > self._max:
-                self._planners.popitem(last=False)
+                    log.log(
+                        logging.DEBUG if http else logging.INFO,
+                        "vehicle %r: new episode %r, planner reset",
+                        vehicle,
+                        episode,
+                    )
+            pool[vehicle] = (episode, planner)
+            pool.move_to_end(vehicle)
+            while len(pool) > self._limits[http]:
+                pool.popitem(last=False)
             return planner
 
     def forget(self, vehicle: str) -> None:
         """Drop the planner of ``vehicle``."""
         with self._lock:
-            self._planners.pop(vehicle, None)
+            for pool in self._pools.values():
+                pool.pop(vehicle, None)
+
+    def vehicles(self) -> list[str]:
+        """The vehicles with a planner, bus vehicles first, least recently used first."""
+        with self._lock:
+            return [*self._pools[False], *self._pools[True]]
 
     def __len__(self) -> int:
-        return len(self._planners)
+        return sum(len(pool) for pool in self._pools.values())
 
     def compute(self, msg: codec.GoalSetMessage) -> MpcResult:
         """Plan for one decoded goal set and pick the first action."""

@@ -118,6 +118,14 @@ MAX_IMAGE_SIDE_PX = 8192
 """Largest image width or height [px]."""
 MAX_VEHICLE_ID_CHARS = 64
 """Longest ``Header.vehicle_id`` (the HTTP schema's limit too)."""
+HTTP_VEHICLE_PREFIX = "http."
+"""Bus vehicle ids of HTTP requests: ``http.<vehicle_id>``. The services keep per-vehicle state
+(the mpc's warm start, stop timer and creep state; reset on a new episode), so an HTTP request
+must never share it with a vehicle on the bus: with its own namespace, ``vehicle_id: "ego"``
+over HTTP is ``http.ego`` on the bus and cannot reset the live ``ego``'s planner, and the mpc
+keeps HTTP planners in a pool of their own (`services.mpc.service.VehiclePlanners`), so
+that many HTTP vehicle ids cannot push live vehicles out of its planner cache."""
+
 MAX_EPISODE_ID_CHARS = 128
 """Longest ``Header.episode_id``."""
 MAX_TIMINGS = 64
