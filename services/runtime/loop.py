@@ -6,15 +6,22 @@ topic) and, for request/reply, how to build the reply. The shell does the rest:
 
 * **latest-only intake**: the zenoh callback (:meth:`ServiceLoop.offer`) keeps only the newest
   unprocessed sample per vehicle; a sample replaced before the worker took it is counted as
-  dropped. Vehicles are served in the order they first became pending (no starvation).
+  dropped. Vehicles are served in the order they first became pending (no starvation). At most
+  ``max_pending_vehicles`` vehicles wait at once: a sample of yet another vehicle is dropped
+  (counted, logged a bounded number of times), so a publisher inventing vehicle ids cannot
+  grow the map without bound.
 * **batches**: a service with ``compute_batch`` takes up to ``max_batch`` pending vehicles at
   once and computes them in one call (one forward pass for several vehicles); each still gets
   its own outputs, errors and timings (``<name>/compute`` is the batch's duration). If the batch
   call raises, each input is computed alone, so one bad input costs only its own vehicle.
 * **one worker thread** decodes, computes, encodes and publishes. Queries on ``RPC(name)`` go
-  through the same worker (before stream samples; bounded queue, ``CODE_OVERLOADED`` when
-  full), so ``compute`` never runs concurrently and may keep per-vehicle state. Queries are
-  answered by reply only (nothing is published).
+  through the same worker (bounded queue, ``CODE_OVERLOADED`` when full), so ``compute`` never
+  runs concurrently and may keep per-vehicle state. Queries are answered by reply only (nothing
+  is published). **Fairness:** when both wait, stream samples (the vehicles driving, which have
+  deadlines) go first, but a waiting query is taken after at most ``streams_per_query``
+  stream samples, so neither side can starve the other. A query that has waited longer than
+  ``max_query_wait_s`` is answered ``CODE_OVERLOADED`` without being computed: its client
+  (the gateway waits 2 s by default) has given up already.
 * **headers**: every output gets the input's header (vehicle, episode, sequence, sim time,
   earlier timings) plus this service's :class:`StageTiming` entries ``<name>/transport``
   (input send -> arrival), ``<name>/queue``, ``<name>/decode``, ``<name>/compute``,
@@ -151,6 +158,11 @@ class ServiceLoop(Generic[InT, OutT]):
         publish: sends one serialized message (see :data:`Publish`).
         metrics: counters/histograms (``services.runtime.metrics.ServiceMetrics``); optional.
         max_queries: bound of the query queue; a query beyond it is refused with ``CODE_OVERLOADED``.
+        max_pending_vehicles: most vehicles with a waiting stream sample; a sample of another
+            vehicle beyond it is dropped.
+        streams_per_query: while queries wait, at most this many stream samples go before one.
+        max_query_wait_s: a query that waited longer [s] is refused with ``CODE_OVERLOADED``
+            instead of computed.
         clock: wall clock [s since the Unix epoch] (injectable for tests).
     """
 
@@ -161,13 +173,27 @@ class ServiceLoop(Generic[InT, OutT]):
         metrics: Any | None = None,
         *,
         max_queries: int = 32,
+        max_pending_vehicles: int = 256,
+        streams_per_query: int = 4,
+        max_query_wait_s: float = 2.0,
         clock: Callable[[], float] = time.time,
     ) -> None:
+        if max_queries < 1 or max_pending_vehicles < 1 or streams_per_query < 1 or not max_query_wait_s > 0.0:
+            raise ValueError(
+                "max_queries, max_pending_vehicles and streams_per_query must be >= 1 and "
+                f"max_query_wait_s > 0, got {max_queries}, {max_pending_vehicles}, {streams_per_query}, "
+                f"{max_query_wait_s}"
+            )
         self.spec = spec
         self._publish = publish
         self.metrics = metrics
         self._clock = clock
         self._max_queries = max_queries
+        self._max_pending_vehicles = max_pending_vehicles
+        self._streams_per_query = streams_per_query
+        self._max_query_wait_s = max_query_wait_s
+        self._streams_since_query = 0
+        self._overflow_logged = 0
         self._error_topic = ERROR(spec.name)
         self._lock = threading.Condition()
         self._pending: collections.OrderedDict[str, _StreamItem] = collections.OrderedDict()
@@ -192,6 +218,17 @@ class ServiceLoop(Generic[InT, OutT]):
             if item is not None:
                 item.key_expr, item.payload, item.arrival_unix_s = key_expr, payload, now
                 self._count("dropped", "stream")
+            elif len(self._pending) >= self._max_pending_vehicles:
+                self._count("dropped", "stream")
+                if self._overflow_logged < 10:
+                    self._overflow_logged += 1
+                    log.warning(
+                        "%s: %d vehicles already waiting; dropped a sample of another (%s)",
+                        self.spec.name,
+                        len(self._pending),
+                        key_expr[:200],
+                    )
+                return
             else:
                 self._pending[vehicle] = _StreamItem(key_expr, payload, now)
             self._lock.notify()
@@ -240,9 +277,13 @@ class ServiceLoop(Generic[InT, OutT]):
                     lambda: self._queries or self._pending or self._stop.is_set(), timeout=timeout_s
                 )
             batch: list[_StreamItem] = []
-            if self._queries:
+            query_turn = not self._pending or self._streams_since_query >= self._streams_per_query
+            if self._queries and query_turn:
                 item: _StreamItem | _QueryItem = self._queries.popleft()
+                self._streams_since_query = 0
             elif self._pending:
+                if self._queries:
+                    self._streams_since_query += 1
                 _vehicle, item = self._pending.popitem(last=False)
                 if self.spec.compute_batch is not None:
                     batch.append(item)
@@ -436,6 +477,18 @@ class ServiceLoop(Generic[InT, OutT]):
         self._count("processed", "stream")
 
     def _handle_query(self, item: _QueryItem) -> None:
+        waited_s = self._clock() - item.arrival_unix_s
+        if waited_s > self._max_query_wait_s:
+            self._count("dropped", "rpc")
+            err = _errors.make_error(
+                self.spec.name,
+                _errors.OverloadedError.code,
+                f"{self.spec.name}: query waited {waited_s:.2f} s, over {self._max_query_wait_s:g} s; not computed",
+                key_expr=item.key_expr,
+            )
+            self._count_error(err.code)
+            self._answer_query(item, None, err.SerializeToString())
+            return
         try:
             inp, out, messages = self._process(item.payload, item.arrival_unix_s)
             messages |= self._late(inp, out, messages)
@@ -613,7 +666,13 @@ class Service(Generic[InT, OutT]):
                 self.spec.warmup()
                 log.info("%s: warm-up done in %.2f s", self.spec.name, time.perf_counter() - t0)
             self._publisher = ZenohPublisher(self.session)
-            self.loop = ServiceLoop(self.spec, self._publisher, self.metrics)
+            self.loop = ServiceLoop(
+                self.spec,
+                self._publisher,
+                self.metrics,
+                max_pending_vehicles=self.settings.max_pending_vehicles,
+                max_query_wait_s=self.settings.max_query_wait_s,
+            )
             self.loop.start()
             loop = self.loop
             group = getattr(self.settings, "replica_group", "")

@@ -76,6 +76,10 @@ class ServiceSettings(BaseSettings):
         metrics_port: TCP port of the Prometheus exporter; 0 disables it.
         metrics_host: address the exporter binds to (localhost unless told otherwise).
         log_level: Python logging level name.
+        max_query_wait_s: a query (``RPC(name)``) that waited longer than this [s] for the worker
+            is refused with ``CODE_OVERLOADED`` instead of computed (its client has given up; the
+            gateway's query timeouts are 2 s by default: keep this at least as long as them).
+        max_pending_vehicles: most vehicles with a waiting stream sample at once.
     """
 
     model_config = SettingsConfigDict(env_prefix="DGP_SERVICE_", extra="ignore", validate_default=True)
@@ -89,6 +93,8 @@ class ServiceSettings(BaseSettings):
     metrics_port: int = Field(default=0, ge=0, le=65535)
     metrics_host: str = "127.0.0.1"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
+    max_query_wait_s: float = Field(default=2.0, gt=0.0, le=600.0)
+    max_pending_vehicles: int = Field(default=256, ge=1, le=100_000)
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")
     @classmethod
