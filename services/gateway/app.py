@@ -209,6 +209,7 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
     """
     metrics = GatewayMetrics()
     state: dict[str, Any] = {}
+    inflight = 0  # predict-goals requests being computed
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -358,6 +359,21 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
         dependencies=[Depends(require_api_key)],
     )
     async def predict_goals(request: Request) -> Response:
+        nonlocal inflight
+        if inflight >= settings.max_inflight_predictions:
+            raise GatewayError(
+                503,
+                "overloaded",
+                f"{settings.max_inflight_predictions} predictions are being computed; retry later",
+                {"Retry-After": "1"},
+            )
+        inflight += 1  # one event loop: no lock needed
+        try:
+            return await _predict(request)
+        finally:
+            inflight -= 1
+
+    async def _predict(request: Request) -> Response:
         content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if content_type == "application/json":
             body = await request.body()

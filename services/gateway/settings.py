@@ -51,6 +51,10 @@ class GatewaySettings(ServiceSettings):
             that service may take [s] before the request fails with 504.
         ready_timeout_s: how long the readiness check waits for liveliness answers [s].
         max_concurrency: connections/requests uvicorn serves at once (503 beyond).
+        max_inflight_predictions: predict-goals requests computed at once; another one gets 503
+            ``overloaded`` with ``Retry-After: 1`` at once, before its body is parsed (every
+            prediction queries the services that drive the vehicles, so HTTP load is bounded
+            here rather than in the services' queues).
         docs: serve the OpenAPI UI at ``/docs`` (``/openapi.json`` is always served).
     """
 
@@ -71,6 +75,7 @@ class GatewaySettings(ServiceSettings):
     mpc_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
     ready_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
     max_concurrency: int = Field(default=128, ge=1)
+    max_inflight_predictions: int = Field(default=8, ge=1, le=1024)
     docs: bool = True
 
     @field_validator("api_key", mode="before")

@@ -27,7 +27,9 @@ def _png() -> bytes:
 
 
 def test_an_http_request_for_vehicle_ego_is_http_ego_on_the_bus() -> None:
-    options = PredictGoalsOptions(waypoints=[[2.0 * k, 0.0] for k in range(10)], speed_mps=3.0, vehicle_id="ego")
+    options = PredictGoalsOptions(
+        waypoints=[[2.0 * k, 0.0] for k in range(10)], speed_mps=3.0, vehicle_id="ego"
+    )
     obs = Pipeline(bus=None, settings=GatewaySettings()).observation(options, ImageSource(_png()), "ep-1")
     assert obs.header.vehicle_id == "http.ego" == HTTP_VEHICLE_PREFIX + "ego"
     assert codec.decode_observation(obs.SerializeToString()).header.vehicle_id == "http.ego"
