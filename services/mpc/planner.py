@@ -99,6 +99,7 @@ from services.core.occupancy_motion import OccupancyMotion
 from services.core.spline import CubicSplinePath
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.mpc import ilqr
+from services.mpc.accel_observer import AccelObserver
 from services.mpc.ilqr import ILQRConfig
 
 __all__ = ["ClearanceFn", "Planner", "PlannerConfig", "goal_set_from_frenet"]
@@ -184,6 +185,11 @@ class PlannerConfig:
             0 turns patience off.
         patience_threshold: the occupancy probability from which a cell counts as occupied
             for a patient plan (at least ``occupancy_threshold``).
+        accel_gain_per_s, accel_correction_max_mps2, accel_lag_s: the integral correction of the
+            longitudinal command (:class:`services.mpc.accel_observer.AccelObserver`: its
+            ``gain_per_s``, ``max_mps2``, ``lag_s``): the pedal command is the actuation map's
+            for the wanted acceleration plus what the car's measured speed says the map misses
+            (a slope); ``accel_gain_per_s = 0`` turns it off.
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
         solver: ``"ilqr"`` (ours, :func:`services.mpc.ilqr.solve`) or ``"mpc-pytorch"`` (the
             paper's, :func:`services.mpc.reference.solve`; slow, for side-by-side benchmarks).
@@ -228,6 +234,9 @@ class PlannerConfig:
     creep_release_speed_mps: float = 2.0
     patience_after_s: float = 0.0
     patience_threshold: float = 0.8
+    accel_gain_per_s: float = 0.0
+    accel_correction_max_mps2: float = 2.0
+    accel_lag_s: float = 0.2
     warm_start: bool = True
     solver: str = "ilqr"
 
@@ -269,6 +278,9 @@ class PlannerConfig:
             "creep_trigger_speed_mps",
             "creep_release_speed_mps",
             "patience_after_s",
+            "accel_gain_per_s",
+            "accel_correction_max_mps2",
+            "accel_lag_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -342,6 +354,11 @@ class Planner:
         self._motion = OccupancyMotion(
             threshold=self.config.occupancy_threshold, min_speed_mps=self.config.motion_min_speed_mps
         )
+        self._accel = AccelObserver(
+            gain_per_s=self.config.accel_gain_per_s,
+            max_mps2=self.config.accel_correction_max_mps2,
+            lag_s=self.config.accel_lag_s,
+        )
 
     @property
     def actuation(self) -> ActuationMap:
@@ -354,6 +371,7 @@ class Planner:
         """Compile (or load from cache) the iLQR and spline kernels with one tiny plan; keeps no state."""
         route = Route(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
         goals = GoalSet(frenet=np.zeros((1, 4)), cartesian=[[5.0, 0.0, 2.0, 0.0]], log_prob=[0.0])
+        accel = (self._accel.offset_mps2, self._accel._last, self._accel._expected_mps2)
         saved = (
             self._previous_controls,
             self._stopped_s,
@@ -371,6 +389,7 @@ class Planner:
             self._last_fail_safe,
             self._last_time_s,
         ) = saved
+        self._accel.offset_mps2, self._accel._last, self._accel._expected_mps2 = accel
 
     def reset(self) -> None:
         """Forget the warm start, the stop timer and the occupancy memory (e.g. at a new episode)."""
@@ -382,6 +401,7 @@ class Planner:
         self._held_s = 0.0
         self._last_fail_safe = False
         self._last_time_s = None
+        self._accel.reset()
 
     def _update_creep(self, speed_mps: float, time_s: float | None) -> bool:
         """Advance the stop and hold timers by the time since the last plan; True while creeping."""
@@ -488,6 +508,7 @@ class Planner:
             - soft_penalty
         )
         creeping = self._update_creep(ego.speed_mps, time_s)
+        self._accel.update(time_s, ego.speed_mps)
         patient = False
         if admissible.any():
             self._held_s = 0.0
@@ -718,16 +739,22 @@ class Planner:
         for a fail-safe plan the stop: ``-stop_decel_mps2`` (0 once stopped), steered along the
         route (``plan.stop_steer_rad``).
 
-        ``speed_mps`` is the ego's current speed (the actuation map depends on it).
+        ``speed_mps`` is the ego's current speed (the actuation map depends on it). With the
+        longitudinal correction on (``accel_gain_per_s > 0``) the pedal command is the map's for
+        ``accel_mps2`` plus the correction; ``accel_mps2`` is what the plan asked for.
         """
+        offset = self._accel.offset_mps2
         if plan.fail_safe:
             decel = plan.stop_decel_mps2 or self.config.fail_safe_decel_mps2
             moving = speed_mps > 0.05
             accel = -decel if moving else 0.0
             steer = plan.stop_steer_rad if moving else 0.0
-            control = self.actuation.to_normalised(accel, steer, speed_mps)
             if not moving:  # hold the car: full brake, no creeping off
-                control = NormalisedControl(throttle=0.0, brake=1.0, steer=0.0)
+                self._accel.record(None, speed_mps, 0.0)
+                return NormalisedControl(throttle=0.0, brake=1.0, steer=0.0), accel, steer
+            control = self.actuation.to_normalised(accel + offset, steer, speed_mps)
+            self._accel.record(self._last_time_s, speed_mps, accel)
             return control, accel, steer
         accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
-        return self.actuation.to_normalised(accel, steer, speed_mps), accel, steer
+        self._accel.record(self._last_time_s, speed_mps, accel)
+        return self.actuation.to_normalised(accel + offset, steer, speed_mps), accel, steer
