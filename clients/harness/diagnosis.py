@@ -388,7 +388,9 @@ def classify(
     """``(cause, failure_step)`` of an episode (both None for a success).
 
     Args:
-        termination: ``"success"``, ``"collision"``, ``"timeout"`` or ``"error"``.
+        termination: ``"success"``, ``"collision"``, ``"timeout"``, ``"error"`` or
+            ``"infrastructure"`` (cause ``"infrastructure"``, which is not one of :data:`CAUSES`:
+            such episodes are not counted, :mod:`clients.harness.episode`).
         steps: simulator steps run (the last step's index).
         collision_kind: the other party of the collision (``"vehicle"`` / ``"pedestrian"``).
         stuck: the episode's stuck intervals (:func:`stuck_intervals`).
@@ -400,6 +402,8 @@ def classify(
         return None, None
     if termination == "error":
         return "error", steps if error_step is None else error_step
+    if termination == "infrastructure":  # not the agent's failure; not in CAUSES, never counted
+        return "infrastructure", steps
     if termination == "collision":
         failure = steps
         if _dominated(fail_safe, failure - COLLISION_WINDOW_STEPS, failure, 0, share):

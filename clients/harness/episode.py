@@ -5,6 +5,14 @@ answer with the fail-safe brake (``AgentStep.fail_safe``) when it passes; the ru
 those steps. An exception raised by an agent ends the episode with ``termination="error"``
 (recorded, not hidden) and the evaluation goes on with the next episode.
 
+Infrastructure failures. When the agent missed its deadline on ``infrastructure_streak_steps``
+consecutive steps (:data:`INFRASTRUCTURE_STREAK_STEPS`, 2 s: no control at all, a service is
+down, hung or unreachable), the episode ends there with ``termination="infrastructure"``. Such
+a record says nothing about the agent's driving: :class:`clients.harness.metrics.EpisodeStore`
+does not count it as done, so a resumed evaluation drives the episode again, and summaries leave
+it out. Shorter runs of misses (an overloaded CPU) stay part of the episode and its diagnosis
+(cause ``fail_safe`` when they dominate the failure).
+
 Every episode is diagnosed as it runs (:class:`clients.harness.diagnosis.EpisodeDiagnosis`,
 fed each step from the simulator's privileged state, which never reaches the agent): the
 record carries the failure step, a primary cause, the collision geometry, lane-invasion
@@ -28,6 +36,9 @@ import numpy as np
 from clients.harness.agents import Agent, AgentStep, EpisodeContext
 from clients.harness.diagnosis import EpisodeDiagnosis
 from clients.harness.metrics import EpisodeRecord, episode_key
+
+INFRASTRUCTURE_STREAK_STEPS = 40
+"""Consecutive deadline misses (2 s at 20 Hz) that end an episode as an infrastructure failure."""
 
 __all__ = ["run_episode", "StepHook", "Hooks"]
 
@@ -65,6 +76,7 @@ def run_episode(
     max_steps: int | None = None,
     hook: StepHook | None = None,
     vehicle_id: str = "ego",
+    infrastructure_streak_steps: int = INFRASTRUCTURE_STREAK_STEPS,
 ) -> EpisodeRecord:
     """Drive ``agent`` through episode ``(suite, route_index, seed)`` and return its record.
 
@@ -73,6 +85,8 @@ def run_episode(
             hook does: one without ``needs_camera = False``).
         max_steps: step limit (default: the suite's, 1500).
         hook: per-step callback for recording.
+        infrastructure_streak_steps: consecutive deadline misses that end the episode as an
+            infrastructure failure (module docstring).
     """
     from clients.sim.env import SimEnv
 
@@ -91,6 +105,7 @@ def run_episode(
     diagnosis = EpisodeDiagnosis()
     latencies: list[float] = []
     misses = 0
+    streak = 0
     steps = 0
     termination = "timeout"
     info = None
@@ -100,6 +115,7 @@ def run_episode(
             answer = agent.act(obs)
             latencies.append(answer.latency_ms)
             misses += int(answer.fail_safe)
+            streak = streak + 1 if answer.fail_safe else 0
             if hook is not None:
                 hook(env, obs, answer)
             next_obs, info = env.step(answer.control)
@@ -108,6 +124,17 @@ def run_episode(
             steps += 1
             if info.done:
                 termination = info.reason
+                break
+            if streak >= infrastructure_streak_steps:
+                log.warning(
+                    "episode %s/%d/%d: no control for %d steps in a row; ended as an infrastructure "
+                    "failure (not counted; a resumed evaluation drives it again)",
+                    suite,
+                    route_index,
+                    seed,
+                    streak,
+                )
+                termination = "infrastructure"
                 break
     except Exception:
         log.exception("episode %s/%d/%d ended by an agent error", suite, route_index, seed)

@@ -297,6 +297,18 @@ def main(argv: list[str] | None = None) -> int:
         bar.close()
     wanted = {(s, r, sd) for s, r, sd in plan}
     records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]
+    broken = [
+        r.key
+        for r in store.load_all(agent=args.agent, infrastructure=True)
+        if r.termination == "infrastructure" and (r.suite, r.route_index, r.seed) in wanted
+    ]
+    if broken:
+        print(
+            f"dgp eval: {len(broken)} episode(s) ended by an infrastructure failure (no control for "
+            f"2 s: a service down or hung) and are not counted; run the same command again to drive "
+            f"them: {', '.join(broken[:10])}{' ...' if len(broken) > 10 else ''}",
+            file=sys.stderr,
+        )
     if not records:
         print("dgp eval: no episodes finished", file=sys.stderr)
         return 1

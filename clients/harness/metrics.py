@@ -44,7 +44,9 @@ class EpisodeRecord:
         suite, route_index, seed: which episode.
         agent: agent name.
         success: reached the destination (within 7.5 m) without ending on a collision.
-        termination: ``"success"``, ``"collision"``, ``"timeout"`` or ``"error"``.
+        termination: ``"success"``, ``"collision"``, ``"timeout"``, ``"error"`` or
+            ``"infrastructure"`` (no control for 2 s: not counted, driven again on resume;
+            :mod:`clients.harness.episode`).
         collisions: number of distinct collision events.
         lane_invasions: number of distinct lane-invasion events.
         distance_m: distance driven by the ego [m].
@@ -208,7 +210,9 @@ class EpisodeStore:
 
     A file that cannot be read as a record (truncated by hand, edited, a disk error) does not
     break the summary: it is renamed to ``<name>.json.corrupt`` (kept for inspection), logged,
-    and its episode counts as not done, so a resumed evaluation drives it again."""
+    and its episode counts as not done, so a resumed evaluation drives it again. So does an
+    episode that ended as an infrastructure failure (``termination == "infrastructure"``): its
+    record is kept until the rerun replaces it, but :meth:`has` and :meth:`load_all` skip it."""
 
     def __init__(self, root: Path | str) -> None:
         self.root = Path(root)
@@ -221,19 +225,23 @@ class EpisodeStore:
     def has(self, suite: str, route_index: int, seed: int) -> bool:
         """Whether a readable record of the episode is stored."""
         path = self.path(suite, route_index, seed)
-        return path.exists() and self._read(path) is not None
+        rec = self._read(path) if path.exists() else None
+        return rec is not None and rec.termination != "infrastructure"
 
     def write(self, record: EpisodeRecord) -> Path:
         target = self.path(record.suite, record.route_index, record.seed)
         atomic_write_json(target, record.to_json())
         return target
 
-    def load_all(self, agent: str | None = None) -> list[EpisodeRecord]:
-        """All stored records (optionally only those of ``agent``), sorted by key."""
+    def load_all(self, agent: str | None = None, *, infrastructure: bool = False) -> list[EpisodeRecord]:
+        """All stored records (optionally only those of ``agent``), sorted by key; those that
+        ended as infrastructure failures only with ``infrastructure=True``."""
         records = []
         for p in sorted(self.episodes_dir.glob("*.json")):
             rec = self._read(p)
-            if rec is not None and (agent is None or rec.agent == agent):
+            if rec is None or (agent is not None and rec.agent != agent):
+                continue
+            if infrastructure or rec.termination != "infrastructure":
                 records.append(rec)
         return records
 

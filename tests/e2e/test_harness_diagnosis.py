@@ -51,7 +51,9 @@ def test_timeouts_are_diagnosed_with_a_clip_and_a_report(tmp_path):
     (interval,) = stuck.stuck_intervals
     assert interval["start_step"] == 1 and interval["steps"] == 130 and interval["blocked"] is False
 
-    missed = run_episode("hills", 0, 0, BrakeAgent(missed=True), max_steps=130, render=False)
+    missed = run_episode(
+        "hills", 0, 0, BrakeAgent(missed=True), max_steps=130, render=False, infrastructure_streak_steps=1000
+    )
     assert missed.cause == "fail_safe" and missed.deadline_misses == 130
     assert missed.fail_safe_streaks == [{"start_step": 0, "steps": 130}]
 
@@ -67,3 +69,19 @@ def test_two_runs_of_one_episode_get_different_episode_ids():
     run_episode("hills", 0, 0, agent, max_steps=2, render=False)
     a, b = agent.episode_ids
     assert a != b and a.startswith(first.key + "-") and b.startswith(first.key + "-")
+
+
+def test_no_control_for_two_seconds_ends_the_episode_as_an_infrastructure_failure_rerun_on_resume(tmp_path):
+    from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS
+    from clients.harness.metrics import EpisodeStore
+
+    down = run_episode("hills", 0, 0, BrakeAgent(missed=True), max_steps=1500, render=False)
+    assert down.termination == "infrastructure" and not down.success
+    assert down.steps == INFRASTRUCTURE_STREAK_STEPS == 40 and down.cause == "infrastructure"
+    store = EpisodeStore(tmp_path)
+    store.write(down)
+    assert not store.has("hills", 0, 0)  # a resumed evaluation drives it again
+    assert store.load_all() == [] and [r.key for r in store.load_all(infrastructure=True)] == [down.key]
+    fine = run_episode("hills", 0, 0, BrakeAgent(), max_steps=3, render=False)
+    store.write(fine)  # the rerun replaces it
+    assert store.has("hills", 0, 0) and store.load_all()[0].termination == "timeout"
