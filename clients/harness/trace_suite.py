@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["collision_mode", "episode_path", "main", "plan_episodes", "summarise"]
+__all__ = ["collision_mode", "episode_path", "main", "parse_episode", "plan_episodes", "summarise"]
 
 SUITE_GROUPS = {"carnovel-lite": ("abnormal_turns", "busy_town", "hills", "roundabouts")}
 """Names that stand for several suites."""
@@ -49,6 +49,25 @@ def plan_episodes(suites: Sequence[str], seeds: Sequence[int]) -> list[tuple[str
     from clients.sim.suites import num_routes
 
     return [(s, r, seed) for seed in seeds for s in suites for r in range(num_routes(s))]
+
+
+def parse_episode(text: str) -> tuple[str, int, int]:
+    """``"busy_town:7:61"`` -> ``("busy_town", 7, 61)``; ``ValueError`` naming what is wrong."""
+    from clients.sim.suites import SUITES, num_routes
+
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise ValueError(f"--episodes {text!r}: expected SUITE:ROUTE:SEED")
+    suite, route, seed = parts
+    if suite not in SUITES:
+        raise ValueError(f"--episodes {text!r}: unknown suite {suite!r} (one of {sorted(SUITES)})")
+    try:
+        r, sd = int(route), int(seed)
+    except ValueError:
+        raise ValueError(f"--episodes {text!r}: ROUTE and SEED must be integers") from None
+    if not 0 <= r < num_routes(suite):
+        raise ValueError(f"--episodes {text!r}: route must be in [0, {num_routes(suite)})")
+    return suite, r, sd
 
 
 def episode_path(out: Path, suite: str, route: int, seed: int) -> Path:
@@ -188,6 +207,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--planner", nargs="*", default=[], metavar="NAME=VALUE", help="override numeric PlannerConfig fields"
     )
     parser.add_argument(
+        "--episodes",
+        nargs="+",
+        default=None,
+        metavar="SUITE:ROUTE:SEED",
+        help="drive only these episodes (e.g. busy_town:7:61), instead of every route of --suite for "
+        "the --seeds; the table still covers the summaries of --suite in --out",
+    )
+    parser.add_argument(
         "--summarise-only", action="store_true", help="only print the table of the summaries in --out"
     )
     return parser
@@ -217,6 +244,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.seeds < 1 or args.jobs < 1 or args.max_steps < 1 or args.goals < 1:
         parser.error("--seeds, --jobs, --max-steps and --goals must be positive")
     suites = list(dict.fromkeys(s for name in args.suite for s in SUITE_GROUPS.get(name, (name,))))
+    named: list[tuple[str, int, int]] = []
+    for item in args.episodes or []:
+        try:
+            named.append(parse_episode(item))
+        except ValueError as exc:
+            parser.error(str(exc))
     out: Path = args.out
     if not args.summarise_only:
         out.mkdir(parents=True, exist_ok=True)
@@ -234,7 +267,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             atomic_write_json(settings_path, settings)
         seeds = range(args.seed_start, args.seed_start + args.seeds)
-        todo = [e for e in plan_episodes(suites, seeds) if not episode_path(out, *e).exists()]
+        wanted = plan_episodes(suites, seeds) if args.episodes is None else named
+        todo = [e for e in wanted if not episode_path(out, *e).exists()]
         print(f"dgp trace-suite: {len(todo)} episodes to drive, {args.jobs} at a time", file=sys.stderr)
         jobs = [(s, r, seed, args.max_steps, args.goals, overrides, str(out)) for s, r, seed in todo]
         from tqdm import tqdm

@@ -111,3 +111,18 @@ def test_resume_skips_stored_episodes_and_other_settings_are_refused(
     capsys.readouterr()
     assert ts.main([*argv, "--planner", "front_margin_m=0"]) == 2
     assert "other settings" in capsys.readouterr().err
+    driven.clear()
+    assert ts.main([*argv, "--episodes", "hills:1:9", "hills:0:5"]) == 0
+    assert driven == [("hills", 1, 9)]  # hills:0:5 is stored already
+
+
+def test_named_episodes_are_parsed_with_clear_errors() -> None:
+    assert ts.parse_episode("busy_town:7:61") == ("busy_town", 7, 61)
+    for bad, text in (
+        ("busy_town:7", "SUITE:ROUTE:SEED"),
+        ("nowhere:0:1", "unknown suite"),
+        ("hills:x:1", "integers"),
+        ("hills:99:1", "route must be in"),
+    ):
+        with pytest.raises(ValueError, match=text):
+            ts.parse_episode(bad)
