@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bench.timing import time_calls, write_report
+from bench.timing import parse_threads, time_calls, write_report
 
 __all__ = ["main"]
 
@@ -68,13 +68,6 @@ def _measure(flow: str, k: int, threads: int, repeats: int, warmup: int, seed: i
     }
 
 
-def _threads(text: str) -> list[int]:
-    values = [int(t) for t in text.split(",") if t.strip()]
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"threads must be positive integers, got {text!r}")
-    return values
-
-
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point (``dgp bench goal-flow``); returns the process exit status."""
     parser = argparse.ArgumentParser(prog="dgp bench goal-flow", description=__doc__.split("\n\n")[0])
@@ -83,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=1000, help="timed calls (default 1000)")
     parser.add_argument("--warmup", type=int, default=100, help="untimed calls first (default 100)")
     parser.add_argument(
-        "--threads", type=_threads, default=[1], help="torch intra-op threads, e.g. 1 or 1,2 (default 1)"
+        "--threads", type=parse_threads, default=[1], help="torch intra-op threads, e.g. 1 or 1,2 (default 1)"
     )
     parser.add_argument("--flow", choices=("maf", "nsf"), default="maf", help="flow type (default maf)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the weights and contexts")

@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.timing import time_calls, write_report
+from bench.timing import parse_threads, time_calls, write_report
 
 __all__ = ["main"]
 
@@ -131,13 +131,6 @@ def _measure(
     }
 
 
-def _threads(text: str) -> list[int]:
-    values = [int(t) for t in text.split(",") if t.strip()]
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"threads must be positive integers, got {text!r}")
-    return values
-
-
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point (``dgp bench perception``); returns the process exit status."""
     parser = argparse.ArgumentParser(prog="dgp bench perception", description=__doc__.split("\n\n")[0])
@@ -168,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=200, help="timed calls (default 200)")
     parser.add_argument("--warmup", type=int, default=20, help="untimed calls after compilation (default 20)")
     parser.add_argument(
-        "--threads", type=_threads, default=[2], help="torch threads, e.g. 2 or 1,2 (default 2)"
+        "--threads", type=parse_threads, default=[2], help="torch threads, e.g. 2 or 1,2 (default 2)"
     )
     parser.add_argument("--no-compile", action="store_true", help="eager mode (no torch.compile)")
     parser.add_argument(

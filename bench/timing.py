@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["time_calls", "write_report"]
+__all__ = ["parse_threads", "time_calls", "write_report"]
 
 
 def time_calls(fn: Callable[[int], object], repeats: int, warmup: int) -> dict[str, float]:
@@ -42,3 +43,15 @@ def write_report(report: dict[str, Any], path: Path | None, *, echo: bool = Fals
         path.write_text(text + "\n")
         if not echo:
             print(f"wrote {path}")
+
+
+def parse_threads(text: str) -> list[int]:
+    """``"1,2,4"`` -> ``[1, 2, 4]`` for a ``--threads`` option; ``ArgumentTypeError`` unless every
+    value is a positive integer."""
+    try:
+        values = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"threads must be positive integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"threads must be positive integers, got {text!r}")
+    return values

@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -81,6 +82,22 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> int:
     with contextlib.suppress(ProcessLookupError, PermissionError):  # leftovers (e.g. a supervisor's children)
         os.killpg(proc.pid, signal.SIGKILL)
     return proc.returncode
+
+
+def publish_until(session, key: str, payload: bytes, q: queue.Queue, accept: Callable[[object], bool]):
+    """Publish ``payload`` every 0.1 s (the subscription needs a moment to propagate) until a
+    message satisfying ``accept`` arrives on ``q``; fail after 15 s."""
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        session.put(key, payload)
+        try:
+            while True:
+                msg = q.get(timeout=0.1)
+                if accept(msg):
+                    return msg
+        except queue.Empty:
+            continue
+    pytest.fail(f"nothing acceptable arrived after publishing on {key}")
 
 
 def client_settings(endpoint: str):

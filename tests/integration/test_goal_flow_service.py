@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import queue
 import subprocess
-import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -17,7 +16,7 @@ from services.core.spline import CubicSplinePath
 from services.core.types import EgoState, Route
 from services.runtime import codec
 from services.runtime.topics import CONTROL, EMBEDDING, ERROR, GOALS, RPC
-from tests.integration.conftest import start_service, stop_process, tail
+from tests.integration.conftest import publish_until, start_service, stop_process, tail
 
 K_GOALS = 12
 DIM = 256
@@ -48,21 +47,6 @@ def collect(session, key: str, decode: Callable[[bytes], object]) -> tuple[objec
     q: queue.Queue = queue.Queue()
     sub = session.declare_subscriber(key, lambda s: q.put(decode(s.payload.to_bytes())))
     return sub, q
-
-
-def publish_until(session, key: str, payload: bytes, q: queue.Queue, accept: Callable[[object], bool]):
-    """Publish ``payload`` every 0.1 s until a message satisfying ``accept`` arrives; fail after 15 s."""
-    deadline = time.monotonic() + 15.0
-    while time.monotonic() < deadline:
-        session.put(key, payload)
-        try:
-            while True:
-                msg = q.get(timeout=0.1)
-                if accept(msg):
-                    return msg
-        except queue.Empty:
-            continue
-    pytest.fail(f"nothing acceptable arrived after publishing on {key}")
 
 
 @pytest.fixture(scope="module")

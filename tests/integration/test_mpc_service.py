@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import queue
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -15,7 +14,7 @@ from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
 from services.runtime.liveliness import alive_instances, wait_gone
 from services.runtime.topics import CONTROL, ERROR, GOALS, PLAN, RPC
-from tests.integration.conftest import client_settings, start_service, stop_process, tail
+from tests.integration.conftest import client_settings, publish_until, start_service, stop_process, tail
 
 K_GOALS = 6
 
@@ -38,22 +37,6 @@ def collect(session, key: str, decode: Callable[[bytes], object]) -> tuple[objec
     q: queue.Queue = queue.Queue()
     sub = session.declare_subscriber(key, lambda s: q.put(decode(s.payload.to_bytes())))
     return sub, q
-
-
-def publish_until(session, key: str, payload: bytes, q: queue.Queue, accept: Callable[[object], bool]):
-    """Publish ``payload`` every 0.1 s (the subscription needs a moment to propagate) until a
-    message satisfying ``accept`` arrives; fail after 15 s."""
-    deadline = time.monotonic() + 15.0
-    while time.monotonic() < deadline:
-        session.put(key, payload)
-        try:
-            while True:
-                msg = q.get(timeout=0.1)
-                if accept(msg):
-                    return msg
-        except queue.Empty:
-            continue
-    pytest.fail(f"nothing acceptable arrived after publishing on {key}")
 
 
 def test_goal_set_is_answered_by_control_and_plan_for_the_same_sequence(mpc_service, zclient):
