@@ -60,9 +60,11 @@ p > 0.9). Nothing is admissible for as long as both wait. Once the ego has been 
 the last plan a fail-safe) for ``patience_after_s``, a plan with nothing admissible is
 re-judged against the cells with ``p >= patience_threshold`` only (the confident core; the
 road band and ``min_clearance_m`` unchanged), and a candidate admissible there is taken
-(``Plan.patient``; creeping chooses among them, by route progress). Patience lasts until the
-ego is faster than ``creep_release_speed_mps`` or a plan is admissible at the normal
-threshold. ``patience_after_s = 0`` turns it off.
+(``Plan.patient``; creeping chooses among them, by route progress). The hold time adds up over
+the fail-safe plans while stopped, also across moments when a creep candidate was admissible
+(a hold that flickers is still a hold), and starts again from 0 once the ego is faster than
+``creep_release_speed_mps``. A plan admissible at the normal threshold is always preferred.
+``patience_after_s = 0`` turns it off.
 
 Time comes from :meth:`Planner.plan`'s ``time_s`` (the
 observation's simulation time), else one ``ilqr.dt_s`` per call.
@@ -510,9 +512,7 @@ class Planner:
         creeping = self._update_creep(ego.speed_mps, time_s)
         self._accel.update(time_s, ego.speed_mps)
         patient = False
-        if admissible.any():
-            self._held_s = 0.0
-        elif self._patient() and occupancy is not None:
+        if not admissible.any() and self._patient() and occupancy is not None:
             lenient = self._clearance(extended, occupancy, threshold=cfg.patience_threshold)
             admissible = in_band & static_ok & (lenient >= cfg.min_clearance_m)
             patient = bool(admissible.any())

@@ -93,3 +93,18 @@ def test_patience_threshold_must_not_be_below_the_occupancy_threshold() -> None:
         PlannerConfig(patience_threshold=0.4)
     with pytest.raises(ValueError, match="patience_after_s"):
         PlannerConfig(patience_after_s=-1.0)
+
+
+def test_a_hold_that_flickers_still_adds_up() -> None:
+    planner = Planner(PlannerConfig(patience_after_s=1.0), actuation=AMAP)
+    held = _grid(WAITING_CAR, SOFT_EDGE)
+    free = _grid(np.zeros((0, 7)))
+    t = 0.0
+    for _ in range(4):  # 0.6 s held, one free plan, 0.6 s held, ...
+        for _ in range(12):
+            planner.plan(STOPPED, LANE, GOALS, occupancy=held, time_s=t)
+            t += DT_S
+        assert not planner.plan(STOPPED, LANE, GOALS, occupancy=free, time_s=t).fail_safe
+        t += DT_S
+    assert planner._held_s >= 1.0
+    assert planner.plan(STOPPED, LANE, GOALS, occupancy=held, time_s=t).patient
