@@ -18,10 +18,16 @@ shortfall,
 
 and the pedal command is the map's for ``a + o`` (integral action: in steady state the car
 accelerates as asked, whatever the grade). A step is not informative, and ``o`` is left as
-it is, while the car stood and the command did not ask it to move (``v_{k-1} <
-stopped_speed_mps`` with ``a_{k-1} + o_{k-1} <= 0``): a car held by its brakes measures 0 m/s^2
-whatever it was asked. Gaps longer than ``max_gap_s``, or time going backwards, restart the
-estimate of ``e`` but keep ``o``; :meth:`reset` (a new episode) clears both.
+it is, when the car stood at either end of it (``min(v_{k-1}, v_k) < stopped_speed_mps``) and
+was not asked to move (``a_{k-1} <= 0``): a car cannot go slower than standing, so a car held
+by its brakes, or one that came to a stop within the step, measures less deceleration than it
+was asked for. (Judged by ``a`` alone, not ``a + o``: a correction that had wound down below
+the asked acceleration must still learn from a car that was asked to move and did not, or it
+would hold the car for ever.) Gaps longer than ``max_gap_s``, or time going backwards, restart
+the estimate of ``e`` but keep ``o``; :meth:`reset` (a new episode) clears both.
+
+Known limit: the mpc does not learn which of its controls the car applied. A missed deadline
+(the harness brakes instead) reads as a shortfall and raises ``o`` for about a second.
 """
 
 from __future__ import annotations
@@ -76,7 +82,7 @@ class AccelObserver:
             return self.offset_mps2
         alpha = 1.0 - math.exp(-dt / self.lag_s) if self.lag_s > 0.0 else 1.0
         self._expected_mps2 += alpha * (a0 - self._expected_mps2)
-        held = v0 < self.stopped_speed_mps and a0 + self.offset_mps2 <= 0.0
+        held = min(v0, speed_mps) < self.stopped_speed_mps and a0 <= 0.0
         if held:
             self._expected_mps2 = 0.0
             return self.offset_mps2

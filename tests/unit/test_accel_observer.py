@@ -114,3 +114,26 @@ def test_the_planner_applies_the_correction_to_the_pedal_but_reports_the_planned
     assert c_on.throttle > c_off.throttle  # the pedal is not
     on.reset()
     assert on._accel.offset_mps2 == 0.0
+
+
+def test_stopping_does_not_wind_the_correction_down_and_a_wound_down_one_still_moves_off() -> None:
+    observer = AccelObserver(gain_per_s=1.0)
+    car = SlopeCar(grade=0.0)
+    car.v = 2.0
+    amap = ActuationMap(ActuationParams())
+    t = 0.0
+    for _ in range(200):  # brake at -3 m/s^2 to a stop and keep asking for it
+        offset = observer.update(t, car.v)
+        cmd = amap.to_normalised(-3.0 + offset, 0.0, car.v)
+        observer.record(t, car.v, -3.0)
+        car.step(cmd.throttle, cmd.brake)
+        t += DT_S
+    assert car.v == 0.0 and observer.offset_mps2 > -0.5  # the stop taught it almost nothing
+    observer.offset_mps2 = -1.5  # wound down however it happened
+    for _ in range(200):  # asked to move off: it must learn to
+        offset = observer.update(t, car.v)
+        cmd = amap.to_normalised(0.5 + offset, 0.0, car.v)
+        observer.record(t, car.v, 0.5)
+        car.step(cmd.throttle, cmd.brake)
+        t += DT_S
+    assert car.v > 1.0
