@@ -13,13 +13,22 @@ A service's ``dgp.v1.Error`` reply maps as follows:
 ``MALFORMED``           502     ``upstream_error``  the gateway sent bytes the service cannot parse
 anything else           502     ``upstream_error``  the service failed on a valid input
 ======================  ======  ==================  ==========================================
+
+The message of an ``INVALID_ARGUMENT`` or ``OVERLOADED`` error is the client's business (it
+names the field or the limit) and is passed on. Any other error's text is internal (an
+exception's message, a path in the service), so the client gets only the service's name and
+the error code, and the gateway logs the text.
 """
 
 from __future__ import annotations
 
+import logging
+
 from protos.dgp.v1 import error_pb2
 
 __all__ = ["GatewayError", "parse_service_error", "from_service_error"]
+
+log = logging.getLogger("dgp.gateway")
 
 
 class GatewayError(Exception):
@@ -63,4 +72,6 @@ def from_service_error(service: str, payload: bytes) -> GatewayError:
         return GatewayError(422, "invalid_argument", f"{service}: {text}")
     if err.code == error_pb2.Error.CODE_OVERLOADED:
         return GatewayError(503, "overloaded", f"{service} is overloaded: {text}", {"Retry-After": "1"})
-    return GatewayError(502, "upstream_error", f"{service} failed: {text}")
+    code = error_pb2.Error.Code.Name(err.code) if err.code in error_pb2.Error.Code.values() else str(err.code)
+    log.warning("%s answered %s: %s", service, code, text[:2000])
+    return GatewayError(502, "upstream_error", f"{service} failed ({code}); the gateway log has the details")
