@@ -135,6 +135,8 @@ services:
       DGP_GATEWAY_PORT: "8080"
       DGP_GATEWAY_LOG_LEVEL: INFO
       DGP_GATEWAY_API_KEY: ${DGP_GATEWAY_API_KEY:-}  # empty: no key required
+      # Host names clients may use (port ignored); others get 400 bad_host (DNS rebinding)
+      DGP_GATEWAY_ALLOWED_HOSTS: ${DGP_GATEWAY_ALLOWED_HOSTS:-127.0.0.1,localhost,[::1]}
     healthcheck:
       test:
         - CMD

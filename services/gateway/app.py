@@ -26,7 +26,7 @@ import contextlib
 import hmac
 import logging
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from fastapi import Depends, FastAPI, Request
@@ -104,13 +104,35 @@ def _parse_options(cls: type[PredictGoalsOptions], text: str | bytes, what: str)
         raise GatewayError(422, "invalid_argument", validation_message(exc)) from None
 
 
-class _LimitsAndMetrics:
-    """Pure ASGI middleware: body-size limit (413) and per-request metrics (route, status, time)."""
+def host_allowed(host_header: str, allowed: Sequence[str]) -> bool:
+    """Whether a request's ``Host`` header names one of ``allowed`` (names without the port;
+    ``"*"`` allows every host). Against DNS rebinding: a web page whose name resolves to
+    127.0.0.1 still sends its own name as the Host."""
+    if "*" in allowed:
+        return True
+    name = host_header.strip().lower()
+    if name.startswith("["):  # [::1]:8080
+        name = name[: name.find("]") + 1]
+    else:
+        name = name.rsplit(":", 1)[0] if name.count(":") == 1 else name
+    return name in {a.lower() for a in allowed}
 
-    def __init__(self, app: _ASGIApp, max_body_bytes: int, metrics: GatewayMetrics) -> None:
+
+class _LimitsAndMetrics:
+    """Pure ASGI middleware: the Host-header check (400 ``bad_host``), the body-size limit (413)
+    and per-request metrics (route, status, time)."""
+
+    def __init__(
+        self,
+        app: _ASGIApp,
+        max_body_bytes: int,
+        metrics: GatewayMetrics,
+        allowed_hosts: Sequence[str] = ("*",),
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.metrics = metrics
+        self.allowed_hosts = tuple(allowed_hosts)
 
     async def __call__(self, scope: dict, receive: Callable[[], Awaitable[dict]], send: Callable) -> None:
         if scope["type"] != "http":
@@ -130,7 +152,17 @@ class _LimitsAndMetrics:
 
         self.metrics.started()
         try:
-            length = dict(scope.get("headers") or []).get(b"content-length")
+            headers = dict(scope.get("headers") or [])
+            host = headers.get(b"host", b"").decode("latin-1")
+            if not host_allowed(host, self.allowed_hosts):
+                response = _error(
+                    400,
+                    "bad_host",
+                    f"Host {host[:100]!r} is not one this gateway serves (DGP_GATEWAY_ALLOWED_HOSTS)",
+                )
+                await response(scope, receive, send_wrapper)
+                return
+            length = headers.get(b"content-length")
             if length is not None and length.isdigit() and int(length) > limit:
                 response = _error(
                     413,
@@ -243,7 +275,12 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
     )
     app.state.metrics = metrics
     app.state.settings = settings
-    app.add_middleware(_LimitsAndMetrics, max_body_bytes=settings.max_body_bytes, metrics=metrics)
+    app.add_middleware(
+        _LimitsAndMetrics,
+        max_body_bytes=settings.max_body_bytes,
+        metrics=metrics,
+        allowed_hosts=settings.allowed_hosts,
+    )
     app.openapi = lambda: _openapi_schema(app)  # type: ignore[method-assign]
 
     @app.exception_handler(GatewayError)

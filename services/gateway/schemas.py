@@ -359,7 +359,7 @@ class PredictGoalsResponse(BaseModel):
 class ErrorBody(BaseModel):
     """What went wrong: a stable ``code`` and a ``message`` that names the field or service.
 
-    Codes: ``malformed`` (400), ``unauthorized`` (401), ``not_found`` (404),
+    Codes: ``malformed`` and ``bad_host`` (400), ``unauthorized`` (401), ``not_found`` (404),
     ``method_not_allowed`` (405), ``payload_too_large`` (413), ``unsupported_media_type`` (415),
     ``invalid_argument`` (422), ``internal`` (500), ``upstream_error`` (502), ``unavailable``
     and ``overloaded`` (503), ``timeout`` (504).

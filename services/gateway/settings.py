@@ -17,10 +17,10 @@ read from ``DGP_GATEWAY_*`` environment variables (flags of ``dgp serve gateway`
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import Field, SecretStr, field_validator, model_validator
-from pydantic_settings import SettingsConfigDict
+from pydantic_settings import NoDecode, SettingsConfigDict
 
 from services.runtime import codec
 from services.runtime.settings import ServiceSettings, env_prefix, load_settings
@@ -56,6 +56,10 @@ class GatewaySettings(ServiceSettings):
             prediction queries the services that drive the vehicles, so HTTP load is bounded
             here rather than in the services' queues).
         docs: serve the OpenAPI UI at ``/docs`` (``/openapi.json`` is always served).
+        allowed_hosts: host names a request's ``Host`` header may carry (without the port;
+            comma-separated in the environment; ``*`` allows any). The default serves the
+            loopback names only, which a web page on another name cannot send (DNS rebinding);
+            add the names clients use when the gateway serves a network.
     """
 
     model_config = SettingsConfigDict(
@@ -77,6 +81,18 @@ class GatewaySettings(ServiceSettings):
     max_concurrency: int = Field(default=128, ge=1)
     max_inflight_predictions: int = Field(default=8, ge=1, le=1024)
     docs: bool = True
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["127.0.0.1", "localhost", "[::1]"]
+    )
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            value = [part.strip() for part in value.split(",") if part.strip()]
+        if isinstance(value, list) and not value:
+            raise ValueError("allowed_hosts must name at least one host (or '*')")
+        return value
 
     @field_validator("api_key", mode="before")
     @classmethod

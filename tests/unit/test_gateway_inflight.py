@@ -42,7 +42,9 @@ def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_s
         raise RuntimeError("not computed in this test")
 
     monkeypatch.setattr(Pipeline, "predict", slow_predict)
-    settings = GatewaySettings(max_inflight_predictions=2, instance_id="t-inflight")
+    settings = GatewaySettings(
+        max_inflight_predictions=2, instance_id="t-inflight", allowed_hosts=["testserver"]
+    )
     body = {"image": {"data": "AAAA"}, "waypoints": [[0.0, 0.0], [5.0, 0.0]], "speed_mps": 1.0}
     with TestClient(create_app(settings, session=_Session()), raise_server_exceptions=False) as client:
         with ThreadPoolExecutor(2) as pool:
@@ -59,3 +61,17 @@ def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_s
         monkeypatch.setattr(Pipeline, "predict", lambda self, o, i, n: PredictGoalsResponse.model_construct())
         again = client.post("/v1/predict-goals", json=body)
         assert again.status_code == 200, again.text
+
+
+def test_a_host_header_the_gateway_does_not_serve_is_refused_in_the_error_envelope() -> None:
+    settings = GatewaySettings(instance_id="t-host")  # default: the loopback names only
+    with TestClient(create_app(settings, session=_Session()), base_url="http://127.0.0.1:8080") as client:
+        assert client.get("/v2/health/live").status_code == 200
+        assert client.get("/v2/health/live", headers={"Host": "localhost:8080"}).status_code == 200
+        rebound = client.get("/v2/health/live", headers={"Host": "evil.example:8080"})
+        assert rebound.status_code == 400 and rebound.json()["error"]["code"] == "bad_host"
+        post = client.post("/v1/predict-goals", headers={"Host": "evil.example"}, json={})
+        assert post.status_code == 400 and post.json()["error"]["code"] == "bad_host"
+    anything = GatewaySettings(instance_id="t-host", allowed_hosts=["*"])
+    with TestClient(create_app(anything, session=_Session())) as client:
+        assert client.get("/v2/health/live", headers={"Host": "evil.example"}).status_code == 200
