@@ -87,6 +87,7 @@ uncalibrated ``models/actuation_default.json``).
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -335,6 +336,17 @@ class Planner:
     (0, [True, False])
     """
 
+    _RUN_STATE = (
+        "_previous_controls",
+        "_stopped_s",
+        "_creeping",
+        "_held_s",
+        "_last_fail_safe",
+        "_last_time_s",
+    )
+    """What :meth:`plan` changes from one call to the next (besides the memory, the tracker and
+    the longitudinal correction); :meth:`warmup` keeps it."""
+
     def __init__(self, config: PlannerConfig | None = None, actuation: ActuationMap | None = None) -> None:
         self.config = config or PlannerConfig()
         self._actuation = actuation
@@ -373,25 +385,12 @@ class Planner:
         """Compile (or load from cache) the iLQR and spline kernels with one tiny plan; keeps no state."""
         route = Route(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]))
         goals = GoalSet(frenet=np.zeros((1, 4)), cartesian=[[5.0, 0.0, 2.0, 0.0]], log_prob=[0.0])
-        accel = (self._accel.offset_mps2, self._accel._last, self._accel._expected_mps2)
-        saved = (
-            self._previous_controls,
-            self._stopped_s,
-            self._creeping,
-            self._held_s,
-            self._last_fail_safe,
-            self._last_time_s,
-        )
+        saved = {name: getattr(self, name) for name in self._RUN_STATE}
+        accel = copy.copy(self._accel)
         self.plan(EgoState(0.0, 0.0, 2.0, 0.0), route, goals)
-        (
-            self._previous_controls,
-            self._stopped_s,
-            self._creeping,
-            self._held_s,
-            self._last_fail_safe,
-            self._last_time_s,
-        ) = saved
-        self._accel.offset_mps2, self._accel._last, self._accel._expected_mps2 = accel
+        for name, value in saved.items():
+            setattr(self, name, value)
+        self._accel = accel
 
     def reset(self) -> None:
         """Forget the warm start, the stop timer and the occupancy memory (e.g. at a new episode)."""

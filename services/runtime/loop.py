@@ -252,12 +252,13 @@ class ServiceLoop(Generic[InT, OutT]):
                 self._queries.append(item)
                 self._lock.notify()
                 return
+        self._refuse_query(item, f"{self.spec.name}: query queue full ({self._max_queries})")
+
+    def _refuse_query(self, item: _QueryItem, message: str) -> None:
+        """Answer ``item`` with ``CODE_OVERLOADED`` without computing it (counted as dropped)."""
         self._count("dropped", "rpc")
         err = _errors.make_error(
-            self.spec.name,
-            _errors.OverloadedError.code,
-            f"{self.spec.name}: query queue full ({self._max_queries})",
-            key_expr=item.key_expr,
+            self.spec.name, _errors.OverloadedError.code, message, key_expr=item.key_expr
         )
         self._count_error(err.code)
         self._answer_query(item, None, err.SerializeToString())
@@ -479,15 +480,10 @@ class ServiceLoop(Generic[InT, OutT]):
     def _handle_query(self, item: _QueryItem) -> None:
         waited_s = self._clock() - item.arrival_unix_s
         if waited_s > self._max_query_wait_s:
-            self._count("dropped", "rpc")
-            err = _errors.make_error(
-                self.spec.name,
-                _errors.OverloadedError.code,
+            self._refuse_query(
+                item,
                 f"{self.spec.name}: query waited {waited_s:.2f} s, over {self._max_query_wait_s:g} s; not computed",
-                key_expr=item.key_expr,
             )
-            self._count_error(err.code)
-            self._answer_query(item, None, err.SerializeToString())
             return
         try:
             inp, out, messages = self._process(item.payload, item.arrival_unix_s)
