@@ -27,7 +27,6 @@ from services.runtime import codec
 
 __all__ = [
     "DEFAULT_CAMERA",
-    "HTTP_VEHICLE_PREFIX",
     "ID_PATTERN",
     "bus_vehicle_id",
     "CameraIn",
@@ -53,13 +52,10 @@ ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$"
 """Vehicle and episode ids: one zenoh key-expression chunk."""
 
 
-HTTP_VEHICLE_PREFIX = codec.HTTP_VEHICLE_PREFIX
-"""See :data:`services.runtime.codec.HTTP_VEHICLE_PREFIX`."""
-
-
 def bus_vehicle_id(vehicle_id: str) -> str:
-    """The bus vehicle id of an HTTP request's ``vehicle_id`` (:data:`HTTP_VEHICLE_PREFIX` + it)."""
-    return HTTP_VEHICLE_PREFIX + vehicle_id
+    """The bus vehicle id of an HTTP request's ``vehicle_id``: it behind
+    :data:`services.runtime.codec.HTTP_VEHICLE_PREFIX`."""
+    return codec.HTTP_VEHICLE_PREFIX + vehicle_id
 
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -214,8 +210,8 @@ class PredictGoalsOptions(BaseModel):
     vehicle_id: str = Field(
         "http",
         pattern=ID_PATTERN,
-        max_length=codec.MAX_VEHICLE_ID_CHARS - len(HTTP_VEHICLE_PREFIX),
-        description=f"the bus sees '{HTTP_VEHICLE_PREFIX}<vehicle_id>' (HTTP never shares a bus vehicle's state)",
+        max_length=codec.MAX_VEHICLE_ID_CHARS - len(codec.HTTP_VEHICLE_PREFIX),
+        description=f"the bus sees '{codec.HTTP_VEHICLE_PREFIX}<vehicle_id>' (HTTP never shares a bus vehicle's state)",
     )
     episode_id: str | None = Field(None, pattern=ID_PATTERN, max_length=codec.MAX_EPISODE_ID_CHARS)
 

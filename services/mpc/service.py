@@ -195,26 +195,17 @@ class VehiclePlanners:
         """The planner of ``vehicle``, reset first if ``episode`` differs from its last one."""
         http = vehicle.startswith(codec.HTTP_VEHICLE_PREFIX)
         pool = self._pools[http]
+        level = logging.DEBUG if http else logging.INFO  # HTTP makes a planner per request
         with self._lock:
             entry = pool.get(vehicle)
             if entry is None:
                 planner = self._make()
-                log.log(
-                    logging.DEBUG if http else logging.INFO,
-                    "new planner for vehicle %r (episode %r)",
-                    vehicle,
-                    episode,
-                )
+                log.log(level, "new planner for vehicle %r (episode %r)", vehicle, episode)
             else:
                 last_episode, planner = entry
                 if last_episode != episode:
                     planner.reset()
-                    log.log(
-                        logging.DEBUG if http else logging.INFO,
-                        "vehicle %r: new episode %r, planner reset",
-                        vehicle,
-                        episode,
-                    )
+                    log.log(level, "vehicle %r: new episode %r, planner reset", vehicle, episode)
             pool[vehicle] = (episode, planner)
             pool.move_to_end(vehicle)
             while len(pool) > self._limits[http]:

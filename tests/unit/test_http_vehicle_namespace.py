@@ -14,10 +14,11 @@ from pydantic import ValidationError
 
 from services.core.actuation import ActuationMap, ActuationParams
 from services.gateway.pipeline import ImageSource, Pipeline
-from services.gateway.schemas import HTTP_VEHICLE_PREFIX, PredictGoalsOptions
+from services.gateway.schemas import PredictGoalsOptions
 from services.gateway.settings import GatewaySettings
 from services.mpc.service import VehiclePlanners
 from services.runtime import codec
+from services.runtime.codec import HTTP_VEHICLE_PREFIX
 
 
 def _png() -> bytes:
