@@ -73,6 +73,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from clients.harness.metrics import INFRASTRUCTURE
+
 __all__ = [
     "CAUSES",
     "STEP_S",
@@ -402,8 +404,8 @@ def classify(
         return None, None
     if termination == "error":
         return "error", steps if error_step is None else error_step
-    if termination == "infrastructure":  # not the agent's failure; not in CAUSES, never counted
-        return "infrastructure", steps
+    if termination == INFRASTRUCTURE:  # not the agent's failure; not in CAUSES, never counted
+        return INFRASTRUCTURE, steps
     if termination == "collision":
         failure = steps
         if _dominated(fail_safe, failure - COLLISION_WINDOW_STEPS, failure, 0, share):

@@ -35,7 +35,7 @@ import numpy as np
 
 from clients.harness.agents import Agent, AgentStep, EpisodeContext
 from clients.harness.diagnosis import EpisodeDiagnosis
-from clients.harness.metrics import EpisodeRecord, episode_key
+from clients.harness.metrics import INFRASTRUCTURE, EpisodeRecord, episode_key
 
 INFRASTRUCTURE_STREAK_STEPS = 40
 """Consecutive deadline misses (2 s at 20 Hz) that end an episode as an infrastructure failure."""
@@ -134,7 +134,7 @@ def run_episode(
                     seed,
                     streak,
                 )
-                termination = "infrastructure"
+                termination = INFRASTRUCTURE
                 break
     except Exception:
         log.exception("episode %s/%d/%d ended by an agent error", suite, route_index, seed)

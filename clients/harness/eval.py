@@ -221,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         return _report_only(args)
     from tqdm import tqdm
 
-    from clients.harness.episode import Hooks, run_episode
+    from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS, Hooks, run_episode
     from clients.harness.factory import make_agents
     from clients.harness.recorder import EpisodeRecorder
 
@@ -296,17 +296,19 @@ def main(argv: list[str] | None = None) -> int:
                     bar.update()
         bar.close()
     wanted = {(s, r, sd) for s, r, sd in plan}
-    records = [r for r in store.load_all(agent=args.agent) if (r.suite, r.route_index, r.seed) in wanted]
-    broken = [
-        r.key
+    stored = [
+        r
         for r in store.load_all(agent=args.agent, infrastructure=True)
-        if r.termination == "infrastructure" and (r.suite, r.route_index, r.seed) in wanted
+        if (r.suite, r.route_index, r.seed) in wanted
     ]
+    records = [r for r in stored if r.counted]
+    broken = [r.key for r in stored if not r.counted]
     if broken:
         print(
             f"dgp eval: {len(broken)} episode(s) ended by an infrastructure failure (no control for "
-            f"2 s: a service down or hung) and are not counted; run the same command again to drive "
-            f"them: {', '.join(broken[:10])}{' ...' if len(broken) > 10 else ''}",
+            f"{INFRASTRUCTURE_STREAK_STEPS} steps in a row: a service down or hung) and are not "
+            f"counted; run the same command again to drive them: "
+            f"{', '.join(broken[:10])}{' ...' if len(broken) > 10 else ''}",
             file=sys.stderr,
         )
     if not records:

@@ -26,7 +26,12 @@ from services.runtime.checkpoints import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
+INFRASTRUCTURE = "infrastructure"
+"""The ``termination`` of an episode ended by the infrastructure, not the agent
+(:mod:`clients.harness.episode`): not counted, driven again on resume."""
+
 __all__ = [
+    "INFRASTRUCTURE",
     "EpisodeRecord",
     "SuiteSummary",
     "summarise_suite",
@@ -93,6 +98,11 @@ class EpisodeRecord:
     fail_safe_streaks: list[dict] = field(default_factory=list)
     service_fail_safes: int = 0
     route_progress: float | None = None
+
+    @property
+    def counted(self) -> bool:
+        """Whether the record counts in summaries and as done (not an infrastructure failure)."""
+        return self.termination != INFRASTRUCTURE
 
     @property
     def key(self) -> str:
@@ -226,7 +236,7 @@ class EpisodeStore:
         """Whether a readable record of the episode is stored."""
         path = self.path(suite, route_index, seed)
         rec = self._read(path) if path.exists() else None
-        return rec is not None and rec.termination != "infrastructure"
+        return rec is not None and rec.counted
 
     def write(self, record: EpisodeRecord) -> Path:
         target = self.path(record.suite, record.route_index, record.seed)
@@ -241,7 +251,7 @@ class EpisodeStore:
             rec = self._read(p)
             if rec is None or (agent is not None and rec.agent != agent):
                 continue
-            if infrastructure or rec.termination != "infrastructure":
+            if infrastructure or rec.counted:
                 records.append(rec)
         return records
 
