@@ -109,6 +109,7 @@ def trace_episode(
     corridor = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
     invasions: list[list[Any]] = []
     fail_safe_steps = creeping_steps = patient_steps = 0
+    max_abs_accel_offset = 0.0
     collision: dict[str, Any] | None = None
     t0 = time.perf_counter()
     sequence = 0
@@ -142,6 +143,7 @@ def trace_episode(
             "chosen_log_prob": round(float(plan.goal_log_prob[plan.chosen]), 3),
             "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
             "accel_mps2": round(result.accel_mps2, 3),
+            "accel_offset_mps2": round(planners.get("ego", "trace")._accel.offset_mps2, 3),
             "steer_rad": round(result.steer_rad, 4),
             "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
         }
@@ -164,6 +166,7 @@ def trace_episode(
         fail_safe_steps += int(plan.fail_safe)
         creeping_steps += int(plan.creeping)
         patient_steps += int(plan.patient)
+        max_abs_accel_offset = max(max_abs_accel_offset, abs(row["accel_offset_mps2"]))
         obs, info = env.step(result.control)
         kind = info.events.lane_invasion
         row["lane_invasion"] = kind or None
@@ -190,6 +193,7 @@ def trace_episode(
         "fail_safe_steps": fail_safe_steps,
         "creeping_steps": creeping_steps,
         "patient_steps": patient_steps,
+        "max_abs_accel_offset_mps2": max_abs_accel_offset,
         "planner_overrides": planner_overrides or {},
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -190,9 +190,10 @@ class PlannerConfig:
             for a patient plan (at least ``occupancy_threshold``).
         accel_gain_per_s, accel_correction_max_mps2, accel_lag_s: the integral correction of the
             longitudinal command (:class:`services.mpc.accel_observer.AccelObserver`: its
-            ``gain_per_s``, ``max_mps2``, ``lag_s``): the pedal command is the actuation map's
-            for the wanted acceleration plus what the car's measured speed says the map misses
-            (a slope); ``accel_gain_per_s = 0`` turns it off.
+            ``gain_per_s``, ``max_mps2``, ``lag_s``; ``accel_deadband_mps2`` its
+            ``deadband_mps2``): the pedal command is the actuation map's for the wanted
+            acceleration plus what the car's measured speed says the map misses (a slope), less
+            the dead band; ``accel_gain_per_s = 0`` turns it off.
         warm_start: initialise iLQR from the previous chosen controls, shifted by one step.
         solver: ``"ilqr"`` (ours, :func:`services.mpc.ilqr.solve`) or ``"mpc-pytorch"`` (the
             paper's, :func:`services.mpc.reference.solve`; slow, for side-by-side benchmarks).
@@ -240,6 +241,7 @@ class PlannerConfig:
     accel_gain_per_s: float = 0.0
     accel_correction_max_mps2: float = 2.0
     accel_lag_s: float = 0.2
+    accel_deadband_mps2: float = 0.0
     warm_start: bool = True
     solver: str = "ilqr"
 
@@ -284,6 +286,7 @@ class PlannerConfig:
             "accel_gain_per_s",
             "accel_correction_max_mps2",
             "accel_lag_s",
+            "accel_deadband_mps2",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -372,6 +375,7 @@ class Planner:
             gain_per_s=self.config.accel_gain_per_s,
             max_mps2=self.config.accel_correction_max_mps2,
             lag_s=self.config.accel_lag_s,
+            deadband_mps2=self.config.accel_deadband_mps2,
         )
 
     @property
@@ -740,9 +744,9 @@ class Planner:
 
         ``speed_mps`` is the ego's current speed (the actuation map depends on it). With the
         longitudinal correction on (``accel_gain_per_s > 0``) the pedal command is the map's for
-        ``accel_mps2`` plus the correction; ``accel_mps2`` is what the plan asked for.
+        ``accel_mps2`` plus the correction (:meth:`AccelObserver.applied_mps2`: never weakening a
+        brake); ``accel_mps2`` is what the plan asked for.
         """
-        offset = self._accel.offset_mps2
         if plan.fail_safe:
             decel = plan.stop_decel_mps2 or self.config.fail_safe_decel_mps2
             moving = speed_mps > 0.05
@@ -751,9 +755,8 @@ class Planner:
             if not moving:  # hold the car: full brake, no creeping off
                 self._accel.record(None, speed_mps, 0.0)
                 return NormalisedControl(throttle=0.0, brake=1.0, steer=0.0), accel, steer
-            control = self.actuation.to_normalised(accel + offset, steer, speed_mps)
-            self._accel.record(self._last_time_s, speed_mps, accel)
-            return control, accel, steer
-        accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
-        self._accel.record(self._last_time_s, speed_mps, accel)
+        else:
+            accel, steer = (float(c) for c in plan.controls[plan.chosen, 0])
+        offset = self._accel.applied_mps2(accel)
+        self._accel.record(self._last_time_s, speed_mps, accel, offset)
         return self.actuation.to_normalised(accel + offset, steer, speed_mps), accel, steer

@@ -78,7 +78,7 @@ def test_a_car_held_by_its_brakes_learns_nothing_and_reset_forgets() -> None:
         observer.update(k * DT_S, 0.0)
         observer.record(k * DT_S, 0.0, -1.0)
     assert observer.offset_mps2 == 0.0
-    observer.offset_mps2 = 0.5
+    observer.estimate_mps2 = 0.5
     observer.reset()
     assert observer.offset_mps2 == 0.0 and observer._last is None
 
@@ -129,7 +129,7 @@ def test_stopping_does_not_wind_the_correction_down_and_a_wound_down_one_still_m
         car.step(cmd.throttle, cmd.brake)
         t += DT_S
     assert car.v == 0.0 and observer.offset_mps2 > -0.5  # the stop taught it almost nothing
-    observer.offset_mps2 = -1.5  # wound down however it happened
+    observer.estimate_mps2 = -1.5  # wound down however it happened
     for _ in range(200):  # asked to move off: it must learn to
         offset = observer.update(t, car.v)
         cmd = amap.to_normalised(0.5 + offset, 0.0, car.v)
@@ -137,3 +137,70 @@ def test_stopping_does_not_wind_the_correction_down_and_a_wound_down_one_still_m
         car.step(cmd.throttle, cmd.brake)
         t += DT_S
     assert car.v > 1.0
+
+
+def _drive_profile(observer: AccelObserver, grade: float, profile: list[float]) -> tuple[float, float]:
+    """Drive the shipped map through ``profile`` (asked accelerations, one per step) on a grade;
+    returns the largest ``|h|`` and ``|o|`` seen."""
+    amap = ActuationMap.shipped()
+    car = SlopeCar(grade)
+    largest_h = largest_o = 0.0
+    for k, wanted in enumerate(profile):
+        t = k * DT_S
+        observer.update(t, car.v)
+        applied = observer.applied_mps2(wanted)
+        cmd = amap.to_normalised(wanted + applied, 0.0, car.v)
+        observer.record(t, car.v, wanted, applied)
+        car.step(cmd.throttle, cmd.brake)
+        largest_h = max(largest_h, abs(observer.estimate_mps2))
+        largest_o = max(largest_o, abs(observer.offset_mps2))
+    return largest_h, largest_o
+
+
+# move off, crawl, accelerate hard, coast, brake hard to a stop, move off, brake, then jitter
+_PROFILE = [0.7] * 60 + [0.1] * 40 + [1.5] * 30 + [0.0] * 40 + [-3.0] * 60 + [0.5] * 60 + [-1.0] * 40
+_PROFILE += list(np.random.default_rng(0).uniform(-2.0, 2.0, 400))
+
+
+def test_the_dead_band_leaves_flat_ground_exactly_alone_but_not_a_grade() -> None:
+    h_flat, o_flat = _drive_profile(AccelObserver(gain_per_s=1.0, deadband_mps2=0.3), 0.0, _PROFILE)
+    assert 0.0 < h_flat < 0.3 and o_flat == 0.0  # it measures the map's small errors, applies none
+    _, o_no_band = _drive_profile(AccelObserver(gain_per_s=1.0), 0.0, _PROFILE)
+    assert o_no_band > 0.1  # without the band the same drive is corrected
+    _, o_hill = _drive_profile(AccelObserver(gain_per_s=1.0, deadband_mps2=0.3), 0.09, _PROFILE)
+    assert o_hill > 0.4
+
+
+def test_with_the_dead_band_a_car_still_moves_off_a_nine_percent_grade() -> None:
+    stuck = _drive(AccelObserver(gain_per_s=0.0), grade=0.09, wanted_mps2=0.7, seconds=6.0)
+    assert stuck.v == 0.0
+    observer = AccelObserver(gain_per_s=1.0, deadband_mps2=0.3)
+    car = _drive(observer, grade=0.09, wanted_mps2=0.7, seconds=6.0)
+    assert car.v > 0.5 and observer.offset_mps2 > 0.3
+
+
+def test_a_positive_correction_never_weakens_a_brake_and_a_negative_one_strengthens_it() -> None:
+    observer = AccelObserver(gain_per_s=1.0, brake_fade_mps2=1.0)
+    observer.estimate_mps2 = 0.8
+    assert observer.applied_mps2(0.5) == 0.8 and observer.applied_mps2(0.0) == 0.8
+    assert observer.applied_mps2(-0.5) == pytest.approx(0.4)
+    assert observer.applied_mps2(-1.0) == 0.0 and observer.applied_mps2(-4.0) == 0.0
+    observer.estimate_mps2 = -0.6
+    assert observer.applied_mps2(-4.0) == -0.6 and observer.applied_mps2(1.0) == -0.6
+    hard = AccelObserver(gain_per_s=1.0, brake_fade_mps2=0.0)
+    hard.estimate_mps2 = 0.8
+    assert hard.applied_mps2(-0.01) == 0.0
+
+
+def test_braking_teaches_it_nothing() -> None:
+    observer = AccelObserver(gain_per_s=1.0)
+    car = SlopeCar(grade=0.0)
+    car.v = 8.0
+    amap = ActuationMap.shipped()
+    for k in range(40):  # the shipped map brakes harder than asked on flat ground
+        t = k * DT_S
+        observer.update(t, car.v)
+        cmd = amap.to_normalised(-3.0 + observer.applied_mps2(-3.0), 0.0, car.v)
+        observer.record(t, car.v, -3.0)
+        car.step(cmd.throttle, cmd.brake)
+    assert car.v < 8.0 - 3.0 and observer.estimate_mps2 == 0.0

@@ -113,9 +113,9 @@ def test_a_hold_that_flickers_still_adds_up() -> None:
 def test_warmup_keeps_every_timer_and_the_longitudinal_correction() -> None:
     planner = Planner(PlannerConfig(patience_after_s=1.0, accel_gain_per_s=1.0), actuation=AMAP)
     _hold(planner, _grid(WAITING_CAR, SOFT_EDGE), 0.5)
-    planner._accel.offset_mps2 = 0.7
+    planner._accel.estimate_mps2 = 0.7
     before = {name: getattr(planner, name) for name in Planner._RUN_STATE}
     planner.warmup()
     after = {name: getattr(planner, name) for name in Planner._RUN_STATE}
     assert after == before and before["_held_s"] > 0.0 and before["_last_fail_safe"]
-    assert planner._accel.offset_mps2 == 0.7
+    assert planner._accel.estimate_mps2 == 0.7
