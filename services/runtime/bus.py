@@ -40,6 +40,7 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect_timeout_s: float = 10.0,
     timestamping: bool = False,
+    lease_ms: int | None = None,
 ) -> zenoh.Config:
     """A zenoh ``Config`` with explicit endpoints and multicast scouting off.
 
@@ -51,6 +52,8 @@ def zenoh_config(
             negative retries forever.
         timestamping: stamp every publication with a zenoh HLC timestamp (not needed by the
             pipeline, which carries its own timings).
+        lease_ms: the session's lease [ms] (``None``: zenoh's 10 s): the other end of a link drops
+            it after this long without a message; keep-alives go 4 times per lease.
     """
     if mode not in ("client", "peer", "router"):
         raise BusError(f"zenoh mode must be client, peer or router, got {mode!r}")
@@ -70,6 +73,11 @@ def zenoh_config(
     config.insert_json5("connect/exit_on_failure", json.dumps(mode == "client"))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("timestamping/enabled", json.dumps(bool(timestamping)))
+    if lease_ms is not None:
+        if lease_ms < 1:
+            raise BusError(f"lease_ms must be >= 1, got {lease_ms}")
+        config.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+        config.insert_json5("transport/link/tx/keep_alive", "4")
     return config
 
 
@@ -80,6 +88,7 @@ def config_from_settings(settings: ServiceSettings, *, connect_timeout_s: float 
         connect=settings.zenoh_connect,
         listen=settings.zenoh_listen,
         connect_timeout_s=connect_timeout_s,
+        lease_ms=getattr(settings, "zenoh_lease_ms", None),
     )
 
 

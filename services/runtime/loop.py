@@ -201,6 +201,13 @@ class ServiceLoop(Generic[InT, OutT]):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._errors_logged = 0
+        self._busy_since: float | None = None
+
+    def busy_s(self) -> float:
+        """How long the worker has been handling its current item [s] (monotonic); 0 when it is
+        waiting for work. What :class:`services.runtime.watchdog.Watchdog` watches."""
+        since = self._busy_since
+        return 0.0 if since is None else max(0.0, time.monotonic() - since)
 
     # ------------------------------------------------------------------ intake (any thread)
 
@@ -292,6 +299,7 @@ class ServiceLoop(Generic[InT, OutT]):
                         batch.append(self._pending.popitem(last=False)[1])
             else:
                 return False
+        self._busy_since = time.monotonic()
         try:
             if isinstance(item, _QueryItem):
                 self._handle_query(item)
@@ -301,6 +309,8 @@ class ServiceLoop(Generic[InT, OutT]):
                 self._handle_stream(item)
         except Exception:  # the loop must survive anything, including a broken transport
             log.exception("%s: unexpected failure while handling %s", self.spec.name, item.key_expr)
+        finally:
+            self._busy_since = None
         return True
 
     def start(self) -> None:
@@ -642,6 +652,10 @@ class Service(Generic[InT, OutT]):
         self.loop: ServiceLoop[InT, OutT] | None = None
         self._publisher: ZenohPublisher | None = None
         self._declared: list[Any] = []
+        self._alive: Any = None
+        self._alive_lock = threading.Lock()
+        self.watchdog: Any = None
+        """The :class:`~services.runtime.watchdog.Watchdog` (``None`` when off)."""
         self._started = False
         self.partition: Any = None
         """The :class:`~services.runtime.partition.VehiclePartition` of a replica, else None."""
@@ -701,7 +715,8 @@ class Service(Generic[InT, OutT]):
             if group:
                 token = replica_key(self.spec.name, group, self.settings.instance_id)
                 self._declared.append(self.session.liveliness().declare_token(token))
-            self._declared.append(declare_alive(self.session, self.spec.name, self.settings.instance_id))
+            self._alive = declare_alive(self.session, self.spec.name, self.settings.instance_id)
+            self._start_watchdog()
         except BaseException:
             self.stop()
             raise
@@ -719,6 +734,60 @@ class Service(Generic[InT, OutT]):
         )
         return self
 
+    def _start_watchdog(self) -> None:
+        """Tie the liveliness token to the worker's progress (:mod:`services.runtime.watchdog`)."""
+        from services.runtime.watchdog import Watchdog
+
+        stall_s = float(getattr(self.settings, "watchdog_stall_s", 0.0))
+        if stall_s <= 0.0 or self.loop is None:
+            return
+        self.watchdog = Watchdog(
+            self.loop.busy_s,
+            stall_after_s=stall_s,
+            exit_after_s=float(getattr(self.settings, "watchdog_exit_s", 0.0)),
+            on_stall=self._withdraw_alive,
+            on_recover=self._restore_alive,
+            on_exit=self._exit_stalled,
+        ).start()
+
+    def _withdraw_alive(self, busy_s: float) -> None:
+        self.metrics.stalled()
+        log.error(
+            "%s: worker busy with one item for %.1f s (watchdog %.1f s): liveliness withdrawn",
+            self.spec.name,
+            busy_s,
+            self.settings.watchdog_stall_s,
+        )
+        with self._alive_lock:
+            token, self._alive = self._alive, None
+        if token is not None:
+            token.undeclare()
+
+    def _restore_alive(self) -> None:
+        from services.runtime.liveliness import declare_alive
+
+        with self._alive_lock:
+            if self._alive is not None or self.session is None or not self._started:
+                return
+            self._alive = declare_alive(self.session, self.spec.name, self.settings.instance_id)
+        log.warning("%s: worker progressing again: liveliness restored", self.spec.name)
+
+    def _exit_stalled(self, busy_s: float) -> None:
+        import os
+
+        from services.runtime.watchdog import WATCHDOG_EXIT_STATUS
+
+        log.critical(
+            "%s: worker stuck for %.1f s (watchdog_exit_s %.1f): ending the process (status %d) "
+            "for its supervisor to restart",
+            self.spec.name,
+            busy_s,
+            self.settings.watchdog_exit_s,
+            WATCHDOG_EXIT_STATUS,
+        )
+        logging.shutdown()
+        os._exit(WATCHDOG_EXIT_STATUS)
+
     def _on_query(self, query: zenoh.Query) -> None:
         assert self.loop is not None
         key = RPC(self.spec.name).key
@@ -733,6 +802,14 @@ class Service(Generic[InT, OutT]):
 
     def stop(self) -> None:
         """Go away: token, queryable and subscriber first, then the worker, then the session."""
+        if self.watchdog is not None:
+            self.watchdog.stop()
+            self.watchdog = None
+        with self._alive_lock:
+            token, self._alive = self._alive, None
+        if token is not None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()

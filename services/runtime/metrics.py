@@ -78,6 +78,12 @@ class ServiceMetrics:
         self._errors = Counter(
             "dgp_errors", "Inputs that ended in an Error report", ["service", "code"], registry=self.registry
         )
+        self._stalls = Counter(
+            "dgp_watchdog_stalls",
+            "Times the worker was busy with one item past the watchdog's stall time",
+            ["service"],
+            registry=self.registry,
+        )
         self._stage = Histogram(
             "dgp_stage_seconds",
             "Duration of a processing stage [s]",
@@ -102,6 +108,10 @@ class ServiceMetrics:
     def error(self, code: str) -> None:
         """Count one error report with ``code`` (e.g. ``"malformed"``)."""
         self._errors.labels(self.service, code).inc()
+
+    def stalled(self) -> None:
+        """Count one watchdog stall."""
+        self._stalls.labels(self.service).inc()
 
     def stage(self, stage: str, seconds: float) -> None:
         """Record one duration of ``stage`` [s]."""

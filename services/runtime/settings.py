@@ -11,6 +11,9 @@ prefix ``DGP_<SERVICE>_`` (upper case, ``-`` becomes ``_``), e.g. for ``mpc``::
     DGP_MPC_METRICS_PORT=9102                 # Prometheus exporter port, 0 = off
     DGP_MPC_METRICS_HOST=127.0.0.1            # exporter bind address (0.0.0.0 in containers)
     DGP_MPC_LOG_LEVEL=INFO
+    DGP_MPC_ZENOH_LEASE_MS=1000               # a frozen process drops off the bus after this
+    DGP_MPC_WATCHDOG_STALL_S=3                # one compute this long withdraws the liveliness token
+    DGP_MPC_WATCHDOG_EXIT_S=30                # ... and this long ends the process (to be restarted)
 
 >>> s = load_settings("goal-flow", zenoh_connect="tcp/10.0.0.2:7447,tcp/10.0.0.3:7447")
 >>> s.zenoh_connect
@@ -24,7 +27,7 @@ import re
 import socket
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from services.runtime.topics import validate_id
@@ -80,6 +83,15 @@ class ServiceSettings(BaseSettings):
             is refused with ``CODE_OVERLOADED`` instead of computed (its client has given up; the
             gateway's query timeouts are 2 s by default: keep this at least as long as them).
         max_pending_vehicles: most vehicles with a waiting stream sample at once.
+        zenoh_lease_ms: the session's lease [ms]: the router drops a session it has not heard
+            from for this long (a stopped, frozen or cut-off process), and its liveliness
+            token with it. Keep-alives go 4 times per lease.
+        watchdog_stall_s: a worker busy with one item for longer than this [s] withdraws the
+            service's liveliness token until the item is done (:mod:`services.runtime.watchdog`);
+            0 turns the watchdog off.
+        watchdog_exit_s: busy longer than this [s], the service ends its process (status
+            :data:`services.runtime.watchdog.WATCHDOG_EXIT_STATUS`) so that its supervisor
+            restarts it; 0 never.
     """
 
     model_config = SettingsConfigDict(env_prefix="DGP_SERVICE_", extra="ignore", validate_default=True)
@@ -95,6 +107,9 @@ class ServiceSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     max_query_wait_s: float = Field(default=2.0, gt=0.0, le=600.0)
     max_pending_vehicles: int = Field(default=256, ge=1, le=100_000)
+    zenoh_lease_ms: int = Field(default=1000, ge=200, le=600_000)
+    watchdog_stall_s: float = Field(default=3.0, ge=0.0, le=3600.0)
+    watchdog_exit_s: float = Field(default=30.0, ge=0.0, le=86_400.0)
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")
     @classmethod
@@ -123,6 +138,15 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def _check_group(cls, value: str) -> str:
         return value if value == "" else validate_id(value, "replica_group")
+
+    @model_validator(mode="after")
+    def _check_watchdog(self) -> ServiceSettings:
+        if self.watchdog_exit_s and self.watchdog_stall_s and self.watchdog_exit_s < self.watchdog_stall_s:
+            raise ValueError(
+                f"watchdog_exit_s ({self.watchdog_exit_s}) must be 0 or at least watchdog_stall_s "
+                f"({self.watchdog_stall_s})"
+            )
+        return self
 
     @field_validator("log_level", mode="before")
     @classmethod

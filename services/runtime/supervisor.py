@@ -10,8 +10,11 @@ is restarted after a back-off (1 s doubling to 30 s, reset once it has run for 3
 ``--no-restart``. ``--replicas perception=2`` runs two perception instances in one replica
 group: they share the vehicles, and when one dies the other takes its vehicles over until it is
 restarted (:mod:`services.runtime.partition`). Liveliness tokens are watched and printed, so the status
-lines say when each service is *ready*, not just started. SIGINT/SIGTERM stop the services
-(SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
+lines say when each service is *ready*, not just started. A child that was ready and has had no
+liveliness token for ``--unresponsive-restart`` seconds (15 by default) while its process still
+runs (stopped, frozen, or stuck where its own watchdog cannot end it) is killed and restarted
+like a child that exited. SIGINT/SIGTERM stop the services (SIGTERM, then SIGKILL after
+``--stop-timeout``), then the router.
 """
 
 from __future__ import annotations
@@ -121,6 +124,9 @@ class Child:
     backoff_s: float = BACKOFF_INITIAL_S
     next_start: float | None = 0.0
     ready: set[str] = field(default_factory=set)
+    gone_since: float | None = None
+    """Monotonic time this running child's last token vanished; ``None`` while it has one (or
+    has not declared one yet since it started)."""
     label: str = ""
     """The name in status lines (``perception-1`` for a replica); empty: ``name``."""
 
@@ -134,6 +140,8 @@ class Child:
         self.proc = subprocess.Popen(self.argv, env=self.env)
         self.started_at = time.monotonic()
         self.next_start = None
+        self.ready = set()
+        self.gone_since = None
 
     def running(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -166,9 +174,11 @@ class Supervisor:
         stop_timeout_s: float = 10.0,
         out=None,
         replicas: dict[str, int] | None = None,
+        unresponsive_restart_s: float = 15.0,
     ) -> None:
         self.endpoint = router or listen
         self.restart = restart
+        self.unresponsive_restart_s = unresponsive_restart_s
         self.stop_timeout_s = stop_timeout_s
         self.out = out or sys.stdout
         self.stop_event = threading.Event()
@@ -234,7 +244,13 @@ class Supervisor:
         def on_change(service: str, instance: str, alive: bool) -> None:
             child = by_label.get(instance) or by_name.get(service)
             if child is not None:
-                (child.ready.add if alive else child.ready.discard)(instance)
+                if alive:
+                    child.ready.add(instance)
+                    child.gone_since = None
+                elif instance in child.ready:  # not a late "gone" of a process already replaced
+                    child.ready.discard(instance)
+                    if not child.ready:
+                        child.gone_since = time.monotonic()
             self.say(f"{service}: {'ready' if alive else 'gone'} (instance {instance})")
 
         self._watcher = watch_alive(self._watch_session, on_change)
@@ -267,9 +283,21 @@ class Supervisor:
     def _check(self, child: Child) -> None:
         now = time.monotonic()
         if child.running():
-            if now - child.started_at > STABLE_AFTER_S:
+            gone = child.gone_since
+            limit = self.unresponsive_restart_s
+            if limit > 0 and gone is not None and now - gone > limit and child.proc is not None:
+                self.say(
+                    f"{child.shown}: no liveliness token for {now - gone:.0f} s while running "
+                    "(stopped or stuck); killing it"
+                )
+                child.gone_since = None
+                child.proc.kill()
+                child.proc.wait()
+            elif now - child.started_at > STABLE_AFTER_S:
                 child.backoff_s = BACKOFF_INITIAL_S
-            return
+                return
+            else:
+                return
         if child.next_start is None and child.proc is not None:  # it just exited
             code = child.proc.returncode
             child.ready.clear()
@@ -344,6 +372,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
     parser.add_argument(
+        "--unresponsive-restart",
+        type=float,
+        default=15.0,
+        metavar="S",
+        help="kill and restart a service whose liveliness token has been gone this long while its "
+        "process still runs (stopped or stuck); 0 = never (default 15)",
+    )
+    parser.add_argument(
         "--stop-timeout",
         type=float,
         default=10.0,
@@ -379,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         restart=not args.no_restart,
         stop_timeout_s=args.stop_timeout,
         replicas=replicas,
+        unresponsive_restart_s=args.unresponsive_restart,
     )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: supervisor.stop_event.set())

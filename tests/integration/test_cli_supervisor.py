@@ -109,3 +109,35 @@ def test_up_restarts_a_crashed_service_and_stops_everything_on_sigterm(tmp_path)
         if session is not None:
             session.close()
         stop_process(proc)
+
+
+def test_up_kills_and_restarts_a_stopped_service_whose_token_is_gone(tmp_path):
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log_path = tmp_path / "up.log"
+    proc = start_process(
+        ["up", "--services", "mpc", "--listen", endpoint, "--unresponsive-restart", "2"], log_path
+    )
+    session = None
+    try:
+        wait_for(lambda: port_open(port), 30.0, "the router", log_path)
+        session = bus.open_session(client_settings(endpoint))
+        wait_for(lambda: alive_instances(session, "mpc"), READY_TIMEOUT_S, "mpc to be alive", log_path)
+        first_pid = int(re.search(r"mpc: started, pid (\d+)", log_path.read_text()).group(1))
+        os.kill(first_pid, signal.SIGSTOP)  # hung: the process runs on, but says nothing
+        wait_for(lambda: "no liveliness token for" in log_path.read_text(), 30.0, "the kill", log_path)
+        wait_for(lambda: "(restart 1)" in log_path.read_text(), 30.0, "the restart", log_path)
+        second_pid = int(re.search(r"mpc: started, pid (\d+) \(restart 1\)", log_path.read_text()).group(1))
+        wait_for(
+            lambda: any(inst.endswith(f"-{second_pid}") for _, inst in alive_instances(session, "mpc")),
+            READY_TIMEOUT_S,
+            "the restarted mpc to be alive",
+            log_path,
+        )
+        with pytest.raises(ProcessLookupError):
+            os.kill(first_pid, 0)
+        assert "mpc: exited with status -9; restarting" in log_path.read_text()
+    finally:
+        if session is not None:
+            session.close()
+        stop_process(proc)
