@@ -7,8 +7,11 @@
 # perception: `dgp serve perception` (camera + route -> embedding), same pattern; loads
 #         models/perception.safetensors if the image has it, else serves an untrained model.
 # gateway: `dgp serve gateway`, the HTTP face (POST /v1/predict-goals, /v2/health/*, /metrics);
-#         binds 0.0.0.0 inside its container, published on the host at 127.0.0.1:8080 only;
-#         set DGP_GATEWAY_API_KEY in the host environment to require an API key.
+#         binds 0.0.0.0 inside its container, published on the host at 127.0.0.1:8080 only.
+#         The API key is required (/v1/* and /metrics): set DGP_GATEWAY_API_KEY in the host
+#         environment, or read the key the gateway made with
+#         `docker compose exec gateway cat /home/dgp/.config/dgp/gateway-api-key`
+#         (a new one each time the container is recreated).
 # eval:   `dgp eval` against the services above (route-mpc agent until perception and
 #         goal-flow land); results in ./results/ on the host. `docker compose up eval`.
 # (perception and goal-flow join here as their services land; they follow the mpc
@@ -134,7 +137,7 @@ services:
       DGP_GATEWAY_HOST: 0.0.0.0  # inside the container only; the host side is 127.0.0.1
       DGP_GATEWAY_PORT: "8080"
       DGP_GATEWAY_LOG_LEVEL: INFO
-      DGP_GATEWAY_API_KEY: ${DGP_GATEWAY_API_KEY:-}  # empty: no key required
+      DGP_GATEWAY_API_KEY: ${DGP_GATEWAY_API_KEY:-}  # empty: the gateway makes one (see above)
       # Host names clients may use (port ignored); others get 400 bad_host (DNS rebinding)
       DGP_GATEWAY_ALLOWED_HOSTS: ${DGP_GATEWAY_ALLOWED_HOSTS:-127.0.0.1,localhost,[::1]}
     healthcheck:

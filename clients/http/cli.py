@@ -46,7 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="ego pose in the waypoints' frame (default 0 0 0: waypoints in the vehicle frame)",
     )
     p.add_argument("--url", default=os.environ.get("DGP_GATEWAY_URL", "http://127.0.0.1:8080"))
-    p.add_argument("--api-key", default=os.environ.get("DGP_GATEWAY_API_KEY") or None)
+    p.add_argument(
+        "--api-key",
+        default=os.environ.get("DGP_GATEWAY_API_KEY") or None,
+        help="the gateway's API key (default: $DGP_GATEWAY_API_KEY, else the key file a local "
+        "gateway keeps, ~/.config/dgp/gateway-api-key)",
+    )
     p.add_argument("--multipart", action="store_true", help="upload the file as multipart/form-data")
     p.add_argument("--timeout", type=float, default=10.0, help="request timeout [s] (default 10)")
     p.add_argument("--json", action="store_true", help="print the gateway's JSON answer")
@@ -96,7 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dgp predict-goals: {exc}", file=sys.stderr)
         return 2
     try:
-        with GatewayClient(args.url, api_key=args.api_key, timeout_s=args.timeout) as client:
+        api_key = args.api_key
+        if api_key is None:
+            from services.gateway.auth import default_api_key_path, read_api_key_file
+
+            api_key = read_api_key_file(default_api_key_path())
+        with GatewayClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
             pred = client.predict_goals(
                 image,
                 waypoints,

@@ -234,14 +234,22 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
     """The gateway application.
 
     Args:
-        settings: limits, API key, timeouts, bus endpoints.
+        settings: limits, API key (resolved once, here: :func:`services.gateway.auth.resolve_api_key`),
+            timeouts, bus endpoints.
         session: an open zenoh session to use (kept open); ``None`` opens one from ``settings``
             when the app starts (and closes it when it stops). Either way the app declares the
             liveliness token ``dgp/v1/alive/gateway/<instance_id>`` while it serves.
     """
+    from services.gateway.auth import resolve_api_key
+
     metrics = GatewayMetrics()
     state: dict[str, Any] = {}
     inflight = 0  # predict-goals requests being computed
+    api_key = resolve_api_key(
+        settings.auth,
+        settings.api_key.get_secret_value() if settings.api_key is not None else None,
+        settings.api_key_file,
+    )
 
     @contextlib.asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -306,8 +314,8 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
         return _error(500, "internal", f"internal error ({type(exc).__name__}); see the gateway log")
 
     def require_api_key(request: Request) -> None:
-        """401 unless the configured API key came in ``X-API-Key`` or ``Authorization: Bearer``."""
-        if settings.api_key is None:
+        """401 unless the gateway's API key came in ``X-API-Key`` or ``Authorization: Bearer``."""
+        if api_key is None:
             return
         given = request.headers.get("x-api-key")
         if given is None:
@@ -320,7 +328,7 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
                 "missing API key: send it in the X-API-Key header (or Authorization: Bearer <key>)",
                 {"WWW-Authenticate": "Bearer"},
             )
-        if not hmac.compare_digest(given.encode(), settings.api_key.get_secret_value().encode()):
+        if not hmac.compare_digest(given.encode(), api_key.encode()):
             raise GatewayError(401, "unauthorized", "wrong API key", {"WWW-Authenticate": "Bearer"})
 
     def pipeline() -> Pipeline:
@@ -454,7 +462,12 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
         body = ReadyResponse(ready=not missing, services=services, missing=missing, message=message)
         return JSONResponse(body.model_dump(), status_code=503 if missing else 200)
 
-    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    @app.get(
+        "/metrics",
+        summary="Prometheus metrics (needs the API key unless metrics_public)",
+        response_class=Response,
+        dependencies=[] if settings.metrics_public else [Depends(require_api_key)],
+    )
     async def prometheus() -> Response:
         return Response(metrics.exposition(), media_type=CONTENT_TYPE_LATEST)
 

@@ -29,11 +29,21 @@ def main(argv: list[str] | None = None) -> int:
         "The HTTP gateway. POST /v1/predict-goals (JSON or multipart: camera image, route,\n"
         "speed) asks perception, goal-flow and (with plan=true) mpc over zenoh queries and returns\n"
         "goals, plan, model versions and timings. GET /v2/health/live, /v2/health/ready,\n"
-        "/metrics, /openapi.json, /docs. Binds to 127.0.0.1 unless told otherwise.",
+        "/metrics (with the API key), /openapi.json, /docs (when DOCS=true). Binds to 127.0.0.1\n"
+        "unless told otherwise. The API key is on by default: without API_KEY the gateway\n"
+        "uses (or makes) the key in API_KEY_FILE, which dgp predict-goals reads too.",
         extra_env=(
             ("HOST", "bind address (default 127.0.0.1; 0.0.0.0 in containers)"),
             ("PORT", "HTTP port (default 8080)"),
-            ("API_KEY", "require this key in X-API-Key / Authorization: Bearer (default: none)"),
+            ("AUTH", "api-key (default): /v1/* and /metrics need the key; none: no key"),
+            ("API_KEY", "the key clients send in X-API-Key / Authorization: Bearer"),
+            (
+                "API_KEY_FILE",
+                "where the key is kept when API_KEY is unset; made if missing "
+                "(default ~/.config/dgp/gateway-api-key)",
+            ),
+            ("METRICS_PUBLIC", "true: /metrics without the key (default false)"),
+            ("DOCS", "true: serve the OpenAPI UI at /docs (default false)"),
             ("MAX_BODY_BYTES", "largest request body (default 2000000)"),
             ("MAX_NUM_GOALS", "largest num_goals (default 256)"),
             ("DEFAULT_NUM_GOALS", "num_goals when a request does not say (default 16)"),
@@ -70,12 +80,17 @@ def main(argv: list[str] | None = None) -> int:
             settings.port,
             ",".join(settings.zenoh_connect),
             settings.instance_id,
-            "required" if settings.api_key is not None else "not required",
+            "required" if settings.auth == "api-key" else "OFF (auth=none)",
             settings.max_body_bytes,
             settings.max_num_goals,
         )
+        try:
+            app = create_app(settings, session=session)
+        except OSError as exc:  # the API key file
+            log.error("gateway: %s", exc)
+            return 2
         config = uvicorn.Config(
-            create_app(settings, session=session),
+            app,
             host=settings.host,
             port=settings.port,
             log_level=settings.log_level.lower(),

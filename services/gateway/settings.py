@@ -3,7 +3,11 @@ read from ``DGP_GATEWAY_*`` environment variables (flags of ``dgp serve gateway`
 
     DGP_GATEWAY_HOST=127.0.0.1            # bind address (0.0.0.0 only in containers)
     DGP_GATEWAY_PORT=8080
-    DGP_GATEWAY_API_KEY=                  # empty: no key needed; else X-API-Key / Bearer token
+    DGP_GATEWAY_AUTH=api-key              # api-key (default) | none
+    DGP_GATEWAY_API_KEY=                  # the key; empty: the one in DGP_GATEWAY_API_KEY_FILE
+    DGP_GATEWAY_API_KEY_FILE=             # default ~/.config/dgp/gateway-api-key (made if missing)
+    DGP_GATEWAY_METRICS_PUBLIC=false      # true: /metrics without the key
+    DGP_GATEWAY_DOCS=false                # true: serve the OpenAPI UI at /docs
     DGP_GATEWAY_MAX_BODY_BYTES=2000000    # larger request bodies get 413
     DGP_GATEWAY_MAX_NUM_GOALS=256         # larger num_goals gets 422
     DGP_GATEWAY_PERCEPTION_TIMEOUT_S=2.0  # per zenoh query; no answer in time gets 504
@@ -11,17 +15,19 @@ read from ``DGP_GATEWAY_*`` environment variables (flags of ``dgp serve gateway`
     DGP_GATEWAY_MPC_TIMEOUT_S=2.0
 
 >>> s = load_settings("gateway", GatewaySettings, api_key="")
->>> (s.host, s.port, s.api_key)
-('127.0.0.1', 8080, None)
+>>> (s.host, s.port, s.auth, s.api_key, s.docs, s.metrics_public)
+('127.0.0.1', 8080, 'api-key', None, False, False)
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from pathlib import Path
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
+from services.gateway.auth import default_api_key_path
 from services.runtime import codec
 from services.runtime.settings import ServiceSettings, env_prefix, load_settings
 
@@ -40,7 +46,12 @@ class GatewaySettings(ServiceSettings):
     Attributes:
         host: address uvicorn binds to; localhost unless told otherwise.
         port: TCP port of the HTTP server.
-        api_key: when set, ``/v1/*`` requires it in ``X-API-Key`` or ``Authorization: Bearer``.
+        auth: ``"api-key"`` (default): ``/v1/*`` (and ``/metrics``) require the key in
+            ``X-API-Key`` or ``Authorization: Bearer``; ``"none"``: no key
+            (:mod:`services.gateway.auth`).
+        api_key: the key; unset: the one in ``api_key_file``, generated there when missing.
+        api_key_file: where the key is kept when ``api_key`` is unset.
+        metrics_public: serve ``/metrics`` without the key (a scraper on a trusted network).
         max_body_bytes: largest accepted request body [bytes] (413 beyond).
         max_num_goals: largest ``num_goals`` a request may ask for (422 beyond).
         default_num_goals: ``num_goals`` when a request does not say.
@@ -55,7 +66,8 @@ class GatewaySettings(ServiceSettings):
             ``overloaded`` with ``Retry-After: 1`` at once, before its body is parsed (every
             prediction queries the services that drive the vehicles, so HTTP load is bounded
             here rather than in the services' queues).
-        docs: serve the OpenAPI UI at ``/docs`` (``/openapi.json`` is always served).
+        docs: serve the OpenAPI UI at ``/docs`` (off by default; ``/openapi.json``, the
+            contract clients are generated from, is always served).
         allowed_hosts: host names a request's ``Host`` header may carry (without the port;
             comma-separated in the environment; ``*`` allows any). The default serves the
             loopback names only, which a web page on another name cannot send (DNS rebinding);
@@ -68,7 +80,10 @@ class GatewaySettings(ServiceSettings):
 
     host: str = "127.0.0.1"
     port: int = Field(default=8080, ge=0, le=65535)
+    auth: Literal["api-key", "none"] = "api-key"
     api_key: SecretStr | None = None
+    api_key_file: Path = Field(default_factory=default_api_key_path)
+    metrics_public: bool = False
     max_body_bytes: int = Field(default=2_000_000, ge=1024)
     max_num_goals: int = Field(default=256, ge=1, le=1024)
     default_num_goals: int = Field(default=16, ge=1, le=1024)
@@ -80,7 +95,7 @@ class GatewaySettings(ServiceSettings):
     ready_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
     max_concurrency: int = Field(default=128, ge=1)
     max_inflight_predictions: int = Field(default=8, ge=1, le=1024)
-    docs: bool = True
+    docs: bool = False
     allowed_hosts: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["127.0.0.1", "localhost", "[::1]"]
     )

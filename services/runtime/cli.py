@@ -33,7 +33,7 @@ COMMON_ENV: tuple[tuple[str, str], ...] = (
     ("METRICS_PORT", "Prometheus exporter port, 0 = off (default 0)"),
     ("METRICS_HOST", "exporter bind address (default 127.0.0.1)"),
     ("LOG_LEVEL", "DEBUG | INFO | WARNING | ERROR (default INFO)"),
-    ("ZENOH_LEASE_MS", "session lease: a frozen process drops off the bus after it (default 1000)"),
+    ("ZENOH_LEASE_MS", "session lease [ms]: a frozen process drops off the bus after it (default 750)"),
     ("WATCHDOG_STALL_S", "one compute this long withdraws the liveliness token, 0 = off (default 3)"),
     ("WATCHDOG_EXIT_S", "one compute this long ends the process for a restart, 0 = never (default 30)"),
 )

@@ -11,7 +11,7 @@ prefix ``DGP_<SERVICE>_`` (upper case, ``-`` becomes ``_``), e.g. for ``mpc``::
     DGP_MPC_METRICS_PORT=9102                 # Prometheus exporter port, 0 = off
     DGP_MPC_METRICS_HOST=127.0.0.1            # exporter bind address (0.0.0.0 in containers)
     DGP_MPC_LOG_LEVEL=INFO
-    DGP_MPC_ZENOH_LEASE_MS=1000               # a frozen process drops off the bus after this
+    DGP_MPC_ZENOH_LEASE_MS=750                # a frozen process drops off the bus after this
     DGP_MPC_WATCHDOG_STALL_S=3                # one compute this long withdraws the liveliness token
     DGP_MPC_WATCHDOG_EXIT_S=30                # ... and this long ends the process (to be restarted)
 
@@ -107,7 +107,7 @@ class ServiceSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     max_query_wait_s: float = Field(default=2.0, gt=0.0, le=600.0)
     max_pending_vehicles: int = Field(default=256, ge=1, le=100_000)
-    zenoh_lease_ms: int = Field(default=1000, ge=200, le=600_000)
+    zenoh_lease_ms: int = Field(default=750, ge=200, le=600_000)
     watchdog_stall_s: float = Field(default=3.0, ge=0.0, le=3600.0)
     watchdog_exit_s: float = Field(default=30.0, ge=0.0, le=86_400.0)
 

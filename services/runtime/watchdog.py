@@ -19,8 +19,8 @@ service is never stalled):
   stuck in native code cannot be interrupted from Python).
 
 A whole process that is stopped (SIGSTOP) or cut off is the router's to notice: services
-open their sessions with a short lease (``ServiceSettings.zenoh_lease_ms``, 1 s), so its token
-vanishes within about a second (docs/reliability.md).
+open their sessions with a short lease (``ServiceSettings.zenoh_lease_ms``, 0.75 s), so its
+token vanishes within a second (docs/reliability.md).
 
 The watchdog is transport-free (it calls the three callbacks), so it is unit-testable.
 """

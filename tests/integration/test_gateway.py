@@ -433,7 +433,8 @@ def test_bad_bodies_limits_and_api_key_get_4xx_with_a_clear_message(http, gatewa
 def test_health_metrics_and_openapi_respond(http):
     assert http.get("/v2/health/live").json() == {"live": True}
     assert predict(http, body(num_goals=2)).status_code == 200
-    metrics = http.get("/metrics")
+    assert http.get("/metrics").status_code == 401  # the key guards the metrics too
+    metrics = http.get("/metrics", headers=HEADERS)
     assert metrics.status_code == 200 and metrics.headers["content-type"].startswith("text/plain")
     text = metrics.text
     assert 'dgp_http_requests_total{method="POST",route="/v1/predict-goals",status="200"}' in text
@@ -443,7 +444,7 @@ def test_health_metrics_and_openapi_respond(http):
     content = spec["paths"]["/v1/predict-goals"]["post"]["requestBody"]["content"]
     assert {"application/json", "multipart/form-data"} <= set(content)
     assert "PredictGoalsRequest" in spec["components"]["schemas"]
-    assert http.get("/docs").status_code == 200
+    assert http.get("/docs").status_code == 404  # off unless DGP_GATEWAY_DOCS=true
     r = http.get("/v1/nowhere")
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
 
@@ -462,7 +463,7 @@ def test_cli_predict_goals_against_the_server(gateway, tmp_path):
         "--url",
         gateway[0],
     ]
-    env = {**os.environ, "DGP_GATEWAY_API_KEY": API_KEY}
+    env = {**os.environ, "DGP_GATEWAY_API_KEY": API_KEY, "XDG_CONFIG_HOME": str(tmp_path / "config")}
     done = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=60, env=env, check=False)
     assert done.returncode == 0, done.stderr
     check_goals(json.loads(done.stdout), 3)
@@ -474,6 +475,11 @@ def test_cli_predict_goals_against_the_server(gateway, tmp_path):
     env.pop("DGP_GATEWAY_API_KEY")
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env, check=False)
     assert done.returncode == 1 and "401 unauthorized: missing API key" in done.stderr
+    key_file = tmp_path / "config" / "dgp" / "gateway-api-key"  # what a local gateway keeps
+    key_file.parent.mkdir(parents=True)
+    key_file.write_text(API_KEY + "\n")
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env, check=False)
+    assert done.returncode == 0 and "3 goals" in done.stdout, done.stderr
 
 
 def _wait_ready(http: httpx.Client, ready: bool, timeout_s: float) -> dict:

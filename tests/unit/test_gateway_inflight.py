@@ -43,7 +43,7 @@ def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_s
 
     monkeypatch.setattr(Pipeline, "predict", slow_predict)
     settings = GatewaySettings(
-        max_inflight_predictions=2, instance_id="t-inflight", allowed_hosts=["testserver"]
+        max_inflight_predictions=2, instance_id="t-inflight", allowed_hosts=["testserver"], auth="none"
     )
     body = {"image": {"data": "AAAA"}, "waypoints": [[0.0, 0.0], [5.0, 0.0]], "speed_mps": 1.0}
     with TestClient(create_app(settings, session=_Session()), raise_server_exceptions=False) as client:
