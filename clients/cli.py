@@ -20,6 +20,7 @@ command                                runs ``main(argv)`` of
 ``decoder|perception-int8|``
 ``occupancy|goal-flow|actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
+``dgp drill <name>``                   ``clients.drill.cli``
 =====================================  ====================================
 """
 
@@ -60,6 +61,10 @@ _PASS_THROUGH = {
         "drive every route of the suites in process for several seeds, in parallel, with a results table",
     ),
     "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
+    "drill": (
+        "clients.drill.cli",
+        "try to break a running stack (fuzz, bombs, stop, kill, spoof) and report what held",
+    ),
 }
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_-]*$")
 

@@ -51,6 +51,7 @@ from services.gateway.schemas import (
     ReadyResponse,
 )
 from services.gateway.settings import SERVICE, GatewaySettings
+from services.runtime import codec
 
 if TYPE_CHECKING:
     import zenoh
@@ -263,6 +264,7 @@ def create_app(settings: GatewaySettings, *, session: zenoh.Session | None = Non
             bus = BusClient(bus_session, settings)
             state["bus"] = bus
             state["pipeline"] = Pipeline(bus, settings, metrics)
+            await run_in_threadpool(codec.warm_image_decoders)
             token = declare_alive(bus_session, SERVICE, settings.instance_id)
             yield
         finally:

@@ -264,11 +264,13 @@ class Perceiver:
         }
 
     def warmup(self) -> None:
-        """Compile (if enabled) and run the model on synthetic default-camera frames: batched
+        """Load the image decoders, compile (if enabled) and run the model on synthetic
+        default-camera frames: batched
         (``runtime.warmup``), then twice through :meth:`compute`'s own path (an ``(H, W, 3)``
         frame, so the compiled graphs are specialised for the input layout the service sees)."""
         import torch
 
+        codec.warm_image_decoders()
         seconds = self.runtime.warmup(iterations=3)
         cfg = self.runtime.config
         frame = np.random.default_rng(0).integers(

@@ -755,6 +755,19 @@ def sniff_encoding(data: bytes) -> str | None:
     return None
 
 
+def warm_image_decoders() -> None:
+    """Decode a tiny PNG and JPEG once, so PIL's lazy plugin imports happen at a service's
+    warm-up and not in its first request (measured: the first PNG a loaded perception service
+    refused took 1.0 s, the next ones 1.5 ms, with ``dgp drill bombs``)."""
+    from PIL import Image as PILImage
+
+    tiny = np.zeros((2, 2, 3), np.uint8)
+    for encoding in ("png", "jpeg"):
+        buf = io.BytesIO()
+        PILImage.fromarray(tiny).save(buf, format=encoding.upper())
+        decode_image_file(buf.getvalue(), encoding, width_px=2, height_px=2)
+
+
 def decode_image_file(
     data: bytes,
     encoding: str,
@@ -1045,8 +1058,12 @@ def decode_occupancy(
     if res <= 0.0:
         raise DecodeError(f"{where}.resolution_m: {res} must be > 0")
     for lo, hi, axis in ((ext[0], ext[1], "x"), (ext[2], ext[3], "y")):
-        cells = (hi - lo) / res
-        if not (1 <= round(cells) <= MAX_OCCUPANCY_SIDE and abs(cells - round(cells)) < 1e-6):
+        cells = (hi - lo) / res  # inf for a denormal resolution: refused, not rounded
+        if not (
+            math.isfinite(cells)
+            and 1 <= round(cells) <= MAX_OCCUPANCY_SIDE
+            and abs(cells - round(cells)) < 1e-6
+        ):
             raise DecodeError(
                 f"{where}: {axis} extent [{lo}, {hi}] must be 1..{MAX_OCCUPANCY_SIDE} whole cells of {res} m"
             )

@@ -534,3 +534,12 @@ def test_gateway_token_is_on_the_bus(gateway, router_endpoint):
         assert wait_alive(session, "gateway", f"it-gw-{os.getpid()}", timeout_s=5.0)
     finally:
         session.close()
+
+
+def test_route_and_png_bombs_on_the_bus_and_over_http_get_clear_errors(gateway, router_endpoint, zclient):
+    from clients.drill.bombs import run_bombs
+
+    # generous time bound: the figures come from `dgp drill bombs`, this checks the behaviour
+    report = run_bombs(zclient, gateway_url=gateway[0], api_key=API_KEY, answer_within_s=5.0)
+    assert report.held, report.render()
+    assert len([c for c in report.claims if "clear error" in c.text or "4xx" in c.text]) == 6

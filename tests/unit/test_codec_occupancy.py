@@ -159,6 +159,8 @@ def _set_times(m, values) -> None:
         (lambda m: setattr(m, "resolution_m", 0.0), r"\.resolution_m: 0\.0 must be > 0"),
         (lambda m: setattr(m, "resolution_m", -0.5), r"\.resolution_m: -0\.5 must be > 0"),
         (lambda m: setattr(m, "resolution_m", float("nan")), r"\.resolution_m: not finite"),
+        # a denormal resolution makes the cell count infinite (found by `dgp drill fuzz`)
+        (lambda m: setattr(m, "resolution_m", 5e-324), r": x extent .* must be 1\.\.512 whole cells"),
         (lambda m: setattr(m, "origin_x_m", float("nan")), r"\.origin_x_m: not finite"),
         (lambda m: setattr(m, "origin_y_m", float("-inf")), r"\.origin_y_m: not finite"),
         (lambda m: setattr(m, "origin_yaw_rad", float("inf")), r"\.origin_yaw_rad: not finite"),

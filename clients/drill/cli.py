@@ -1,0 +1,125 @@
+"""``dgp drill NAME``: try to break a running stack and report what held (clients/drill).
+
+Drills:
+
+* ``fuzz``: every wire decoder against ``--inputs`` generated inputs each (no stack needed);
+* ``bombs``: a 10^8 m route and a 13000x13000 PNG on the bus (perception, goal-flow, mpc) and,
+  with ``--gateway URL``, over HTTP;
+* ``stop``: SIGSTOP / SIGCONT of ``--service`` (default mpc), timed through its liveliness token;
+* ``kill``: SIGKILL of ``--service``, timed until a new instance is alive (needs a supervisor);
+* ``spoof``: a publisher without credentials sends controls and a fake liveliness token;
+* ``all``: every one of them in that order (``kill`` last, it restarts a service).
+
+Exit status: 0 when every claim held, 1 when one did not, 2 on bad arguments or when the stack
+cannot be reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["build_parser", "main"]
+
+DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "all")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``dgp drill`` argument parser."""
+    p = argparse.ArgumentParser(
+        prog="dgp drill",
+        description=__doc__.split("\n\n")[0].split(": ", 1)[1] if __doc__ else None,
+        epilog="\n\n".join(__doc__.split("\n\n")[1:]) if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("name", choices=DRILLS, help="which drill")
+    p.add_argument("--router", default="tcp/127.0.0.1:7447", help="zenoh router (default tcp/127.0.0.1:7447)")
+    p.add_argument("--service", default="mpc", help="service for stop/kill (default mpc)")
+    p.add_argument(
+        "--pid", type=int, default=None, help="its process id, when its instance id is not <host>-<pid>"
+    )
+    p.add_argument(
+        "--hold", type=float, default=3.0, help="seconds the stop drill keeps it stopped (default 3)"
+    )
+    p.add_argument(
+        "--restart-budget", type=float, default=30.0, help="kill drill: seconds a new instance may take"
+    )
+    p.add_argument("--inputs", type=int, default=5000, help="fuzz drill: inputs per decoder (default 5000)")
+    p.add_argument("--seed", type=int, default=0, help="fuzz drill: hypothesis seed (default 0)")
+    p.add_argument("--gateway", default=None, metavar="URL", help="bombs drill: also bomb this gateway")
+    p.add_argument("--api-key", default=None, help="the gateway's API key (default: its key file)")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the reports as JSON")
+    return p
+
+
+def _open(router: str):
+    import zenoh
+
+    from services.runtime.bus import BusError, zenoh_config
+
+    try:
+        return zenoh.open(zenoh_config(mode="client", connect=[router], connect_timeout_s=5.0))
+    except (BusError, zenoh.ZError) as exc:
+        raise ConnectionError(f"cannot reach the zenoh router at {router}: {exc}") from exc
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the drill(s); returns the exit status (module docstring)."""
+    import json
+
+    args = build_parser().parse_args(argv)
+    names = ["fuzz", "bombs", "stop", "spoof", "kill"] if args.name == "all" else [args.name]
+    reports = []
+    sessions = []
+    try:
+        for name in names:
+            if name == "fuzz":
+                from clients.drill.fuzz import run_fuzz
+
+                report = run_fuzz(args.inputs, seed=args.seed)
+            else:
+                if not sessions:
+                    sessions.append(_open(args.router))
+                session = sessions[0]
+                if name == "bombs":
+                    from clients.drill.bombs import run_bombs
+
+                    key = args.api_key
+                    if args.gateway and key is None:
+                        from services.gateway.auth import default_api_key_path, read_api_key_file
+
+                        key = read_api_key_file(default_api_key_path())
+                    report = run_bombs(session, gateway_url=args.gateway, api_key=key)
+                elif name == "stop":
+                    from clients.drill.liveness import run_stop
+
+                    report = run_stop(session, args.service, pid=args.pid, hold_s=args.hold)
+                elif name == "kill":
+                    from clients.drill.liveness import run_kill
+
+                    report = run_kill(
+                        session, args.service, pid=args.pid, restart_budget_s=args.restart_budget
+                    )
+                else:
+                    from clients.drill.spoof import run_spoof
+
+                    spoofer = _open(args.router)
+                    sessions.append(spoofer)
+                    report = run_spoof(session, spoofer)
+            print(report.render(), flush=True)
+            reports.append(report)
+    except (ConnectionError, LookupError, TimeoutError, RuntimeError) as exc:
+        print(f"dgp drill {args.name}: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for s in sessions:
+            s.close()
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps([r.to_dict() for r in reports], indent=2) + "\n")
+    return 0 if all(r.held for r in reports) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
