@@ -75,6 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for name in names:
             if name == "fuzz":
+                import importlib.util
+
+                if importlib.util.find_spec("hypothesis") is None:
+                    print(
+                        "dgp drill fuzz: needs hypothesis: pip install -e '.[drill]' (or '.[dev]')",
+                        file=sys.stderr,
+                    )
+                    return 2
                 from clients.drill.fuzz import run_fuzz
 
                 report = run_fuzz(args.inputs, seed=args.seed)

@@ -163,5 +163,6 @@ def run_episode(
         latency_p50_ms=float(np.percentile(lat, 50)) if measured else None,
         latency_p99_ms=float(np.percentile(lat, 99)) if measured else None,
         route_progress=float(info.route_progress) if info else None,
+        model_versions=dict(getattr(agent, "model_versions", {}) or {}),
         **diagnosis.result(termination, steps),
     )

@@ -31,6 +31,7 @@ import argparse
 import json
 import logging
 import queue
+import secrets
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -45,6 +46,7 @@ from clients.harness.metrics import (
     summarise,
 )
 from clients.harness.report import write_report
+from clients.harness.run_config import RunConfigError, check_model_versions, check_run_config
 
 __all__ = ["main", "CARNOVEL_LITE", "AGENTS", "episode_plan"]
 
@@ -119,8 +121,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--deadline-ms", type=float, default=100.0, help="control deadline of remote agents [ms]")
     p.add_argument(
         "--vehicle",
-        default="ego",
-        help="vehicle id used on the bus (with --parallel N: <vehicle>-0 .. <vehicle>-<N-1>)",
+        default=None,
+        help="vehicle id used on the bus (with --parallel N: <vehicle>-0 .. <vehicle>-<N-1>); default "
+        "ego-<6 random hex digits>, so that two evaluations on one router never share a vehicle",
     )
     p.add_argument(
         "--parallel",
@@ -136,6 +139,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         p.error("--parallel must be >= 1")
     if args.out is None:
         args.out = Path("results") / f"eval-{args.agent}"
+    if args.vehicle is None:
+        args.vehicle = f"ego-{secrets.token_hex(3)}"
     return args
 
 
@@ -228,7 +233,16 @@ def main(argv: list[str] | None = None) -> int:
     suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
     plan = episode_plan(suites, args.seeds, args.seed_start, args.routes)
     store = EpisodeStore(args.out)
-    done = set() if args.fresh else {(r.suite, r.route_index, r.seed) for r in store.load_all()}
+    try:
+        check_run_config(
+            args.out,
+            {"agent": args.agent, "deadline_ms": args.deadline_ms, "max_steps": args.max_steps},
+            fresh=args.fresh,
+        )
+    except RunConfigError as exc:
+        print(f"dgp eval: {exc}", file=sys.stderr)
+        return 2
+    done = set() if args.fresh else {(r.suite, r.route_index, r.seed) for r in store.load_all(args.agent)}
     todo = [e for e in plan if e not in done]
     print(
         f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
@@ -256,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
             hook=Hooks(recorder, clip) if clip is not None else None,
             vehicle_id=vehicle_id,
         )
+        with lock:
+            check_model_versions(args.out, record.model_versions)  # raises: nothing mixed is stored
         store.write(record)
         if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is None:
             with lock:
@@ -266,35 +282,44 @@ def main(argv: list[str] | None = None) -> int:
 
     parallel = min(args.parallel, max(len(todo), 1))
     vehicles = [args.vehicle] if parallel == 1 else [f"{args.vehicle}-{i}" for i in range(parallel)]
-    with make_agents(args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms) as agents:
-        bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
-        if parallel == 1:
-            for suite, route, seed in todo:
-                bar.set_description(f"{suite} r{route} s{seed}")
-                record = drive(agents[0], vehicles[0], suite, route, seed)
-                bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
-                bar.update()
-        else:
-            free: queue.Queue = queue.Queue()
-            for pair in zip(agents, vehicles, strict=True):
-                free.put(pair)
-
-            def job(suite: str, route: int, seed: int) -> EpisodeRecord:
-                agent, vehicle_id = free.get()
-                try:
-                    return drive(agent, vehicle_id, suite, route, seed)
-                finally:
-                    free.put((agent, vehicle_id))
-
-            with ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="episode") as pool:
-                futures = {pool.submit(job, *e): e for e in todo}
-                for future in as_completed(futures):
-                    suite, route, seed = futures[future]
-                    record = future.result()
+    try:
+        with make_agents(args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms) as agents:
+            bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
+            if parallel == 1:
+                for suite, route, seed in todo:
                     bar.set_description(f"{suite} r{route} s{seed}")
+                    record = drive(agents[0], vehicles[0], suite, route, seed)
                     bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
                     bar.update()
-        bar.close()
+            else:
+                free: queue.Queue = queue.Queue()
+                for pair in zip(agents, vehicles, strict=True):
+                    free.put(pair)
+
+                def job(suite: str, route: int, seed: int) -> EpisodeRecord:
+                    agent, vehicle_id = free.get()
+                    try:
+                        return drive(agent, vehicle_id, suite, route, seed)
+                    finally:
+                        free.put((agent, vehicle_id))
+
+                with ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="episode") as pool:
+                    futures = {pool.submit(job, *e): e for e in todo}
+                    for future in as_completed(futures):
+                        suite, route, seed = futures[future]
+                        try:
+                            record = future.result()
+                        except RunConfigError:
+                            for pending in futures:
+                                pending.cancel()
+                            raise
+                        bar.set_description(f"{suite} r{route} s{seed}")
+                        bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+                        bar.update()
+            bar.close()
+    except RunConfigError as exc:
+        print(f"dgp eval: {exc}", file=sys.stderr)
+        return 2
     wanted = {(s, r, sd) for s, r, sd in plan}
     stored = [
         r

@@ -74,6 +74,9 @@ class EpisodeRecord:
         fail_safe_streaks: ``{start_step, steps}`` per run of deadline-miss fail-safe answers.
         service_fail_safes: controls the services flagged ``fail_safe`` themselves.
         route_progress: fraction of the route covered at the end (0..1), or None.
+        model_versions: the versions of the models that answered (``perception``, ``occupancy``,
+            ``goal-flow``; several joined by ``|`` if they changed within the episode), as the
+            agent saw them on the bus; empty for an agent without models.
     """
 
     suite: str
@@ -98,6 +101,7 @@ class EpisodeRecord:
     fail_safe_streaks: list[dict] = field(default_factory=list)
     service_fail_safes: int = 0
     route_progress: float | None = None
+    model_versions: dict[str, str] = field(default_factory=dict)
 
     @property
     def counted(self) -> bool:

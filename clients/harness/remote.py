@@ -22,6 +22,7 @@ import threading
 import time
 
 from clients.harness.agents import FAIL_SAFE, AgentStep, EpisodeContext
+from protos.dgp.v1 import embedding_pb2, goals_pb2
 from services.core.route_goals import route_goals
 from services.core.types import EgoState, GoalSet
 from services.runtime import codec, topics
@@ -98,9 +99,14 @@ class RemoteAgent:
         self.last_plan: codec.PlanMessage | None = None
         """The newest plan when the last step was answered (that step's, unless it came more
         than ``PLAN_WAIT_S`` after the control)."""
+        self.model_versions: dict[str, str] = {}
+        """Versions of the models that answered this episode (``perception``, ``occupancy``,
+        ``goal-flow``), read off the vehicle's embeddings and goal sets; recorded per episode."""
         self._subs = [
             session.declare_subscriber(topics.CONTROL.key(self.vehicle_id), self._on_control),
             session.declare_subscriber(topics.PLAN.key(self.vehicle_id), self._on_plan),
+            session.declare_subscriber(topics.EMBEDDING.key(self.vehicle_id), self._on_embedding),
+            session.declare_subscriber(topics.GOALS.key(self.vehicle_id), self._on_goals),
         ]
 
     # ------------------------------------------------------------------ bus callbacks
@@ -125,6 +131,34 @@ class RemoteAgent:
                 self._plan = msg
                 self._answered.notify_all()
 
+    def _seen(self, episode_id: str, versions: dict[str, str]) -> None:
+        with self._lock:
+            if episode_id != self._episode_id or episode_id == self.WARMUP_EPISODE_ID:
+                return
+            for name, version in versions.items():
+                if not version:
+                    continue
+                known = self.model_versions.get(name)
+                if known is None:
+                    self.model_versions[name] = version
+                elif version not in known.split("|"):
+                    self.model_versions[name] = f"{known}|{version}"
+
+    def _on_embedding(self, sample) -> None:
+        try:  # only the version fields are read: the services validate the rest
+            msg = embedding_pb2.SceneEmbedding.FromString(bytes(sample.payload))
+        except Exception:
+            return
+        occupancy = msg.occupancy.model_version if msg.HasField("occupancy") else ""
+        self._seen(msg.header.episode_id, {"perception": msg.model_version, "occupancy": occupancy})
+
+    def _on_goals(self, sample) -> None:
+        try:
+            msg = goals_pb2.GoalSet.FromString(bytes(sample.payload))
+        except Exception:
+            return
+        self._seen(msg.header.episode_id, {"goal-flow": msg.model_version})
+
     # ------------------------------------------------------------------ agent protocol
     def reset(self, env, context: EpisodeContext) -> None:
         if not self._warmed_up and self.warmup_steps > 0:
@@ -136,6 +170,7 @@ class RemoteAgent:
             self._sequence = 0
             self._control = None
             self._plan = None
+            self.model_versions = {}
 
     def _warm_up(self, obs) -> None:
         """Exchange ``warmup_steps`` requests for ``obs`` (class docstring); logs their latencies."""

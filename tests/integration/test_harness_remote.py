@@ -103,6 +103,7 @@ def test_parallel_eval_drives_two_vehicles_through_one_mpc_as_a_serial_run_does(
         for path in sorted((folder / "episodes").glob("*.json")):
             row = json.loads(path.read_text())
             assert row["deadline_misses"] == 0
+            assert row["model_versions"] == {"goal-flow": "route-goals"}  # read off the bus
             rows[path.name] = {k: v for k, v in row.items() if k not in timing}
         return rows
 
