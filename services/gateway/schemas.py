@@ -238,6 +238,18 @@ class PredictGoalsOptions(BaseModel):
         return value
 
 
+EXAMPLE_PNG_BASE64 = (
+    "iVBORw0KGgoAAAANSUhEUgAAAQAAAACQCAIAAABoASLGAAABK0lEQVR42u3TMQ0AAAgEMUDw+x/xwEor4ZLrJAVfjQ"
+    "QYAAwABgADgAHAAGAAMAAYAAwABgADgAHAAGAAMAAYAAwABgADgAHAAGAAMAAYAAwABgADgAHAAGAAMAAYAAwABgAD"
+    "gAHAAGAAMAAYAAwABgADgAHAAGAAMAAYAAwABsAAYAAwABgADAAGAAOAAcAAYAAwABgADAAGAAOAAcAAYAAwABgADA"
+    "AGAAOAAcAAYAAwABgADAAGAAOAAcAAYAAwABgADAAGAAOAAcAAYAAwABgADAAGAAOAAcAAYAAwABgAA4ABwABgADAA"
+    "GAAMAAYAA4ABwABgADAAGAAMAAYAA4ABwABgADAAGAAMAAYAA4ABwABgADAAGAAMAAYAA4ABwABgADAAGAAMAHcLx5"
+    "oCatEr6kIAAAAASUVORK5CYII="
+)
+"""A valid request image for the schema's example: base64 of a 256x144 grey PNG (the default
+camera's size), so that a client generated from the schema can send its own example."""
+
+
 class PredictGoalsRequest(PredictGoalsOptions):
     """JSON body of ``POST /v1/predict-goals``: :class:`PredictGoalsOptions` plus the image."""
 
@@ -247,7 +259,7 @@ class PredictGoalsRequest(PredictGoalsOptions):
         json_schema_extra={
             "examples": [
                 {
-                    "image": {"data": "<base64 PNG>", "encoding": "png"},
+                    "image": {"data": EXAMPLE_PNG_BASE64, "encoding": "png"},
                     "waypoints": [[2.0 * k, 0.0] for k in range(10)],
                     "speed_mps": 5.0,
                     "num_goals": 8,

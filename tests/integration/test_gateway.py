@@ -543,3 +543,11 @@ def test_route_and_png_bombs_on_the_bus_and_over_http_get_clear_errors(gateway, 
     report = run_bombs(zclient, gateway_url=gateway[0], api_key=API_KEY, answer_within_s=5.0)
     assert report.held, report.render()
     assert len([c for c in report.claims if "clear error" in c.text or "4xx" in c.text]) == 6
+
+
+def test_the_schemas_own_example_request_is_accepted(http):
+    spec = http.get("/openapi.json").json()
+    example = spec["components"]["schemas"]["PredictGoalsRequest"]["examples"][0]
+    r = predict(http, example)
+    assert r.status_code == 200, r.text
+    assert len(r.json()["goals"]) == example["num_goals"]
