@@ -8,7 +8,10 @@ Drills:
 * ``stop``: SIGSTOP / SIGCONT of ``--service`` (default mpc), timed through its liveliness token;
 * ``kill``: SIGKILL of ``--service``, timed until a new instance is alive (needs a supervisor);
 * ``spoof``: a publisher without credentials sends controls and a fake liveliness token;
-* ``all``: every one of them in that order (``kill`` last, it restarts a service).
+* ``schema``: schemathesis requests from the gateway's OpenAPI (``--gateway URL``, ``--examples``
+  per operation): no undocumented 5xx, errors in the envelope, answers as documented;
+* ``all``: every one of them in that order (``kill`` last, it restarts a service; ``schema``
+  only with ``--gateway``).
 
 Exit status: 0 when every claim held, 1 when one did not, 2 on bad arguments or when the stack
 cannot be reached.
@@ -17,12 +20,13 @@ cannot be reached.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
 from pathlib import Path
 
 __all__ = ["build_parser", "main"]
 
-DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "all")
+DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--inputs", type=int, default=5000, help="fuzz drill: inputs per decoder (default 5000)")
     p.add_argument("--seed", type=int, default=0, help="fuzz drill: hypothesis seed (default 0)")
-    p.add_argument("--gateway", default=None, metavar="URL", help="bombs drill: also bomb this gateway")
+    p.add_argument("--gateway", default=None, metavar="URL", help="the gateway (bombs: also bomb it; schema)")
+    p.add_argument(
+        "--examples", type=int, default=100, help="schema drill: requests per operation (default 100)"
+    )
     p.add_argument("--api-key", default=None, help="the gateway's API key (default: its key file)")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the reports as JSON")
     return p
@@ -70,22 +77,34 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     names = ["fuzz", "bombs", "stop", "spoof", "kill"] if args.name == "all" else [args.name]
+    if args.name == "all" and args.gateway:
+        names.insert(-1, "schema")
+    if "schema" in names and not args.gateway:
+        print("dgp drill schema: needs --gateway URL", file=sys.stderr)
+        return 2
+    for name, module in (("fuzz", "hypothesis"), ("schema", "schemathesis")):
+        if name in names and importlib.util.find_spec(module) is None:
+            print(
+                f"dgp drill {name}: needs {module}: pip install -e '.[drill]' (or '.[dev]')", file=sys.stderr
+            )
+            return 2
+    api_key = args.api_key
+    if args.gateway and api_key is None:
+        from services.gateway.auth import default_api_key_path, read_api_key_file
+
+        api_key = read_api_key_file(default_api_key_path())
     reports = []
     sessions = []
     try:
         for name in names:
             if name == "fuzz":
-                import importlib.util
-
-                if importlib.util.find_spec("hypothesis") is None:
-                    print(
-                        "dgp drill fuzz: needs hypothesis: pip install -e '.[drill]' (or '.[dev]')",
-                        file=sys.stderr,
-                    )
-                    return 2
                 from clients.drill.fuzz import run_fuzz
 
                 report = run_fuzz(args.inputs, seed=args.seed)
+            elif name == "schema":
+                from clients.drill.schema import run_schema
+
+                report = run_schema(args.gateway, api_key=api_key, max_examples=args.examples, seed=args.seed)
             else:
                 if not sessions:
                     sessions.append(_open(args.router))
@@ -93,12 +112,7 @@ def main(argv: list[str] | None = None) -> int:
                 if name == "bombs":
                     from clients.drill.bombs import run_bombs
 
-                    key = args.api_key
-                    if args.gateway and key is None:
-                        from services.gateway.auth import default_api_key_path, read_api_key_file
-
-                        key = read_api_key_file(default_api_key_path())
-                    report = run_bombs(session, gateway_url=args.gateway, api_key=key)
+                    report = run_bombs(session, gateway_url=args.gateway, api_key=api_key)
                 elif name == "stop":
                     from clients.drill.liveness import run_stop
 

@@ -551,3 +551,12 @@ def test_the_schemas_own_example_request_is_accepted(http):
     r = predict(http, example)
     assert r.status_code == 200, r.text
     assert len(r.json()["goals"]) == example["num_goals"]
+
+
+def test_schemathesis_requests_from_the_gateways_own_schema_get_documented_answers(gateway):
+    from clients.drill.schema import run_schema
+
+    report = run_schema(gateway[0], api_key=API_KEY, max_examples=40)
+    assert report.held, report.render()
+    statuses = report.figures["POST /v1/predict-goals"]["statuses"]
+    assert sum(statuses.values()) >= 40 and any(s.startswith("4") for s in statuses)
