@@ -21,6 +21,7 @@ command                                runs ``main(argv)`` of
 ``occupancy|goal-flow|actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
 ``dgp drill <name>``                   ``clients.drill.cli``
+``dgp certs``                          ``services.runtime.certs``
 =====================================  ====================================
 """
 
@@ -61,6 +62,7 @@ _PASS_THROUGH = {
         "drive every route of the suites in process for several seeds, in parallel, with a results table",
     ),
     "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
+    "certs": ("services.runtime.certs", "make the local CA and role certificates of the secured bus"),
     "drill": (
         "clients.drill.cli",
         "try to break a running stack (fuzz, bombs, stop, kill, spoof) and report what held",

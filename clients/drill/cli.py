@@ -56,19 +56,37 @@ def build_parser() -> argparse.ArgumentParser:
         "--examples", type=int, default=100, help="schema drill: requests per operation (default 100)"
     )
     p.add_argument("--api-key", default=None, help="the gateway's API key (default: its key file)")
+    p.add_argument(
+        "--tls-dir",
+        default=None,
+        metavar="DIR",
+        help="the router is the secured bus: connect with the drill's certificate of this dgp certs folder",
+    )
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="write the reports as JSON")
     return p
 
 
-def _open(router: str):
+def _open(router: str, tls_dir: str | None = None, role: str = "drill"):
     import zenoh
 
     from services.runtime.bus import BusError, zenoh_config
 
     try:
-        return zenoh.open(zenoh_config(mode="client", connect=[router], connect_timeout_s=5.0))
+        config = zenoh_config(
+            mode="client", connect=[router], connect_timeout_s=5.0, tls_dir=tls_dir, tls_role=role
+        )
+        return zenoh.open(config)
     except (BusError, zenoh.ZError) as exc:
         raise ConnectionError(f"cannot reach the zenoh router at {router}: {exc}") from exc
+
+
+def _plain_connects(router: str) -> bool:
+    """Whether a session without any certificate opens on ``router`` (given as tls/...)."""
+    try:
+        _open(router).close()
+    except ConnectionError:
+        return False
+    return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                 report = run_schema(args.gateway, api_key=api_key, max_examples=args.examples, seed=args.seed)
             else:
                 if not sessions:
-                    sessions.append(_open(args.router))
+                    # the harness's view: on the secured bus, with the harness certificate
+                    sessions.append(_open(args.router, args.tls_dir, "harness"))
                 session = sessions[0]
                 if name == "bombs":
                     from clients.drill.bombs import run_bombs
@@ -126,9 +145,13 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     from clients.drill.spoof import run_spoof
 
-                    spoofer = _open(args.router)
+                    spoofer = _open(args.router, args.tls_dir, "drill")
                     sessions.append(spoofer)
-                    report = run_spoof(session, spoofer)
+                    report = run_spoof(
+                        session,
+                        spoofer,
+                        plain_connect=(lambda: _plain_connects(args.router)) if args.tls_dir else None,
+                    )
             print(report.render(), flush=True)
             reports.append(report)
     except (ConnectionError, LookupError, TimeoutError, RuntimeError) as exc:

@@ -1,16 +1,18 @@
-"""Spoofing: a process with no credentials publishes a control for a vehicle and declares a fake
-liveliness token for the mpc. On a secured bus neither may reach anyone; this drill reports
-what a subscriber acting as the vehicle's harness saw.
+"""Spoofing: a process that is not the mpc publishes a control for a vehicle and declares a fake
+liveliness token for the mpc. On the secured bus (``dgp up --secure``) neither may reach anyone,
+and a process without a certificate cannot even connect; this drill reports what a subscriber
+acting as the vehicle's harness saw.
 
-The bus the stack runs today has no access control (issue 12: the secured bus is not built),
-so on it both claims fail, and the drill says so: that is the truth about an open bus, and the
-reason to keep the router on loopback or a private network.
+On the plain bus (no ``--tls-dir``) there is no access control, so the claims fail, and the drill
+says so: that is the truth about an open bus, and the reason to keep it on loopback or to run
+the secured one.
 """
 
 from __future__ import annotations
 
 import queue
 import time
+from collections.abc import Callable
 from typing import Any
 
 from clients.drill.report import DrillReport
@@ -19,15 +21,30 @@ __all__ = ["run_spoof"]
 
 
 def run_spoof(
-    harness_session: Any, spoofer_session: Any, *, vehicle: str = "drill-spoof", seconds: float = 2.0
+    harness_session: Any,
+    spoofer_session: Any,
+    *,
+    vehicle: str = "drill-spoof",
+    seconds: float = 2.0,
+    plain_connect: Callable[[], bool] | None = None,
 ) -> DrillReport:
-    """Publish from ``spoofer_session`` (opened without credentials), watch from ``harness_session``."""
+    """Publish from ``spoofer_session`` (no credentials, or a certificate without the right),
+    watch from ``harness_session``. ``plain_connect``, when given, tries a session without any
+    certificate and says whether it opened (a claim of its own)."""
     from services.core.types import NormalisedControl
     from services.runtime import codec
     from services.runtime.liveliness import alive_instances
     from services.runtime.topics import ALIVE, CONTROL
 
     report = DrillReport("spoof")
+    if plain_connect is not None:
+        opened = plain_connect()
+        report.tried.append("opened a session without a certificate")
+        report.check(
+            "a process without a certificate cannot open a session",
+            not opened,
+            "opened" if opened else "refused",
+        )
     got: queue.Queue = queue.Queue()
     sub = harness_session.declare_subscriber(CONTROL.key(vehicle), lambda s: got.put(s.payload.to_bytes()))
     token = None

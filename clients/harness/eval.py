@@ -120,6 +120,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--deadline-ms", type=float, default=100.0, help="control deadline of remote agents [ms]")
     p.add_argument(
+        "--tls-dir",
+        default=None,
+        metavar="DIR",
+        help="the router is the secured bus (dgp up --secure): connect with the harness certificate "
+        "of this dgp certs folder (with --router tls/...)",
+    )
+    p.add_argument(
         "--vehicle",
         default=None,
         help="vehicle id used on the bus (with --parallel N: <vehicle>-0 .. <vehicle>-<N-1>); default "
@@ -229,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS, Hooks, run_episode
     from clients.harness.factory import make_agents
     from clients.harness.recorder import EpisodeRecorder
+    from services.runtime.bus import BusError
 
     suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
     plan = episode_plan(suites, args.seeds, args.seed_start, args.routes)
@@ -283,7 +291,9 @@ def main(argv: list[str] | None = None) -> int:
     parallel = min(args.parallel, max(len(todo), 1))
     vehicles = [args.vehicle] if parallel == 1 else [f"{args.vehicle}-{i}" for i in range(parallel)]
     try:
-        with make_agents(args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms) as agents:
+        with make_agents(
+            args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms, tls_dir=args.tls_dir
+        ) as agents:
             bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
             if parallel == 1:
                 for suite, route, seed in todo:
@@ -317,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
                         bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
                         bar.update()
             bar.close()
-    except RunConfigError as exc:
+    except (RunConfigError, BusError) as exc:
         print(f"dgp eval: {exc}", file=sys.stderr)
         return 2
     wanted = {(s, r, sd) for s, r, sd in plan}

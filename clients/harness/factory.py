@@ -119,9 +119,12 @@ def make_agents(
     router: str | None = None,
     deadline_ms: float = 100.0,
     start_timeout_s: float = 90.0,
+    tls_dir: str | None = None,
 ) -> Iterator[list[Agent]]:
     """One agent called ``name`` per vehicle id, sharing one bus session and stack: remote
-    agents are vehicles of the same services, each with its own topics (``dgp eval --parallel``)."""
+    agents are vehicles of the same services, each with its own topics (``dgp eval --parallel``).
+    ``tls_dir``: the secured bus at ``router`` (the harness connects with the ``harness``
+    certificate of that ``dgp certs`` folder)."""
     if len(set(vehicle_ids)) != len(vehicle_ids) or not vehicle_ids:
         raise ValueError(f"need distinct vehicle ids, got {vehicle_ids}")
     if name == "expert":
@@ -145,7 +148,17 @@ def make_agents(
         if router is None:
             local = stack.enter_context(LocalStack(needed, start_timeout_s))
             router = local.endpoint
-        session = zenoh.open(zenoh_config(mode="client", connect=[router], connect_timeout_s=start_timeout_s))
+        if tls_dir is not None and local is not None:
+            raise ValueError("--tls-dir needs --router: the local stack runs on the plain bus")
+        session = zenoh.open(
+            zenoh_config(
+                mode="client",
+                connect=[router],
+                connect_timeout_s=start_timeout_s,
+                tls_dir=tls_dir,
+                tls_role="harness",
+            )
+        )
         stack.callback(session.close)
         _wait_services(session, needed, start_timeout_s, local)
         cls = {"route-mpc": RouteMpcAgent, "cil": CilAgent, "dgp": PipelineAgent}[name]

@@ -116,6 +116,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--timeout", type=float, default=2.0, help="seconds to wait for an answer (default 2)"
     )
+    parser.add_argument(
+        "--tls-dir",
+        default=None,
+        help="the secured bus: the dgp certs folder (connect with the certificate of --role)",
+    )
+    parser.add_argument("--role", default=None, help="certificate role with --tls-dir (default: the service)")
     args = parser.parse_args(argv)
     try:
         session = zenoh.open(
@@ -123,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                 mode="client",
                 connect=args.connect or [DEFAULT_ROUTER_ENDPOINT],
                 connect_timeout_s=args.timeout,
+                tls_dir=args.tls_dir,
+                tls_role=args.role or args.service,
             )
         )
     except (zenoh.ZError, BusError) as exc:

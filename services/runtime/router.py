@@ -42,6 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--connect", action="append", metavar="ENDPOINT", help="another router to connect to, repeatable"
     )
+    parser.add_argument(
+        "--tls-dir",
+        default=os.environ.get(f"{prefix}TLS_DIR") or None,
+        metavar="DIR",
+        help="the secured bus: listen with mTLS and enforce the access-control list, with the "
+        f"certificates `dgp certs` made in DIR (endpoints tls/...; env {prefix}TLS_DIR)",
+    )
     args = parser.parse_args(argv)
 
     overrides: dict[str, object] = {"zenoh_mode": "router"}
@@ -63,13 +70,14 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        session = open_router(listen, connect)
+        session = open_router(listen, connect, tls_dir=args.tls_dir)
     except BusError as exc:
         log.error("%s", exc)
         return 1
     try:
-        log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
-        print(f"dgp router listening on {', '.join(listen)}", flush=True)
+        secured = f" (mTLS + access control, certificates in {args.tls_dir})" if args.tls_dir else ""
+        log.info("zenoh router %s listening on %s%s", session.zid(), ", ".join(listen), secured)
+        print(f"dgp router listening on {', '.join(listen)}{secured}", flush=True)
         while not stop.wait(0.5):
             pass
         log.info("router stopping")

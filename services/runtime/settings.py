@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import re
 import socket
+from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import Field, field_validator, model_validator
@@ -92,6 +93,9 @@ class ServiceSettings(BaseSettings):
         watchdog_exit_s: busy longer than this [s], the service ends its process (status
             :data:`services.runtime.watchdog.WATCHDOG_EXIT_STATUS`) so that its supervisor
             restarts it; 0 never.
+        tls_dir: the secured bus: the ``dgp certs`` folder (:mod:`services.runtime.security`);
+            endpoints must then be ``tls/...``. Unset: plain TCP, no access control.
+        tls_role: the certificate to connect with; empty: the service's name.
     """
 
     model_config = SettingsConfigDict(env_prefix="DGP_SERVICE_", extra="ignore", validate_default=True)
@@ -110,6 +114,8 @@ class ServiceSettings(BaseSettings):
     zenoh_lease_ms: int = Field(default=750, ge=200, le=600_000)
     watchdog_stall_s: float = Field(default=3.0, ge=0.0, le=3600.0)
     watchdog_exit_s: float = Field(default=30.0, ge=0.0, le=86_400.0)
+    tls_dir: Path | None = None
+    tls_role: str = ""
 
     @field_validator("zenoh_connect", "zenoh_listen", mode="before")
     @classmethod
@@ -160,4 +166,7 @@ def load_settings(service: str, cls: type[S] = ServiceSettings, **overrides: Any
     Keyword ``overrides`` (e.g. from command-line flags) win over the environment; pass only the
     ones that were actually given.
     """
-    return cls(_env_prefix=env_prefix(service), **overrides)
+    settings = cls(_env_prefix=env_prefix(service), **overrides)
+    if not settings.tls_role:
+        settings.tls_role = service
+    return settings

@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, env_prefix
 
@@ -76,8 +77,8 @@ def default_services() -> list[str]:
 
 
 def _tcp_address(endpoint: str) -> tuple[str, int] | None:
-    """``tcp/host:port`` -> ``(host, port)``; ``None`` for other protocols."""
-    if not endpoint.startswith("tcp/"):
+    """``tcp/host:port`` or ``tls/host:port`` -> ``(host, port)``; ``None`` for other protocols."""
+    if not endpoint.startswith(("tcp/", "tls/")):
         return None
     host, _, port = endpoint[4:].rpartition(":")
     host = host.strip("[]")
@@ -99,6 +100,10 @@ def wait_for_port(endpoint: str, timeout_s: float = 10.0) -> bool:
         except OSError:
             time.sleep(0.1)
     return False
+
+
+SECURE_ROUTER_ENDPOINT = "tls/localhost:7447"
+"""Where ``dgp up --secure`` lets the router listen (TLS certificates name ``localhost``)."""
 
 
 @dataclass
@@ -175,8 +180,10 @@ class Supervisor:
         out=None,
         replicas: dict[str, int] | None = None,
         unresponsive_restart_s: float = 15.0,
+        tls_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         self.endpoint = router or listen
+        self.tls_dir = None if tls_dir is None else str(tls_dir)
         self.restart = restart
         self.unresponsive_restart_s = unresponsive_restart_s
         self.stop_timeout_s = stop_timeout_s
@@ -191,7 +198,10 @@ class Supervisor:
         if router is None:
             env = dict(base_env)
             env[env_prefix("router") + "ZENOH_LISTEN"] = listen
-            self.router = Child("router", [python, "-m", "clients.cli", "serve", "router"], env)
+            argv = [python, "-m", "clients.cli", "serve", "router"]
+            if self.tls_dir is not None:
+                argv += ["--tls-dir", self.tls_dir]
+            self.router = Child("router", argv, env)
         self.services: list[Child] = []
         replicas = replicas or {}
         for name in services:
@@ -200,6 +210,8 @@ class Supervisor:
                 env = dict(base_env)
                 prefix = env_prefix(name)
                 env[prefix + "ZENOH_CONNECT"] = self.endpoint
+                if self.tls_dir is not None:
+                    env[prefix + "TLS_DIR"] = self.tls_dir
                 if count > 1:  # one replica group: the instances share the vehicles
                     env[prefix + "REPLICA_GROUP"] = env.get(prefix + "REPLICA_GROUP", "up")
                     env[prefix + "INSTANCE_ID"] = f"{name}-{index}"
@@ -233,7 +245,13 @@ class Supervisor:
 
         try:
             self._watch_session = zenoh.open(
-                zenoh_config(mode="client", connect=[self.endpoint], connect_timeout_s=5.0)
+                zenoh_config(
+                    mode="client",
+                    connect=[self.endpoint],
+                    connect_timeout_s=5.0,
+                    tls_dir=self.tls_dir,
+                    tls_role="supervisor",
+                )
             )
         except (BusError, zenoh.ZError) as exc:
             self.say(f"cannot watch liveliness on {self.endpoint}: {exc}")
@@ -359,8 +377,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--listen",
         metavar="ENDPOINT",
-        default=DEFAULT_ROUTER_ENDPOINT,
-        help=f"where the started router listens (default {DEFAULT_ROUTER_ENDPOINT})",
+        default=None,
+        help=f"where the started router listens (default {DEFAULT_ROUTER_ENDPOINT}; with --secure "
+        f"{SECURE_ROUTER_ENDPOINT})",
     )
     parser.add_argument(
         "--replicas",
@@ -369,6 +388,20 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="run N instances of a service that share the vehicles (replica group 'up', instance ids "
         "<name>-0 .. <name>-<N-1>), e.g. --replicas perception=2",
+    )
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="the secured bus: mTLS and the access-control list (services/runtime/security.py), with "
+        "the certificates in --certs (made there if missing); the router listens on "
+        "tls/localhost:7447 unless --listen says otherwise",
+    )
+    parser.add_argument(
+        "--certs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="certificate folder for --secure (default ~/.config/dgp/certs)",
     )
     parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
     parser.add_argument(
@@ -408,10 +441,22 @@ def main(argv: list[str] | None = None) -> int:
         if name == "gateway":
             parser.error("--replicas: the gateway listens on one HTTP port; run more behind a proxy instead")
         replicas[name] = int(count)
+    tls_dir = None
+    if args.secure:
+        from services.runtime.security import default_certs_dir, make_certs, missing_certs
+
+        tls_dir = args.certs or default_certs_dir()
+        if missing_certs(tls_dir):
+            made = make_certs(tls_dir)
+            print(f"[dgp up] made {len(made)} certificate files in {tls_dir} (dgp certs)", flush=True)
+    elif args.certs is not None:
+        parser.error("--certs needs --secure")
+    listen = args.listen or (SECURE_ROUTER_ENDPOINT if args.secure else DEFAULT_ROUTER_ENDPOINT)
     supervisor = Supervisor(
         services,
         router=args.router,
-        listen=args.listen,
+        listen=listen,
+        tls_dir=tls_dir,
         restart=not args.no_restart,
         stop_timeout_s=args.stop_timeout,
         replicas=replicas,
