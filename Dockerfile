@@ -31,8 +31,8 @@ COPY bench ./bench
 COPY models ./models
 RUN pip install -e . \
     && useradd --create-home --uid 10001 dgp \
-    && mkdir -p /cache \
-    && chown -R dgp:dgp /app /cache
+    && mkdir -p /cache /certs /ca \
+    && chown -R dgp:dgp /app /cache /certs /ca
 
 USER dgp
 

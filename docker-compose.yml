@@ -1,21 +1,29 @@
-# The DGP stack in containers: `docker compose up`.
+# The DGP stack in containers: `docker compose up`, on the secured bus.
 #
+# certs:  `dgp certs` once: a local CA (its key in the dgp-ca volume, seen by this container
+#         only) and one certificate per role in the dgp-certs volume, which every other
+#         container mounts read-only; plus router.json5, the router's whole configuration.
 # router: the official Eclipse Zenoh router image (same 1.10.2 release as the eclipse-zenoh
-#         Python package), REST plugin on :8000 for its health check, multicast scouting off.
-# mpc:    `dgp serve mpc`, a zenoh client of the router; healthy once its liveliness token
-#         dgp/v1/alive/mpc/<instance> is visible on the bus.
-# perception: `dgp serve perception` (camera + route -> embedding), same pattern; loads
-#         models/perception.safetensors if the image has it, else serves an untrained model.
+#         Python package) with that configuration: mTLS on tls/0.0.0.0:7447 (a process without
+#         a certificate of this CA cannot open a session), the deny-by-default access-control
+#         list of services/runtime/security.py (only the mpc may publish controls, only a
+#         harness observations, only a service may answer its RPC or declare its liveliness
+#         token), no multicast scouting, no REST plugin. Published on the host at
+#         127.0.0.1:7447 only; to connect from the host, copy the certificates out:
+#         `docker compose cp certs:/certs ./certs` and use `--router tls/localhost:7447
+#         --tls-dir ./certs`.
+# mpc, goal-flow, perception: `dgp serve <name>`, zenoh clients of the router with their role's
+#         certificate; healthy once their liveliness token dgp/v1/alive/<name>/<instance> is
+#         visible on the bus (the token vanishes within a second of a stopped process, and a
+#         worker stuck on one input withdraws it: docs/reliability.md).
 # gateway: `dgp serve gateway`, the HTTP face (POST /v1/predict-goals, /v2/health/*, /metrics);
 #         binds 0.0.0.0 inside its container, published on the host at 127.0.0.1:8080 only.
 #         The API key is required (/v1/* and /metrics): set DGP_GATEWAY_API_KEY in the host
 #         environment, or read the key the gateway made with
 #         `docker compose exec gateway cat /home/dgp/.config/dgp/gateway-api-key`
 #         (a new one each time the container is recreated).
-# eval:   `dgp eval` against the services above (route-mpc agent until perception and
-#         goal-flow land); results in ./results/ on the host. `docker compose up eval`.
-# (perception and goal-flow join here as their services land; they follow the mpc
-#  pattern with their own DGP_<SERVICE>_* variables.)
+# eval:   `dgp eval --agent dgp` against the services above (what `make eval` runs); results in
+#         ./results/ on the host. `docker compose up eval`.
 
 x-dgp-image: &dgp-image
   image: dgp-stack:0.1.0
@@ -24,21 +32,40 @@ x-dgp-image: &dgp-image
     dockerfile: Dockerfile
 
 services:
+  certs:
+    <<: *dgp-image
+    command:
+      - dgp
+      - certs
+      - --out
+      - /certs
+      - --ca-dir
+      - /ca
+      - --group-readable
+      - --host
+      - router
+      - --host
+      - localhost
+      - --host
+      - 127.0.0.1
+    restart: "no"
+    volumes:
+      - dgp-certs:/certs
+      - dgp-ca:/ca
+
   router:
     image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--rest-http-port", "8000", "--no-multicast-scouting"]
+    command: ["-c", "/certs/router.json5"]
     restart: unless-stopped
+    depends_on:
+      certs:
+        condition: service_completed_successfully
     ports:
       - "127.0.0.1:7447:7447"
     environment:
       RUST_LOG: info
-    healthcheck:
-      # Any GET through the REST plugin is a query routed by the router: 200 means it is up.
-      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/dgp/v1/health"]
-      interval: 5s
-      timeout: 3s
-      retries: 10
-      start_period: 5s
+    volumes:
+      - dgp-certs:/certs:ro
 
   mpc:
     <<: *dgp-image
@@ -46,17 +73,20 @@ services:
     restart: unless-stopped
     depends_on:
       router:
-        condition: service_healthy
+        condition: service_started
     environment:
-      DGP_MPC_ZENOH_CONNECT: tcp/router:7447
+      DGP_MPC_ZENOH_CONNECT: tls/router:7447
+      DGP_MPC_TLS_DIR: /certs  # this role's certificate (dgp certs)
       DGP_MPC_INSTANCE_ID: mpc-1
       DGP_MPC_METRICS_PORT: "9102"
       DGP_MPC_METRICS_HOST: 0.0.0.0
       DGP_MPC_LOG_LEVEL: INFO
+    volumes:
+      - dgp-certs:/certs:ro
     healthcheck:
       test:
         - CMD-SHELL
-        - python -m services.runtime.liveliness mpc --connect "$$DGP_MPC_ZENOH_CONNECT" --instance "$$DGP_MPC_INSTANCE_ID"
+        - python -m services.runtime.liveliness mpc --connect "$$DGP_MPC_ZENOH_CONNECT" --tls-dir /certs --instance "$$DGP_MPC_INSTANCE_ID"
       interval: 10s
       timeout: 8s
       retries: 5
@@ -68,9 +98,10 @@ services:
     restart: unless-stopped
     depends_on:
       router:
-        condition: service_healthy
+        condition: service_started
     environment:
-      DGP_GOAL_FLOW_ZENOH_CONNECT: tcp/router:7447
+      DGP_GOAL_FLOW_ZENOH_CONNECT: tls/router:7447
+      DGP_GOAL_FLOW_TLS_DIR: /certs  # this role's certificate (dgp certs)
       DGP_GOAL_FLOW_INSTANCE_ID: goal-flow-1
       DGP_GOAL_FLOW_METRICS_PORT: "9103"
       DGP_GOAL_FLOW_METRICS_HOST: 0.0.0.0
@@ -79,10 +110,12 @@ services:
       DGP_GOAL_FLOW_TORCH_THREADS: "1"
       # DGP_GOAL_FLOW_CHECKPOINT unset: /app/models/goal_flow.safetensors if the image has it,
       # else an UNTRAINED flow (loud warning, model_version "untrained").
+    volumes:
+      - dgp-certs:/certs:ro
     healthcheck:
       test:
         - CMD-SHELL
-        - python -m services.runtime.liveliness goal-flow --connect "$$DGP_GOAL_FLOW_ZENOH_CONNECT" --instance "$$DGP_GOAL_FLOW_INSTANCE_ID"
+        - python -m services.runtime.liveliness goal-flow --connect "$$DGP_GOAL_FLOW_ZENOH_CONNECT" --tls-dir /certs --instance "$$DGP_GOAL_FLOW_INSTANCE_ID"
       interval: 10s
       timeout: 8s
       retries: 5
@@ -97,9 +130,10 @@ services:
     restart: unless-stopped
     depends_on:
       router:
-        condition: service_healthy
+        condition: service_started
     environment:
-      DGP_PERCEPTION_ZENOH_CONNECT: tcp/router:7447
+      DGP_PERCEPTION_ZENOH_CONNECT: tls/router:7447
+      DGP_PERCEPTION_TLS_DIR: /certs  # this role's certificate (dgp certs)
       DGP_PERCEPTION_REPLICA_GROUP: compose
       DGP_PERCEPTION_METRICS_PORT: "9101"
       DGP_PERCEPTION_METRICS_HOST: 0.0.0.0
@@ -113,10 +147,11 @@ services:
       DGP_CACHE_DIR: /cache  # the int8 models built at the first start are kept here
     volumes:
       - dgp-cache:/cache
+      - dgp-certs:/certs:ro
     healthcheck:
       test:
         - CMD-SHELL
-        - python -m services.runtime.liveliness perception --connect "$$DGP_PERCEPTION_ZENOH_CONNECT" --instance "perception-$$(hostname)"
+        - python -m services.runtime.liveliness perception --connect "$$DGP_PERCEPTION_ZENOH_CONNECT" --tls-dir /certs --instance "perception-$$(hostname)"
       interval: 10s
       timeout: 8s
       retries: 5
@@ -128,11 +163,12 @@ services:
     restart: unless-stopped
     depends_on:
       router:
-        condition: service_healthy
+        condition: service_started
     ports:
       - "127.0.0.1:8080:8080"
     environment:
-      DGP_GATEWAY_ZENOH_CONNECT: tcp/router:7447
+      DGP_GATEWAY_ZENOH_CONNECT: tls/router:7447
+      DGP_GATEWAY_TLS_DIR: /certs  # this role's certificate (dgp certs)
       DGP_GATEWAY_INSTANCE_ID: gateway-1
       DGP_GATEWAY_HOST: 0.0.0.0  # inside the container only; the host side is 127.0.0.1
       DGP_GATEWAY_PORT: "8080"
@@ -140,6 +176,8 @@ services:
       DGP_GATEWAY_API_KEY: ${DGP_GATEWAY_API_KEY:-}  # empty: the gateway makes one (see above)
       # Host names clients may use (port ignored); others get 400 bad_host (DNS rebinding)
       DGP_GATEWAY_ALLOWED_HOSTS: ${DGP_GATEWAY_ALLOWED_HOSTS:-127.0.0.1,localhost,[::1]}
+    volumes:
+      - dgp-certs:/certs:ro
     healthcheck:
       test:
         - CMD
@@ -159,23 +197,34 @@ services:
       - --suite
       - carnovel-lite
       - --agent
-      - route-mpc
+      - dgp
       - --seeds
       - "1"
       - --router
-      - tcp/router:7447
+      - tls/router:7447
+      - --tls-dir
+      - /certs
       - --out
-      - /results/route-mpc
+      - /results/dgp
       - --quiet
     restart: "no"
     user: "${DGP_UID:-10001}"
+    group_add:
+      - "10001"  # the certificates' group (dgp certs --group-readable)
     depends_on:
       router:
+        condition: service_started
+      perception:
+        condition: service_healthy
+      goal-flow:
         condition: service_healthy
       mpc:
         condition: service_healthy
     volumes:
       - ./results:/results
+      - dgp-certs:/certs:ro
 
 volumes:
   dgp-cache:
+  dgp-certs:  # role certificates and router.json5 (dgp certs), read-only in every container
+  dgp-ca:     # the CA's key: the certs container only

@@ -50,6 +50,7 @@ __all__ = [
     "default_certs_dir",
     "make_certs",
     "missing_certs",
+    "router_config",
     "tls_client_config",
     "tls_router_config",
 ]
@@ -188,11 +189,11 @@ def tls_router_config(folder: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+def _write_private(path: Path, data: bytes, mode: int) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
-    os.chmod(path, 0o600)
+    os.chmod(path, mode)
 
 
 def make_certs(
@@ -202,13 +203,22 @@ def make_certs(
     hosts: Sequence[str] = ("localhost", "127.0.0.1", "router"),
     days: int = 365,
     force: bool = False,
+    ca_dir: str | os.PathLike[str] | None = None,
+    group_readable: bool = False,
+    router_listen: str = "tls/0.0.0.0:7447",
 ) -> list[Path]:
     """Make (or complete) the CA and role certificates in ``folder``; returns the files written.
 
-    An existing CA (``ca.pem`` + ``ca.key``) is reused, so new roles join the same bus; an
-    existing role certificate is kept unless ``force``. Every certificate names ``hosts`` as
-    subject alternative names (DNS names and IP addresses), so the router's verifies for any
-    of them. Keys are ECDSA P-256, mode 0600; the folder is made with mode 0700.
+    An existing CA (``ca.pem`` + ``ca.key`` in ``ca_dir``, default ``folder``) is reused, so new
+    roles join the same bus; an existing role certificate is kept unless ``force``. With a
+    separate ``ca_dir`` the CA's key never enters ``folder`` (compose shares ``folder`` with every
+    container, but not the key that could mint certificates). Every certificate names ``hosts``
+    as subject alternative names (DNS names and IP addresses), so the router's verifies for any
+    of them. Keys are ECDSA P-256, mode 0600 (0640 with ``group_readable``: containers of one
+    group); the folder is made with mode 0700 (0750). Also written: ``router-acl.json5`` (the
+    access-control block) and ``router.json5``, a whole router configuration (listen on
+    ``router_listen`` with mTLS, the access-control list, no scouting, no plugins) for the
+    official ``eclipse/zenoh`` image (``-c router.json5``), with this folder's absolute paths.
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -216,7 +226,10 @@ def make_certs(
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     d = Path(folder)
-    d.mkdir(mode=0o700, parents=True, exist_ok=True)
+    folder_mode, key_mode = (0o750, 0o640) if group_readable else (0o700, 0o600)
+    d.mkdir(mode=folder_mode, parents=True, exist_ok=True)
+    ca = Path(ca_dir) if ca_dir is not None else d
+    ca.mkdir(mode=0o700, parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
     written: list[Path] = []
     pem = serialization.Encoding.PEM
@@ -224,9 +237,12 @@ def make_certs(
     def key_bytes(key: Any) -> bytes:
         return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
 
-    if (d / "ca.pem").is_file() and (d / "ca.key").is_file() and not force:
-        ca_cert = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
-        ca_key = serialization.load_pem_private_key((d / "ca.key").read_bytes(), password=None)
+    if (ca / "ca.pem").is_file() and (ca / "ca.key").is_file() and not force:
+        ca_cert = x509.load_pem_x509_certificate((ca / "ca.pem").read_bytes())
+        ca_key = serialization.load_pem_private_key((ca / "ca.key").read_bytes(), password=None)
+        if not (d / "ca.pem").is_file():
+            (d / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
+            written.append(d / "ca.pem")
     else:
         ca_key = ec.generate_private_key(ec.SECP256R1())
         name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "dgp-local-ca")])
@@ -255,9 +271,11 @@ def make_certs(
             )
             .sign(ca_key, hashes.SHA256())
         )
-        _write_private(d / "ca.key", key_bytes(ca_key))
-        (d / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
-        written += [d / "ca.key", d / "ca.pem"]
+        _write_private(ca / "ca.key", key_bytes(ca_key), 0o600)
+        for where in {ca, d}:
+            (where / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
+            written.append(where / "ca.pem")
+        written.append(ca / "ca.key")
         force = True  # certificates of an old CA would not verify
     sans: list[Any] = []
     for host in hosts:
@@ -286,10 +304,23 @@ def make_certs(
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .sign(ca_key, hashes.SHA256())
         )
-        _write_private(key_path, key_bytes(key))
+        _write_private(key_path, key_bytes(key), key_mode)
         cert_path.write_bytes(cert.public_bytes(pem))
         written += [key_path, cert_path]
     acl_path = d / "router-acl.json5"
     acl_path.write_text(json.dumps({"access_control": acl_config()}, indent=2) + "\n")
-    written.append(acl_path)
+    router_path = d / "router.json5"
+    router_path.write_text(json.dumps(router_config(d.resolve(), router_listen), indent=2) + "\n")
+    written += [acl_path, router_path]
     return written
+
+
+def router_config(folder: str | os.PathLike[str], listen: str = "tls/0.0.0.0:7447") -> dict[str, Any]:
+    """A whole zenoh router configuration for the secured bus (see :func:`make_certs`)."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": tls_router_config(folder)}},
+        "access_control": acl_config(),
+    }

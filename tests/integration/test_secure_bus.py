@@ -10,6 +10,7 @@ import time
 import pytest
 import zenoh
 
+from services.core.types import NormalisedControl
 from services.runtime import bus, codec
 from services.runtime.liveliness import alive_instances, wait_alive
 from services.runtime.security import make_certs
@@ -66,7 +67,7 @@ def test_only_the_mpc_makes_a_control_reach_the_harness(secure_router, tmp_path)
             CONTROL.key("sec"), lambda s: got.put(codec.decode_control(s.payload.to_bytes()))
         )
         fake = codec.encode_control(
-            codec.make_header("sec", episode_id="spoof"), codec.NormalisedControl(1.0, 0.0, 1.0)
+            codec.make_header("sec", episode_id="spoof"), NormalisedControl(1.0, 0.0, 1.0)
         )
         answered = None
         deadline = time.monotonic() + 15.0
@@ -146,3 +147,28 @@ def test_dgp_up_secure_runs_an_evaluation_and_the_spoof_drill_holds(tmp_path):
         assert drill_main(["spoof", "--router", endpoint, "--tls-dir", str(certs)]) == 0
     finally:
         stop_process(up)
+
+
+def test_the_router_json5_for_the_official_image_enforces_the_same_rules(tmp_path):
+    certs = tmp_path / "certs"
+    port = free_port()
+    make_certs(certs, ca_dir=tmp_path / "ca", group_readable=True, router_listen=f"tls/localhost:{port}")
+    assert not (certs / "ca.key").exists() and (tmp_path / "ca" / "ca.key").exists()
+    router = zenoh.open(zenoh.Config.from_file(str(certs / "router.json5")))
+    try:
+        endpoint = f"tls/localhost:{port}"
+        harness, mpc, drill = (_session(endpoint, certs, role) for role in ("harness", "mpc", "drill"))
+        got: list[bytes] = []
+        sub = harness.declare_subscriber(CONTROL.key("v"), lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(0.5)
+        for _ in range(5):
+            mpc.put(CONTROL.key("v"), b"mpc")
+            drill.put(CONTROL.key("v"), b"drill")
+            time.sleep(0.05)
+        time.sleep(0.3)
+        assert got.count(b"mpc") == 5 and b"drill" not in got
+        sub.undeclare()
+        for s in (drill, mpc, harness):
+            s.close()
+    finally:
+        router.close()
