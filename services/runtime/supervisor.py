@@ -13,8 +13,10 @@ restarted (:mod:`services.runtime.partition`). Liveliness tokens are watched and
 lines say when each service is *ready*, not just started. A child that was ready and has had no
 liveliness token for ``--unresponsive-restart`` seconds (15 by default) while its process still
 runs (stopped, frozen, or stuck where its own watchdog cannot end it) is killed and restarted
-like a child that exited. SIGINT/SIGTERM stop the services (SIGTERM, then SIGKILL after
-``--stop-timeout``), then the router.
+like a child that exited. ``--secure`` runs the secured bus (:mod:`services.runtime.security`):
+certificates in ``--certs`` (made there when missing), the router on ``tls/localhost:7447`` with
+mTLS and the access-control list, every service with its role's certificate. SIGINT/SIGTERM stop
+the services (SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
 """
 
 from __future__ import annotations
