@@ -10,6 +10,8 @@ Drills:
 * ``spoof``: a publisher without credentials sends controls and a fake liveliness token;
 * ``schema``: schemathesis requests from the gateway's OpenAPI (``--gateway URL``, ``--examples``
   per operation): no undocumented 5xx, errors in the envelope, answers as documented;
+* ``episode``: SIGSTOP of ``--service`` while an eval (``--agent``, default route-mpc) drives
+  through it, then the resume: infrastructure failure recorded, episode driven again;
 * ``all``: every one of them in that order (``kill`` last, it restarts a service; ``schema``
   only with ``--gateway``).
 
@@ -26,7 +28,7 @@ from pathlib import Path
 
 __all__ = ["build_parser", "main"]
 
-DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "all")
+DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "episode", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=DRILLS, help="which drill")
     p.add_argument("--router", default="tcp/127.0.0.1:7447", help="zenoh router (default tcp/127.0.0.1:7447)")
     p.add_argument("--service", default="mpc", help="service for stop/kill (default mpc)")
+    p.add_argument(
+        "--agent", default="route-mpc", help="episode drill: the agent evaluated (default route-mpc)"
+    )
     p.add_argument(
         "--pid", type=int, default=None, help="its process id, when its instance id is not <host>-<pid>"
     )
@@ -94,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     import json
 
     args = build_parser().parse_args(argv)
-    names = ["fuzz", "bombs", "stop", "spoof", "kill"] if args.name == "all" else [args.name]
+    names = ["fuzz", "bombs", "stop", "spoof", "episode", "kill"] if args.name == "all" else [args.name]
     if args.name == "all" and args.gateway:
         names.insert(-1, "schema")
     if "schema" in names and not args.gateway:
@@ -119,6 +124,19 @@ def main(argv: list[str] | None = None) -> int:
                 from clients.drill.fuzz import run_fuzz
 
                 report = run_fuzz(args.inputs, seed=args.seed)
+            elif name == "episode":
+                from clients.drill.episode import run_episode_drill
+
+                if not sessions:
+                    sessions.append(_open(args.router, args.tls_dir, "harness"))
+                report = run_episode_drill(
+                    sessions[0],
+                    args.router,
+                    service=args.service,
+                    agent=args.agent,
+                    tls_dir=args.tls_dir,
+                    pid=args.pid,
+                )
             elif name == "schema":
                 from clients.drill.schema import run_schema
 

@@ -7,6 +7,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from clients.drill.liveness import run_kill, run_stop
 from clients.drill.spoof import run_spoof
 from services.runtime import bus
@@ -57,3 +59,19 @@ def test_the_command_line_runs_a_drill_and_writes_json(tmp_path):
         check=False,
     )
     assert bad.returncode == 2 and "cannot reach the zenoh router" in bad.stderr
+
+
+@pytest.mark.slow
+def test_sigstop_of_the_mpc_mid_episode_is_an_infrastructure_failure_rerun_on_resume(
+    router_endpoint, zclient, tmp_path
+):
+    from clients.drill.episode import run_episode_drill
+
+    proc = start_service("mpc", router_endpoint, tmp_path / "mpc.log", instance="drill-episode-mpc")
+    try:
+        report = run_episode_drill(zclient, router_endpoint, pid=proc.pid, out=tmp_path / "eval")
+        assert report.held, report.render()
+        assert report.figures["first_termination"] == "infrastructure"
+        assert report.figures["resumed_termination"] != "infrastructure"
+    finally:
+        stop_process(proc)

@@ -1,0 +1,115 @@
+"""Mid-episode drill: SIGSTOP a service while a real evaluation drives through it.
+
+An evaluation of ``agent`` (default ``route-mpc``, which needs only the mpc) starts on the
+running stack; ``stop_after_s`` into it the drill SIGSTOPs ``service`` for ``stop_for_s``
+(longer than the 40 missed deadlines that end an episode as an infrastructure failure), then
+SIGCONTs it and runs the same evaluation again, as a user resuming would.
+
+Claims: the service's liveliness token is gone within 1 s; the harness answered every missed
+step with its fail-safe brake and stored the episode as an ``infrastructure`` failure, not a
+timeout, and not counted; the resumed evaluation drove that episode again and counted it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import signal
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from clients.drill.report import DrillReport
+
+__all__ = ["run_episode_drill"]
+
+
+def run_episode_drill(
+    session: Any,
+    router: str,
+    *,
+    service: str = "mpc",
+    agent: str = "route-mpc",
+    stop_after_s: float = 3.0,
+    stop_for_s: float = 6.0,
+    tls_dir: str | None = None,
+    out: str | os.PathLike[str] | None = None,
+    pid: int | None = None,
+) -> DrillReport:
+    """Run the drill (module docstring) on the stack at ``router``."""
+    from clients.drill.liveness import _Watch, find_local_instance
+    from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS
+    from clients.harness.eval import main as eval_main
+    from clients.harness.metrics import EpisodeStore
+
+    report = DrillReport(f"episode ({agent}, SIGSTOP {service})")
+    instance, pid = find_local_instance(session, service, pid)
+    folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="dgp-drill-episode-"))
+    args = ["--suite", "hills", "--routes", "0", "--seeds", "1", "--seed-start", "0", "--agent", agent]
+    args += ["--router", router, "--out", str(folder), "--quiet", "--no-video"]
+    if tls_dir is not None:
+        args += ["--tls-dir", str(tls_dir)]
+    status: dict[str, int] = {}
+
+    def evaluate(key: str) -> None:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            status[key] = eval_main(args)
+
+    watch = _Watch(session, service)
+    runner = threading.Thread(target=evaluate, args=("first",), daemon=True)
+    runner.start()
+    time.sleep(stop_after_s)
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        gone = watch.wait(t0, min(stop_for_s, 5.0), lambda i, a: i == instance and not a)
+        time.sleep(max(0.0, stop_for_s - (time.monotonic() - t0)))
+    finally:
+        os.kill(pid, signal.SIGCONT)
+        watch.close()
+    report.tried.append(
+        f"an eval of {agent} (hills r0 s0) through {service} {instance!r}; SIGSTOP after {stop_after_s:g} s "
+        f"for {stop_for_s:g} s, then SIGCONT"
+    )
+    runner.join(300.0)
+    stored = EpisodeStore(folder).load_all(infrastructure=True)
+    first = stored[0] if stored else None
+    report.check(
+        "the liveliness token is gone within 1 s",
+        gone is not None and gone <= 1.0,
+        "never gone" if gone is None else f"gone after {gone:.2f} s",
+    )
+    report.check(
+        f"the harness braked on every missed step and ended the episode as an infrastructure failure "
+        f"after {INFRASTRUCTURE_STREAK_STEPS} misses, not counted",
+        first is not None
+        and first.termination == "infrastructure"
+        and not first.counted
+        and first.deadline_misses >= INFRASTRUCTURE_STREAK_STEPS,
+        "no record"
+        if first is None
+        else f"termination {first.termination}, {first.deadline_misses} fail-safe "
+        f"steps, streaks {first.fail_safe_streaks[-1:] if first.fail_safe_streaks else []}, eval exit {status.get('first')}",
+    )
+    report.tried.append("the same eval again (a resume)")
+    evaluate("again")
+    again = EpisodeStore(folder).load_all()
+    report.check(
+        "the resumed eval drove the episode again and counted it",
+        status.get("again") == 0 and len(again) == 1 and again[0].counted,
+        f"exit {status.get('again')}, {len(again)} counted record(s)"
+        + (f": {again[0].termination}, {again[0].deadline_misses} deadline misses" if again else ""),
+    )
+    report.figures.update(
+        {
+            "token_gone_after_s": None if gone is None else round(gone, 3),
+            "first_termination": None if first is None else first.termination,
+            "first_fail_safe_steps": None if first is None else first.deadline_misses,
+            "resumed_termination": again[0].termination if again else None,
+            "out": str(folder),
+        }
+    )
+    return report
