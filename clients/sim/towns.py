@@ -1,6 +1,9 @@
 """Deterministic road layouts of the built-in towns (one per suite) and their cached builds.
 
 * ``town01``: 5 x 4 grid (70 m x 60 m blocks), two-lane roads, 90 deg T- and X-junctions.
+* ``town01_hills``: town01's roads over rolling terrain (four hills and two valleys, grades up to
+  about 9 %): a *training* town, so that the learned parts see slopes without ever seeing the
+  ``hills`` test town (whose layout and terrain differ).
 * ``busy_town``: denser 6 x 5 grid (55 m x 50 m blocks), all X-junctions inside.
 * ``abnormal_turns``: junctions at 50-70 deg and 110-130 deg, a five-road junction, and two
   hairpin roads (180 deg bends of 12-14 m radius).
@@ -37,6 +40,21 @@ def _grid(name: str, xs: list[float], ys: list[float], removed: set[tuple[str, s
 def _town01() -> Layout:
     removed = {("n11", "n21"), ("n22", "n32")}
     return _grid("town01", [0.0, 70.0, 140.0, 210.0, 280.0], [0.0, 60.0, 120.0, 180.0], removed, 9.0)
+
+
+def _town01_hills() -> Layout:
+    grid = _town01()
+    terrain = Terrain(
+        bumps=(
+            (70.0, 60.0, 5.2, 42.0, 38.0),  # hill on the junction n11
+            (210.0, 120.0, 5.6, 45.0, 40.0),  # hill on n32
+            (140.0, 180.0, 4.0, 50.0, 35.0),  # bump on the north road
+            (280.0, 30.0, 4.4, 38.0, 45.0),  # bump on the east road
+            (35.0, 150.0, -4.0, 40.0, 40.0),  # valley in the west
+            (175.0, 30.0, -3.6, 45.0, 35.0),  # valley in the south
+        )
+    )
+    return Layout("town01_hills", grid.nodes, grid.edges, terrain)
 
 
 def _busy_town() -> Layout:
@@ -137,6 +155,7 @@ def _roundabouts() -> Layout:
 
 _LAYOUTS = {
     "town01": _town01,
+    "town01_hills": _town01_hills,
     "busy_town": _busy_town,
     "abnormal_turns": _abnormal_turns,
     "hills": _hills,
