@@ -12,6 +12,8 @@ Drills:
   per operation): no undocumented 5xx, errors in the envelope, answers as documented;
 * ``episode``: SIGSTOP of ``--service`` while an eval (``--agent``, default route-mpc) drives
   through it, then the resume: infrastructure failure recorded, episode driven again;
+* ``load``: ``--clients`` (64) HTTP clients posting K = ``--num-goals`` (256) with a plan during
+  an eval of ``--agent`` (default dgp; ``--gateway URL``): the vehicle must miss no deadline;
 * ``all``: every one of them in that order (``kill`` last, it restarts a service; ``schema``
   only with ``--gateway``).
 
@@ -28,7 +30,7 @@ from pathlib import Path
 
 __all__ = ["build_parser", "main"]
 
-DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "episode", "all")
+DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "episode", "load", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", default="tcp/127.0.0.1:7447", help="zenoh router (default tcp/127.0.0.1:7447)")
     p.add_argument("--service", default="mpc", help="service for stop/kill (default mpc)")
     p.add_argument(
-        "--agent", default="route-mpc", help="episode drill: the agent evaluated (default route-mpc)"
+        "--agent",
+        default=None,
+        help="the agent evaluated by the episode drill (default route-mpc) and the load drill (default dgp)",
     )
     p.add_argument(
         "--pid", type=int, default=None, help="its process id, when its instance id is not <host>-<pid>"
@@ -57,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inputs", type=int, default=5000, help="fuzz drill: inputs per decoder (default 5000)")
     p.add_argument("--seed", type=int, default=0, help="fuzz drill: hypothesis seed (default 0)")
     p.add_argument("--gateway", default=None, metavar="URL", help="the gateway (bombs: also bomb it; schema)")
+    p.add_argument("--clients", type=int, default=64, help="load drill: concurrent HTTP clients (default 64)")
+    p.add_argument("--num-goals", type=int, default=256, help="load drill: goals per request (default 256)")
     p.add_argument(
         "--examples", type=int, default=100, help="schema drill: requests per operation (default 100)"
     )
@@ -102,9 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     names = ["fuzz", "bombs", "stop", "spoof", "episode", "kill"] if args.name == "all" else [args.name]
     if args.name == "all" and args.gateway:
         names.insert(-1, "schema")
-    if "schema" in names and not args.gateway:
-        print("dgp drill schema: needs --gateway URL", file=sys.stderr)
-        return 2
+    for needs in ("schema", "load"):
+        if needs in names and not args.gateway:
+            print(f"dgp drill {needs}: needs --gateway URL", file=sys.stderr)
+            return 2
     for name, module in (("fuzz", "hypothesis"), ("schema", "schemathesis")):
         if name in names and importlib.util.find_spec(module) is None:
             print(
@@ -133,9 +140,21 @@ def main(argv: list[str] | None = None) -> int:
                     sessions[0],
                     args.router,
                     service=args.service,
-                    agent=args.agent,
+                    agent=args.agent or "route-mpc",
                     tls_dir=args.tls_dir,
                     pid=args.pid,
+                )
+            elif name == "load":
+                from clients.drill.load import run_load
+
+                report = run_load(
+                    args.router,
+                    args.gateway,
+                    api_key=api_key,
+                    agent=args.agent or "dgp",
+                    concurrency=args.clients,
+                    num_goals=args.num_goals,
+                    tls_dir=args.tls_dir,
                 )
             elif name == "schema":
                 from clients.drill.schema import run_schema

@@ -560,3 +560,21 @@ def test_schemathesis_requests_from_the_gateways_own_schema_get_documented_answe
     assert report.held, report.render()
     statuses = report.figures["POST /v1/predict-goals"]["statuses"]
     assert sum(statuses.values()) >= 40 and any(s.startswith("4") for s in statuses)
+
+
+def test_the_load_drill_drives_an_episode_under_http_load_and_counts_its_misses(gateway, router_endpoint):
+    from clients.drill.load import run_load
+
+    # a generous deadline: this checks the drill and the stack's fairness, not this machine's speed
+    report = run_load(
+        router_endpoint,
+        gateway[0],
+        api_key=API_KEY,
+        agent="route-mpc",
+        concurrency=4,
+        num_goals=16,
+        max_steps=60,
+        deadline_ms=2000.0,
+    )
+    assert report.held, report.render()
+    assert report.figures["steps"] > 0 and sum(report.figures["http_statuses"].values()) > 0
