@@ -88,12 +88,19 @@ def run_load(
                 if code != 200:
                     time.sleep(0.05)
 
-    runner = threading.Thread(target=evaluate, daemon=True)
-    runner.start()
-    time.sleep(2.0)  # the agent's warm-up, then the load
+    # the load first: the episode starts only once the gateway answers, so that every step of it
+    # (the agent's warm-up included) runs under the load, however short it is
     pool = [threading.Thread(target=client, daemon=True) for _ in range(concurrency)]
     for t in pool:
         t.start()
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        with lock:
+            if sum(codes.values()) > 0:
+                break
+        time.sleep(0.05)
+    runner = threading.Thread(target=evaluate, daemon=True)
+    runner.start()
     runner.join(600.0)
     done.set()
     for t in pool:
