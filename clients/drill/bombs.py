@@ -195,20 +195,20 @@ def _http_bombs(
     answer_within_s: float,
     max_rss_growth_mb: float,
 ) -> None:
-    import base64
     import json
 
     import httpx
 
+    from services.gateway.schemas import EXAMPLE_PNG_BASE64
+
     headers = {"X-API-Key": api_key} if api_key else {}
-    good_png = _small_png()
     waypoints = [[float(2 * i), 0.0] for i in range(20)]
     cases = [
         (
             f"route of {ROUTE_BOMB_M:.0e} m",
             {
                 "json": {
-                    "image": {"data": base64.b64encode(good_png).decode()},
+                    "image": {"data": EXAMPLE_PNG_BASE64},
                     "waypoints": [[0.0, 0.0], [ROUTE_BOMB_M, 0.0]],
                     "speed_mps": 3.0,
                 }
@@ -248,14 +248,3 @@ def _http_bombs(
                     f"{before:.0f} -> {after:.0f} MB",
                 )
             report.figures[label] = {"status": r.status_code, "answer_s": round(seconds, 4)}
-
-
-def _small_png() -> bytes:
-    import io
-
-    import numpy as np
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.full((144, 256, 3), 90, np.uint8)).save(buf, format="PNG")
-    return buf.getvalue()

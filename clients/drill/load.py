@@ -11,7 +11,6 @@ many 503 ``overloaded``, and their latency.
 
 from __future__ import annotations
 
-import base64
 import contextlib
 import io
 import statistics
@@ -40,9 +39,9 @@ def run_load(
     """Run the drill (module docstring)."""
     import httpx
 
-    from clients.drill.bombs import _small_png
     from clients.harness.eval import main as eval_main
     from clients.harness.metrics import EpisodeStore
+    from services.gateway.schemas import EXAMPLE_PNG_BASE64
 
     report = DrillReport(f"load ({concurrency} HTTP clients, K = {num_goals}, during a {agent} eval)")
     folder = Path(tempfile.mkdtemp(prefix="dgp-drill-load-"))
@@ -62,7 +61,7 @@ def run_load(
             done.set()
 
     body = {
-        "image": {"data": base64.b64encode(_small_png()).decode()},
+        "image": {"data": EXAMPLE_PNG_BASE64},
         "waypoints": [[2.0 * k, 0.0] for k in range(20)],
         "speed_mps": 5.0,
         "num_goals": num_goals,
