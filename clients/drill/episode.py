@@ -40,7 +40,7 @@ def run_episode_drill(
     pid: int | None = None,
 ) -> DrillReport:
     """Run the drill (module docstring) on the stack at ``router``."""
-    from clients.drill.liveness import _Watch, find_local_instance
+    from clients.drill.liveness import TokenWatch, check_gone, find_local_instance
     from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS
     from clients.harness.eval import main as eval_main
     from clients.harness.metrics import EpisodeStore
@@ -58,7 +58,7 @@ def run_episode_drill(
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             status[key] = eval_main(args)
 
-    watch = _Watch(session, service)
+    watch = TokenWatch(session, service)
     runner = threading.Thread(target=evaluate, args=("first",), daemon=True)
     runner.start()
     time.sleep(stop_after_s)
@@ -77,11 +77,7 @@ def run_episode_drill(
     runner.join(300.0)
     stored = EpisodeStore(folder).load_all(infrastructure=True)
     first = stored[0] if stored else None
-    report.check(
-        "the liveliness token is gone within 1 s",
-        gone is not None and gone <= 1.0,
-        "never gone" if gone is None else f"gone after {gone:.2f} s",
-    )
+    check_gone(report, gone)
     report.check(
         f"the harness braked on every missed step and ended the episode as an infrastructure failure "
         f"after {INFRASTRUCTURE_STREAK_STEPS} misses, not counted",

@@ -20,10 +20,10 @@ from typing import Any
 
 from clients.drill.report import DrillReport
 
-__all__ = ["find_local_instance", "run_stop", "run_kill"]
+__all__ = ["TokenWatch", "check_gone", "find_local_instance", "run_stop", "run_kill"]
 
 
-class _Watch:
+class TokenWatch:
     """Liveliness events of one service, timestamped (monotonic)."""
 
     def __init__(self, session: Any, service: str) -> None:
@@ -88,13 +88,23 @@ def find_local_instance(session: Any, service: str, pid: int | None = None) -> t
     return chosen, pid
 
 
+def check_gone(report: DrillReport, gone_s: float | None, within_s: float = 1.0) -> bool:
+    """Record the claim "the liveliness token is gone within ``within_s``" for a token that went
+    ``gone_s`` seconds after the signal (``None``: never)."""
+    return report.check(
+        f"the liveliness token is gone within {within_s:g} s",
+        gone_s is not None and gone_s <= within_s,
+        "never gone" if gone_s is None else f"gone after {gone_s:.2f} s",
+    )
+
+
 def run_stop(
     session: Any, service: str, *, pid: int | None = None, hold_s: float = 3.0, gone_within_s: float = 1.0
 ) -> DrillReport:
     """SIGSTOP / SIGCONT drill (module docstring)."""
     report = DrillReport(f"stop {service}")
     instance, pid = find_local_instance(session, service, pid)
-    watch = _Watch(session, service)
+    watch = TokenWatch(session, service)
     try:
         t0 = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
@@ -117,11 +127,7 @@ def run_stop(
             "token_back_after_s": None if back is None else round(back, 3),
         }
     )
-    report.check(
-        f"its liveliness token is gone within {gone_within_s:g} s",
-        gone is not None and gone <= gone_within_s,
-        "never gone" if gone is None else f"gone after {gone:.2f} s",
-    )
+    check_gone(report, gone, gone_within_s)
     report.check(
         "after SIGCONT the token returns within 15 s",
         back is not None,
@@ -136,7 +142,7 @@ def run_kill(
     """SIGKILL drill (module docstring)."""
     report = DrillReport(f"kill {service}")
     instance, pid = find_local_instance(session, service, pid)
-    watch = _Watch(session, service)
+    watch = TokenWatch(session, service)
     try:
         t0 = time.monotonic()
         os.kill(pid, signal.SIGKILL)
@@ -151,11 +157,7 @@ def run_kill(
             "new_instance_alive_after_s": None if back is None else round(back, 3),
         }
     )
-    report.check(
-        "its liveliness token is gone within 1 s",
-        gone is not None and gone <= 1.0,
-        "never gone" if gone is None else f"gone after {gone:.2f} s",
-    )
+    check_gone(report, gone)
     report.check(
         f"a new instance is alive within the restart budget ({restart_budget_s:g} s; needs a "
         "supervisor: dgp up or compose)",
