@@ -102,6 +102,7 @@ def trace_episode(
     sampler = load_sampler(None, num_goals=num_goals, seed=0)
     config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
     planners = VehiclePlanners(config)
+    planner = planners.get("ego", "trace")  # the one every step's compute uses
     env = SimEnv(suite, route, seed, render=True, max_steps=max_steps)
     obs = env.reset()
     present = OccupancySpec(times_s=(0.0,))
@@ -143,7 +144,7 @@ def trace_episode(
             "chosen_log_prob": round(float(plan.goal_log_prob[plan.chosen]), 3),
             "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
             "accel_mps2": round(result.accel_mps2, 3),
-            "accel_offset_mps2": round(planners.get("ego", "trace")._accel.offset_mps2, 3),
+            "accel_offset_mps2": round(planner.accel_correction_mps2, 3),
             "steer_rad": round(result.steer_rad, 4),
             "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
         }

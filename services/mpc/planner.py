@@ -379,6 +379,11 @@ class Planner:
         )
 
     @property
+    def accel_correction_mps2(self) -> float:
+        """The longitudinal correction ``o`` [m/s^2] of the next command (0 while it is off)."""
+        return self._accel.offset_mps2
+
+    @property
     def actuation(self) -> ActuationMap:
         """The actuation map in use."""
         if self._actuation is None:
