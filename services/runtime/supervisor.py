@@ -305,19 +305,17 @@ class Supervisor:
         if child.running():
             gone = child.gone_since
             limit = self.unresponsive_restart_s
-            if limit > 0 and gone is not None and now - gone > limit and child.proc is not None:
-                self.say(
-                    f"{child.shown}: no liveliness token for {now - gone:.0f} s while running "
-                    "(stopped or stuck); killing it"
-                )
-                child.gone_since = None
-                child.proc.kill()
-                child.proc.wait()
-            elif now - child.started_at > STABLE_AFTER_S:
-                child.backoff_s = BACKOFF_INITIAL_S
+            if not (limit > 0 and gone is not None and now - gone > limit and child.proc is not None):
+                if now - child.started_at > STABLE_AFTER_S:
+                    child.backoff_s = BACKOFF_INITIAL_S
                 return
-            else:
-                return
+            self.say(
+                f"{child.shown}: no liveliness token for {now - gone:.0f} s while running "
+                "(stopped or stuck); killing it"
+            )
+            child.gone_since = None
+            child.proc.kill()
+            child.proc.wait()  # exited now: restarted below like any child that exits
         if child.next_start is None and child.proc is not None:  # it just exited
             code = child.proc.returncode
             child.ready.clear()
