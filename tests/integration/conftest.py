@@ -106,18 +106,23 @@ def client_settings(endpoint: str):
     return load_settings("test-client", zenoh_connect=[endpoint], instance_id="test")
 
 
-@pytest.fixture(scope="session")
-def router_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    log_path = tmp_path_factory.mktemp("router") / "router.log"
-    proc = start_process(["serve", "router", "--listen", endpoint], log_path)
+def start_router(endpoint: str, port: int, log_path: Path, *extra: str) -> subprocess.Popen:
+    """``dgp serve router --listen endpoint [extra]``, returned once ``port`` accepts connections."""
+    proc = start_process(["serve", "router", "--listen", endpoint, *extra], log_path)
     deadline = time.monotonic() + 20.0
     while not port_open(port):
         if proc.poll() is not None or time.monotonic() > deadline:
             stop_process(proc)
             pytest.fail(f"router did not listen on {endpoint}:\n{tail(log_path)}")
         time.sleep(0.05)
+    return proc
+
+
+@pytest.fixture(scope="session")
+def router_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = start_router(endpoint, port, tmp_path_factory.mktemp("router") / "router.log")
     yield endpoint
     stop_process(proc)
 

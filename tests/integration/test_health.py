@@ -9,25 +9,13 @@ import signal
 import threading
 import time
 
-from services.core.types import NormalisedControl
-from services.runtime import codec
 from services.runtime.liveliness import alive_instances, wait_alive, wait_gone
-from services.runtime.loop import Service, ServiceSpec
+from services.runtime.loop import Service
 from services.runtime.settings import load_settings
-from services.runtime.topics import CONTROL, GOALS
+from services.runtime.topics import GOALS
 from tests.integration.conftest import start_service, stop_process, tail
 from tests.unit.test_runtime_loop import goals_payload
-
-
-def _hung_spec(release: threading.Event) -> ServiceSpec:
-    return ServiceSpec(
-        name="hung",
-        input=GOALS,
-        outputs=(CONTROL,),
-        decode=codec.decode_goal_set,
-        compute=lambda inp: (release.wait(30.0), len(inp.goals))[1],
-        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0, 0))},
-    )
+from tests.unit.test_watchdog import hung_spec
 
 
 def test_a_hung_compute_withdraws_the_token_and_progress_restores_it(router_endpoint, zclient):
@@ -39,7 +27,7 @@ def test_a_hung_compute_withdraws_the_token_and_progress_restores_it(router_endp
         watchdog_exit_s=0.0,
     )
     release = threading.Event()
-    service = Service(_hung_spec(release), settings)
+    service = Service(hung_spec(release), settings)
     try:
         service.start()
         assert wait_alive(zclient, "hung", "hung-1", timeout_s=10.0)

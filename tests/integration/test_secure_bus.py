@@ -15,7 +15,7 @@ from services.runtime import bus, codec
 from services.runtime.liveliness import alive_instances, wait_alive
 from services.runtime.security import make_certs
 from services.runtime.topics import ALIVE, CONTROL, GOALS
-from tests.integration.conftest import free_port, port_open, start_process, stop_process, tail
+from tests.integration.conftest import free_port, start_process, start_router, stop_process, tail
 from tests.unit.test_runtime_loop import goals_payload
 
 
@@ -25,14 +25,7 @@ def secure_router(tmp_path_factory):
     make_certs(certs)
     port = free_port()
     endpoint = f"tls/localhost:{port}"
-    log_path = certs.parent / "secure-router.log"
-    proc = start_process(["serve", "router", "--listen", endpoint, "--tls-dir", str(certs)], log_path)
-    deadline = time.monotonic() + 20.0
-    while not port_open(port):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            stop_process(proc)
-            pytest.fail(f"secure router did not listen:\n{tail(log_path)}")
-        time.sleep(0.05)
+    proc = start_router(endpoint, port, certs.parent / "secure-router.log", "--tls-dir", str(certs))
     yield endpoint, certs
     stop_process(proc)
 

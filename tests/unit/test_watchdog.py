@@ -16,6 +16,18 @@ from services.runtime.watchdog import Watchdog
 from tests.unit.test_runtime_loop import goals_payload
 
 
+def hung_spec(release: threading.Event, timeout_s: float = 30.0) -> ServiceSpec:
+    """A service whose compute blocks until ``release`` is set (at most ``timeout_s``)."""
+    return ServiceSpec(
+        name="hung",
+        input=GOALS,
+        outputs=(CONTROL,),
+        decode=codec.decode_goal_set,
+        compute=lambda inp: (release.wait(timeout_s), len(inp.goals))[1],
+        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0, 0))},
+    )
+
+
 class Events:
     def __init__(self) -> None:
         self.log: list[tuple[str, float]] = []
@@ -98,14 +110,7 @@ def test_bad_settings_are_refused() -> None:
 
 def test_the_loop_reports_its_busy_time_and_the_threaded_watchdog_sees_a_hung_compute() -> None:
     release = threading.Event()
-    hung = ServiceSpec(
-        name="hung",
-        input=GOALS,
-        outputs=(CONTROL,),
-        decode=codec.decode_goal_set,
-        compute=lambda inp: (release.wait(10.0), len(inp.goals))[1],
-        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0, 0))},
-    )
+    hung = hung_spec(release)
     loop = ServiceLoop(hung, lambda *_: None)
     events = Events()
     dog = Watchdog(
