@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.timing import parse_threads, time_calls, write_report
+from services.core.paths import MODELS_DIR
 
 __all__ = ["main"]
 
@@ -183,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.occupancy:
         occupancy = Path(args.occupancy)
     else:
-        shipped = Path("models/occupancy.safetensors")
+        shipped = MODELS_DIR / "occupancy.safetensors"
         occupancy = shipped if args.checkpoint is not None and shipped.is_file() else None
 
     def measure_all(precision: str) -> list[dict[str, Any]]:

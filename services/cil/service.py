@@ -35,6 +35,7 @@ from google.protobuf.message import Message
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.core.paths import MODELS_DIR
 from services.core.types import EgoState, NormalisedControl, Route
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
@@ -60,7 +61,7 @@ __all__ = [
 
 SERVICE = "cil"
 """Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_CIL_`` env prefix)."""
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "cil.safetensors"
+DEFAULT_CHECKPOINT = MODELS_DIR / "cil.safetensors"
 """Where ``dgp train cil`` writes its checkpoint by default."""
 
 log = logging.getLogger("dgp.cil")

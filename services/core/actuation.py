@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from services.core.paths import MODELS_DIR
 from services.core.types import NormalisedControl
 
 __all__ = [
@@ -57,7 +58,7 @@ __all__ = [
     "shipped_actuation_path",
 ]
 
-DEFAULT_ACTUATION_PATH = Path(__file__).resolve().parents[2] / "models" / "actuation_default.json"
+DEFAULT_ACTUATION_PATH = MODELS_DIR / "actuation_default.json"
 """The shipped default parameters (``<repo>/models/actuation_default.json``)."""
 CALIBRATED_ACTUATION_PATH = DEFAULT_ACTUATION_PATH.with_name("actuation.json")
 """The fitted parameters written by ``dgp train actuation`` (``<repo>/models/actuation.json``)."""

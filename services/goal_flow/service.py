@@ -44,6 +44,7 @@ from google.protobuf.message import Message
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.core.paths import MODELS_DIR
 from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
@@ -78,7 +79,7 @@ DT_S = 0.05
 """Simulator step [s]; a goal ``horizon_steps`` ahead lies ``horizon_steps * DT_S`` seconds ahead."""
 DEFAULT_HORIZON_STEPS = 40
 """Horizon [steps] assumed when the checkpoint does not say (2 s at 20 Hz)."""
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "models" / "goal_flow.safetensors"
+DEFAULT_CHECKPOINT = MODELS_DIR / "goal_flow.safetensors"
 """Where ``dgp train goal-flow`` writes its checkpoint by default."""
 UNTRAINED_VERSION = "untrained"
 """``model_version`` reported when no checkpoint was found."""

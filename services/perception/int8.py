@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from services.core.paths import MODELS_DIR
+
 __all__ = [
     "CALIBRATION_FORMAT",
     "DEFAULT_CALIBRATION",
@@ -55,7 +57,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CALIBRATION = Path(__file__).resolve().parents[2] / "models" / "perception.calibration.npz"
+DEFAULT_CALIBRATION = MODELS_DIR / "perception.calibration.npz"
 """The shipped calibration frames (training frames of the shipped checkpoint's data set)."""
 CALIBRATION_FORMAT = "dgp-perception-calibration/1"
 OPSET = 17

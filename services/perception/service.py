@@ -12,11 +12,14 @@ sequence number, carrying the route, ego state and history the goal-flow and mpc
 publishing. Bad input (image size other than the model's, broken camera info, non-finite route)
 becomes an ``Error`` on ``ERROR("perception")``; the service keeps serving.
 
-The model comes from ``DGP_PERCEPTION_CHECKPOINT``, else ``models/perception.safetensors`` when
-that file exists, else an **untrained** network (a loud warning; ``model_version`` "untrained").
+The model comes from ``DGP_PERCEPTION_CHECKPOINT``, else the shipped
+``<repo>/models/perception.safetensors`` when that file exists (an absolute path,
+:data:`services.core.paths.MODELS_DIR`, so the working directory does not matter), else an
+**untrained** network (a loud warning; ``model_version`` "untrained"); ``none`` asks for the
+untrained network.
 
 Occupancy. With an occupancy network (``DGP_PERCEPTION_OCCUPANCY``, else
-``models/occupancy.safetensors`` when it exists; ``none`` disables it) the service also predicts,
+``<repo>/models/occupancy.safetensors`` when it exists; ``none`` disables it) the service also predicts,
 from the same frame and camera, the bird's-eye-view occupancy of vehicles and pedestrians now
 and up to 2 s ahead (:mod:`services.perception.occupancy`: a small image network of its own
 with an orthographic feature transform); it travels in ``SceneEmbedding.occupancy`` with the
@@ -40,6 +43,7 @@ from google.protobuf.message import Message
 from pydantic_settings import SettingsConfigDict
 
 from services.core.occupancy import OccupancyGrid
+from services.core.paths import MODELS_DIR
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
 from services.runtime.loop import ServiceSpec, run_service
@@ -65,10 +69,10 @@ __all__ = [
 SERVICE = "perception"
 """Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_PERCEPTION_`` env prefix)."""
 
-DEFAULT_CHECKPOINT = Path("models/perception.safetensors")
-"""Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (relative to the working dir)."""
-DEFAULT_OCCUPANCY = Path("models/occupancy.safetensors")
-"""Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (relative to the working dir)."""
+DEFAULT_CHECKPOINT = MODELS_DIR / "perception.safetensors"
+"""Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (the shipped one, found from any working directory)."""
+DEFAULT_OCCUPANCY = MODELS_DIR / "occupancy.safetensors"
+"""Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (the shipped one)."""
 
 UNTRAINED_VERSION = "untrained"
 """``model_version`` published when no checkpoint was found."""
@@ -80,7 +84,9 @@ class PerceptionSettings(ServiceSettings):
     """:class:`ServiceSettings` plus the perception runtime's (``DGP_PERCEPTION_*``).
 
     Attributes:
-        checkpoint: safetensors checkpoint path; empty = ``models/perception.safetensors`` if present.
+        checkpoint: safetensors checkpoint path; empty = the shipped ``<repo>/models/perception.safetensors``
+            if present (found from any working directory); ``none`` = an untrained model, deliberately
+            (tests, latency without weights).
         precision: ``auto`` (bf16 where the CPU has it natively, else int8 where it has AVX2/VNNI and
             there are calibration frames, else fp32), ``bf16``, ``int8`` or ``fp32``.
         int8_calibration: the int8 calibration frames; empty = the shipped
@@ -88,8 +94,8 @@ class PerceptionSettings(ServiceSettings):
             checkpoint are cached in ``$DGP_CACHE_DIR`` (default ``~/.cache/dgp``).
         compile: compile the image front end and BEV encoder with ``torch.compile``.
         threads: torch intra-op threads (1: other services share the CPU).
-        occupancy: occupancy network checkpoint; empty = ``models/occupancy.safetensors`` if
-            present; ``none`` = no occupancy.
+        occupancy: occupancy network checkpoint; empty = the shipped ``<repo>/models/occupancy.safetensors``
+            if present; ``none`` = no occupancy.
         max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
             8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
             second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
@@ -117,18 +123,22 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
     kwargs: dict[str, Any] = dict(
         precision=settings.precision, compile=settings.compile, num_threads=settings.threads
     )
-    path = Path(settings.checkpoint) if settings.checkpoint else DEFAULT_CHECKPOINT
-    if settings.checkpoint or path.is_file():
+    untrained_asked = settings.checkpoint.strip().lower() == "none"
+    path = Path(settings.checkpoint) if settings.checkpoint and not untrained_asked else DEFAULT_CHECKPOINT
+    if not untrained_asked and (settings.checkpoint or path.is_file()):
         calibration = Path(settings.int8_calibration) if settings.int8_calibration else DEFAULT_CALIBRATION
         runtime = PerceptionRuntime.from_checkpoint(path, calibration=calibration, **kwargs)
         load_occupancy(runtime, settings.occupancy)
         return runtime, runtime.model_version, str(path)
-    log.warning(
-        "!!! NO PERCEPTION CHECKPOINT (%s absent, %sCHECKPOINT unset): serving an UNTRAINED model; "
-        "its embeddings carry no scene information. Train one with `dgp train perception`. !!!",
-        DEFAULT_CHECKPOINT,
-        env_prefix(SERVICE),
-    )
+    if untrained_asked:
+        log.warning("%sCHECKPOINT=none: serving an UNTRAINED model, as asked", env_prefix(SERVICE))
+    else:
+        log.warning(
+            "!!! NO PERCEPTION CHECKPOINT (%s absent, %sCHECKPOINT unset): serving an UNTRAINED model; "
+            "its embeddings carry no scene information. Train one with `dgp train perception`. !!!",
+            DEFAULT_CHECKPOINT,
+            env_prefix(SERVICE),
+        )
     if kwargs["precision"] == "int8":
         raise ValueError("precision int8 needs a checkpoint (an untrained model is not quantised)")
     return PerceptionRuntime(**kwargs), UNTRAINED_VERSION, UNTRAINED_VERSION
@@ -325,7 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         "dgp/v1/<vehicle>/error/perception and declares dgp/v1/alive/perception/<instance> once\n"
         "warmed up.",
         extra_env=(
-            ("CHECKPOINT", f"model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained)"),
+            (
+                "CHECKPOINT",
+                f"model checkpoint (default {DEFAULT_CHECKPOINT} if present, else untrained; none = untrained)",
+            ),
             ("PRECISION", "auto | bf16 | int8 | fp32 (default auto: bf16 where the CPU has it, else int8)"),
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),

@@ -81,19 +81,12 @@ class Services:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
 
-    def spawn(self, name: str, env: dict[str, str] | None = None, cwd: Path | None = None) -> None:
+    def spawn(self, name: str, env: dict[str, str] | None = None) -> None:
         prefix = env_prefix(name)
         full = {f"{prefix}ZENOH_CONNECT": self.endpoint, f"{prefix}INSTANCE_ID": f"gw-{name}-{os.getpid()}"}
         full.update(env or {})
         self.logs[name] = self.workdir / f"{name}-{len(self.logs)}.log"
-        here = os.getcwd()
-        if cwd is not None:  # e.g. perception: no models/perception.safetensors there -> untrained
-            full["PYTHONPATH"] = os.pathsep.join(filter(None, [here, os.environ.get("PYTHONPATH")]))
-            os.chdir(cwd)
-        try:
-            self.procs[name] = start_process(["serve", name], self.logs[name], full)
-        finally:
-            os.chdir(here)
+        self.procs[name] = start_process(["serve", name], self.logs[name], full)
 
     def wait_alive(self, *names: str) -> None:
         session = bus.open_session(client_settings(self.endpoint))
@@ -126,8 +119,12 @@ def services(router_endpoint: str, tmp_path_factory: pytest.TempPathFactory) -> 
     svc = Services(router_endpoint, workdir)
     svc.spawn(
         "perception",
-        {"DGP_PERCEPTION_PRECISION": "fp32", "DGP_PERCEPTION_COMPILE": "0", "DGP_PERCEPTION_CHECKPOINT": ""},
-        cwd=workdir,
+        {
+            "DGP_PERCEPTION_PRECISION": "fp32",
+            "DGP_PERCEPTION_COMPILE": "0",
+            "DGP_PERCEPTION_CHECKPOINT": "none",
+            "DGP_PERCEPTION_OCCUPANCY": "none",
+        },
     )
     svc.spawn(
         "goal-flow",

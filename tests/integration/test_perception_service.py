@@ -22,7 +22,8 @@ from tests.integration.test_mpc_service import collect, publish_until
 ENV = {
     "DGP_PERCEPTION_PRECISION": "fp32",
     "DGP_PERCEPTION_COMPILE": "0",
-    "DGP_PERCEPTION_CHECKPOINT": "",
+    "DGP_PERCEPTION_CHECKPOINT": "none",  # the untrained network, deliberately
+    "DGP_PERCEPTION_OCCUPANCY": "none",
 }
 
 
@@ -37,17 +38,9 @@ def sim_obs():
 def perception_service(
     router_endpoint: str, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[tuple[subprocess.Popen, Path]]:
-    workdir = tmp_path_factory.mktemp("perception")  # no models/perception.safetensors here: untrained
+    workdir = tmp_path_factory.mktemp("perception")
     log_path = workdir / "perception.log"
-    cwd = os.getcwd()
-    os.chdir(workdir)
-    try:
-        env = {**ENV, "PYTHONPATH": os.pathsep.join(filter(None, [cwd, os.environ.get("PYTHONPATH")]))}
-        proc = start_service(
-            "perception", router_endpoint, log_path, instance=f"it-{os.getpid()}", extra_env=env
-        )
-    finally:
-        os.chdir(cwd)
+    proc = start_service("perception", router_endpoint, log_path, instance=f"it-{os.getpid()}", extra_env=ENV)
     yield proc, log_path
     assert proc.poll() is None, f"perception died during the tests:\n{tail(log_path)}"
     stop_process(proc)

@@ -3,7 +3,6 @@ and when one is killed the other serves its vehicles."""
 
 from __future__ import annotations
 
-import os
 import signal
 import time
 import urllib.request
@@ -35,19 +34,13 @@ def test_replicas_share_the_vehicles_and_take_over_a_killed_ones(router_endpoint
 
     obs = SimEnv("town01", 0, 0).reset()
     names, ports, procs = ["it-rep-a", "it-rep-b"], [free_port(), free_port()], []
-    cwd = os.getcwd()
-    os.chdir(tmp_path)  # no models/ here: untrained perception, no occupancy
-    try:
-        for name, port in zip(names, ports, strict=True):
-            env = {
-                **ENV,
-                "PYTHONPATH": os.pathsep.join(filter(None, [cwd, os.environ.get("PYTHONPATH")])),
-                "DGP_PERCEPTION_REPLICA_GROUP": "it-group",
-                "DGP_PERCEPTION_METRICS_PORT": str(port),
-            }
-            procs.append(start_service("perception", router_endpoint, tmp_path / f"{name}.log", name, env))
-    finally:
-        os.chdir(cwd)
+    for name, port in zip(names, ports, strict=True):
+        env = {
+            **ENV,  # untrained perception, no occupancy
+            "DGP_PERCEPTION_REPLICA_GROUP": "it-group",
+            "DGP_PERCEPTION_METRICS_PORT": str(port),
+        }
+        procs.append(start_service("perception", router_endpoint, tmp_path / f"{name}.log", name, env))
     subs = []
     try:
         queues = {}

@@ -164,7 +164,7 @@ def test_the_service_default_configuration_picks_the_path_auto_says(tmp_path, mo
     from services.perception.service import PerceptionSettings, load_runtime
 
     repo = Path(__file__).resolve().parents[2]
-    monkeypatch.chdir(repo)
+    monkeypatch.chdir(tmp_path)  # the defaults are found from any working directory
     monkeypatch.setenv("DGP_CACHE_DIR", str(tmp_path))
     for name in ("DGP_PERCEPTION_PRECISION", "DGP_PERCEPTION_CHECKPOINT", "DGP_PERCEPTION_INT8_CALIBRATION"):
         monkeypatch.delenv(name, raising=False)

@@ -25,7 +25,7 @@ from services.perception.occupancy import (
     read_occupancy_info,
 )
 from services.perception.oft import CameraBatch
-from services.perception.service import DEFAULT_OCCUPANCY, Perceiver, load_occupancy
+from services.perception.service import Perceiver, load_occupancy
 from services.runtime import codec
 from services.runtime.topics import EMBEDDING
 
@@ -366,7 +366,10 @@ def test_perceiver_puts_the_occupancy_in_the_ego_frame_into_the_scene_embedding(
 def test_load_occupancy_none_default_and_explicit(
     tmp_path, monkeypatch, caplog, fresh: PerceptionRuntime
 ) -> None:
-    monkeypatch.chdir(tmp_path)
+    from services.perception import service as perception_service
+
+    default = tmp_path / "models" / "occupancy.safetensors"
+    monkeypatch.setattr(perception_service, "DEFAULT_OCCUPANCY", default)
     # no default network here: nothing attached, no error, a warning
     with caplog.at_level(logging.WARNING, logger="dgp.perception"):
         load_occupancy(fresh, "")
@@ -381,9 +384,9 @@ def test_load_occupancy_none_default_and_explicit(
         load_occupancy(fresh, str(garbage))
     assert fresh.occupancy_net is None
 
-    DEFAULT_OCCUPANCY.parent.mkdir(parents=True)
+    default.parent.mkdir(parents=True)
     net = _net()
-    version = net.save(DEFAULT_OCCUPANCY)
+    version = net.save(default)
     load_occupancy(fresh, "none")  # disabled even though a default network exists
     assert fresh.occupancy_net is None
     load_occupancy(fresh, " None ")
@@ -392,7 +395,7 @@ def test_load_occupancy_none_default_and_explicit(
     assert isinstance(fresh.occupancy_net, OccupancyNet) and fresh.occupancy_net.model_version == version
     assert not fresh.occupancy_net.training
     fresh.occupancy_net = None
-    load_occupancy(fresh, str(DEFAULT_OCCUPANCY))
+    load_occupancy(fresh, str(default))
     assert fresh.occupancy_net.model_version == version
 
     # a network for another image size is refused when named

@@ -76,7 +76,7 @@ def test_the_shipped_occupancy_network_loads_in_the_default_perception_config(mo
     from services.perception.service import PerceptionSettings, load_occupancy
     from services.runtime.settings import load_settings
 
-    monkeypatch.chdir(MODELS.parent)  # the default path is relative to the repository root
+    monkeypatch.chdir(MODELS.parent.parent)  # the default path does not depend on the working directory
     monkeypatch.delenv("DGP_PERCEPTION_OCCUPANCY", raising=False)
     runtime = PerceptionRuntime(
         PerceptionNet.load(MODELS / "perception.safetensors"), precision="fp32", compile=False
@@ -128,3 +128,37 @@ def test_the_shipped_occupancy_network_finds_the_traffic_of_fresh_town01_episode
     assert fresh["occupied_fraction_t0"] > 0.001  # the episodes do have traffic in view
     assert fresh["iou"][0] >= 0.5 * metrics["iou"][0]
     assert fresh["recall"][0] >= 0.5 * metrics["recall"][0]
+
+
+def test_every_default_model_path_is_the_shipped_file_from_any_working_directory(tmp_path, monkeypatch):
+    """The services' default files are absolute paths into ``<repo>/models`` (one home,
+    :data:`services.core.paths.MODELS_DIR`), so a service started outside the repository root
+    loads the same shipped files instead of serving an untrained model."""
+    from services.cil.service import DEFAULT_CHECKPOINT as CIL
+    from services.core.actuation import CALIBRATED_ACTUATION_PATH, DEFAULT_ACTUATION_PATH
+    from services.core.paths import MODELS_DIR
+    from services.goal_flow.service import DEFAULT_CHECKPOINT as GOAL_FLOW
+    from services.perception.int8 import DEFAULT_CALIBRATION
+    from services.perception.service import DEFAULT_CHECKPOINT as PERCEPTION
+    from services.perception.service import DEFAULT_OCCUPANCY
+
+    monkeypatch.chdir(tmp_path)
+    assert MODELS_DIR.resolve() == MODELS.resolve()
+    defaults = [CIL, CALIBRATED_ACTUATION_PATH, DEFAULT_ACTUATION_PATH, GOAL_FLOW, DEFAULT_CALIBRATION]
+    defaults += [PERCEPTION, DEFAULT_OCCUPANCY]
+    for path in defaults:
+        assert path.is_absolute() and path.parent == MODELS_DIR and path.is_file(), path
+
+
+def test_perception_checkpoint_none_serves_the_untrained_network_on_purpose(tmp_path, monkeypatch):
+    """``DGP_PERCEPTION_CHECKPOINT=none``: the untrained network although a shipped one exists;
+    ``int8`` cannot be asked of it."""
+    from services.perception.service import UNTRAINED_VERSION, PerceptionSettings, load_runtime
+
+    monkeypatch.chdir(tmp_path)
+    runtime, version, source = load_runtime(
+        PerceptionSettings(checkpoint="none", occupancy="none", precision="fp32", compile=False)
+    )
+    assert version == source == UNTRAINED_VERSION and runtime.occupancy_net is None
+    with pytest.raises(ValueError, match="int8 needs a checkpoint"):
+        load_runtime(PerceptionSettings(checkpoint=" None ", precision="int8", compile=False))
