@@ -73,6 +73,7 @@ from typing import Any
 
 import numpy as np
 
+from services.core.constants import STEP_S, WHEELBASE_M
 from training.cli import dataclass_parser
 
 __all__ = [
@@ -134,7 +135,7 @@ class Args:
     """residual weight of the speed error [s/m]"""
     yaw_weight: float = 5.0
     """residual weight of the yaw error [1/rad]"""
-    wheelbase_m: float = 2.7
+    wheelbase_m: float = WHEELBASE_M
     """bicycle wheelbase L [m] (the planner's)"""
     loss: str = "linear"
     """least_squares loss: linear, soft_l1, huber or cauchy"""
@@ -210,7 +211,7 @@ class Windows:
 
 
 def make_windows(
-    states: np.ndarray, controls: np.ndarray, horizon: int, stride: int = 1, dt_s: float = 0.05
+    states: np.ndarray, controls: np.ndarray, horizon: int, stride: int = 1, dt_s: float = STEP_S
 ) -> Windows:
     """Windows of one episode: command ``controls[t]`` moves ``states[t]`` to ``states[t + 1]``.
 
@@ -247,10 +248,10 @@ def load_windows(
 
     key = CONTROL_KEYS[controls]
     entries = {e["name"]: e for e in read_manifest(root)["episodes"]}
-    dts = {float(entries[n].get("dt_s", 0.05)) for n in names}
+    dts = {float(entries[n].get("dt_s", STEP_S)) for n in names}
     if len(dts) > 1:
         raise ValueError(f"episodes of {root} have different steps dt_s {sorted(dts)}; fit them separately")
-    dt_s = dts.pop() if dts else 0.05
+    dt_s = dts.pop() if dts else STEP_S
     parts = []
     for name in names:
         ep = load_episode(root, name, images=False)
@@ -273,7 +274,7 @@ def load_windows(
 # ----------------------------------------------------------------------------- model
 
 
-def simulate(params: Any, windows: Windows, wheelbase_m: float = 2.7) -> np.ndarray:
+def simulate(params: Any, windows: Windows, wheelbase_m: float = WHEELBASE_M) -> np.ndarray:
     """Open-loop predictions ``(W, H, 4)`` of every window under the map with ``params``.
 
     Each step: ``[a, delta] = ActuationMap(params).to_physical_array(c_k, v_k)``, one explicit-Euler
@@ -301,7 +302,7 @@ def _errors(pred: np.ndarray, windows: Windows) -> np.ndarray:
     return err
 
 
-def rollout_errors(params: Any, windows: Windows, wheelbase_m: float = 2.7) -> dict[str, float | int]:
+def rollout_errors(params: Any, windows: Windows, wheelbase_m: float = WHEELBASE_M) -> dict[str, float | int]:
     """Open-loop rollout errors of the map with ``params`` on ``windows``.
 
     ``position_rmse_m = sqrt(mean(dx^2 + dy^2))``, ``speed_rmse_mps = sqrt(mean(dv^2))``,
@@ -340,7 +341,7 @@ def fit(
     init: Any,
     *,
     weights: tuple[float, float, float] = (1.0, 1.0, 5.0),
-    wheelbase_m: float = 2.7,
+    wheelbase_m: float = WHEELBASE_M,
     loss: str = "linear",
     max_nfev: int = 200,
     progress: bool = False,

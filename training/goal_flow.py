@@ -111,6 +111,7 @@ from typing import Any
 
 import numpy as np
 
+from services.core.constants import STEP_S
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
@@ -1051,7 +1052,7 @@ def train(args: Args) -> dict[str, Any]:
         paths["checkpoint"],
         {
             "horizon_steps": str(args.horizon),
-            "dt_s": "0.05",
+            "dt_s": str(STEP_S),
             "context": args.context,
             "perception_model_version": perception_version,
         },

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from services.core.constants import STEP_S
+
 __all__ = ["Args", "build_cache", "evaluate", "frame_labels", "main", "train"]
 
 RANGES_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0))
@@ -167,7 +169,7 @@ def _cameras(root: str) -> tuple[dict[str, dict], dict[str, float]]:
     manifest = read_manifest(root)
     return (
         {e["name"]: e["camera"] for e in manifest["episodes"]},
-        {e["name"]: float(e.get("dt_s", 0.05)) for e in manifest["episodes"]},
+        {e["name"]: float(e.get("dt_s", STEP_S)) for e in manifest["episodes"]},
     )
 
 

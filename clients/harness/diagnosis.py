@@ -74,6 +74,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from clients.harness.metrics import INFRASTRUCTURE
+from services.core.constants import STEP_S
 
 __all__ = [
     "CAUSES",
@@ -106,8 +107,6 @@ CAUSES = (
 )
 """The primary-cause vocabulary of failed episodes (see the module docstring)."""
 
-STEP_S = 0.05
-"""Simulation step [s] (20 Hz; equals :data:`clients.sim.world.DT_S`)."""
 STUCK_SPEED_MPS = 0.5
 """Below this ego speed a step counts as stopped [m/s]."""
 STUCK_MIN_STEPS = 100

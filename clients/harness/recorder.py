@@ -36,6 +36,7 @@ import numpy as np
 
 from clients.harness.agents import AgentStep
 from clients.harness.diagnosis import STUCK_MIN_STEPS, STUCK_SPEED_MPS
+from services.core.constants import STEP_S
 
 __all__ = ["EpisodeRecorder", "goal_colours"]
 
@@ -46,8 +47,8 @@ CHOSEN_RGB = (255, 50, 50)
 FAIL_SAFE_RGB = (255, 0, 0)
 SERVICE_FAIL_SAFE_RGB = (255, 140, 0)
 EGO_RGB = (255, 255, 255)
-SIM_STEP_S = 0.05
-"""Simulator step [s] (20 Hz)."""
+SIM_STEP_S = STEP_S
+"""Simulator step [s] (20 Hz; :data:`services.core.constants.STEP_S`)."""
 
 
 def _dots(image: np.ndarray, uv: np.ndarray, rgb, radius: int = 1) -> None:

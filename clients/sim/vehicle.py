@@ -37,6 +37,7 @@ import numpy as np
 
 from clients.sim.terrain import Terrain
 from services.core import bicycle
+from services.core.constants import WHEELBASE_M
 from services.core.types import EgoState, NormalisedControl
 
 __all__ = ["EGO_HEIGHT_M", "EGO_LENGTH_M", "EGO_WIDTH_M", "ActuationParams", "EgoVehicle", "GRAVITY_MPS2"]
@@ -52,7 +53,7 @@ EGO_REAR_OVERHANG_M = 0.95
 class ActuationParams:
     """Parameters of the hidden actuation model (see the module docstring for the equations)."""
 
-    wheelbase_m: float = 2.7
+    wheelbase_m: float = WHEELBASE_M
     throttle_accel_mps2: float = 4.2
     throttle_exponent: float = 1.35
     top_speed_mps: float = 40.0

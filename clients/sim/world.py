@@ -27,11 +27,12 @@ from clients.sim.suites import SUITES, WEATHERS, resolve_route
 from clients.sim.towns import get_town
 from clients.sim.traffic import EgoInput, Traffic
 from clients.sim.vehicle import ActuationParams, EgoVehicle
+from services.core.constants import STEP_S
 from services.core.types import NormalisedControl
 
 __all__ = ["DT_S", "StepEvents", "World"]
 
-DT_S = 0.05
+DT_S = STEP_S
 """Simulation step [s] (20 Hz)."""
 EGO_LANE_RADIUS_M = 2.1
 """The ego blocks an NPC lane when one of its body points (:data:`EGO_BODY_POINTS_M`) is within

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.core.constants import STEP_S, WHEELBASE_M
+
 __all__ = [
     "BicycleParams",
     "contracted_hessians_into",
@@ -57,8 +59,8 @@ class BicycleParams:
         dt_s: explicit-Euler step length [s].
     """
 
-    wheelbase_m: float = 2.7
-    dt_s: float = 0.05
+    wheelbase_m: float = WHEELBASE_M
+    dt_s: float = STEP_S
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.wheelbase_m) and self.wheelbase_m > 0.0):

@@ -44,6 +44,7 @@ from google.protobuf.message import Message
 from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
+from services.core.constants import STEP_S
 from services.core.paths import MODELS_DIR
 from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
@@ -75,8 +76,8 @@ __all__ = [
 
 SERVICE = "goal-flow"
 """Service name (metrics label, ``ERROR``/``RPC``/``ALIVE`` keys, ``DGP_GOAL_FLOW_`` env prefix)."""
-DT_S = 0.05
-"""Simulator step [s]; a goal ``horizon_steps`` ahead lies ``horizon_steps * DT_S`` seconds ahead."""
+DT_S = STEP_S
+"""Simulator step [s] (:data:`services.core.constants.STEP_S`); a goal ``horizon_steps`` ahead lies ``horizon_steps * DT_S`` seconds ahead."""
 DEFAULT_HORIZON_STEPS = 40
 """Horizon [steps] assumed when the checkpoint does not say (2 s at 20 Hz)."""
 DEFAULT_CHECKPOINT = MODELS_DIR / "goal_flow.safetensors"
@@ -282,6 +283,16 @@ def load_sampler(
         raise ValueError(f"{path}: bad horizon_steps metadata {info.get('horizon_steps')!r}") from exc
     if horizon < 1:
         raise ValueError(f"{path}: horizon_steps must be >= 1, got {horizon}")
+    if "dt_s" in info:  # the step its horizon counts in must be the stack's
+        try:
+            trained_dt_s = float(info["dt_s"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: bad dt_s metadata {info['dt_s']!r}") from exc
+        if abs(trained_dt_s - DT_S) > 1e-9:
+            raise ValueError(
+                f"{path}: trained on steps of {trained_dt_s} s, but the stack steps {DT_S} s: its "
+                f"{horizon}-step goals would lie at the wrong time"
+            )
     if info.get("context") == "state":
         log.warning(
             "%s was trained on the stand-in *state* context (--context state), not on perception "

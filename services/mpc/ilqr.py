@@ -62,6 +62,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.core import bicycle
+from services.core.constants import STEP_S, WHEELBASE_M
 from services.core.types import CONTROL_DIM, STATE_DIM, wrap_angle
 
 __all__ = ["ILQRConfig", "ILQRSolution", "objective", "prepare_goals", "solve", "warmup"]
@@ -93,8 +94,8 @@ class ILQRConfig:
     """
 
     horizon: int = 40
-    dt_s: float = 0.05
-    wheelbase_m: float = 2.7
+    dt_s: float = STEP_S
+    wheelbase_m: float = WHEELBASE_M
     q_diag: tuple[float, float, float, float] = (10.0, 10.0, 1.0, 10.0)
     r_diag: tuple[float, float] = (0.1, 1.0)
     u_min: tuple[float, float] = (-6.0, -0.6)

@@ -105,6 +105,24 @@ def test_the_service_reads_the_trained_checkpoint_and_its_horizon(trained):
     assert sampler.horizon_steps == HORIZON and sampler.horizon_s == pytest.approx(1.0)
 
 
+def test_the_service_refuses_a_checkpoint_trained_on_another_step(trained, tmp_path):
+    """The checkpoint's ``dt_s`` is the step its ``horizon_steps`` count in: a flow trained at
+    10 Hz would put its goals at the wrong time in the 20 Hz stack, so it is refused by name."""
+    import shutil
+
+    from services.goal_flow.service import load_sampler
+    from services.runtime.checkpoints import add_metadata
+
+    other = tmp_path / "goal_flow_10hz.safetensors"
+    shutil.copy(trained[0], other)
+    add_metadata(other, {"dt_s": "0.1"})
+    with pytest.raises(ValueError, match=r"trained on steps of 0\.1 s"):
+        load_sampler(other, num_goals=5, seed=1)
+    add_metadata(other, {"dt_s": "fast"})
+    with pytest.raises(ValueError, match="bad dt_s metadata"):
+        load_sampler(other, num_goals=5, seed=1)
+
+
 def test_resume_continues_from_the_saved_step(trained, data_dir, tmp_path):
     import shutil
 

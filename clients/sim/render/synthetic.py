@@ -13,6 +13,7 @@ import numpy as np
 
 from clients.sim.render.geometry import camera_pose_from_vehicle, elevation_at
 from clients.sim.scene import Boxes, CameraInfo, GroundTexture, SceneDescription, Weather
+from services.core.constants import WHEELBASE_M
 
 __all__ = ["ASPHALT_RGB", "MARKING_RGB", "road_ground", "hill_elevation", "straight_road_scene"]
 
@@ -153,8 +154,8 @@ def straight_road_scene(
     ego_y = -LANE_WIDTH_M / 2
     z0 = float(elevation_at(ground, ego_x_m, ego_y))
     # Vehicle pitch from the terrain under the wheelbase (positive = nose down).
-    z_front = float(elevation_at(ground, ego_x_m + 2.7, ego_y))
-    pitch = -float(np.arctan2(z_front - z0, 2.7))
+    z_front = float(elevation_at(ground, ego_x_m + WHEELBASE_M, ego_y))
+    pitch = -float(np.arctan2(z_front - z0, WHEELBASE_M))
     pose = camera_pose_from_vehicle(ego_x_m, ego_y, z0, 0.0, pitch, camera)
     return SceneDescription(
         ground=ground, boxes=boxes, camera=camera, camera_pose=pose, weather=weather or Weather()
