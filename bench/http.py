@@ -50,8 +50,9 @@ def _free_port() -> int:
 def request_body(num_goals: int, plan: bool) -> bytes:
     """The JSON body sent by every request: the first town01 frame (PNG), its route, ego pose,
     speed and target speed."""
-    from clients.http.client import CAMERA_FIELDS, encode_png
+    from clients.http.client import encode_png
     from clients.sim.env import SimEnv
+    from services.core.camera import CAMERA_FIELDS
 
     obs = SimEnv("town01", 0, 0).reset()
     body = {

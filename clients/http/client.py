@@ -9,7 +9,8 @@ Conventions are the gateway's (``docs/http.md``): waypoints ``(P, 2)`` ``[x_m, y
 of the ego pose (default: the vehicle frame, x forward, y left), goals as Frenet
 ``[s_m, d_m, speed_mps, dyaw_rad]`` and Cartesian ``[x_m, y_m, speed_mps, yaw_rad]`` with their
 natural-log density. Errors come back as :class:`GatewayError` with the server's ``code`` and
-``message``. The client imports nothing of the services.
+``message``. Of the services it imports only the camera's field list (:mod:`services.core.camera`,
+pure maths, no messaging).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from services.runtime.codec import CAMERA_FIELDS
+from services.core.camera import CAMERA_FIELDS
 
 __all__ = [
     "DEFAULT_URL",

@@ -28,6 +28,7 @@ from clients.sim.suites import SUITES
 from clients.sim.traffic import Traffic
 from clients.sim.vehicle import ActuationParams, EgoVehicle
 from clients.sim.world import DT_S, StepEvents, World
+from services.core.camera import DEFAULT_CAMERA as CORE_DEFAULT_CAMERA
 from services.core.types import EgoState, NormalisedControl, Route
 
 __all__ = ["ACTOR_COLUMNS", "ACTOR_KIND", "DEFAULT_CAMERA", "Obs", "Privileged", "SimEnv", "StepInfo"]
@@ -37,7 +38,7 @@ ACTOR_COLUMNS = ("x_m", "y_m", "yaw_rad", "length_m", "width_m", "speed_mps", "k
 ACTOR_KIND = {"none": 0, "vehicle": 1, "pedestrian": 2}
 """Actor kind codes of :meth:`SimEnv.actor_boxes` (0 pads unused rows)."""
 
-DEFAULT_CAMERA = CameraInfo.from_fov(256, 144, 90.0, mount_x_m=1.5, mount_z_m=1.4)
+DEFAULT_CAMERA = CameraInfo(**CORE_DEFAULT_CAMERA.as_dict())
 """144 x 256 pinhole, 90 deg horizontal field of view, 1.4 m above the ground, 1.5 m ahead of the rear axle."""
 
 

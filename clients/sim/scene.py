@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.camera import DEFAULT_CAMERA, pinhole_from_fov
+
 __all__ = ["CameraInfo", "CameraPose", "GroundTexture", "Boxes", "Weather", "SceneDescription"]
 
 
@@ -43,35 +45,27 @@ class CameraInfo:
             vehicle frame (same convention as :class:`CameraPose`; positive pitch looks down).
     """
 
-    width_px: int = 256
-    height_px: int = 144
-    fx_px: float = 128.0
-    fy_px: float = 128.0
-    cx_px: float = 127.5
-    cy_px: float = 71.5
-    mount_x_m: float = 1.5
-    mount_y_m: float = 0.0
-    mount_z_m: float = 1.4
-    mount_yaw_rad: float = 0.0
-    mount_pitch_rad: float = 0.0
-    mount_roll_rad: float = 0.0
+    width_px: int = DEFAULT_CAMERA.width_px
+    height_px: int = DEFAULT_CAMERA.height_px
+    fx_px: float = DEFAULT_CAMERA.fx_px
+    fy_px: float = DEFAULT_CAMERA.fy_px
+    cx_px: float = DEFAULT_CAMERA.cx_px
+    cy_px: float = DEFAULT_CAMERA.cy_px
+    mount_x_m: float = DEFAULT_CAMERA.mount_x_m
+    mount_y_m: float = DEFAULT_CAMERA.mount_y_m
+    mount_z_m: float = DEFAULT_CAMERA.mount_z_m
+    mount_yaw_rad: float = DEFAULT_CAMERA.mount_yaw_rad
+    mount_pitch_rad: float = DEFAULT_CAMERA.mount_pitch_rad
+    mount_roll_rad: float = DEFAULT_CAMERA.mount_roll_rad
 
     @classmethod
     def from_fov(
         cls, width_px: int = 256, height_px: int = 144, hfov_deg: float = 90.0, **mount
     ) -> CameraInfo:
-        """Square-pixel pinhole with horizontal field of view ``hfov_deg``:
-        ``fx = fy = (W / 2) / tan(hfov / 2)``, principal point at the image centre."""
-        f = (width_px / 2.0) / np.tan(np.deg2rad(hfov_deg) / 2.0)
-        return cls(
-            width_px=width_px,
-            height_px=height_px,
-            fx_px=float(f),
-            fy_px=float(f),
-            cx_px=(width_px - 1) / 2.0,
-            cy_px=(height_px - 1) / 2.0,
-            **mount,
-        )
+        """Square-pixel pinhole with horizontal field of view ``hfov_deg``
+        (:func:`services.core.camera.pinhole_from_fov`): ``fx = fy = (W / 2) / tan(hfov / 2)``,
+        principal point at the image centre."""
+        return cls(**pinhole_from_fov(width_px, height_px, hfov_deg), **mount)
 
 
 @dataclass(frozen=True)

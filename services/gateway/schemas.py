@@ -22,6 +22,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from services.core.camera import DEFAULT_CAMERA as CORE_DEFAULT_CAMERA
+from services.core.camera import CameraModel, camera_problem
 from services.core.types import NormalisedControl
 from services.runtime import codec
 
@@ -59,6 +61,7 @@ def bus_vehicle_id(vehicle_id: str) -> str:
 
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+_D = CORE_DEFAULT_CAMERA
 
 
 class CameraIn(BaseModel):
@@ -74,33 +77,33 @@ class CameraIn(BaseModel):
 
     model_config = _STRICT
 
-    width_px: int = Field(256, ge=1, le=codec.MAX_IMAGE_SIDE_PX, description="image width [px]")
-    height_px: int = Field(144, ge=1, le=codec.MAX_IMAGE_SIDE_PX, description="image height [px]")
-    fx_px: float = Field(128.0, gt=0.0, description="focal length along u [px]")
-    fy_px: float = Field(128.0, gt=0.0, description="focal length along v [px]")
-    cx_px: float = Field(127.5, description="principal point u [px]")
-    cy_px: float = Field(71.5, description="principal point v [px]")
-    mount_x_m: float = Field(1.5, description="camera position forward of the rear axle [m]")
-    mount_y_m: float = Field(0.0, description="camera position to the left [m]")
-    mount_z_m: float = Field(1.4, description="camera height above the ground [m]")
-    mount_yaw_rad: float = Field(0.0, description="camera yaw relative to the vehicle [rad]")
-    mount_pitch_rad: float = Field(0.0, description="camera pitch, positive looks down [rad]")
-    mount_roll_rad: float = Field(0.0, description="camera roll [rad]")
+    width_px: int = Field(_D.width_px, ge=1, le=codec.MAX_IMAGE_SIDE_PX, description="image width [px]")
+    height_px: int = Field(_D.height_px, ge=1, le=codec.MAX_IMAGE_SIDE_PX, description="image height [px]")
+    fx_px: float = Field(_D.fx_px, gt=0.0, description="focal length along u [px]")
+    fy_px: float = Field(_D.fy_px, gt=0.0, description="focal length along v [px]")
+    cx_px: float = Field(_D.cx_px, description="principal point u [px]")
+    cy_px: float = Field(_D.cy_px, description="principal point v [px]")
+    mount_x_m: float = Field(_D.mount_x_m, description="camera position forward of the rear axle [m]")
+    mount_y_m: float = Field(_D.mount_y_m, description="camera position to the left [m]")
+    mount_z_m: float = Field(_D.mount_z_m, description="camera height above the ground [m]")
+    mount_yaw_rad: float = Field(_D.mount_yaw_rad, description="camera yaw relative to the vehicle [rad]")
+    mount_pitch_rad: float = Field(_D.mount_pitch_rad, description="camera pitch, positive looks down [rad]")
+    mount_roll_rad: float = Field(_D.mount_roll_rad, description="camera roll [rad]")
 
     @model_validator(mode="after")
     def _within_bounds(self) -> CameraIn:
-        problem = codec.camera_problem(self.model_dump())
+        problem = camera_problem(self.model_dump())
         if problem is not None:
             raise ValueError(problem)
         return self
 
-    def to_model(self) -> codec.CameraModel:
-        """The codec's :class:`~services.runtime.codec.CameraModel` with these values."""
-        return codec.CameraModel(**self.model_dump())
+    def to_model(self) -> CameraModel:
+        """The :class:`~services.core.camera.CameraModel` with these values."""
+        return CameraModel(**self.model_dump())
 
 
-DEFAULT_CAMERA: codec.CameraModel = CameraIn().to_model()
-"""Camera assumed when a request has none: the simulator's (``clients.sim.scene.CameraInfo()``)."""
+DEFAULT_CAMERA: CameraModel = CameraIn().to_model()
+"""Camera assumed when a request has none: :data:`services.core.camera.DEFAULT_CAMERA`, the simulator's."""
 
 
 class EgoPose(BaseModel):

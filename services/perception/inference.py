@@ -33,7 +33,6 @@ Example:
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import time
 from collections.abc import Callable
@@ -196,22 +195,10 @@ class PerceptionRuntime:
     def default_camera(self) -> CameraBatch:
         """A 90 deg horizontal-FOV pinhole of the config's image size at the simulator's default
         mount (1.5 m ahead of the rear axle, 1.4 m high, level)."""
-        w, h = self.config.image_width_px, self.config.image_height_px
-        f = (w / 2.0) / math.tan(math.radians(90.0) / 2.0)
-        return CameraBatch.from_infos(
-            [
-                dict(
-                    width_px=w,
-                    height_px=h,
-                    fx_px=f,
-                    fy_px=f,
-                    cx_px=(w - 1) / 2.0,
-                    cy_px=(h - 1) / 2.0,
-                    mount_x_m=1.5,
-                    mount_z_m=1.4,
-                )
-            ]
-        )
+        from services.core.camera import DEFAULT_MOUNT, pinhole_from_fov
+
+        intrinsics = pinhole_from_fov(self.config.image_width_px, self.config.image_height_px)
+        return CameraBatch.from_infos([{**intrinsics, **DEFAULT_MOUNT}])
 
     # ---------------------------------------------------------------------------- inference
     def embed(

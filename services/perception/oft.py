@@ -59,10 +59,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from services.runtime.codec import CAMERA_FIELDS
+from services.core.camera import CAMERA_FIELDS
 
 __all__ = [
-    "CAMERA_FIELDS",
     "BevGrid",
     "CameraBatch",
     "OftPlan",

@@ -22,9 +22,9 @@ from __future__ import annotations
 import io
 import math
 import time
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, fields
-from typing import Protocol, TypeVar
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from google.protobuf.message import DecodeError as _ProtoDecodeError
@@ -42,14 +42,13 @@ from protos.dgp.v1 import (
     sensors_pb2,
     state_pb2,
 )
+from services.core.camera import CAMERA_FIELDS, CameraLike, CameraModel, camera_problem
 from services.core.occupancy import OccupancyGrid, OccupancySpec
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime.errors import DecodeError
 from services.runtime.topics import validate_id
 
 __all__ = [
-    "CAMERA_FIELDS",
-    "camera_problem",
     "DecodeError",
     "SCHEMA_VERSION",
     "SPEED_LIMIT_MPS",
@@ -63,8 +62,6 @@ __all__ = [
     "MAX_OCCUPANCY_SIDE",
     "encode_occupancy",
     "decode_occupancy",
-    "CameraLike",
-    "CameraModel",
     "GoalSetMessage",
     "PlanMessage",
     "ControlMessage",
@@ -614,47 +611,6 @@ def decode_planner_output(payload: bytes | control_pb2.PlannerOutput) -> tuple[C
 # --------------------------------------------------------------------------- camera and observation
 
 
-class CameraLike(Protocol):
-    """Anything with the attributes of ``clients.sim.scene.CameraInfo`` (e.g. that class itself)."""
-
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    mount_x_m: float
-    mount_y_m: float
-    mount_z_m: float
-    mount_yaw_rad: float
-    mount_pitch_rad: float
-    mount_roll_rad: float
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """A decoded ``dgp.v1.CameraInfo``; same fields and conventions as
-    ``clients.sim.scene.CameraInfo`` (so ``CameraInfo(**dataclasses.asdict(model))`` works)."""
-
-    width_px: int
-    height_px: int
-    fx_px: float
-    fy_px: float
-    cx_px: float
-    cy_px: float
-    mount_x_m: float
-    mount_y_m: float
-    mount_z_m: float
-    mount_yaw_rad: float
-    mount_pitch_rad: float
-    mount_roll_rad: float
-
-
-CAMERA_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(CameraModel))
-"""The camera parameters in ``dgp.v1.CameraInfo`` order: pixels, metres, radians (one definition for
-the codec, the OFT's ``CameraBatch`` and the HTTP client)."""
-
-
 def encode_camera_info(
     camera: CameraLike, out: sensors_pb2.CameraInfo | None = None
 ) -> sensors_pb2.CameraInfo:
@@ -664,35 +620,6 @@ def encode_camera_info(
         value = getattr(camera, name)
         setattr(msg, name, int(value) if name.endswith("_px") and name[0] in "wh" else float(value))
     return msg
-
-
-MAX_FOCAL_PX = 100_000.0
-"""Largest focal length [px] (a 0.15 degree field of view across 256 px)."""
-MAX_MOUNT_OFFSET_M = 10.0
-"""Largest |camera mount position| along each vehicle axis [m]."""
-
-
-def camera_problem(values: Mapping[str, float | int]) -> str | None:
-    """What is wrong with camera parameters (the :data:`CAMERA_FIELDS`), or None: focal lengths
-    in ``(0, MAX_FOCAL_PX]``, the principal point within the image (``0 <= cx <= width``,
-    ``0 <= cy <= height``), the mount within ``MAX_MOUNT_OFFSET_M`` along each axis and above
-    the ground (``z > 0``), angles within ``[-pi, pi]``. One rule for the bus and the HTTP schema
-    (a principal point of 10^300 would give an empty bird's-eye view, not an error)."""
-    for name in ("fx_px", "fy_px"):
-        if not 0.0 < values[name] <= MAX_FOCAL_PX:
-            return f"{name}: {values[name]} must be in (0, {MAX_FOCAL_PX:g}]"
-    for name, side in (("cx_px", "width_px"), ("cy_px", "height_px")):
-        if not 0.0 <= values[name] <= values[side]:
-            return f"{name}: {values[name]} must be within the image, [0, {side} = {values[side]}]"
-    for name in ("mount_x_m", "mount_y_m", "mount_z_m"):
-        if not abs(values[name]) <= MAX_MOUNT_OFFSET_M:
-            return f"{name}: {values[name]} must be within +-{MAX_MOUNT_OFFSET_M:g} m"
-    if not values["mount_z_m"] > 0.0:
-        return f"mount_z_m: {values['mount_z_m']} must be > 0 (above the ground)"
-    for name in ("mount_yaw_rad", "mount_pitch_rad", "mount_roll_rad"):
-        if not abs(values[name]) <= math.pi:
-            return f"{name}: {values[name]} must be within [-pi, pi]"
-    return None
 
 
 def decode_camera_info(msg: sensors_pb2.CameraInfo, where: str = "CameraInfo") -> CameraModel:

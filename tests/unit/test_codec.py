@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from protos.dgp.v1 import control_pb2, error_pb2, goals_pb2, observation_pb2, plan_pb2
+from services.core.camera import CameraModel, camera_problem
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.runtime import codec, errors
 from services.runtime.codec import DecodeError
@@ -166,7 +167,7 @@ def test_planner_output_round_trip(header, plan, control):
     assert ctrl.control == control and pl.plan.chosen == plan.chosen
 
 
-CAMERA = codec.CameraModel(
+CAMERA = CameraModel(
     width_px=8,
     height_px=6,
     fx_px=4.0,
@@ -496,7 +497,7 @@ def test_the_simulators_camera_is_within_bounds():
 
     from clients.sim.scene import CameraInfo
 
-    assert codec.camera_problem(dc.asdict(CameraInfo())) is None
+    assert camera_problem(dc.asdict(CameraInfo())) is None
 
 
 @pytest.mark.parametrize(
