@@ -34,10 +34,12 @@ import re
 import sys
 from collections.abc import Sequence
 
+from services.runtime.service_names import SERVICES, service_module
+
 __all__ = ["SERVE_TARGETS", "TRAIN_TARGETS", "target_module", "build_parser", "main"]
 
-SERVE_TARGETS = ("router", "perception", "goal-flow", "mpc", "cil", "gateway")
-"""What ``dgp serve`` can run."""
+SERVE_TARGETS = ("router", *SERVICES)
+"""What ``dgp serve`` can run: the router and :data:`services.runtime.service_names.SERVICES`."""
 TRAIN_TARGETS = (
     "perception",
     "perception-decoder",
@@ -79,9 +81,7 @@ def target_module(command: str, name: str | None = None) -> str:
     """Module path that ``dgp <command> [name]`` runs, e.g. ``("serve", "goal-flow")`` ->
     ``"services.goal_flow.service"``."""
     if command == "serve":
-        return (
-            "services.runtime.router" if name == "router" else f"services.{_module_name(name or '')}.service"
-        )
+        return "services.runtime.router" if name == "router" else service_module(name or "")
     if command == "bench":
         return f"bench.{_module_name(name or '')}"
     if command == "train":
@@ -123,8 +123,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _not_implemented(label: str, module: str) -> int:
-    print(f"dgp {label}: not implemented yet (module {module} does not exist)", file=sys.stderr)
+def _benchmarks() -> list[str]:
+    """The benchmark names: the modules of ``bench/`` that define ``main`` (read, not imported)."""
+    from pathlib import Path
+
+    import bench
+
+    folder = Path(next(iter(bench.__path__)))
+    return sorted(
+        f.stem.replace("_", "-")
+        for f in folder.glob("*.py")
+        if not f.stem.startswith("_") and "\ndef main(" in f.read_text(encoding="utf-8")
+    )
+
+
+def _unknown_target(label: str, module: str) -> int:
+    known = f"; available: {', '.join(_benchmarks())}" if label.startswith("bench ") else ""
+    print(f"dgp {label}: no such target (module {module} does not exist){known}", file=sys.stderr)
     return 2
 
 
@@ -134,11 +149,11 @@ def _dispatch(label: str, module_name: str, argv: list[str]) -> int:
     except ModuleNotFoundError:  # a parent package is missing
         spec = None
     if spec is None:
-        return _not_implemented(label, module_name)
+        return _unknown_target(label, module_name)
     module = importlib.import_module(module_name)
     entry = getattr(module, "main", None)
     if not callable(entry):
-        print(f"dgp {label}: not implemented yet ({module_name} has no main())", file=sys.stderr)
+        print(f"dgp {label}: {module_name} has no main() to run", file=sys.stderr)
         return 2
     result = entry(argv)
     return int(result) if isinstance(result, int) else 0

@@ -22,7 +22,6 @@ the services (SIGTERM, then SIGKILL after ``--stop-timeout``), then the router.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import os
 import signal
@@ -35,12 +34,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.runtime.service_names import SERVICES
 from services.runtime.settings import DEFAULT_ROUTER_ENDPOINT, env_prefix
 
 __all__ = [
     "ALL_SERVICES",
     "OPT_IN_SERVICES",
-    "available_services",
     "default_services",
     "Child",
     "Supervisor",
@@ -49,8 +48,9 @@ __all__ = [
 
 log = logging.getLogger("dgp.up")
 
-ALL_SERVICES = ("perception", "goal-flow", "mpc", "cil", "gateway")
-"""Services in start order (consumers of a stream after its producers do not matter: all latest-only)."""
+ALL_SERVICES = SERVICES
+"""Services in start order (:data:`services.runtime.service_names.SERVICES`; consumers of a stream
+after its producers do not matter: all latest-only)."""
 OPT_IN_SERVICES = ("cil",)
 """Services ``dgp up`` starts only when named in ``--services``: ``cil`` publishes ``CONTROL`` for
 the vehicle like ``mpc`` does, and two services must not both drive one vehicle."""
@@ -60,22 +60,10 @@ BACKOFF_MAX_S = 30.0
 STABLE_AFTER_S = 30.0
 
 
-def available_services() -> list[str]:
-    """The services of :data:`ALL_SERVICES` whose ``services.<name>.service`` module exists."""
-    found = []
-    for name in ALL_SERVICES:
-        try:
-            if importlib.util.find_spec(f"services.{name.replace('-', '_')}.service") is not None:
-                found.append(name)
-        except ModuleNotFoundError:
-            continue
-    return found
-
-
 def default_services() -> list[str]:
-    """What ``dgp up`` starts without ``--services``: :func:`available_services` less
+    """What ``dgp up`` starts without ``--services``: :data:`ALL_SERVICES` less
     :data:`OPT_IN_SERVICES`."""
-    return [name for name in available_services() if name not in OPT_IN_SERVICES]
+    return [name for name in ALL_SERVICES if name not in OPT_IN_SERVICES]
 
 
 def _tcp_address(endpoint: str) -> tuple[str, int] | None:
@@ -421,18 +409,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
-    existing = available_services()
     if args.services is None:
         services = default_services()
     else:
         services = [s.strip() for s in args.services.split(",") if s.strip()]
         unknown = [s for s in services if s not in ALL_SERVICES]
-        missing = [s for s in services if s in ALL_SERVICES and s not in existing]
         if unknown:
             parser.error(f"unknown service(s) {', '.join(unknown)}; choose from {', '.join(ALL_SERVICES)}")
-        if missing:
-            print(f"dgp up: service(s) {', '.join(missing)} not implemented yet", file=sys.stderr)
-            return 2
     replicas: dict[str, int] = {}
     for item in args.replicas:
         name, _, count = item.partition("=")

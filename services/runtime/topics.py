@@ -47,6 +47,7 @@ from protos.dgp.v1 import (
     observation_pb2,
     plan_pb2,
 )
+from services.runtime.service_names import SERVICES  # their ERROR/RPC/ALIVE keys use these
 
 __all__ = [
     "PREFIX",
@@ -68,8 +69,6 @@ __all__ = [
 PREFIX = "dgp/v1"
 """Root of every key expression: project and schema major version."""
 
-SERVICES = ("perception", "goal-flow", "mpc", "cil", "gateway")
-"""Names of the services (their ``ERROR``/``RPC``/``ALIVE`` keys use these)."""
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 

@@ -41,7 +41,8 @@ def test_help_lists_every_command():
 def test_missing_target_is_a_clear_error_not_a_traceback():
     done = run_dgp("bench", "no-such-benchmark", "--quick")
     assert done.returncode == 2
-    assert "dgp bench no-such-benchmark: not implemented yet" in done.stderr
+    assert "dgp bench no-such-benchmark: no such target" in done.stderr
+    assert "available:" in done.stderr and " mpc" in done.stderr  # it lists the real benchmarks
     assert "Traceback" not in done.stderr
 
 

@@ -221,8 +221,7 @@ def test_cli_supervisor_and_harness_know_cil_but_dgp_up_does_not_start_it_by_def
     assert "cil" in cli.SERVE_TARGETS and "cil" in cli.TRAIN_TARGETS
     assert cli.target_module("serve", "cil") == "services.cil.service"
     assert cli.target_module("train", "cil") == "training.cil"
-    assert "cil" in supervisor.ALL_SERVICES and "cil" in supervisor.available_services()
-    assert "cil" not in supervisor.default_services()
+    assert "cil" in supervisor.ALL_SERVICES and "cil" not in supervisor.default_services()
     assert {"perception", "goal-flow", "mpc"} <= set(supervisor.default_services())
     assert "cil" in AGENTS and REMOTE_AGENT_SERVICES["cil"] == ("perception", "cil")
     assert issubclass(CilAgent, PipelineAgent) and CilAgent.name == "cil" and CilAgent.needs_camera

@@ -36,7 +36,11 @@ def test_every_default_camera_is_the_core_one_bit_for_bit() -> None:
     torch.manual_seed(0)
     runtime = PerceptionRuntime(precision="fp32", compile=False)
     config = runtime.config
-    assert (config.image_width_px, config.image_height_px) == (256, 144) == (PerceptionConfig().image_width_px, 144)
+    assert (
+        (config.image_width_px, config.image_height_px)
+        == (256, 144)
+        == (PerceptionConfig().image_width_px, 144)
+    )
     warm = runtime.default_camera().table()[0].tolist()  # the warm-up camera
     assert warm == [float(expected[n]) for n in CAMERA_FIELDS]
 
