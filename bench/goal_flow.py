@@ -10,7 +10,7 @@ zuko's own distribution object (``flow(c).rsample_and_log_prob((K,))``).
 
 Usage: ``python -m bench.goal_flow [--json PATH] [--num-goals 64] [--repeats 1000]
 [--threads 1,2] [--flow maf|nsf]`` (also ``dgp bench goal-flow``). With several thread counts
-each is measured and the fastest is reported at the top level. Budget (DESIGN.md §6):
+each is measured and the fastest is reported at the top level. Budget (docs/design.md §3):
 p50 <= 3 ms for K = 64.
 """
 

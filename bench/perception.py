@@ -20,7 +20,7 @@ Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|int8|fp
 [--reference fp32] [--repeats 200] [--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]
 [--occupancy PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
 thread counts (``--threads 1,2``) each is measured and the fastest is reported at the top level.
-Budget (DESIGN.md §6): p50 <= 12 ms.
+Budget (docs/design.md §3): p50 <= 12 ms.
 """
 
 from __future__ import annotations

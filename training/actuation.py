@@ -1,4 +1,4 @@
-r"""``dgp train actuation``: fit the learned actuation map on demonstrations (DESIGN.md §1.3).
+r"""``dgp train actuation``: fit the learned actuation map on demonstrations (docs/design.md §1.3).
 
 One readable file, CleanRL style: the arguments are the :class:`Args` dataclass (argparse flags
 of the same names), recorded in the metrics file.

@@ -1,4 +1,4 @@
-r"""``dgp train goal-flow``: maximum-likelihood training of the conditional goal flow (DESIGN.md §1.2).
+r"""``dgp train goal-flow``: maximum-likelihood training of the conditional goal flow (docs/design.md §1.2).
 
 One readable file, CleanRL style: the arguments are the :class:`Args` dataclass (argparse
 flags of the same names), saved as JSON beside the checkpoint.

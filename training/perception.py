@@ -1,4 +1,4 @@
-"""``dgp train perception``: VAE pre-training of the perception network (DESIGN.md §1.1).
+"""``dgp train perception``: VAE pre-training of the perception network (docs/design.md §1.1).
 
 One readable file, CleanRL style: the :class:`Args` dataclass is the command line (saved as JSON
 beside the checkpoint), :func:`train` is the whole loop.

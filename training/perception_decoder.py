@@ -1,4 +1,4 @@
-"""``dgp train perception-decoder``: stage 2 of the perception pre-training (DESIGN.md §1.1).
+"""``dgp train perception-decoder``: stage 2 of the perception pre-training (docs/design.md §1.1).
 
 Stage 1 (``dgp train perception``) trains the whole VAE end to end, ~1 s per batch of 16 on a
 2-core CPU: the decoder's next-speed and next-steering heads see only a few ten thousand

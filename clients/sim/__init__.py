@@ -1,4 +1,4 @@
-"""Built-in simulator "CARNOVEL-lite" (DESIGN.md section 5).
+"""Built-in simulator "CARNOVEL-lite" (docs/design.md §2).
 
 Entry point: :class:`clients.sim.env.SimEnv` (``reset() -> Obs``, ``step(control) -> (Obs, StepInfo)``,
 ``scene_description()``, ``privileged()``) and the expert :class:`clients.sim.expert.Expert`.

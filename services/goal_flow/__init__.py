@@ -1,4 +1,4 @@
-"""Goal prediction (DESIGN.md §1.2): a conditional normalising flow over Frenet goals.
+"""Goal prediction (docs/design.md §1.2): a conditional normalising flow over Frenet goals.
 
 ``services.goal_flow.model`` holds the pure model (:class:`GoalFlow`, :class:`GoalFlowConfig`,
 :class:`GoalNormaliser`); ``service.py`` is the thin zenoh shell around it. The names below are

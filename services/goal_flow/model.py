@@ -1,4 +1,4 @@
-r"""Conditional normalising flow over Frenet goals: :math:`p_\theta(x_{goal} \mid m)` (DESIGN.md §1.2).
+r"""Conditional normalising flow over Frenet goals: :math:`p_\theta(x_{goal} \mid m)` (docs/design.md §1.2).
 
 A goal is ``x = [s_m, d_m, speed_mps, dyaw_rad]`` in the route's Frenet frame (arc length [m],
 signed lateral offset [m], speed [m/s], yaw minus the route heading [rad]); the context ``m`` is

@@ -1,4 +1,4 @@
-"""``dgp serve goal-flow``: the conditional goal flow as a service (DESIGN.md §1.2).
+"""``dgp serve goal-flow``: the conditional goal flow as a service (docs/design.md §1.2).
 
 Subscribes to ``EMBEDDING`` (every vehicle, or ``DGP_GOAL_FLOW_VEHICLE``). For each scene
 embedding ``m`` it conditions the flow once (:meth:`GoalFlow.condition`), draws ``K`` Frenet

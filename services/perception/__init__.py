@@ -1,4 +1,4 @@
-"""Perception (DESIGN.md §1.1): front camera + route -> embedding m in R^256.
+"""Perception (docs/design.md §1.1): front camera + route -> embedding m in R^256.
 
 * :mod:`.model`     — ``PerceptionNet`` (ResNet-18 + self-attention + OFT + route channel +
   encoder, VAE heads for pre-training), ``PerceptionConfig``, safetensors checkpoints.

@@ -1,4 +1,4 @@
-r"""Obstacle-aware perception (DESIGN.md §1.1): front camera + route -> embedding m in R^256.
+r"""Obstacle-aware perception (docs/design.md §1.1): front camera + route -> embedding m in R^256.
 
 Pipeline (shapes for the default :class:`PerceptionConfig`, batch ``B``):
 
