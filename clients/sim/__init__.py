@@ -8,7 +8,7 @@ Modules, bottom-up: ``geometry`` (polylines, Frenet projection, SAT boxes), ``te
 graph), ``towns`` and ``suites`` (layouts, fixed routes, traffic ranges, weathers), ``route``
 (planner and route frame), ``vehicle`` (ego with the hidden actuation model), ``traffic`` and
 ``junctions`` (NPC vehicles), ``pedestrians``, ``raster`` (ground texture and event rasters),
-``events``, ``world`` (one episode), ``env``, ``expert``, ``evaluate_expert``; the camera
+``events``, ``world`` (one episode), ``env``, ``expert`` (measured with ``dgp eval --agent expert``); the camera
 renderer lives in ``render`` and renders a :class:`clients.sim.scene.SceneDescription`.
 Nothing here is imported eagerly.
 """
