@@ -143,7 +143,7 @@ services:
       # bf16 where the CPU has amx_bf16/avx512_bf16, else int8 (AVX2/VNNI, ONNX Runtime), else fp32
       DGP_PERCEPTION_PRECISION: auto
       DGP_PERCEPTION_COMPILE: "1"
-      DGP_PERCEPTION_THREADS: "1"
+      DGP_PERCEPTION_TORCH_THREADS: "1"
       DGP_CACHE_DIR: /cache  # the int8 models built at the first start are kept here
     volumes:
       - dgp-cache:/cache

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -93,7 +94,8 @@ class PerceptionSettings(ServiceSettings):
             ``models/perception.calibration.npz``. The int8 models built from them and the
             checkpoint are cached in ``$DGP_CACHE_DIR`` (default ``~/.cache/dgp``).
         compile: compile the image front end and BEV encoder with ``torch.compile``.
-        threads: torch intra-op threads (1: other services share the CPU).
+        torch_threads: torch intra-op threads (1: other services share the CPU; the name the goal-flow
+            and cil services use too).
         occupancy: occupancy network checkpoint; empty = the shipped ``<repo>/models/occupancy.safetensors``
             if present; ``none`` = no occupancy.
         max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
@@ -110,7 +112,7 @@ class PerceptionSettings(ServiceSettings):
     precision: Literal["auto", "bf16", "int8", "fp32"] = "auto"
     int8_calibration: str = ""
     compile: bool = True
-    threads: int = 1
+    torch_threads: int = 1
     max_batch: int = 0
 
 
@@ -121,7 +123,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
     from services.perception.int8 import DEFAULT_CALIBRATION
 
     kwargs: dict[str, Any] = dict(
-        precision=settings.precision, compile=settings.compile, num_threads=settings.threads
+        precision=settings.precision, compile=settings.compile, num_threads=settings.torch_threads
     )
     untrained_asked = settings.checkpoint.strip().lower() == "none"
     path = Path(settings.checkpoint) if settings.checkpoint and not untrained_asked else DEFAULT_CHECKPOINT
@@ -342,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             ("PRECISION", "auto | bf16 | int8 | fp32 (default auto: bf16 where the CPU has it, else int8)"),
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
-            ("THREADS", "torch threads (default 1)"),
+            ("TORCH_THREADS", "torch intra-op threads (default 1)"),
             ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
         ),
@@ -352,15 +354,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--compile", action=argparse.BooleanOptionalAction, default=None, help="torch.compile the model"
     )
-    parser.add_argument("--threads", type=int, help="torch threads")
+    parser.add_argument(
+        "--torch-threads", "--threads", dest="torch_threads", type=int, help="torch intra-op threads"
+    )
     parser.add_argument("--occupancy", help="occupancy network checkpoint (safetensors), or none")
     settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
     if settings is None:
         return 2
-    if settings.threads < 1 or settings.max_batch < 0:
+    if os.environ.get(f"{env_prefix(SERVICE)}THREADS") is not None:
         print(
-            f"dgp serve perception: bad settings: threads must be >= 1 and max_batch >= 0, got "
-            f"{settings.threads} and {settings.max_batch}",
+            f"dgp serve perception: {env_prefix(SERVICE)}THREADS was renamed {env_prefix(SERVICE)}TORCH_THREADS "
+            "(the goal-flow and cil services' name); set that instead",
+            file=sys.stderr,
+        )
+        return 2
+    if settings.torch_threads < 1 or settings.max_batch < 0:
+        print(
+            f"dgp serve perception: bad settings: torch_threads must be >= 1 and max_batch >= 0, got "
+            f"{settings.torch_threads} and {settings.max_batch}",
             file=sys.stderr,
         )
         return 2

@@ -52,7 +52,7 @@ from google.protobuf.message import Message
 
 from protos.dgp.v1 import header_pb2
 from services.runtime import errors as _errors
-from services.runtime.codec import SCHEMA_VERSION
+from services.runtime.codec import SCHEMA_VERSION, add_timing
 from services.runtime.topics import ERROR, RPC, Topic
 
 __all__ = [
@@ -415,7 +415,7 @@ class ServiceLoop(Generic[InT, OutT]):
         for stage, start, end in stages:
             if stage == "transport" and sent <= 0.0:
                 continue
-            header.timings.add(stage=f"{name}/{stage}", start_unix_s=start, duration_ms=(end - start) * 1e3)
+            add_timing(header, f"{name}/{stage}", start, (end - start) * 1e3)
             self._observe(stage, end - start)
         self._observe("total", t_encoded - arrival_unix_s)
         now = self._clock()

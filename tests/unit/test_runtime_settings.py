@@ -120,3 +120,25 @@ def test_each_services_settings_class_reads_its_own_prefix_when_built_directly(m
     assert GoalFlowSettings().num_goals == 5
     assert CilSettings().log_level == "DEBUG"
     assert GatewaySettings().log_level == "WARNING"
+
+
+def test_every_torch_service_reads_its_threads_as_torch_threads_and_the_old_name_is_refused(
+    monkeypatch, capsys
+):
+    """One name for one setting: ``DGP_<SVC>_TORCH_THREADS`` in perception, goal flow and cil; the
+    perception service's old ``DGP_PERCEPTION_THREADS`` stops it with the new name instead of
+    being ignored."""
+    from services.cil.service import CilSettings
+    from services.goal_flow.service import GoalFlowSettings
+    from services.perception import service as perception_service
+
+    for prefix, cls in (
+        ("DGP_PERCEPTION_", perception_service.PerceptionSettings),
+        ("DGP_GOAL_FLOW_", GoalFlowSettings),
+        ("DGP_CIL_", CilSettings),
+    ):
+        monkeypatch.setenv(f"{prefix}TORCH_THREADS", "2")
+        assert cls().torch_threads == 2
+    monkeypatch.setenv("DGP_PERCEPTION_THREADS", "2")
+    assert perception_service.main([]) == 2
+    assert "DGP_PERCEPTION_THREADS was renamed DGP_PERCEPTION_TORCH_THREADS" in capsys.readouterr().err
