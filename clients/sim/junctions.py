@@ -26,16 +26,36 @@ leaves its route window, or after 3 s unused while it stands still.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from clients.sim.network import RoadNetwork
 
-if TYPE_CHECKING:
-    from clients.sim.traffic import Traffic
+__all__ = ["EGO_ID", "EgoInput", "JunctionManager", "VehicleArrays"]
 
-__all__ = ["EGO_ID", "EgoInput", "JunctionManager"]
+
+class VehicleArrays(Protocol):
+    """What the junction rules read of the NPC vehicles (:class:`clients.sim.traffic.Traffic`
+    has these): one entry per vehicle, ``n`` of them.
+
+    Attributes:
+        n: number of vehicles.
+        lane: ``(n,)`` lane index each is on; ``prev`` the lane before it (-1: none).
+        path: ``(n, P)`` lane indices ahead, ``path[:, 0] == lane``.
+        s: ``(n,)`` arc length of the body centre along ``lane`` [m].
+        v: ``(n,)`` speed [m/s].
+        length: ``(n,)`` body length [m].
+    """
+
+    n: int
+    lane: np.ndarray
+    prev: np.ndarray
+    path: np.ndarray
+    s: np.ndarray
+    v: np.ndarray
+    length: np.ndarray
+
 
 EGO_ID = -1
 """Id of the ego in the ticket tables."""
@@ -126,7 +146,7 @@ class JunctionManager:
         self.lane[i, k], self.ticket[i, k], self.exit[i, k] = lane, ticket, exit_lane
 
     # --------------------------------------------------------------- step
-    def update(self, tr: Traffic, D: np.ndarray, lead_rear: np.ndarray, ego: EgoInput) -> np.ndarray:
+    def update(self, tr: VehicleArrays, D: np.ndarray, lead_rear: np.ndarray, ego: EgoInput) -> np.ndarray:
         """Update tickets for one step; return each NPC's gap [m] (front bumper) to where it must stop."""
         self.step += 1
         net, n = self.net, tr.n
@@ -182,7 +202,7 @@ class JunctionManager:
         self._yield(tr, D, half, has, k_need, gap, ego)
         return gap
 
-    def _yield(self, tr: Traffic, D, half, has, k_need, gap: np.ndarray, ego: EgoInput) -> None:
+    def _yield(self, tr: VehicleArrays, D, half, has, k_need, gap: np.ndarray, ego: EgoInput) -> None:
         """Stop gaps (written into ``gap``) and ``ego_stop`` from the conflict zones, vectorised over
         every (ticket, zone, other ticket) triple; overtakes are tried for a quarter of the waiting
         vehicles each step."""
@@ -273,7 +293,7 @@ class JunctionManager:
                 gap[vid] = min(gap[vid], max(float(dist[s0]) - 0.5, 0.0))
 
     # --------------------------------------------------------- yielding
-    def _can_overtake(self, vid: int, blockers: list, tr: Traffic, ego: EgoInput) -> bool:
+    def _can_overtake(self, vid: int, blockers: list, tr: VehicleArrays, ego: EgoInput) -> bool:
         """``vid`` may go first if every blocker is an NPC still approaching that cannot reach its zone
         until 1.5 s after ``vid`` has cleared all of them (optimistic 2.5 m/s^2 for the blocker,
         cautious 1 m/s^2 for ``vid``) and can stop comfortably (3 m/s^2) before it."""
@@ -313,7 +333,7 @@ class JunctionManager:
                 return s - length / 2.0
         return -np.inf
 
-    def _room_tables(self, tr: Traffic) -> None:
+    def _room_tables(self, tr: VehicleArrays) -> None:
         """Per lane: the rear of the last NPC on it, and the length the ticket holders heading there
         (not yet on it) will take, ``sum(length + 2.5)``."""
         n_lanes = len(self.net.lanes)
@@ -325,7 +345,7 @@ class JunctionManager:
         self._demand = np.zeros(n_lanes)
         np.add.at(self._demand, e[heading], tr.length[rows[heading]] + 2.5)
 
-    def _room(self, tr: Traffic, i: int, exit_lane: int, length: float) -> bool:
+    def _room(self, tr: VehicleArrays, i: int, exit_lane: int, length: float) -> bool:
         """Room after the junction: the rear of the last vehicle on the exit lane, minus the space the
         other ticket holders heading there will take, must leave ``length + 2.5`` m."""
         if exit_lane < 0 or self.net.is_junction[exit_lane]:
