@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -74,6 +73,7 @@ from typing import Any
 import numpy as np
 
 from services.core.constants import STEP_S, WHEELBASE_M
+from training.artefacts import write_json
 from training.cli import dataclass_parser
 
 __all__ = [
@@ -420,7 +420,6 @@ def train(args: Args) -> dict[str, Any]:
     """Fit, evaluate and write ``--out`` and its metrics file; returns the metrics dict."""
     from clients.harness.dataset import read_manifest, split_episodes
     from services.core.actuation import ActuationMap
-    from services.runtime.checkpoints import atomic_write_bytes
 
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, flush=True))
     manifest = read_manifest(args.data)
@@ -487,7 +486,7 @@ def train(args: Args) -> dict[str, Any]:
         "args": dataclasses.asdict(args),
     }
     ActuationMap(result).save(args.out)
-    atomic_write_bytes(metrics_path(args.out), (json.dumps(metrics, indent=2) + "\n").encode())
+    write_json(metrics_path(args.out), metrics, sort_keys=False)
     say(f"  fit: {info['message']} ({info['nfev']} evaluations, {info['seconds']:.1f} s)")
     if info["at_bounds"]:
         say(f"  warning: parameters ended on a bound: {', '.join(info['at_bounds'])}")

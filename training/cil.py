@@ -66,6 +66,7 @@ from typing import Any
 
 import numpy as np
 
+from training.artefacts import write_json
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
@@ -249,7 +250,7 @@ class _EmbeddingCache:
     def save(self) -> None:
         import torch
 
-        from services.runtime.checkpoints import atomic_replace
+        from training.artefacts import save_torch_state
 
         if not self.dirty and self.path.exists():
             return
@@ -260,7 +261,7 @@ class _EmbeddingCache:
             "t": torch.tensor([t for _, t in frames], dtype=torch.int64),
             "m": torch.from_numpy(np.stack([self.rows[f] for f in frames]) if frames else np.zeros((0, 0))),
         }
-        atomic_replace(self.path, lambda tmp: torch.save(data, tmp))
+        save_torch_state(self.path, data)
         self.dirty = 0
 
 
@@ -280,7 +281,7 @@ def load_data(
 
     from clients.harness.dataset import load_episode, read_manifest
     from services.perception.waypoints import waypoints_to_vehicle
-    from training.goal_flow import _embed
+    from training.goal_flow import embed_frames
 
     manifest = read_manifest(data)
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
@@ -307,7 +308,7 @@ def load_data(
                 )
                 speeds = (float(states[t, 2]), float(ep["target_speed_mps"][t]))
                 pending.append((ep["images"][t], local.numpy().astype(np.float32), name, speeds))
-            cache.add([(name, t) for t in chunk], _embed(runtime, pending, cameras))
+            cache.add([(name, t) for t in chunk], embed_frames(runtime, pending, cameras))
             bar.update(len(chunk))
         applied = ep["applied_controls"]
         idx = np.asarray(ts)
@@ -376,12 +377,6 @@ def evaluate(head: Any, data: CilData) -> dict[str, Any]:
         "steer_mae_repeat": float(np.mean(np.abs(repeat[:, 0] - y[:, 0]))),
         "longitudinal_mae_repeat": float(np.mean(np.abs(repeat[:, 1] - y[:, 1]))),
     }
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    from services.runtime.checkpoints import atomic_write_bytes
-
-    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 # ------------------------------------------------------------------------- train
@@ -464,7 +459,7 @@ def train(args: Args) -> dict[str, Any]:
         torch.set_rng_state(state["rng"])
 
     def save_state() -> None:
-        from services.runtime.checkpoints import atomic_replace
+        from training.artefacts import save_torch_state
 
         state = {
             "head": head.state_dict(),
@@ -476,7 +471,7 @@ def train(args: Args) -> dict[str, Any]:
             "perception_model_version": perception_version,
             "config": json.dumps(config.to_dict(), sort_keys=True),
         }
-        atomic_replace(paths["state"], lambda tmp: torch.save(state, tmp))
+        save_torch_state(paths["state"], state)
 
     t1 = time.monotonic()
     head.train()
@@ -544,8 +539,8 @@ def train(args: Args) -> dict[str, Any]:
         "train_s": round(train_s, 1),
         "wall_s": round(time.monotonic() - t0, 1),
     }
-    _write_json(paths["args"], dataclasses.asdict(args))
-    _write_json(paths["metrics"], metrics)
+    write_json(paths["args"], dataclasses.asdict(args))
+    write_json(paths["metrics"], metrics)
     return metrics
 
 

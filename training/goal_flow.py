@@ -112,6 +112,7 @@ from typing import Any
 import numpy as np
 
 from services.core.constants import STEP_S
+from training.artefacts import write_json
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
@@ -434,7 +435,7 @@ def load_goal_data(
 
     def flush() -> None:
         if pending:
-            rows["ctx"].extend(_embed(perception, pending, cameras))
+            rows["ctx"].extend(embed_frames(perception, pending, cameras))
             pending.clear()
 
     samples = iter_samples(args.data, episodes, horizon=args.horizon, images=images, stride=args.stride)
@@ -488,7 +489,7 @@ def _no_images_message(args: Args, episode: str) -> str:
     )
 
 
-def _embed(
+def embed_frames(
     net: Any, batch: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]], cameras: dict[str, Any]
 ) -> list[np.ndarray]:
     """Perception embeddings (``net.embed``, see :meth:`PerceptionRuntime.embed`) of ``(image HxWx3
@@ -817,12 +818,6 @@ def _add_metadata(path: Path, extra: dict[str, str]) -> None:
     add_metadata(path, extra)
 
 
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    from services.runtime.checkpoints import atomic_write_bytes
-
-    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
-
-
 # ------------------------------------------------------------------------- train
 
 
@@ -934,7 +929,7 @@ def train(args: Args) -> dict[str, Any]:
         torch.set_rng_state(state["rng"].cpu())
 
     def save_state() -> None:
-        from services.runtime.checkpoints import atomic_replace
+        from training.artefacts import save_torch_state
 
         extra = {}
         if net is not None:
@@ -953,7 +948,7 @@ def train(args: Args) -> dict[str, Any]:
             "rng": torch.get_rng_state(),
             **extra,
         }
-        atomic_replace(paths["state"], lambda tmp: torch.save(state, tmp))
+        save_torch_state(paths["state"], state)
 
     initial_train_nll, probe_initial = None, None
     if net is None:
@@ -962,14 +957,15 @@ def train(args: Args) -> dict[str, Any]:
         initial_train_nll = _mean_nll(flow.cpu(), train_data) if step == 0 else None
         flow.to(device)
     else:
-        from training.perception import _to_device, make_batch
+        from training.artefacts import to_device
+        from training.perception import make_batch
 
         stream = _finetune_batches(args, train_eps, np.random.default_rng(args.seed + step))
         decoder_hw = (net.config.decoder_height_px, net.config.decoder_width_px)
 
         def next_batch() -> tuple[dict[str, Any], Any]:
             samples, goals = next(stream)
-            batch = _to_device(make_batch(samples, cameras, decoder_hw), args.device)
+            batch = to_device(make_batch(samples, cameras, decoder_hw), args.device)
             return batch, torch.as_tensor(goals, dtype=torch.float32, device=device)
 
         probe = next_batch()
@@ -1082,8 +1078,8 @@ def train(args: Args) -> dict[str, Any]:
         "history": history,
         "wall_s": time.monotonic() - t0,
     }
-    _write_json(paths["args"], dataclasses.asdict(args))
-    _write_json(paths["metrics"], metrics)
+    write_json(paths["args"], dataclasses.asdict(args))
+    write_json(paths["metrics"], metrics)
     if args.figure and fig_data:
         fig_data["town"] = manifest.get("town")
         _figure(paths["figure"], fig_data, args)

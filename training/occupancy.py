@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from services.core.constants import STEP_S
+from training.artefacts import write_json
 
 __all__ = ["Args", "build_cache", "evaluate", "frame_labels", "main", "train"]
 
@@ -304,7 +305,6 @@ def train(args: Args) -> dict[str, Any]:
     from tqdm import tqdm
 
     from services.perception.occupancy import OccupancyNet
-    from services.runtime.checkpoints import atomic_write_bytes
     from training.schedule import warmup_cosine_lr
 
     torch.set_num_threads(args.threads)
@@ -382,8 +382,8 @@ def train(args: Args) -> dict[str, Any]:
         "loss_last_50": round(float(np.mean(losses[-50:])), 5) if losses else None,
         "train_metrics": evaluate(loaded, cache, spec, limit=1000),
     }
-    atomic_write_bytes(Path(f"{stem}.metrics.json"), json.dumps(metrics, indent=2).encode())
-    atomic_write_bytes(Path(f"{stem}.args.json"), json.dumps(asdict(args), indent=2).encode())
+    write_json(Path(f"{stem}.metrics.json"), metrics, sort_keys=False)
+    write_json(Path(f"{stem}.args.json"), asdict(args), sort_keys=False)
     return metrics
 
 
@@ -408,7 +408,6 @@ def evaluate_checkpoint(args: Args) -> dict[str, Any]:
     import torch
 
     from services.perception.occupancy import OccupancyNet
-    from services.runtime.checkpoints import atomic_write_bytes
 
     torch.set_num_threads(args.threads)
     net = OccupancyNet.load(args.evaluate)
@@ -422,7 +421,7 @@ def evaluate_checkpoint(args: Args) -> dict[str, Any]:
     }
     out = Path(args.out).with_suffix("")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(Path(f"{out}.metrics.json"), json.dumps(metrics, indent=2).encode())
+    write_json(Path(f"{out}.metrics.json"), metrics, sort_keys=False)
     return metrics
 
 

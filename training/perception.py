@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from training.artefacts import to_device, write_json
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
@@ -304,10 +305,6 @@ def training_precision(requested: str, device: str) -> str:
     return "bf16" if cpu_bf16_support()[0] else "fp32"
 
 
-def _to_device(batch: dict[str, Any], device: str) -> dict[str, Any]:
-    return {k: v.to(device) if hasattr(v, "to") and not isinstance(v, str) else v for k, v in batch.items()}
-
-
 def train(args: Args) -> dict[str, Any]:
     """Run the pre-training described in the module docstring; returns the metrics dict."""
     import torch
@@ -356,7 +353,7 @@ def train(args: Args) -> dict[str, Any]:
     else:
         model.set_context_normalisation(*context_statistics(model, args.data, train_eps, args.stride))
     paths["args"].parent.mkdir(parents=True, exist_ok=True)
-    paths["args"].write_text(json.dumps(dataclasses.asdict(args), indent=2, sort_keys=True) + "\n")
+    write_json(paths["args"], dataclasses.asdict(args))
 
     rng = np.random.default_rng(args.seed + start_step)
     gen = torch.Generator().manual_seed(args.seed + start_step)
@@ -364,13 +361,13 @@ def train(args: Args) -> dict[str, Any]:
     decoder_hw = (config.decoder_height_px, config.decoder_width_px)
     keys = VAE_BATCH_KEYS
     probe = make_batch(next(batches), cameras, decoder_hw)
-    probe = _to_device({k: probe[k] for k in keys}, args.device)
+    probe = to_device({k: probe[k] for k in keys}, args.device)
     probe_initial = _probe_loss(model, probe, args.seed)
     bar = _progress(range(start_step, args.steps), args, start_step)
     t0 = time.perf_counter()
     model.train()
     for step in bar:
-        batch = _to_device(make_batch(next(batches), cameras, decoder_hw), args.device)
+        batch = to_device(make_batch(next(batches), cameras, decoder_hw), args.device)
         for group in opt.param_groups:
             group["lr"] = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)
         with torch.autocast(amp_device, dtype=torch.bfloat16, enabled=precision == "bf16"):
@@ -412,7 +409,7 @@ def train(args: Args) -> dict[str, Any]:
     version = model.save(paths["checkpoint"], half=args.half)
     metrics["model_version"] = version
     metrics["checkpoint"] = str(paths["checkpoint"])
-    paths["metrics"].write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    write_json(paths["metrics"], metrics)
     return metrics
 
 
@@ -450,7 +447,7 @@ def _save_state(path: Path, model: Any, opt: Any, config: Any, step: int, losses
     ``weights_only=True``)."""
     import torch
 
-    from services.runtime.checkpoints import atomic_replace
+    from training.artefacts import save_torch_state
 
     state = {
         "model": model.state_dict(),
@@ -459,7 +456,7 @@ def _save_state(path: Path, model: Any, opt: Any, config: Any, step: int, losses
         "step": step,
         "losses": torch.tensor(losses, dtype=torch.float64),
     }
-    atomic_replace(path, lambda tmp: torch.save(state, tmp))
+    save_torch_state(path, state)
 
 
 def evaluate(

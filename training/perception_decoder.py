@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from training.artefacts import write_json
 from training.cli import dataclass_parser
 from training.schedule import warmup_cosine_lr
 
@@ -231,12 +232,13 @@ def _encode_samples(
     """One encoder pass over ``samples``: posterior, raw context and targets (CPU)."""
     import torch
 
-    from training.perception import _to_device, make_batch
+    from training.artefacts import to_device
+    from training.perception import make_batch
 
     cfg = model.config
     batch = make_batch(samples, cameras, (cfg.decoder_height_px, cfg.decoder_width_px))
     context = model.batch_context(batch)
-    dev = _to_device(batch, device)
+    dev = to_device(batch, device)
     amp = "cuda" if device.startswith("cuda") else "cpu"
     with torch.inference_mode(), torch.autocast(amp, dtype=torch.bfloat16, enabled=precision == "bf16"):
         params = model.encode(
@@ -313,7 +315,7 @@ def build_cache(
     ``<out stem>.decoder-cache.pt`` when its key matches, else computed and written there."""
     import torch
 
-    from services.runtime.checkpoints import atomic_replace
+    from training.artefacts import save_torch_state
     from training.perception import thinned_stride
 
     path = output_paths(args.out)["cache"]
@@ -336,7 +338,7 @@ def build_cache(
             ):
                 cached[part]["context"] = _recompute_contexts(model, args, eps, stride, cap, cached[part])
             cached["key"] = json.dumps(key, sort_keys=True)
-            atomic_replace(path, lambda tmp: torch.save(cached, tmp))
+            save_torch_state(path, cached)
             return cached
         print(f"dgp train perception-decoder: {path} is for other inputs; recomputing", file=sys.stderr)
     cache = {
@@ -346,7 +348,7 @@ def build_cache(
             model, args, held_out, cameras, eval_stride, limit, precision, "encode held-out"
         ),
     }
-    atomic_replace(path, lambda tmp: torch.save(cache, tmp))
+    save_torch_state(path, cache)
     return cache
 
 
@@ -457,7 +459,7 @@ def train(args: Args) -> dict[str, Any]:
     q = tr["context"]
     model.set_context_normalisation(q.mean(0), q.std(0, unbiased=False))
     paths["args"].parent.mkdir(parents=True, exist_ok=True)
-    paths["args"].write_text(json.dumps(dataclasses.asdict(args), indent=2, sort_keys=True) + "\n")
+    write_json(paths["args"], dataclasses.asdict(args))
 
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
@@ -528,7 +530,7 @@ def train(args: Args) -> dict[str, Any]:
         encoder_precision=precision,
         held_out_curve_cached=curve,
     )
-    paths["metrics"].write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    write_json(paths["metrics"], metrics)
     return metrics
 
 

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from training.artefacts import write_json
+
 __all__ = ["Args", "calibration_frames", "main", "measure"]
 
 
@@ -189,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         **metrics,
     }
     path = Path(args.out).with_name(Path(args.out).name.split(".")[0] + ".int8.metrics.json")
-    path.write_text(json.dumps(report, indent=2) + "\n")
+    write_json(path, report, sort_keys=False)
     print(json.dumps(metrics, indent=2))
     print(f"wrote {path}")
     return 0
