@@ -159,7 +159,7 @@ def test_rerun_reuses_the_cache_and_resume_continues(trained, dataset, perceptio
     def no_embedding(*args, **kwargs):
         raise AssertionError("the cache holds every frame: nothing should be embedded again")
 
-    monkeypatch.setattr(training.goal_flow, "_embed", no_embedding)
+    monkeypatch.setattr(training.goal_flow, "embed_frames", no_embedding)
     assert tc.main([*_argv(dataset, perception[0], out, steps=STEPS + 10), "--resume"]) == 0
     metrics = json.loads(tc.output_paths(out)["metrics"].read_text())
     assert metrics["steps"] == STEPS + 10
