@@ -4,12 +4,16 @@ The privileged expert drives sampled ``town01`` routes. With ``--noise-std`` the
 command gets temporally correlated noise (an Ornstein–Uhlenbeck process per channel,
 ``n' = -n / tau + sigma sqrt(2 / tau) xi``, stationary std ``sigma``) so the data shows
 recoveries, while the *recorded label* stays the clean expert command. Format and loader:
-:mod:`clients.harness.dataset`. Finished episodes are kept: a rerun resumes.
+:mod:`clients.harness.dataset`. Finished episodes are kept: a rerun resumes. A second training
+town may be collected into the same folder: episode names carry their town
+(``town01_hills_00007``) and the manifest's ``towns`` lists every town in it.
 
 Examples::
 
     dgp collect --town town01 --episodes 40 --out data/town01
     dgp collect --town town01 --episodes 2 --max-steps 200 --out /tmp/tiny --noise-std 0
+    dgp collect --town town01 --episodes 80 --out data/mix            # flat and sloping roads:
+    dgp collect --town town01_hills --episodes 50 --out data/mix      # the occupancy network's data
 """
 
 from __future__ import annotations
@@ -153,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     manifest = manifest or {"format_version": FORMAT_VERSION, "town": args.town, "episodes": []}
+    # a second town may join the folder (a mixed training set); each episode's name carries its town
+    manifest["towns"] = sorted({*manifest.get("towns", [manifest["town"]]), args.town})
     done = {e["name"] for e in manifest["episodes"]}
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     bar = tqdm(seeds, unit="ep", disable=args.quiet, dynamic_ncols=True)

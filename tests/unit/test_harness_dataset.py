@@ -31,6 +31,13 @@ def test_collect_writes_a_loadable_data_set_and_resumes(tmp_path):
     mtime = (out / "episodes" / f"{names[0]}.npz").stat().st_mtime_ns
     assert main(["--episodes", "2", "--max-steps", "50", "--out", str(out), "--quiet"]) == 0
     assert (out / "episodes" / f"{names[0]}.npz").stat().st_mtime_ns == mtime  # resumed, not rewritten
+    # a second training town joins the folder: its episodes by their own names, both towns listed
+    args = ["--town", "town01_hills", "--episodes", "1", "--max-steps", "20", "--no-images", "--quiet"]
+    assert main([*args, "--out", str(out)]) == 0
+    mixed = read_manifest(out)
+    assert [e["name"] for e in mixed["episodes"]] == [*names, "town01_hills_00000"]
+    assert mixed["towns"] == ["town01", "town01_hills"] and mixed["town"] == "town01"
+    assert (out / "episodes" / f"{names[0]}.npz").stat().st_mtime_ns == mtime
 
     samples = list(iter_samples(out, [names[0]], horizon=10, history=4))
     assert len(samples) == 40
