@@ -160,6 +160,12 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return mean, math.sqrt(var)
 
 
+def infractions_per_km(infractions: int, distance_m: float) -> float:
+    """The paper's infractions/km of one seed's episodes: (collisions + lane invasions) over the
+    distance they drove [km], the distance floored at 1 m (a suite that never moved)."""
+    return infractions / (max(distance_m, 1.0) / 1000.0)
+
+
 def summarise_suite(records: list[EpisodeRecord]) -> SuiteSummary:
     """Aggregate the episodes of one suite (all records must share the suite)."""
     if not records:
@@ -174,8 +180,8 @@ def summarise_suite(records: list[EpisodeRecord]) -> SuiteSummary:
     for seed_records in by_seed.values():
         n = len(seed_records)
         success.append(sum(r.success for r in seed_records) / n)
-        km = max(sum(r.distance_m for r in seed_records), 1.0) / 1000.0
-        infra.append(sum(r.collisions + r.lane_invasions for r in seed_records) / km)
+        infractions = sum(r.collisions + r.lane_invasions for r in seed_records)
+        infra.append(infractions_per_km(infractions, sum(r.distance_m for r in seed_records)))
         dist.append(sum(r.distance_m for r in seed_records) / n)
     (s_m, s_s), (i_m, i_s), (d_m, d_s) = _mean_std(success), _mean_std(infra), _mean_std(dist)
     return SuiteSummary(

@@ -11,8 +11,10 @@ refuses an ``OUT`` written with other settings. The settings are the ``--planner
 occupancy file), recorded in ``OUT/settings.json``.
 
 The table (printed, and written to ``OUT/summary.json``): per suite the success rate as mean ±
-population std over the seeds (each seed's rate over that suite's routes), the collisions by
-the other party's kind, the timeouts and the other failures, and the fail-safe controls.
+population std over the seeds (each seed's rate over that suite's routes), infractions/km
+(:func:`clients.harness.metrics.infractions_per_km` of each seed, mean ± std: the definition of
+``dgp eval``'s table), the collisions by the other party's kind and by motion, the lane
+invasions, the timeouts and the other failures, and the fail-safe controls.
 
 Example (seeds 50-51, two episodes at a time, then the same with a planner setting)::
 
@@ -118,11 +120,20 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     by reason, ``fail_safe_steps``, and ``collision_modes``: the collisions by motion, from the
     summaries' ``collision`` geometry (:func:`collision_mode`)."""
 
+    from clients.harness.metrics import infractions_per_km
+
     def block(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-        by_seed: dict[int, list[bool]] = {}
+        by_seed: dict[int, list[dict[str, Any]]] = {}
         for r in rows:
-            by_seed.setdefault(int(r["seed"]), []).append(r["reason"] == "success")
-        rates = [float(np.mean(v)) for _, v in sorted(by_seed.items())]
+            by_seed.setdefault(int(r["seed"]), []).append(r)
+        rates = [float(np.mean([r["reason"] == "success" for r in v])) for _, v in sorted(by_seed.items())]
+        per_km = [
+            infractions_per_km(
+                sum((r["reason"] == "collision") + len(r.get("lane_invasions") or []) for r in v),
+                sum(float(r.get("distance_m", 0.0)) for r in v),
+            )
+            for _, v in sorted(by_seed.items())
+        ]
         collisions: dict[str, int] = {}
         modes: dict[str, int] = {}
         other: dict[str, int] = {}
@@ -146,6 +157,10 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "timeouts": sum(r["reason"] == "timeout" for r in rows),
             "other": dict(sorted(other.items())),
             "fail_safe_steps": int(sum(r.get("fail_safe_steps", 0) for r in rows)),
+            "lane_invasions": int(sum(len(r.get("lane_invasions") or []) for r in rows)),
+            "distance_km": round(sum(float(r.get("distance_m", 0.0)) for r in rows) / 1000.0, 3),
+            "infractions_per_km_mean": round(float(np.mean(per_km)), 3) if per_km else None,
+            "infractions_per_km_std": round(float(np.std(per_km)), 3) if per_km else None,
         }
 
     suites = sorted({r["suite"] for r in summaries})
@@ -157,9 +172,9 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def format_table(table: dict[str, Any]) -> str:
     """The summary as a Markdown table."""
     lines = [
-        "| suite | episodes | success (mean ± std over seeds) | collisions (by party) | collisions (by motion) "
-        "| timeouts | other | fail-safe controls |",
-        "|---|---|---|---|---|---|---|---|",
+        "| suite | episodes | success (mean ± std over seeds) | infractions/km | collisions (by party) "
+        "| collisions (by motion) | lane invasions | timeouts | other | fail-safe controls |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for suite, b in table.items():
         rate = (
@@ -170,10 +185,14 @@ def format_table(table: dict[str, Any]) -> str:
         coll = ", ".join(f"{n} {k}" for k, n in b["collisions"].items()) or "0"
         other = ", ".join(f"{n} {k}" for k, n in b["other"].items()) or "0"
         modes = ", ".join(f"{n} {k}" for k, n in b["collision_modes"].items()) or "0"
+        per_km = (
+            "—"
+            if b.get("infractions_per_km_mean") is None
+            else f"{b['infractions_per_km_mean']:.2f} ± {b['infractions_per_km_std']:.2f}"
+        )
         lines.append(
-            f"| {suite} | {b['episodes']} | {rate} | {b['collision_episodes']}: {coll} | {modes} | {b['timeouts']} "
-            f"| {other} "
-            f"| {b['fail_safe_steps']} |"
+            f"| {suite} | {b['episodes']} | {rate} | {per_km} | {b['collision_episodes']}: {coll} | {modes} "
+            f"| {b.get('lane_invasions', 0)} | {b['timeouts']} | {other} | {b['fail_safe_steps']} |"
         )
     return "\n".join(lines)
 

@@ -11,7 +11,9 @@ from clients.harness import trace_suite as ts
 from clients.sim.suites import num_routes
 
 
-def _row(suite: str, route: int, seed: int, reason: str, kinds=(), fail_safe: int = 0) -> dict:
+def _row(
+    suite: str, route: int, seed: int, reason: str, kinds=(), fail_safe: int = 0, invasions: int = 0
+) -> dict:
     return {
         "suite": suite,
         "route": route,
@@ -19,6 +21,8 @@ def _row(suite: str, route: int, seed: int, reason: str, kinds=(), fail_safe: in
         "reason": reason,
         "collision_with": list(kinds),
         "fail_safe_steps": fail_safe,
+        "distance_m": 100.0,
+        "lane_invasions": [{"kind": "off_road"}] * invasions,
     }
 
 
@@ -33,7 +37,7 @@ def test_plan_covers_every_route_of_every_suite_seed_major() -> None:
 def test_summary_rates_are_per_seed_means_with_population_std() -> None:
     rows = [
         _row("hills", 0, 1, "success"),
-        _row("hills", 1, 1, "success"),
+        _row("hills", 1, 1, "success", invasions=1),
         _row("hills", 0, 2, "collision", ["pedestrian"], fail_safe=3),
         _row("hills", 1, 2, "success"),
         _row("busy_town", 0, 1, "timeout", fail_safe=10),
@@ -57,7 +61,11 @@ def test_summary_rates_are_per_seed_means_with_population_std() -> None:
             b["collision_episodes"] + b["timeouts"] + sum(b["other"].values())
             == b["episodes"] - b["successes"]
         )
-    assert "| hills | 4 | 75.0 ± 25.0 % | 1: 1 pedestrian | 1 unknown | 0 | 0 | 3 |" in ts.format_table(table)
+    # infractions/km per seed, as dgp eval counts them: one invasion, then one collision, in 200 m
+    assert hills["infractions_per_km_mean"] == pytest.approx(5.0) and hills["infractions_per_km_std"] == 0.0
+    assert hills["lane_invasions"] == 1 and hills["distance_km"] == pytest.approx(0.4)
+    line = "| hills | 4 | 75.0 ± 25.0 % | 5.00 ± 0.00 | 1: 1 pedestrian | 1 unknown | 1 | 0 | 0 | 3 |"
+    assert line in ts.format_table(table)
 
 
 def test_collisions_are_told_apart_by_who_was_moving() -> None:
