@@ -149,8 +149,8 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "episodes": len(rows),
             "seeds": sorted(by_seed),
             "successes": sum(r["reason"] == "success" for r in rows),
-            "success_mean": round(float(np.mean(rates)), 4) if rates else None,
-            "success_std": round(float(np.std(rates)), 4) if rates else None,
+            "success_mean": round(float(np.mean(rates)), 6) if rates else None,
+            "success_std": round(float(np.std(rates)), 6) if rates else None,
             "collisions": dict(sorted(collisions.items())),
             "collision_episodes": sum(r["reason"] == "collision" for r in rows),
             "collision_modes": dict(sorted(modes.items())),
@@ -159,8 +159,8 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "fail_safe_steps": int(sum(r.get("fail_safe_steps", 0) for r in rows)),
             "lane_invasions": int(sum(len(r.get("lane_invasions") or []) for r in rows)),
             "distance_km": round(sum(float(r.get("distance_m", 0.0)) for r in rows) / 1000.0, 3),
-            "infractions_per_km_mean": round(float(np.mean(per_km)), 3) if per_km else None,
-            "infractions_per_km_std": round(float(np.std(per_km)), 3) if per_km else None,
+            "infractions_per_km_mean": round(float(np.mean(per_km)), 6) if per_km else None,
+            "infractions_per_km_std": round(float(np.std(per_km)), 6) if per_km else None,
         }
 
     suites = sorted({r["suite"] for r in summaries})
