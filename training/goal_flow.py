@@ -105,7 +105,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -821,13 +821,271 @@ def _add_metadata(path: Path, extra: dict[str, str]) -> None:
 # ------------------------------------------------------------------------- train
 
 
-def train(args: Args) -> dict[str, Any]:
-    """Run the whole job (module docstring); returns the metrics written to ``metrics.json``."""
+# ------------------------------------------------------------------------ the training run
+
+
+@dataclass
+class _Context:
+    """Where the flow's context ``m`` comes from.
+
+    Attributes:
+        runtime: frozen mode: the service's own inference path (bf16 where the CPU has it, else
+            fp32, uncompiled), so that the flow trains on the context it is served; else None.
+        net: fine-tuning mode: the perception network trained with the flow; else None.
+        version: the perception model version the context comes from ("" for ``--context state``).
+        precision: the fine-tuning autocast precision ("fp32" when not fine-tuning).
+    """
+
+    runtime: Any = None
+    net: Any = None
+    version: str = ""
+    precision: str = "fp32"
+
+
+def _load_context(args: Args, device: Any) -> _Context:
+    """The context source for ``args`` (see :class:`_Context`), announced on stderr."""
+    if args.finetune_perception:
+        from services.perception.model import PerceptionNet
+        from training.perception import training_precision
+
+        net = PerceptionNet.load(args.perception).to(device)
+        precision = training_precision(args.finetune_precision, args.device)
+        print(
+            f"dgp train goal-flow: fine-tuning perception {net.model_version}, {precision} on {args.device}",
+            file=sys.stderr,
+        )
+        return _Context(net=net, version=net.model_version, precision=precision)
+    if args.context == "perception":
+        from services.perception.inference import PerceptionRuntime
+
+        runtime = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
+        print(
+            f"dgp train goal-flow: perception {runtime.model_version}, {runtime.precision} "
+            f"({runtime.precision_reason})",
+            file=sys.stderr,
+        )
+        return _Context(runtime=runtime, version=runtime.model_version)
+    return _Context()
+
+
+@dataclass
+class _Run:
+    """The models, their optimisers and the progress of one training run (what the resumable
+    state holds). ``opt`` has one parameter group per model: ``[flow]`` or ``[flow, perception]``."""
+
+    flow: Any
+    baseline: Any
+    opt: Any
+    opt_base: Any
+    step: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+    losses: list[float] = field(default_factory=list)
+
+
+def _build_run(args: Args, context_dim: int, train_goals: np.ndarray, net: Any, device: Any) -> _Run:
+    """A fresh flow (normaliser fitted on the training goals), the baseline and their optimisers."""
+    import torch
+
+    from services.goal_flow.model import GoalFlow, GoalFlowConfig
+
+    config = GoalFlowConfig(
+        context_dim=context_dim,
+        flow=args.flow,
+        transforms=args.transforms,
+        hidden_features=_hidden(args.hidden),
+        context_encoder=_hidden(args.context_encoder),
+    )
+    flow = GoalFlow(config)
+    flow.fit_normaliser(train_goals)
+    baseline = _baseline(_hidden(args.hidden), context_dim)
+    flow.to(device)
+    baseline.to(device)
+    groups: list[dict[str, Any]] = [{"params": list(flow.parameters()), "lr": args.lr}]
+    if net is not None:
+        groups.append({"params": list(net.parameters()), "lr": args.finetune_lr})
+    opt = torch.optim.Adam(groups, lr=args.lr, weight_decay=args.weight_decay)
+    opt_base = torch.optim.Adam(baseline.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    return _Run(flow, baseline, opt, opt_base)
+
+
+def _resume(run: _Run, path: Path, ctx: _Context, device: Any) -> None:
+    """Continue ``run`` from the resumable state at ``path``; refuses a state of the other mode
+    or of another starting perception."""
+    import torch
+
+    if not path.exists():
+        raise FileNotFoundError(f"--resume: no training state at {path}")
+    state = torch.load(path, map_location=device, weights_only=True)
+    finetune = ctx.net is not None
+    if ("perception" in state) != finetune:
+        was = "with" if "perception" in state else "without"
+        raise ValueError(f"--resume: {path} is from a run {was} --finetune-perception")
+    if finetune and state["perception_initial_model_version"] != ctx.version:
+        raise ValueError(
+            f"--resume: {path} fine-tunes perception "
+            f"{state['perception_initial_model_version']}, not --perception {ctx.version}"
+        )
+    run.flow.load_state_dict(state["flow"])
+    run.baseline.load_state_dict(state["baseline"])
+    if finetune:
+        ctx.net.load_state_dict(state["perception"])
+    run.opt.load_state_dict(state["opt"])
+    run.opt_base.load_state_dict(state["opt_base"])
+    run.step = int(state["step"])
+    run.history = json.loads(state["history"])
+    run.losses = [float(v) for v in state["losses"].tolist()] if "losses" in state else []
+    torch.set_rng_state(state["rng"].cpu())
+
+
+def _save_state(run: _Run, path: Path, ctx: _Context) -> None:
+    """The resumable state of ``run`` (and of the perception being fine-tuned), atomically."""
+    import torch
+
+    from training.artefacts import save_torch_state
+
+    extra = {}
+    if ctx.net is not None:
+        extra = {"perception": ctx.net.state_dict(), "perception_initial_model_version": ctx.version}
+    state = {
+        "flow": run.flow.state_dict(),
+        "baseline": run.baseline.state_dict(),
+        "opt": run.opt.state_dict(),
+        "opt_base": run.opt_base.state_dict(),
+        "step": run.step,
+        "history": json.dumps(run.history),
+        "losses": torch.tensor(run.losses, dtype=torch.float64),
+        "rng": torch.get_rng_state(),
+        **extra,
+    }
+    save_torch_state(path, state)
+
+
+class _FrozenObjective:
+    """Mode 1: the flow alone, on contexts computed once (frozen perception or the state
+    stand-in). A step draws a minibatch with replacement from the training frames."""
+
+    def __init__(self, run: _Run, data: GoalData, device: Any) -> None:
+        import torch
+
+        self.goals = torch.as_tensor(data.goals, dtype=torch.float32, device=device)
+        self.context = torch.as_tensor(data.context, dtype=torch.float32, device=device)
+        self.initial_nll = _mean_nll(run.flow.cpu(), data) if run.step == 0 else None
+        run.flow.to(device)
+        self.device = device
+
+    def loss(self, run: _Run, args: Args) -> tuple[Any, Any, Any, Any]:
+        """``(loss, nll, goals, context)`` of one minibatch: the flow's mean NLL."""
+        import torch
+
+        n = self.goals.shape[0]
+        idx = torch.randint(0, n, (min(args.batch_size, n),), device=self.device)
+        g, c = self.goals[idx], self.context[idx]
+        nll = -run.flow.log_prob(g, c).mean()
+        return nll, nll, g, c
+
+
+class _FinetuneObjective:
+    """Mode 2: the perception network and the flow together on image minibatches, ``NLL(goal |
+    m) + w_vae * L_vae`` (:func:`_finetune_loss`); a fixed probe batch measures the objective
+    before and after."""
+
+    def __init__(
+        self, run: _Run, args: Args, episodes: list[str], cameras: dict[str, Any], ctx: _Context
+    ) -> None:
+        import torch
+
+        from training.artefacts import to_device
+        from training.perception import make_batch
+
+        net = ctx.net
+        stream = _finetune_batches(args, episodes, np.random.default_rng(args.seed + run.step))
+        decoder_hw = (net.config.decoder_height_px, net.config.decoder_width_px)
+
+        def next_batch() -> tuple[dict[str, Any], Any]:
+            samples, goals = next(stream)
+            batch = to_device(make_batch(samples, cameras, decoder_hw), args.device)
+            return batch, torch.as_tensor(goals, dtype=torch.float32, device=torch.device(args.device))
+
+        self.next_batch, self.net, self.precision = next_batch, net, ctx.precision
+        self.probe = next_batch()
+        self.probe_initial = (
+            _probe(net, run.flow, *self.probe, args, ctx.precision) if run.step == 0 else None
+        )
+        net.train()
+
+    def loss(self, run: _Run, args: Args) -> tuple[Any, Any, Any, Any]:
+        """``(loss, nll, goals, m)`` of one minibatch (the perception's learning rate follows its
+        own warm-up and cosine schedule)."""
+        run.opt.param_groups[1]["lr"] = warmup_cosine_lr(
+            args.finetune_lr, run.step, args.steps, args.finetune_warmup_steps
+        )
+        batch, g = self.next_batch()
+        loss, terms, m = _finetune_loss(self.net, run.flow, batch, g, args, self.precision)
+        return loss, terms["nll"], g, m.detach()
+
+
+def _optimise(
+    run: _Run, objective: Any, args: Args, held_out_now: Any, state_path: Path, ctx: _Context
+) -> None:
+    """Steps ``run.step .. args.steps``: the objective's loss for the flow (and the perception),
+    the baseline's MSE on the same batch, held-out NLL every ``eval_every`` steps, the resumable
+    state every ``checkpoint_every`` steps and at the end."""
     import torch
     from tqdm import tqdm
 
+    device = torch.device(args.device)
+    bar = tqdm(total=args.steps, initial=run.step, desc="goal-flow", unit="step", disable=args.quiet)
+    while run.step < args.steps:
+        run.flow.train()
+        run.baseline.train()
+        lr = warmup_cosine_lr(args.lr, run.step, args.steps)
+        run.opt.param_groups[0]["lr"] = lr
+        for group in run.opt_base.param_groups:
+            group["lr"] = lr
+        loss, nll, g, c = objective.loss(run, args)
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(run.flow.parameters(), args.grad_clip)
+        if ctx.net is not None:
+            torch.nn.utils.clip_grad_norm_(ctx.net.parameters(), args.grad_clip)
+        run.opt.step()
+        base_loss = (run.baseline(c) - run.flow.normaliser(g)).square().mean()
+        run.opt_base.zero_grad(set_to_none=True)
+        base_loss.backward()
+        torch.nn.utils.clip_grad_norm_(run.baseline.parameters(), args.grad_clip)
+        run.opt_base.step()
+        run.losses.append(float(loss.detach()))
+        if not math.isfinite(run.losses[-1]):
+            raise FloatingPointError(f"training loss is {run.losses[-1]} at step {run.step}")
+        run.step += 1
+        bar.update(1)
+        if run.step % 25 == 0:
+            bar.set_postfix(nll=f"{float(nll.detach()):.3f}", base_mse=f"{float(base_loss.detach()):.3f}")
+        if args.eval_every > 0 and run.step % args.eval_every == 0 and run.step < args.steps:
+            run.flow.eval()
+            entry = {
+                "step": run.step,
+                "train_nll_batch": float(nll.detach()),
+                "held_out_nll": _mean_nll(run.flow.cpu(), held_out_now()),
+            }
+            run.flow.to(device)
+            run.history.append(entry)
+            bar.write(f"step {run.step}: held-out NLL {entry['held_out_nll']:.3f}")
+        if args.checkpoint_every > 0 and run.step % args.checkpoint_every == 0:
+            _save_state(run, state_path, ctx)
+    bar.close()
+    _save_state(run, state_path, ctx)
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Run the whole job (module docstring); returns the metrics written to ``metrics.json``.
+
+    The two modes differ only in where the context comes from (:class:`_Context`) and in the
+    objective of a step (:class:`_FrozenObjective`, :class:`_FinetuneObjective`).
+    """
+    import torch
+
     from clients.harness.dataset import read_manifest, split_episodes
-    from services.goal_flow.model import GoalFlow, GoalFlowConfig
 
     finetune = args.finetune_perception
     if finetune and args.context != "perception":
@@ -839,32 +1097,7 @@ def train(args: Args) -> dict[str, Any]:
     progress = not args.quiet
     t0 = time.monotonic()
     device = torch.device(args.device)
-
-    # frozen: the service's own inference path (bf16 where the CPU has it, else fp32), uncompiled,
-    # so that the context the flow is trained on is the one it is served. Fine-tuning: the network.
-    runtime, net, perception_version, precision = None, None, "", "fp32"
-    if finetune:
-        from services.perception.model import PerceptionNet
-        from training.perception import training_precision
-
-        net = PerceptionNet.load(args.perception).to(device)
-        perception_version = net.model_version
-        precision = training_precision(args.finetune_precision, args.device)
-        print(
-            f"dgp train goal-flow: fine-tuning perception {perception_version}, {precision} on {args.device}",
-            file=sys.stderr,
-        )
-    elif args.context == "perception":
-        from services.perception.inference import PerceptionRuntime
-
-        runtime = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
-        perception_version = runtime.model_version
-        print(
-            f"dgp train goal-flow: perception {perception_version}, {runtime.precision} "
-            f"({runtime.precision_reason})",
-            file=sys.stderr,
-        )
-    initial_perception_version = perception_version
+    ctx = _load_context(args, device)
 
     manifest = read_manifest(args.data)
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
@@ -873,176 +1106,64 @@ def train(args: Args) -> dict[str, Any]:
         raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
     # fine-tuning reads the training goals alone here (the normaliser), and embeds the held-out
     # frames with the encoder as it is when they are evaluated
-    train_data = load_goal_data(args, train_eps, runtime, progress, contexts=not finetune)
-    held_data = load_goal_data(args, held_eps, runtime, progress, contexts=not finetune)
+    train_data = load_goal_data(args, train_eps, ctx.runtime, progress, contexts=not finetune)
+    held_data = load_goal_data(args, held_eps, ctx.runtime, progress, contexts=not finetune)
     if len(train_data) < 2:
         raise ValueError(f"only {len(train_data)} training frames")
 
     def held_out_now() -> GoalData:
-        if net is None:
+        if ctx.net is None:
             return held_data
-        return load_goal_data(args, held_eps, _EvalEncoder(net, precision, args.device), progress=False)
+        return load_goal_data(
+            args, held_eps, _EvalEncoder(ctx.net, ctx.precision, args.device), progress=False
+        )
 
-    context_dim = net.config.embedding_dim if net is not None else int(train_data.context.shape[1])
-    config = GoalFlowConfig(
-        context_dim=context_dim,
-        flow=args.flow,
-        transforms=args.transforms,
-        hidden_features=_hidden(args.hidden),
-        context_encoder=_hidden(args.context_encoder),
-    )
-    flow = GoalFlow(config)
-    flow.fit_normaliser(train_data.goals)
-    baseline = _baseline(_hidden(args.hidden), context_dim)
-    flow.to(device)
-    baseline.to(device)
-    # one optimiser, one parameter group per model: [flow] or [flow, perception]
-    groups: list[dict[str, Any]] = [{"params": list(flow.parameters()), "lr": args.lr}]
-    if net is not None:
-        groups.append({"params": list(net.parameters()), "lr": args.finetune_lr})
-    opt = torch.optim.Adam(groups, lr=args.lr, weight_decay=args.weight_decay)
-    opt_base = torch.optim.Adam(baseline.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    step = 0
-    history: list[dict[str, float]] = []
-    losses: list[float] = []
+    context_dim = ctx.net.config.embedding_dim if finetune else int(train_data.context.shape[1])
+    run = _build_run(args, context_dim, train_data.goals, ctx.net, device)
     if args.resume:
-        if not paths["state"].exists():
-            raise FileNotFoundError(f"--resume: no training state at {paths['state']}")
-        state = torch.load(paths["state"], map_location=device, weights_only=True)
-        if ("perception" in state) != finetune:
-            was = "with" if "perception" in state else "without"
-            raise ValueError(f"--resume: {paths['state']} is from a run {was} --finetune-perception")
-        if finetune and state["perception_initial_model_version"] != initial_perception_version:
-            raise ValueError(
-                f"--resume: {paths['state']} fine-tunes perception "
-                f"{state['perception_initial_model_version']}, not --perception {initial_perception_version}"
-            )
-        flow.load_state_dict(state["flow"])
-        baseline.load_state_dict(state["baseline"])
-        if net is not None:
-            net.load_state_dict(state["perception"])
-        opt.load_state_dict(state["opt"])
-        opt_base.load_state_dict(state["opt_base"])
-        step = int(state["step"])
-        history = json.loads(state["history"])
-        losses = [float(v) for v in state["losses"].tolist()] if "losses" in state else []
-        torch.set_rng_state(state["rng"].cpu())
-
-    def save_state() -> None:
-        from training.artefacts import save_torch_state
-
-        extra = {}
-        if net is not None:
-            extra = {
-                "perception": net.state_dict(),
-                "perception_initial_model_version": initial_perception_version,
-            }
-        state = {
-            "flow": flow.state_dict(),
-            "baseline": baseline.state_dict(),
-            "opt": opt.state_dict(),
-            "opt_base": opt_base.state_dict(),
-            "step": step,
-            "history": json.dumps(history),
-            "losses": torch.tensor(losses, dtype=torch.float64),
-            "rng": torch.get_rng_state(),
-            **extra,
-        }
-        save_torch_state(paths["state"], state)
-
-    initial_train_nll, probe_initial = None, None
-    if net is None:
-        goals_t = torch.as_tensor(train_data.goals, dtype=torch.float32, device=device)
-        ctx_t = torch.as_tensor(train_data.context, dtype=torch.float32, device=device)
-        initial_train_nll = _mean_nll(flow.cpu(), train_data) if step == 0 else None
-        flow.to(device)
+        _resume(run, paths["state"], ctx, device)
+    objective: Any
+    if finetune:
+        objective = _FinetuneObjective(run, args, train_eps, cameras, ctx)
     else:
-        from training.artefacts import to_device
-        from training.perception import make_batch
+        objective = _FrozenObjective(run, train_data, device)
+    _optimise(run, objective, args, held_out_now, paths["state"], ctx)
+    return _finish(args, run, ctx, objective, paths, manifest, train_eps, held_eps, train_data, held_data, t0)
 
-        stream = _finetune_batches(args, train_eps, np.random.default_rng(args.seed + step))
-        decoder_hw = (net.config.decoder_height_px, net.config.decoder_width_px)
 
-        def next_batch() -> tuple[dict[str, Any], Any]:
-            samples, goals = next(stream)
-            batch = to_device(make_batch(samples, cameras, decoder_hw), args.device)
-            return batch, torch.as_tensor(goals, dtype=torch.float32, device=device)
-
-        probe = next_batch()
-        probe_initial = _probe(net, flow, *probe, args, precision) if step == 0 else None
-        net.train()
-
-    bar = tqdm(total=args.steps, initial=step, desc="goal-flow", unit="step", disable=not progress)
-    while step < args.steps:
-        flow.train()
-        baseline.train()
-        lr = warmup_cosine_lr(args.lr, step, args.steps)
-        opt.param_groups[0]["lr"] = lr
-        for group in opt_base.param_groups:
-            group["lr"] = lr
-        if net is None:
-            n = goals_t.shape[0]
-            batch_idx = torch.randint(0, n, (min(args.batch_size, n),), device=device)
-            g, c = goals_t[batch_idx], ctx_t[batch_idx]
-            loss = nll = -flow.log_prob(g, c).mean()
-        else:
-            opt.param_groups[1]["lr"] = warmup_cosine_lr(
-                args.finetune_lr, step, args.steps, args.finetune_warmup_steps
-            )
-            batch, g = next_batch()
-            loss, terms, m = _finetune_loss(net, flow, batch, g, args, precision)
-            nll, c = terms["nll"], m.detach()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(flow.parameters(), args.grad_clip)
-        if net is not None:
-            torch.nn.utils.clip_grad_norm_(net.parameters(), args.grad_clip)
-        opt.step()
-        base_loss = (baseline(c) - flow.normaliser(g)).square().mean()
-        opt_base.zero_grad(set_to_none=True)
-        base_loss.backward()
-        torch.nn.utils.clip_grad_norm_(baseline.parameters(), args.grad_clip)
-        opt_base.step()
-        losses.append(float(loss.detach()))
-        if not math.isfinite(losses[-1]):
-            raise FloatingPointError(f"training loss is {losses[-1]} at step {step}")
-        step += 1
-        bar.update(1)
-        if step % 25 == 0:
-            bar.set_postfix(nll=f"{float(nll.detach()):.3f}", base_mse=f"{float(base_loss.detach()):.3f}")
-        if args.eval_every > 0 and step % args.eval_every == 0 and step < args.steps:
-            flow.eval()
-            entry = {
-                "step": step,
-                "train_nll_batch": float(nll.detach()),
-                "held_out_nll": _mean_nll(flow.cpu(), held_out_now()),
-            }
-            flow.to(device)
-            history.append(entry)
-            bar.write(f"step {step}: held-out NLL {entry['held_out_nll']:.3f}")
-        if args.checkpoint_every > 0 and step % args.checkpoint_every == 0:
-            save_state()
-    bar.close()
-    save_state()
-
+def _finish(
+    args: Args,
+    run: _Run,
+    ctx: _Context,
+    objective: Any,
+    paths: dict[str, Path],
+    manifest: dict[str, Any],
+    train_eps: list[str],
+    held_eps: list[str],
+    train_data: GoalData,
+    held_data: GoalData,
+    t0: float,
+) -> dict[str, Any]:
+    """Write the checkpoint(s), evaluate on the held-out episodes, write metrics, args and figure."""
+    finetune = ctx.net is not None
+    perception_version = ctx.version
     finetune_metrics: dict[str, Any] | None = None
-    if net is not None:
-        probe_final = _probe(net, flow, *probe, args, precision)
-        perception_version = net.cpu().eval().save(paths["perception"], half=True)
+    if finetune:
+        probe_final = _probe(ctx.net, run.flow, *objective.probe, args, ctx.precision)
+        perception_version = ctx.net.cpu().eval().save(paths["perception"], half=True)
         from services.perception.inference import PerceptionRuntime
 
         # the held-out contexts as served: the saved (float16) checkpoint through the runtime
         runtime = PerceptionRuntime.from_checkpoint(paths["perception"], compile=False)
-        held_data = load_goal_data(args, held_eps, runtime, progress)
+        held_data = load_goal_data(args, held_eps, runtime, not args.quiet)
         finetune_metrics = {
-            "training_precision": precision,
+            "training_precision": ctx.precision,
             "held_out_precision": runtime.precision,
-            "probe_frames": int(probe[1].shape[0]),
-            "probe_initial": probe_initial,
+            "probe_frames": int(objective.probe[1].shape[0]),
+            "probe_initial": objective.probe_initial,
             "probe_final": probe_final,
         }
-    flow.cpu().eval()
-    baseline.cpu().eval()
+    flow, baseline, losses = run.flow.cpu().eval(), run.baseline.cpu().eval(), run.losses
     version = flow.save(paths["checkpoint"])
     _add_metadata(
         paths["checkpoint"],
@@ -1060,22 +1181,22 @@ def train(args: Args) -> dict[str, Any]:
         "context": args.context,
         "context_is_stand_in": args.context == "state",
         "perception_model_version": perception_version,
-        "perception_initial_model_version": initial_perception_version,
+        "perception_initial_model_version": ctx.version,
         "finetuned_perception": finetune,
         "perception_checkpoint": str(paths["perception"]) if finetune else args.perception,
         "horizon_steps": args.horizon,
-        "steps": step,
+        "steps": run.step,
         "train_episodes": train_eps,
         "held_out_episodes": held_eps,
         "train_frames": len(train_data),
-        "train_nll_initial": initial_train_nll,
+        "train_nll_initial": None if finetune else objective.initial_nll,
         "train_nll_final": None if finetune else _mean_nll(flow, train_data),
         "train_loss_first": float(np.mean(losses[:window])) if losses else None,
         "train_loss_last": float(np.mean(losses[-window:])) if losses else None,
         "train_loss_window": window,
         "finetune": finetune_metrics,
         "held_out": metrics,
-        "history": history,
+        "history": run.history,
         "wall_s": time.monotonic() - t0,
     }
     write_json(paths["args"], dataclasses.asdict(args))
