@@ -60,7 +60,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -382,105 +382,108 @@ def evaluate(head: Any, data: CilData) -> dict[str, Any]:
 # ------------------------------------------------------------------------- train
 
 
-def train(args: Args) -> dict[str, Any]:
-    """Run the whole job (module docstring); returns the metrics written to ``metrics.json``."""
-    import torch
-    from tqdm import tqdm
-
-    from clients.harness.dataset import read_manifest, split_episodes
-    from services.cil.model import CilConfig, CilHead
+def _embedded_data(
+    args: Args, manifest: dict[str, Any], train_eps: list[str], held_eps: list[str], paths: dict[str, Path]
+) -> tuple[CilData, CilData, str]:
+    """The training and held-out frames with their embeddings, from the service's own inference
+    path (uncompiled), so that the head is trained on the embeddings it is served; embeddings
+    already in the run's cache are not computed again. Returns ``(train, held_out, perception
+    model version)``."""
     from services.perception.inference import PerceptionRuntime
 
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    paths = output_paths(args.out)
-    progress = not args.quiet
-    t0 = time.monotonic()
-
-    manifest = read_manifest(args.data)
-    train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
-    if not held_eps:
-        raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
     if not Path(args.perception).is_file():
         raise FileNotFoundError(f"--perception {args.perception} does not exist")
-    # the service's own inference path (uncompiled), so the head is trained on the embeddings it is served
     runtime = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
-    perception_version = runtime.model_version
+    version = runtime.model_version
     print(
-        f"dgp train cil: perception {perception_version}, {runtime.precision} ({runtime.precision_reason}), "
+        f"dgp train cil: perception {version}, {runtime.precision} ({runtime.precision_reason}), "
         f"{len(train_eps)} training / {len(held_eps)} held-out episodes",
         file=sys.stderr,
     )
-    cache = _EmbeddingCache(paths["cache"], perception_version)
+    cache = _EmbeddingCache(paths["cache"], version)
     paths["cache"].parent.mkdir(parents=True, exist_ok=True)
-    embed = dict(embed_batch=args.embed_batch, progress=progress)
+    embed = dict(embed_batch=args.embed_batch, progress=not args.quiet)
     train_data = load_data(
         args.data, frame_plan(manifest, train_eps, args.stride), runtime, cache, desc="embed train", **embed
     )
-    held_data = load_data(
-        args.data,
-        frame_plan(manifest, held_eps, args.eval_stride, start=args.eval_stride),
-        runtime,
-        cache,
-        desc="embed held-out",
-        **embed,
-    )
-    embed_s = time.monotonic() - t0
-    del runtime
+    held_plan = frame_plan(manifest, held_eps, args.eval_stride, start=args.eval_stride)
+    held_data = load_data(args.data, held_plan, runtime, cache, desc="embed held-out", **embed)
     if len(train_data) < 2 or not len(held_data):
         raise ValueError(f"too few frames: {len(train_data)} training, {len(held_data)} held-out")
+    return train_data, held_data, version
 
-    config = CilConfig(
-        embedding_dim=int(train_data.embedding.shape[1]), hidden=_hidden(args.hidden), dropout=args.dropout
-    )
-    head = CilHead(config)
+
+@dataclass
+class _Run:
+    """The head, its optimiser and the progress of one run (what the resumable state holds)."""
+
+    head: Any
+    opt: Any
+    config: Any
+    perception_version: str
+    step: int = 0
+    losses: list[float] = field(default_factory=list)
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    def config_json(self) -> str:
+        return json.dumps(self.config.to_dict(), sort_keys=True)
+
+
+def _resume(run: _Run, path: Path) -> None:
+    """Continue ``run`` from the state at ``path``; refuses one of another perception or head."""
+    import torch
+
+    if not path.exists():
+        raise FileNotFoundError(f"--resume: no training state at {path}")
+    state = torch.load(path, weights_only=True)
+    if state["perception_model_version"] != run.perception_version or state["config"] != run.config_json():
+        raise ValueError(f"--resume: {path} is from another perception model or head config")
+    run.head.load_state_dict(state["head"])
+    run.opt.load_state_dict(state["opt"])
+    run.step = int(state["step"])
+    run.losses = state["losses"].tolist()
+    run.history = json.loads(state["history"])
+    torch.set_rng_state(state["rng"])
+
+
+def _save_state(run: _Run, path: Path) -> None:
+    """The resumable state of ``run``, atomically."""
+    import torch
+
+    from training.artefacts import save_torch_state
+
+    state = {
+        "head": run.head.state_dict(),
+        "opt": run.opt.state_dict(),
+        "step": run.step,
+        "losses": torch.tensor(run.losses, dtype=torch.float64),
+        "history": json.dumps(run.history),
+        "rng": torch.get_rng_state(),
+        "perception_model_version": run.perception_version,
+        "config": run.config_json(),
+    }
+    save_torch_state(path, state)
+
+
+def _fit(run: _Run, args: Args, train_data: CilData, held_data: CilData, state_path: Path) -> None:
+    """Steps ``run.step .. args.steps`` of AdamW on the weighted squared error of ``[steer,
+    throttle - brake]`` (steer weighted ``steer_weight``), minibatches drawn with replacement;
+    held-out MAEs every ``eval_every`` steps, the state every ``checkpoint_every`` and at the end."""
+    import torch
+    from tqdm import tqdm
+
     x = torch.from_numpy(train_data.embedding)
     v = torch.from_numpy(train_data.speed_mps)
     v_ref = torch.from_numpy(train_data.target_speed_mps)
     y = torch.from_numpy(train_data.target)
-    head.fit_normaliser(x, v, v_ref)
-    opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     weights = torch.tensor([args.steer_weight, 1.0])
-    step, losses, history = 0, [], []
-    if args.resume:
-        if not paths["state"].exists():
-            raise FileNotFoundError(f"--resume: no training state at {paths['state']}")
-        state = torch.load(paths["state"], weights_only=True)
-        if state["perception_model_version"] != perception_version or state["config"] != json.dumps(
-            config.to_dict(), sort_keys=True
-        ):
-            raise ValueError(f"--resume: {paths['state']} is from another perception model or head config")
-        head.load_state_dict(state["head"])
-        opt.load_state_dict(state["opt"])
-        step = int(state["step"])
-        losses = state["losses"].tolist()
-        history = json.loads(state["history"])
-        torch.set_rng_state(state["rng"])
-
-    def save_state() -> None:
-        from training.artefacts import save_torch_state
-
-        state = {
-            "head": head.state_dict(),
-            "opt": opt.state_dict(),
-            "step": step,
-            "losses": torch.tensor(losses, dtype=torch.float64),
-            "history": json.dumps(history),
-            "rng": torch.get_rng_state(),
-            "perception_model_version": perception_version,
-            "config": json.dumps(config.to_dict(), sort_keys=True),
-        }
-        save_torch_state(paths["state"], state)
-
-    t1 = time.monotonic()
+    head, opt, n = run.head, run.opt, len(train_data)
     head.train()
-    n = len(train_data)
     bar = tqdm(
-        total=args.steps, initial=step, desc="cil", unit="step", disable=not progress, dynamic_ncols=True
+        total=args.steps, initial=run.step, desc="cil", unit="step", disable=args.quiet, dynamic_ncols=True
     )
-    while step < args.steps:
-        lr = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)
+    while run.step < args.steps:
+        lr = warmup_cosine_lr(args.lr, run.step, args.steps, args.warmup_steps)
         for group in opt.param_groups:
             group["lr"] = lr
         idx = torch.randint(0, n, (min(args.batch_size, n),))
@@ -490,30 +493,68 @@ def train(args: Args) -> dict[str, Any]:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(head.parameters(), args.grad_clip)
         opt.step()
-        losses.append(float(loss.detach()))
-        if not math.isfinite(losses[-1]):
-            raise FloatingPointError(f"training loss is {losses[-1]} at step {step}")
-        step += 1
+        run.losses.append(float(loss.detach()))
+        if not math.isfinite(run.losses[-1]):
+            raise FloatingPointError(f"training loss is {run.losses[-1]} at step {run.step}")
+        run.step += 1
         bar.update(1)
-        if step % 25 == 0:
-            bar.set_postfix(loss=f"{np.mean(losses[-25:]):.4f}")
-        if args.eval_every > 0 and step % args.eval_every == 0 and step < args.steps:
+        if run.step % 25 == 0:
+            bar.set_postfix(loss=f"{np.mean(run.losses[-25:]):.4f}")
+        if args.eval_every > 0 and run.step % args.eval_every == 0 and run.step < args.steps:
             h = evaluate(head, held_data)
-            history.append(
-                {"step": step, "steer_mae": h["steer_mae"], "longitudinal_mae": h["longitudinal_mae"]}
+            run.history.append(
+                {"step": run.step, "steer_mae": h["steer_mae"], "longitudinal_mae": h["longitudinal_mae"]}
             )
             bar.write(
-                f"step {step}: held-out steer MAE {h['steer_mae']:.4f}, longitudinal {h['longitudinal_mae']:.4f}"
+                f"step {run.step}: held-out steer MAE {h['steer_mae']:.4f}, longitudinal {h['longitudinal_mae']:.4f}"
             )
-        if args.checkpoint_every > 0 and step % args.checkpoint_every == 0:
-            save_state()
+        if args.checkpoint_every > 0 and run.step % args.checkpoint_every == 0:
+            _save_state(run, state_path)
     bar.close()
-    save_state()
+    _save_state(run, state_path)
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Run the whole job (module docstring); returns the metrics written to ``metrics.json``."""
+    import torch
+
+    from clients.harness.dataset import read_manifest, split_episodes
+    from services.cil.model import CilConfig, CilHead
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    paths = output_paths(args.out)
+    t0 = time.monotonic()
+
+    manifest = read_manifest(args.data)
+    train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
+    if not held_eps:
+        raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
+    train_data, held_data, perception_version = _embedded_data(args, manifest, train_eps, held_eps, paths)
+    embed_s = time.monotonic() - t0
+
+    config = CilConfig(
+        embedding_dim=int(train_data.embedding.shape[1]), hidden=_hidden(args.hidden), dropout=args.dropout
+    )
+    head = CilHead(config)
+    head.fit_normaliser(
+        torch.from_numpy(train_data.embedding),
+        torch.from_numpy(train_data.speed_mps),
+        torch.from_numpy(train_data.target_speed_mps),
+    )
+    opt = torch.optim.AdamW(head.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    run = _Run(head, opt, config, perception_version)
+    if args.resume:
+        _resume(run, paths["state"])
+    t1 = time.monotonic()
+    _fit(run, args, train_data, held_data, paths["state"])
     train_s = time.monotonic() - t1
 
     head.eval()
     version = head.save(paths["checkpoint"], perception_model_version=perception_version, half=args.half)
     served = CilHead.load(paths["checkpoint"])  # the metrics are those of the written file
+    n, losses = len(train_data), run.losses
     sub = np.linspace(0, n - 1, min(n, _TRAIN_EVAL_MAX)).round().astype(int)
     train_subset = CilData(
         *(getattr(train_data, f.name)[sub] for f in dataclasses.fields(CilData) if f.name != "frames"),
@@ -525,7 +566,7 @@ def train(args: Args) -> dict[str, Any]:
         "perception_model_version": perception_version,
         "weights_dtype": "float16" if args.half else "float32",
         "config": config.to_dict(),
-        "steps": step,
+        "steps": run.step,
         "train_episodes": train_eps,
         "held_out_episodes": held_eps,
         "train_frames": n,
@@ -534,7 +575,7 @@ def train(args: Args) -> dict[str, Any]:
         "train_loss_first": float(np.mean(losses[:window])) if losses else None,
         "train_loss_last": float(np.mean(losses[-window:])) if losses else None,
         "train_loss_window": window,
-        "history": history,
+        "history": run.history,
         "embed_s": round(embed_s, 1),
         "train_s": round(train_s, 1),
         "wall_s": round(time.monotonic() - t0, 1),
