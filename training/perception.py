@@ -305,21 +305,12 @@ def training_precision(requested: str, device: str) -> str:
     return "bf16" if cpu_bf16_support()[0] else "fp32"
 
 
-def train(args: Args) -> dict[str, Any]:
-    """Run the pre-training described in the module docstring; returns the metrics dict."""
+def _config_and_state(args: Args, state_path: Path) -> tuple[Any, dict[str, Any] | None]:
+    """The network's configuration and, with ``--resume`` and a state on disk, that state (whose
+    configuration wins); else ``PerceptionConfig(**--config-json)`` with ``--pretrained``."""
     import torch
 
-    from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.model import VAE_BATCH_KEYS, PerceptionConfig, PerceptionNet
-
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    paths = output_paths(args.out)
-    manifest = read_manifest(args.data)
-    cameras = {e["name"]: e["camera"] for e in manifest["episodes"]}
-    train_eps, held_out = split_episodes(manifest, args.holdout_fraction, args.seed)
-    if not held_out:
-        raise ValueError("need at least two episodes (one is held out for the metrics)")
+    from services.perception.model import PerceptionConfig
 
     overrides = json.loads(args.config_json) if args.config_json else {}
     if not isinstance(overrides, dict):
@@ -327,37 +318,42 @@ def train(args: Args) -> dict[str, Any]:
     if args.pretrained:
         overrides["pretrained_path"] = args.pretrained
     state = None
-    if args.resume and paths["state"].exists():
-        state = torch.load(paths["state"], map_location="cpu", weights_only=True)
+    if args.resume and state_path.exists():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
         config = PerceptionConfig.from_dict(json.loads(state["config"]))
-        print(
-            f"dgp train perception: resuming {paths['state']} at step {int(state['step'])}", file=sys.stderr
-        )
+        print(f"dgp train perception: resuming {state_path} at step {int(state['step'])}", file=sys.stderr)
     else:
         if args.resume:
-            print(f"dgp train perception: no {paths['state']}; starting from scratch", file=sys.stderr)
+            print(f"dgp train perception: no {state_path}; starting from scratch", file=sys.stderr)
         config = PerceptionConfig(**overrides)
     if config.context_history + 1 > SAMPLE_HISTORY:
         raise ValueError(f"context_history must be <= {SAMPLE_HISTORY - 1}, got {config.context_history}")
-    torch.manual_seed(args.seed)
-    model = PerceptionNet(config, load_pretrained=state is None).to(args.device)
+    return config, state
+
+
+def _optimise(
+    model: Any,
+    opt: Any,
+    config: Any,
+    args: Args,
+    batches: Iterator[list[Any]],
+    cameras: dict[str, Any],
+    start_step: int,
+    losses: list[float],
+    state_path: Path,
+) -> tuple[dict[str, float], dict[str, float], float, str]:
+    """Steps ``start_step .. args.steps`` of the VAE objective (bf16 autocast where the CPU or GPU
+    has it), the resumable state every ``checkpoint_every`` steps and at the end. A fixed probe
+    batch (the stream's first) is scored before and after. Returns ``(probe_initial,
+    probe_final, train_seconds, precision)``; ``losses`` grows in place."""
+    import torch
+
+    from services.perception.model import VAE_BATCH_KEYS
+
     precision = training_precision(args.precision, args.device)
     amp_device = "cuda" if args.device.startswith("cuda") else "cpu"
     print(f"dgp train perception: {precision} on {args.device}", file=sys.stderr)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    start_step, losses = 0, []
-    if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        start_step, losses = int(state["step"]), [float(x) for x in state["losses"].tolist()]
-    else:
-        model.set_context_normalisation(*context_statistics(model, args.data, train_eps, args.stride))
-    paths["args"].parent.mkdir(parents=True, exist_ok=True)
-    write_json(paths["args"], dataclasses.asdict(args))
-
-    rng = np.random.default_rng(args.seed + start_step)
     gen = torch.Generator().manual_seed(args.seed + start_step)
-    batches = _training_batches(args, train_eps, rng)
     decoder_hw = (config.decoder_height_px, config.decoder_width_px)
     keys = VAE_BATCH_KEYS
     probe = make_batch(next(batches), cameras, decoder_hw)
@@ -385,10 +381,46 @@ def train(args: Args) -> dict[str, Any]:
             bar.set_postfix(loss=f"{loss:.4f}", recon=f"{float(terms['recon'].detach()):.4f}")
         done = step + 1
         if args.checkpoint_every > 0 and done % args.checkpoint_every == 0 and done < args.steps:
-            _save_state(paths["state"], model, opt, config, done, losses)
+            _save_state(state_path, model, opt, config, done, losses)
     train_seconds = time.perf_counter() - t0
     probe_final = _probe_loss(model, probe, args.seed)
-    _save_state(paths["state"], model, opt, config, args.steps, losses)
+    _save_state(state_path, model, opt, config, args.steps, losses)
+    return probe_initial, probe_final, train_seconds, precision
+
+
+def train(args: Args) -> dict[str, Any]:
+    """Run the pre-training described in the module docstring; returns the metrics dict."""
+    import torch
+
+    from clients.harness.dataset import read_manifest, split_episodes
+    from services.perception.model import PerceptionNet
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    paths = output_paths(args.out)
+    manifest = read_manifest(args.data)
+    cameras = {e["name"]: e["camera"] for e in manifest["episodes"]}
+    train_eps, held_out = split_episodes(manifest, args.holdout_fraction, args.seed)
+    if not held_out:
+        raise ValueError("need at least two episodes (one is held out for the metrics)")
+    config, state = _config_and_state(args, paths["state"])
+    torch.manual_seed(args.seed)
+    model = PerceptionNet(config, load_pretrained=state is None).to(args.device)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    start_step, losses = 0, []
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_step, losses = int(state["step"]), [float(x) for x in state["losses"].tolist()]
+    else:
+        model.set_context_normalisation(*context_statistics(model, args.data, train_eps, args.stride))
+    paths["args"].parent.mkdir(parents=True, exist_ok=True)
+    write_json(paths["args"], dataclasses.asdict(args))
+
+    batches = _training_batches(args, train_eps, np.random.default_rng(args.seed + start_step))
+    probe_initial, probe_final, train_seconds, precision = _optimise(
+        model, opt, config, args, batches, cameras, start_step, losses, paths["state"]
+    )
 
     model.eval()
     metrics = evaluate(model.cpu().float(), args, held_out, cameras, paths["recon"])
