@@ -151,8 +151,6 @@ def create_app(
         redoc_url=None,
     )
     app.state.gateway = state
-    app.state.metrics = state.metrics
-    app.state.settings = settings
     app.add_middleware(
         LimitsAndMetrics,
         max_body_bytes=settings.max_body_bytes,
