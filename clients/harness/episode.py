@@ -30,12 +30,17 @@ import logging
 import secrets
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from clients.harness.agents import Agent, AgentStep, EpisodeContext
 from clients.harness.diagnosis import EpisodeDiagnosis
 from clients.harness.metrics import INFRASTRUCTURE, EpisodeRecord, episode_key
+
+if TYPE_CHECKING:
+    from clients.sim.env import Obs, SimEnv, StepInfo
 
 INFRASTRUCTURE_STREAK_STEPS = 40
 """Consecutive deadline misses (2 s at 20 Hz) that end an episode as an infrastructure failure."""
@@ -66,6 +71,24 @@ class Hooks:
                 end(env, obs)
 
 
+@dataclass
+class _Progress:
+    """An episode so far: latest observation and step info, steps, latencies [ms], deadline misses, streak."""
+
+    obs: Obs
+    info: StepInfo | None = None
+    steps: int = 0
+    misses: int = 0
+    streak: int = 0
+    latencies: list[float] = field(default_factory=list)
+
+    def count_answer(self, answer: AgentStep) -> None:
+        """Count one agent answer: its latency [ms], and whether it missed the deadline (fail-safe)."""
+        self.latencies.append(answer.latency_ms)
+        self.misses += int(answer.fail_safe)
+        self.streak = self.streak + 1 if answer.fail_safe else 0
+
+
 def run_episode(
     suite: str,
     route_index: int,
@@ -93,59 +116,90 @@ def run_episode(
     if render is None:
         render = agent.needs_camera or (hook is not None and getattr(hook, "needs_camera", True))
     env = SimEnv(suite, route_index, seed, render=render, max_steps=max_steps)
-    obs = env.reset()
-    context = EpisodeContext(
+    progress = _Progress(obs=env.reset())
+    agent.reset(env, _context(suite, route_index, seed, vehicle_id))
+    diagnosis = EpisodeDiagnosis()
+    started = time.perf_counter()
+    try:
+        termination = _drive(
+            env, agent, hook, diagnosis, progress, infrastructure_streak_steps, suite, route_index, seed
+        )
+    except Exception:
+        log.exception("episode %s/%d/%d ended by an agent error", suite, route_index, seed)
+        termination = "error"
+    _end_hook(hook, env, progress.obs, suite, route_index, seed)
+    return _record(suite, route_index, seed, agent, termination, progress, diagnosis, started)
+
+
+def _context(suite: str, route_index: int, seed: int, vehicle_id: str) -> EpisodeContext:
+    """The agent's context of one episode, with a fresh episode id (the key and 8 random hex digits)."""
+    return EpisodeContext(
         suite=suite,
         route_index=route_index,
         seed=seed,
         episode_id=f"{episode_key(suite, route_index, seed)}-{secrets.token_hex(4)}",
         vehicle_id=vehicle_id,
     )
-    agent.reset(env, context)
-    diagnosis = EpisodeDiagnosis()
-    latencies: list[float] = []
-    misses = 0
-    streak = 0
-    steps = 0
-    termination = "timeout"
-    info = None
-    started = time.perf_counter()
-    try:
-        while True:
-            answer = agent.act(obs)
-            latencies.append(answer.latency_ms)
-            misses += int(answer.fail_safe)
-            streak = streak + 1 if answer.fail_safe else 0
-            if hook is not None:
-                hook(env, obs, answer)
-            next_obs, info = env.step(answer.control)
-            diagnosis.observe(env, obs, answer, info)
-            obs = next_obs
-            steps += 1
-            if info.done:
-                termination = info.reason
-                break
-            if streak >= infrastructure_streak_steps:
-                log.warning(
-                    "episode %s/%d/%d: no control for %d steps in a row; ended as an infrastructure "
-                    "failure (not counted; a resumed evaluation drives it again)",
-                    suite,
-                    route_index,
-                    seed,
-                    streak,
-                )
-                termination = INFRASTRUCTURE
-                break
-    except Exception:
-        log.exception("episode %s/%d/%d ended by an agent error", suite, route_index, seed)
-        termination = "error"
+
+
+def _drive(
+    env: SimEnv,
+    agent: Agent,
+    hook: StepHook | None,
+    diagnosis: EpisodeDiagnosis,
+    progress: _Progress,
+    infrastructure_streak_steps: int,
+    suite: str,
+    route_index: int,
+    seed: int,
+) -> str:
+    """Step the episode until it is done or the agent misses too many deadlines; returns the termination."""
+    while True:
+        answer = agent.act(progress.obs)
+        progress.count_answer(answer)
+        if hook is not None:
+            hook(env, progress.obs, answer)
+        next_obs, progress.info = env.step(answer.control)
+        diagnosis.observe(env, progress.obs, answer, progress.info)
+        progress.obs = next_obs
+        progress.steps += 1
+        if progress.info.done:
+            return progress.info.reason
+        if progress.streak >= infrastructure_streak_steps:
+            log.warning(
+                "episode %s/%d/%d: no control for %d steps in a row; ended as an infrastructure "
+                "failure (not counted; a resumed evaluation drives it again)",
+                suite,
+                route_index,
+                seed,
+                progress.streak,
+            )
+            return INFRASTRUCTURE
+
+
+def _end_hook(hook: StepHook | None, env: SimEnv, obs: Obs, suite: str, route_index: int, seed: int) -> None:
+    """Call the hook's ``on_end(env, obs)`` if it has one, logging (not raising) its failure."""
     on_end = getattr(hook, "on_end", None)
     if on_end is not None:
         try:
             on_end(env, obs)
         except Exception:
             log.exception("episode %s/%d/%d: the hook's on_end failed", suite, route_index, seed)
-    lat = np.asarray(latencies) if latencies else np.zeros(1)
+
+
+def _record(
+    suite: str,
+    route_index: int,
+    seed: int,
+    agent: Agent,
+    termination: str,
+    progress: _Progress,
+    diagnosis: EpisodeDiagnosis,
+    started: float,
+) -> EpisodeRecord:
+    """The episode's record; ``started`` is the ``time.perf_counter()`` [s] at which driving began."""
+    info = progress.info
+    lat = np.asarray(progress.latencies) if progress.latencies else np.zeros(1)
     measured = bool(np.any(lat > 0))
     return EpisodeRecord(
         suite=suite,
@@ -157,12 +211,12 @@ def run_episode(
         collisions=info.collisions if info else 0,
         lane_invasions=info.lane_invasions if info else 0,
         distance_m=float(info.distance_m) if info else 0.0,
-        steps=steps,
-        deadline_misses=misses,
+        steps=progress.steps,
+        deadline_misses=progress.misses,
         wall_time_s=time.perf_counter() - started,
         latency_p50_ms=float(np.percentile(lat, 50)) if measured else None,
         latency_p99_ms=float(np.percentile(lat, 99)) if measured else None,
         route_progress=float(info.route_progress) if info else None,
         model_versions=dict(getattr(agent, "model_versions", {}) or {}),
-        **diagnosis.result(termination, steps),
+        **diagnosis.result(termination, progress.steps),
     )

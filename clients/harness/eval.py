@@ -35,7 +35,9 @@ import secrets
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from clients.harness.metrics import (
     EpisodeRecord,
@@ -47,6 +49,10 @@ from clients.harness.metrics import (
 )
 from clients.harness.report import write_report
 from clients.harness.run_config import RunConfigError, check_model_versions, check_run_config
+
+if TYPE_CHECKING:
+    from clients.harness.agents import Agent
+    from clients.harness.recorder import EpisodeRecorder
 
 __all__ = ["main", "CARNOVEL_LITE", "AGENTS", "episode_plan"]
 
@@ -226,6 +232,10 @@ def _report_only(args: argparse.Namespace) -> int:
     return 0
 
 
+_Episode = tuple[str, int, int]
+"""One planned episode: ``(suite, route_index, seed)``."""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -233,9 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         return _report_only(args)
     from tqdm import tqdm
 
-    from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS, Hooks, run_episode
     from clients.harness.factory import make_agents
-    from clients.harness.recorder import EpisodeRecorder
     from services.runtime.bus import BusError
 
     suites = list(CARNOVEL_LITE) if args.suite == "carnovel-lite" else [args.suite]
@@ -250,44 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     except RunConfigError as exc:
         print(f"dgp eval: {exc}", file=sys.stderr)
         return 2
-    done = set() if args.fresh else {(r.suite, r.route_index, r.seed) for r in store.load_all(args.agent)}
-    todo = [e for e in plan if e not in done]
-    print(
-        f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
-    )
-    recorded: set[str] = set()
-    lock = threading.Lock()
-
-    def drive(agent, vehicle_id: str, suite: str, route: int, seed: int) -> EpisodeRecord:
-        """One episode with one agent; the per-suite GIF goes to the first episode of a suite."""
-        clip_path = args.out / "clips" / f"{episode_key(suite, route, seed)}.gif"
-        clip_path.unlink(missing_ok=True)  # a stale clip of an earlier run of this episode
-        recorder = clip = None
-        if not args.no_video:
-            clip = EpisodeRecorder.clip()
-            with lock:
-                if suite not in recorded:
-                    recorded.add(suite)  # claimed; released if the GIF is not written
-                    recorder = EpisodeRecorder()
-        record = run_episode(
-            suite,
-            route,
-            seed,
-            agent,
-            max_steps=args.max_steps,
-            hook=Hooks(recorder, clip) if clip is not None else None,
-            vehicle_id=vehicle_id,
-        )
-        with lock:
-            check_model_versions(args.out, record.model_versions)  # raises: nothing mixed is stored
-        store.write(record)
-        if recorder is not None and recorder.save_gif(args.out / "videos" / f"{suite}.gif") is None:
-            with lock:
-                recorded.discard(suite)
-        if clip is not None and not record.success:
-            clip.save_gif(clip_path, failure_step=record.failure_step)
-        return record
-
+    todo = _episodes_to_do(args, plan, store)
+    driver = _EpisodeDriver(args.out, store, max_steps=args.max_steps, video=not args.no_video)
     parallel = min(args.parallel, max(len(todo), 1))
     vehicles = [args.vehicle] if parallel == 1 else [f"{args.vehicle}-{i}" for i in range(parallel)]
     try:
@@ -296,40 +268,123 @@ def main(argv: list[str] | None = None) -> int:
         ) as agents:
             bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
             if parallel == 1:
-                for suite, route, seed in todo:
-                    bar.set_description(f"{suite} r{route} s{seed}")
-                    record = drive(agents[0], vehicles[0], suite, route, seed)
-                    bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
-                    bar.update()
+                _drive_serially(driver, agents[0], vehicles[0], todo, bar)
             else:
-                free: queue.Queue = queue.Queue()
-                for pair in zip(agents, vehicles, strict=True):
-                    free.put(pair)
-
-                def job(suite: str, route: int, seed: int) -> EpisodeRecord:
-                    agent, vehicle_id = free.get()
-                    try:
-                        return drive(agent, vehicle_id, suite, route, seed)
-                    finally:
-                        free.put((agent, vehicle_id))
-
-                with ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="episode") as pool:
-                    futures = {pool.submit(job, *e): e for e in todo}
-                    for future in as_completed(futures):
-                        suite, route, seed = futures[future]
-                        try:
-                            record = future.result()
-                        except RunConfigError:
-                            for pending in futures:
-                                pending.cancel()
-                            raise
-                        bar.set_description(f"{suite} r{route} s{seed}")
-                        bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
-                        bar.update()
+                _drive_in_parallel(driver, agents, vehicles, todo, bar)
             bar.close()
     except (RunConfigError, BusError) as exc:
         print(f"dgp eval: {exc}", file=sys.stderr)
         return 2
+    return _write_outputs(args, plan, store)
+
+
+def _episodes_to_do(args: argparse.Namespace, plan: list[_Episode], store: EpisodeStore) -> list[_Episode]:
+    """The planned episodes not yet finished in ``--out`` (all of them with ``--fresh``); prints the counts."""
+    done = set() if args.fresh else {(r.suite, r.route_index, r.seed) for r in store.load_all(args.agent)}
+    todo = [e for e in plan if e not in done]
+    print(
+        f"dgp eval: agent {args.agent}, {len(plan)} episodes ({len(plan) - len(todo)} already done) -> {args.out}"
+    )
+    return todo
+
+
+@dataclass
+class _EpisodeDriver:
+    """Drives single episodes and stores each record, per-suite GIF and failure clip (shared by threads)."""
+
+    out: Path
+    store: EpisodeStore
+    max_steps: int | None
+    video: bool
+    recorded: set[str] = field(default_factory=set)
+    """Suites whose GIF an episode has claimed."""
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def drive(self, agent: Agent, vehicle_id: str, suite: str, route: int, seed: int) -> EpisodeRecord:
+        """One episode with one agent; the per-suite GIF goes to the first episode of a suite."""
+        from clients.harness.episode import Hooks, run_episode
+
+        clip_path = self.out / "clips" / f"{episode_key(suite, route, seed)}.gif"
+        clip_path.unlink(missing_ok=True)  # a stale clip of an earlier run of this episode
+        recorder, clip = self._recorders(suite)
+        record = run_episode(
+            suite,
+            route,
+            seed,
+            agent,
+            max_steps=self.max_steps,
+            hook=Hooks(recorder, clip) if clip is not None else None,
+            vehicle_id=vehicle_id,
+        )
+        with self.lock:
+            check_model_versions(self.out, record.model_versions)  # raises: nothing mixed is stored
+        self.store.write(record)
+        if recorder is not None and recorder.save_gif(self.out / "videos" / f"{suite}.gif") is None:
+            with self.lock:
+                self.recorded.discard(suite)
+        if clip is not None and not record.success:
+            clip.save_gif(clip_path, failure_step=record.failure_step)
+        return record
+
+    def _recorders(self, suite: str) -> tuple[EpisodeRecorder | None, EpisodeRecorder | None]:
+        """``(suite GIF recorder, failure clip)``: the GIF only for the suite's first episode, none without video."""
+        from clients.harness.recorder import EpisodeRecorder
+
+        recorder = clip = None
+        if self.video:
+            clip = EpisodeRecorder.clip()
+            with self.lock:
+                if suite not in self.recorded:
+                    self.recorded.add(suite)  # claimed; released if the GIF is not written
+                    recorder = EpisodeRecorder()
+        return recorder, clip
+
+
+def _advance(bar, record: EpisodeRecord) -> None:
+    """Advance the progress bar by one finished episode, showing its termination and distance [km]."""
+    bar.set_postfix(last=record.termination, km=f"{record.distance_m / 1000:.2f}")
+    bar.update()
+
+
+def _drive_serially(driver: _EpisodeDriver, agent: Agent, vehicle_id: str, todo: list[_Episode], bar) -> None:
+    """Drive the ``todo`` episodes one after the other with one agent."""
+    for suite, route, seed in todo:
+        bar.set_description(f"{suite} r{route} s{seed}")
+        _advance(bar, driver.drive(agent, vehicle_id, suite, route, seed))
+
+
+def _drive_in_parallel(
+    driver: _EpisodeDriver, agents: list[Agent], vehicles: list[str], todo: list[_Episode], bar
+) -> None:
+    """Drive the ``todo`` episodes on one thread per agent; a RunConfigError cancels the ones not started."""
+    free: queue.Queue = queue.Queue()
+    for pair in zip(agents, vehicles, strict=True):
+        free.put(pair)
+
+    def job(suite: str, route: int, seed: int) -> EpisodeRecord:
+        """One episode with the next free ``(agent, vehicle)`` pair, given back afterwards."""
+        agent, vehicle_id = free.get()
+        try:
+            return driver.drive(agent, vehicle_id, suite, route, seed)
+        finally:
+            free.put((agent, vehicle_id))
+
+    with ThreadPoolExecutor(max_workers=len(vehicles), thread_name_prefix="episode") as pool:
+        futures = {pool.submit(job, *e): e for e in todo}
+        for future in as_completed(futures):
+            suite, route, seed = futures[future]
+            try:
+                record = future.result()
+            except RunConfigError:
+                for pending in futures:
+                    pending.cancel()
+                raise
+            bar.set_description(f"{suite} r{route} s{seed}")
+            _advance(bar, record)
+
+
+def _write_outputs(args: argparse.Namespace, plan: list[_Episode], store: EpisodeStore) -> int:
+    """results.json, summary.png and report.md of the planned episodes in ``--out``, and the table; exit code."""
     wanted = {(s, r, sd) for s, r, sd in plan}
     stored = [
         r
@@ -339,13 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     records = [r for r in stored if r.counted]
     broken = [r.key for r in stored if not r.counted]
     if broken:
-        print(
-            f"dgp eval: {len(broken)} episode(s) ended by an infrastructure failure (no control for "
-            f"{INFRASTRUCTURE_STREAK_STEPS} steps in a row: a service down or hung) and are not "
-            f"counted; run the same command again to drive them: "
-            f"{', '.join(broken[:10])}{' ...' if len(broken) > 10 else ''}",
-            file=sys.stderr,
-        )
+        _warn_uncounted(broken)
     if not records:
         print("dgp eval: no episodes finished", file=sys.stderr)
         return 1
@@ -355,6 +404,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"results: {args.out / 'results.json'}; report: {report}")
     log.debug(json.dumps(results))
     return 0
+
+
+def _warn_uncounted(broken: list[str]) -> None:
+    """Tell (on stderr) which episodes an infrastructure failure ended, so they are not counted."""
+    from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS
+
+    print(
+        f"dgp eval: {len(broken)} episode(s) ended by an infrastructure failure (no control for "
+        f"{INFRASTRUCTURE_STREAK_STEPS} steps in a row: a service down or hung) and are not "
+        f"counted; run the same command again to drive them: "
+        f"{', '.join(broken[:10])}{' ...' if len(broken) > 10 else ''}",
+        file=sys.stderr,
+    )
 
 
 if __name__ == "__main__":

@@ -150,7 +150,17 @@ def render_report(agent: str, records: list[EpisodeRecord], root: Path | str | N
         f"{len(records)} episodes, {len(records) - len(failed)} succeeded, {len(failed)} failed."
         " Steps are simulator steps (20 Hz, 0.05 s). See `clients/harness/diagnosis.py` for the causes."
     )
-    lines += ["", "## Results (mean ± std over seeds)", ""]
+    lines += _results_section(summaries)
+    counts = failure_counts(records)
+    lines += _causes_section(counts)
+    lines += _failed_section(failed, counts, root)
+    lines += _latency_section(records, counts)
+    return "\n".join(lines)
+
+
+def _results_section(summaries: dict) -> list[str]:
+    """The "Results" section: the paper-layout table of the per-suite ``summaries``."""
+    lines = ["", "## Results (mean ± std over seeds)", ""]
     rows = [
         [
             suite,
@@ -162,18 +172,25 @@ def render_report(agent: str, records: list[EpisodeRecord], root: Path | str | N
         for suite, s in summaries.items()
     ]
     lines += _md_table(["suite", "Success (%)", "Infractions/km", "Distance (m)", "episodes"], rows)
+    return lines
 
-    counts = failure_counts(records)
+
+def _causes_section(counts: dict[str, Counter]) -> list[str]:
+    """The "Failure causes" section: failed episodes per suite and cause, and a total row."""
     columns = _columns(counts)
-    lines += ["", "## Failure causes", ""]
+    lines = ["", "## Failure causes", ""]
     rows, total = [], Counter()
     for suite, c in counts.items():
         rows.append([suite, str(sum(c.values()))] + [str(c.get(k, 0)) for k in columns])
         total.update(c)
     rows.append(["**total**", f"**{sum(total.values())}**"] + [f"**{total.get(k, 0)}**" for k in columns])
     lines += _md_table(["suite", "failed", *columns], rows)
+    return lines
 
-    lines += ["", "## Failed episodes", ""]
+
+def _failed_section(failed: list[EpisodeRecord], counts: dict[str, Counter], root: Path | None) -> list[str]:
+    """The "Failed episodes" section: a line per failed episode by suite, linking its clip if it exists."""
+    lines = ["", "## Failed episodes", ""]
     if not failed:
         lines.append("None.")
     for suite in counts:
@@ -186,26 +203,31 @@ def render_report(agent: str, records: list[EpisodeRecord], root: Path | str | N
             has_clip = root is not None and (root / clip).exists()
             lines.append(episode_line(r, clip if has_clip else None))
         lines.append("")
+    return lines
 
-    lines += ["## Deadline misses, fail-safe and latency", ""]
-    rows = []
+
+def _latency_row(suite: str, rs: list[EpisodeRecord]) -> list[str]:
+    """Latency table row of episodes ``rs``: misses, fail-safe streak and controls, p50 and p99 [ms]."""
+    p50 = [r.latency_p50_ms for r in rs if r.latency_p50_ms is not None]
+    p99 = [r.latency_p99_ms for r in rs if r.latency_p99_ms is not None]
+    longest = max((s["steps"] for r in rs for s in r.fail_safe_streaks), default=0)
+    return [
+        suite,
+        str(len(rs)),
+        str(sum(r.deadline_misses for r in rs)),
+        str(longest),
+        str(sum(r.service_fail_safes for r in rs)),
+        _fmt_ms(statistics.median(p50) if p50 else None),
+        _fmt_ms(max(p99) if p99 else None),
+    ]
+
+
+def _latency_section(records: list[EpisodeRecord], counts: dict[str, Counter]) -> list[str]:
+    """The "Deadline misses, fail-safe and latency" section: a row per suite of ``counts``, one for all."""
+    lines = ["## Deadline misses, fail-safe and latency", ""]
     groups = {suite: [r for r in records if r.suite == suite] for suite in counts}
     groups["**all**"] = list(records)
-    for suite, rs in groups.items():
-        p50 = [r.latency_p50_ms for r in rs if r.latency_p50_ms is not None]
-        p99 = [r.latency_p99_ms for r in rs if r.latency_p99_ms is not None]
-        longest = max((s["steps"] for r in rs for s in r.fail_safe_streaks), default=0)
-        rows.append(
-            [
-                suite,
-                str(len(rs)),
-                str(sum(r.deadline_misses for r in rs)),
-                str(longest),
-                str(sum(r.service_fail_safes for r in rs)),
-                _fmt_ms(statistics.median(p50) if p50 else None),
-                _fmt_ms(max(p99) if p99 else None),
-            ]
-        )
+    rows = [_latency_row(suite, rs) for suite, rs in groups.items()]
     lines += _md_table(
         [
             "suite",
@@ -224,7 +246,7 @@ def render_report(agent: str, records: list[EpisodeRecord], root: Path | str | N
         " episode's p99. – : not measured (in-process agent).",
         "",
     ]
-    return "\n".join(lines)
+    return lines
 
 
 def _agent_of(root: Path, records: list[EpisodeRecord]) -> str:
