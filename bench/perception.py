@@ -31,10 +31,17 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bench.timing import parse_threads, time_calls, write_report
 from services.core.paths import MODELS_DIR
+
+if TYPE_CHECKING:
+    import torch
+
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionConfig
+    from services.perception.oft import CameraBatch
 
 __all__ = ["main"]
 
@@ -42,16 +49,15 @@ BUDGET_P50_MS = 12.0
 _POOL = 8
 
 
-def _measure(
+def _make_runtime(
     precision: str,
     threads: int,
     compile_: bool,
-    repeats: int,
-    warmup: int,
     checkpoint: Path | None,
-    occupancy: Path | None = None,
-    calibration: Path | None = None,
-) -> dict[str, Any]:
+    occupancy: Path | None,
+    calibration: Path | None,
+) -> PerceptionRuntime:
+    """The runtime to time: ``threads`` torch threads, seeded, untrained or ``checkpoint``'s model."""
     import torch
 
     from services.perception.inference import PerceptionRuntime
@@ -64,18 +70,32 @@ def _measure(
     runtime = PerceptionRuntime(model, precision=precision, compile=compile_, calibration=calibration)
     if occupancy is not None:
         runtime.attach_occupancy(OccupancyNet.load(occupancy))
-    cfg = runtime.config
-    camera = runtime.default_camera()
+    return runtime
+
+
+def _inputs(cfg: PerceptionConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pool of random uint8 frames ``(_POOL, 1, 3, H, W)`` and a straight 20-point route [m]."""
+    import torch
+
     gen = torch.Generator().manual_seed(1)
     images = torch.randint(
         0, 256, (_POOL, 1, 3, cfg.image_height_px, cfg.image_width_px), dtype=torch.uint8, generator=gen
     )
     route = torch.stack([torch.arange(20, dtype=torch.float32) * 2.0, torch.zeros(20)], dim=-1)[None]
-    t0 = time.perf_counter()
-    runtime.warmup(iterations=3, camera=camera)
-    warmup_s = time.perf_counter() - t0
+    return images, route
 
-    full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route, 5.0, 9.0), repeats, warmup)
+
+def _time_stages(
+    runtime: PerceptionRuntime,
+    images: torch.Tensor,
+    camera: CameraBatch,
+    route: torch.Tensor,
+    repeats: int,
+    warmup: int,
+) -> tuple[dict[str, float], torch.Tensor]:
+    """The p50 of each stage on its own [ms] (front, OFT, route, head, occupancy) and the front's layers."""
+    import torch
+
     stages: dict[str, float] = {}
     with torch.inference_mode():
         with runtime._autocast():
@@ -102,16 +122,51 @@ def _measure(
         if runtime.occupancy_net is not None:
             occ = runtime.occupancy_net
             stages["occupancy_p50_ms"] = time_calls(lambda i: occ(images[i % _POOL], camera), n, w)["p50_ms"]
+    return stages, layers
+
+
+def _time_service(
+    runtime: PerceptionRuntime,
+    images: torch.Tensor,
+    camera: CameraBatch,
+    route: torch.Tensor,
+    repeats: int,
+    warmup: int,
+) -> dict[str, float]:
+    """p50/p99 [ms] of what the service computes per observation (embedding + occupancy)."""
+    frames = [img[0].permute(1, 2, 0).numpy() for img in images]
+    wp = route[0].numpy()
+    service = time_calls(
+        lambda i: runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0),
+        repeats,
+        warmup,
+    )
+    return {"service_p50_ms": service["p50_ms"], "service_p99_ms": service["p99_ms"]}
+
+
+def _measure(
+    precision: str,
+    threads: int,
+    compile_: bool,
+    repeats: int,
+    warmup: int,
+    checkpoint: Path | None,
+    occupancy: Path | None = None,
+    calibration: Path | None = None,
+) -> dict[str, Any]:
+    """One run at ``precision`` with ``threads`` threads: end-to-end and per-stage timings [ms]."""
+    runtime = _make_runtime(precision, threads, compile_, checkpoint, occupancy, calibration)
+    cfg = runtime.config
+    camera = runtime.default_camera()
+    images, route = _inputs(cfg)
+    t0 = time.perf_counter()
+    runtime.warmup(iterations=3, camera=camera)
+    warmup_s = time.perf_counter() - t0
+
+    full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route, 5.0, 9.0), repeats, warmup)
+    stages, layers = _time_stages(runtime, images, camera, route, repeats, warmup)
     if runtime.occupancy_net is not None:
-        frames = [img[0].permute(1, 2, 0).numpy() for img in images]
-        wp = route[0].numpy()
-        service = time_calls(
-            lambda i: runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0),
-            repeats,
-            warmup,
-        )
-        stages["service_p50_ms"] = service["p50_ms"]
-        stages["service_p99_ms"] = service["p99_ms"]
+        stages.update(_time_service(runtime, images, camera, route, repeats, warmup))
     plan = runtime.model.oft.plan(camera, tuple(layers.shape[-2:]))
     info = runtime.describe()
     return {
@@ -132,8 +187,8 @@ def _measure(
     }
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point (``dgp bench perception``); returns the process exit status."""
+def _parser() -> argparse.ArgumentParser:
+    """The command line of ``dgp bench perception``."""
     parser = argparse.ArgumentParser(prog="dgp bench perception", description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", type=Path, default=None, help="write the results as JSON to this path")
     parser.add_argument(
@@ -168,71 +223,100 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="safetensors checkpoint (default: untrained)"
     )
-    args = parser.parse_args(argv)
-    if args.repeats < 1 or args.warmup < 0:
-        parser.error("--repeats must be >= 1 and --warmup >= 0")
+    return parser
 
+
+def _occupancy_path(option: str, checkpoint: Path | None) -> Path | None:
+    """The occupancy network ``--occupancy`` names: none, a path, or the shipped one with ``--checkpoint``."""
+    if option.strip().lower() == "none":
+        return None
+    if option:
+        return Path(option)
+    shipped = MODELS_DIR / "occupancy.safetensors"
+    return shipped if checkpoint is not None and shipped.is_file() else None
+
+
+def _measure_threads(
+    args: argparse.Namespace, precision: str, occupancy: Path | None, calibration: Path
+) -> list[dict[str, Any]]:
+    """One :func:`_measure` run at ``precision`` for each ``--threads`` count."""
+    return [
+        _measure(
+            precision,
+            t,
+            not args.no_compile,
+            args.repeats,
+            args.warmup,
+            args.checkpoint,
+            occupancy,
+            calibration,
+        )
+        for t in args.threads
+    ]
+
+
+def _print_run(r: dict[str, Any]) -> None:
+    """Print one run's summary line (timings in ms)."""
+    occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
+    svc = f"; with occupancy p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
+    print(
+        f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
+        f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
+        f"{r['route_p50_ms']:.2f}, head {r['head_p50_ms']:.2f}{occ}{svc}; load avg "
+        f"{r['load_average_1min']:.2f})",
+        flush=True,
+    )
+
+
+def _comparison(
+    reference: str, runs: list[dict[str, Any]], reference_runs: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The report's reference block (p50 speed-up by threads), printed; empty without reference runs."""
+    if not reference_runs:
+        return {}
+    same = {r["threads"]: r for r in reference_runs}
+    comparison = {
+        "reference": reference,
+        "reference_runs": reference_runs,
+        "speedup_vs_reference_by_threads": {
+            str(r["threads"]): round(same[r["threads"]]["p50_ms"] / r["p50_ms"], 3) for r in runs
+        },
+    }
+    print(
+        f"speed-up over {reference} (p50 ratio, by threads): {comparison['speedup_vs_reference_by_threads']}"
+    )
+    return comparison
+
+
+def _machine_info() -> dict[str, Any]:
+    """The report's ``machine`` block: CPU model and capabilities, Python, OpenMP wait policy."""
     import torch
 
     from services.perception.cpu import cpu_model
     from services.perception.inference import cpu_bf16_support
-    from services.perception.int8 import DEFAULT_CALIBRATION, cpu_int8_support
+    from services.perception.int8 import cpu_int8_support
 
-    calibration = args.calibration if args.calibration is not None else DEFAULT_CALIBRATION
-    if args.occupancy.strip().lower() == "none":
-        occupancy = None
-    elif args.occupancy:
-        occupancy = Path(args.occupancy)
-    else:
-        shipped = MODELS_DIR / "occupancy.safetensors"
-        occupancy = shipped if args.checkpoint is not None and shipped.is_file() else None
+    return {
+        "cpu_model": cpu_model() or platform.processor() or platform.machine(),
+        "bf16": cpu_bf16_support()[1],
+        "int8": cpu_int8_support()[1],
+        "python": platform.python_version(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
+    }
 
-    def measure_all(precision: str) -> list[dict[str, Any]]:
-        return [
-            _measure(
-                precision,
-                t,
-                not args.no_compile,
-                args.repeats,
-                args.warmup,
-                args.checkpoint,
-                occupancy,
-                calibration,
-            )
-            for t in args.threads
-        ]
 
-    previous = torch.get_num_threads()
-    try:
-        runs = measure_all(args.precision)
-        reference_runs = measure_all(args.reference) if args.reference != "none" else []
-    finally:
-        torch.set_num_threads(previous)
-    for r in runs + reference_runs:
-        occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
-        svc = f"; with occupancy p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
-        print(
-            f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
-            f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
-            f"{r['route_p50_ms']:.2f}, head {r['head_p50_ms']:.2f}{occ}{svc}; load avg "
-            f"{r['load_average_1min']:.2f})",
-            flush=True,
-        )
-    best = min(runs, key=lambda r: r["p50_ms"])
-    comparison: dict[str, Any] = {}
-    if reference_runs:
-        same = {r["threads"]: r for r in reference_runs}
-        comparison = {
-            "reference": args.reference,
-            "reference_runs": reference_runs,
-            "speedup_vs_reference_by_threads": {
-                str(r["threads"]): round(same[r["threads"]]["p50_ms"] / r["p50_ms"], 3) for r in runs
-            },
-        }
-        print(
-            f"speed-up over {args.reference} (p50 ratio, by threads): {comparison['speedup_vs_reference_by_threads']}"
-        )
-    report = {
+def _report(
+    args: argparse.Namespace,
+    best: dict[str, Any],
+    runs: list[dict[str, Any]],
+    comparison: dict[str, Any],
+    torch_version: str,
+) -> dict[str, Any]:
+    """The JSON report: the fastest run at the top level, then every run and the machine."""
+    return {
         "p50_ms": best["p50_ms"],
         "p99_ms": best["p99_ms"],
         "precision": best["precision"],
@@ -240,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         "compiled": best["compiled"],
         "threads": best["threads"],
         "batch": 1,
-        "torch": torch.__version__,
+        "torch": torch_version,
         "model": str(args.checkpoint) if args.checkpoint else "untrained, default PerceptionConfig",
         "budget_p50_ms": BUDGET_P50_MS,
         "within_budget": best["p50_ms"] <= BUDGET_P50_MS,
@@ -250,18 +334,36 @@ def main(argv: list[str] | None = None) -> int:
         "precision_reason": best["precision_reason"],
         "runs": runs,
         **comparison,
-        "machine": {
-            "cpu_model": cpu_model() or platform.processor() or platform.machine(),
-            "bf16": cpu_bf16_support()[1],
-            "int8": cpu_int8_support()[1],
-            "python": platform.python_version(),
-            "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
-        },
+        "machine": _machine_info(),
     }
-    write_report(report, args.json)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point (``dgp bench perception``); returns the process exit status."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0:
+        parser.error("--repeats must be >= 1 and --warmup >= 0")
+
+    import torch
+
+    from services.perception.int8 import DEFAULT_CALIBRATION
+
+    calibration = args.calibration if args.calibration is not None else DEFAULT_CALIBRATION
+    occupancy = _occupancy_path(args.occupancy, args.checkpoint)
+    previous = torch.get_num_threads()
+    try:
+        runs = _measure_threads(args, args.precision, occupancy, calibration)
+        reference_runs = (
+            _measure_threads(args, args.reference, occupancy, calibration) if args.reference != "none" else []
+        )
+    finally:
+        torch.set_num_threads(previous)
+    for r in runs + reference_runs:
+        _print_run(r)
+    best = min(runs, key=lambda r: r["p50_ms"])
+    comparison = _comparison(args.reference, runs, reference_runs)
+    write_report(_report(args, best, runs, comparison, torch.__version__), args.json)
     return 0
 
 

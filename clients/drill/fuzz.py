@@ -101,7 +101,7 @@ def run_fuzz(inputs_per_decoder: int = 5000, *, max_input_s: float = 0.5, seed: 
     report = DrillReport("fuzz")
     seeds = valid_messages()
     for name, decode in PAYLOAD_DECODERS().items():
-        report.figures[name] = _fuzz_one(
+        report.figures[name] = fuzz_one(
             name, decode, seeds[name], inputs_per_decoder, max_input_s, seed, report
         )
     return report
@@ -142,7 +142,7 @@ def _payloads(base: Any) -> Any:
     )
 
 
-def _fuzz_one(
+def fuzz_one(
     name: str,
     decode: Any,
     base: Any,

@@ -51,7 +51,7 @@ SIM_STEP_S = STEP_S
 """Simulator step [s] (20 Hz; :data:`services.core.constants.STEP_S`)."""
 
 
-def _dots(image: np.ndarray, uv: np.ndarray, rgb, radius: int = 1) -> None:
+def dots(image: np.ndarray, uv: np.ndarray, rgb, radius: int = 1) -> None:
     """Paint square dots of half-size ``radius`` at finite pixel coordinates ``uv`` ``(M, 2)``
     (in place, vectorised); ``rgb`` is one colour or one ``(3,)`` colour per point."""
     h, w = image.shape[:2]
@@ -100,6 +100,122 @@ class _Snapshot:
     scene: object  # clients.sim.scene.SceneDescription
     obs: object  # clients.sim.env.Obs
     answer: AgentStep
+
+
+@dataclass(frozen=True)
+class _Views:
+    """Maps world ground points [m] to pixels of a frame's camera and of its top-down view."""
+
+    scene: object  # clients.sim.scene.SceneDescription
+    ground_z_m: float
+    centre_xy_m: tuple[float, float]
+    yaw_rad: float
+    extent_m: float
+    size_px: int
+
+    def to_camera(self, xy: np.ndarray) -> np.ndarray:
+        """Camera pixels ``(M, 2)`` of world points ``xy`` [m] on the ground (at the ego's height)."""
+        from clients.sim.render import project_points
+
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        uv, _ = project_points(
+            np.column_stack([xy, np.full(len(xy), self.ground_z_m)]),
+            self.scene.camera,
+            self.scene.camera_pose,
+        )
+        return uv
+
+    def to_top(self, xy: np.ndarray) -> np.ndarray:
+        """Top-down view pixels of world points ``xy`` [m]."""
+        from clients.sim.render.topdown import world_to_topdown
+
+        return world_to_topdown(xy, self.centre_xy_m, self.yaw_rad, self.extent_m, self.size_px)
+
+
+def _view_centre(ego, extent_m: float) -> tuple[float, float]:
+    """World centre [m] of a top-down view of side ``extent_m`` [m]: a quarter of it ahead of the ego."""
+    ahead = extent_m / 4.0  # the view's centre is this far ahead of the ego [m]
+    return (
+        ego.x_m + ahead * np.cos(ego.yaw_rad),
+        ego.y_m + ahead * np.sin(ego.yaw_rad),
+    )
+
+
+def _boxes_near(boxes, centre_xy_m: tuple[float, float], extent_m: float):
+    """The ``boxes`` whose centre is within ``extent_m`` [m] of ``centre_xy_m`` on both axes."""
+    from clients.sim.scene import Boxes
+
+    if not len(boxes.centers_xyz_m):
+        return boxes
+    near = np.flatnonzero(np.abs(boxes.centers_xyz_m[:, :2] - np.asarray(centre_xy_m)).max(axis=1) < extent_m)
+    return Boxes(
+        boxes.centers_xyz_m[near],
+        boxes.sizes_lwh_m[near],
+        boxes.yaws_rad[near],
+        boxes.colors_rgb[near],
+    )
+
+
+def _render_top(scene, obs, views: _Views) -> np.ndarray:
+    """The top-down view (ground, the actor boxes near the ego, the route) as an RGB array."""
+    from dataclasses import replace
+
+    from clients.sim.render import Polyline, render_topdown
+
+    return render_topdown(
+        replace(scene, boxes=_boxes_near(scene.boxes, views.centre_xy_m, views.extent_m)),
+        views.centre_xy_m,
+        yaw_rad=views.yaw_rad,
+        extent_m=views.extent_m,
+        size_px=views.size_px,
+        overlays=[Polyline(obs.waypoints_xy_m, ROUTE_RGB, 2)],
+    )
+
+
+def _draw_candidates(draw, views: _Views, answer: AgentStep) -> np.ndarray | None:
+    """Draw the candidate trajectories but the chosen one (grey, top-down); return the chosen ``(T, 2)``."""
+    trajectories = answer.trajectories_xy_m
+    chosen = None
+    if trajectories is not None and len(trajectories):
+        trajectories = np.asarray(trajectories, dtype=float)
+        px = views.to_top(trajectories).tolist()
+        for k, line in enumerate(px):
+            if k != answer.chosen and len(line) >= 2:
+                draw.line([tuple(p) for p in line], fill=CANDIDATE_RGB, width=1)
+        if 0 <= answer.chosen < len(trajectories):
+            chosen = trajectories[answer.chosen]
+    return chosen
+
+
+def _draw_goals(draw, camera: np.ndarray, views: _Views, answer: AgentStep) -> None:
+    """Draw the goals in their log-prob colours, most likely last, top-down and on the ``camera``."""
+    if answer.goals_xy_m is None or not len(answer.goals_xy_m):
+        return
+    goals = np.asarray(answer.goals_xy_m, dtype=float).reshape(-1, 2)
+    lp = answer.goal_log_prob
+    colours = goal_colours(lp, len(goals))
+    order = np.argsort(lp, kind="stable") if lp is not None and len(lp) == len(goals) else None
+    if order is not None:
+        goals, colours = goals[order], colours[order]
+    for (a, b), c in zip(views.to_top(goals).tolist(), colours.tolist(), strict=True):
+        draw.ellipse((a - 2.0, b - 2.0, a + 2.0, b + 2.0), fill=tuple(c))
+    dots(camera, views.to_camera(goals), colours)
+
+
+def _draw_caption(draw, obs, height_px: int) -> None:
+    """Write the step, sim time [s] and ego speed [m/s] at the bottom left, on a black box."""
+    caption = f"step {obs.step}  t {obs.step * SIM_STEP_S:.2f} s  v {obs.ego.speed_mps:.1f} m/s"
+    at = (3, height_px - 13)
+    draw.rectangle(draw.textbbox(at, caption), fill=(0, 0, 0))
+    draw.text(at, caption, fill=(255, 255, 255))
+
+
+def _mark_fail_safe(frame: np.ndarray, answer: AgentStep, width_px: int) -> None:
+    """Paint the fail-safe bar over the top of the camera half (red: harness, orange: services)."""
+    if answer.fail_safe:
+        frame[:4, :width_px] = FAIL_SAFE_RGB
+    elif answer.service_fail_safe:
+        frame[:4, :width_px] = SERVICE_FAIL_SAFE_RGB
 
 
 class EpisodeRecorder:
@@ -180,92 +296,28 @@ class EpisodeRecorder:
         The top-down ground and actor boxes come from :func:`clients.sim.render.render_topdown`
         (given only the boxes near the ego); candidates, goals and the chosen trajectory are
         transformed in one vectorised call and drawn here."""
-        from dataclasses import replace
-
         from PIL import Image, ImageDraw
 
-        from clients.sim.render import Polyline, project_points, render_camera, render_topdown
-        from clients.sim.render.topdown import world_to_topdown
-        from clients.sim.scene import Boxes
+        from clients.sim.render import render_camera
 
         scene, obs, answer = snap.scene, snap.obs, snap.answer
         camera = obs.image if obs.image is not None else render_camera(scene)
         camera = np.array(camera, dtype=np.uint8, copy=True)
         h = camera.shape[0]
-        ground_z = obs.ego_z_m
-        ahead = self.topdown_extent_m / 4.0  # the view's centre is this far ahead of the ego [m]
-        centre = (
-            obs.ego.x_m + ahead * np.cos(obs.ego.yaw_rad),
-            obs.ego.y_m + ahead * np.sin(obs.ego.yaw_rad),
-        )
-
-        def to_camera(xy: np.ndarray) -> np.ndarray:
-            xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-            uv, _ = project_points(
-                np.column_stack([xy, np.full(len(xy), ground_z)]), scene.camera, scene.camera_pose
-            )
-            return uv
-
-        _dots(camera, to_camera(obs.waypoints_xy_m), ROUTE_RGB)
-        boxes = scene.boxes
-        if len(boxes.centers_xyz_m):
-            near = np.flatnonzero(
-                np.abs(boxes.centers_xyz_m[:, :2] - np.asarray(centre)).max(axis=1) < self.topdown_extent_m
-            )
-            boxes = Boxes(
-                boxes.centers_xyz_m[near],
-                boxes.sizes_lwh_m[near],
-                boxes.yaws_rad[near],
-                boxes.colors_rgb[near],
-            )
-        top = render_topdown(
-            replace(scene, boxes=boxes),
-            centre,
-            yaw_rad=obs.ego.yaw_rad,
-            extent_m=self.topdown_extent_m,
-            size_px=h,
-            overlays=[Polyline(obs.waypoints_xy_m, ROUTE_RGB, 2)],
-        )
-        image = Image.fromarray(top)
+        centre = _view_centre(obs.ego, self.topdown_extent_m)
+        views = _Views(scene, obs.ego_z_m, centre, obs.ego.yaw_rad, self.topdown_extent_m, h)
+        dots(camera, views.to_camera(obs.waypoints_xy_m), ROUTE_RGB)
+        image = Image.fromarray(_render_top(scene, obs, views))
         draw = ImageDraw.Draw(image)
-
-        def to_top(xy: np.ndarray) -> np.ndarray:
-            return world_to_topdown(xy, centre, obs.ego.yaw_rad, self.topdown_extent_m, h)
-
-        draw.polygon([tuple(p) for p in to_top(_ego_box(obs.ego)).tolist()], outline=EGO_RGB)
-
-        trajectories = answer.trajectories_xy_m
-        chosen = None
-        if trajectories is not None and len(trajectories):
-            trajectories = np.asarray(trajectories, dtype=float)
-            px = to_top(trajectories).tolist()
-            for k, line in enumerate(px):
-                if k != answer.chosen and len(line) >= 2:
-                    draw.line([tuple(p) for p in line], fill=CANDIDATE_RGB, width=1)
-            if 0 <= answer.chosen < len(trajectories):
-                chosen = trajectories[answer.chosen]
-        if answer.goals_xy_m is not None and len(answer.goals_xy_m):
-            goals = np.asarray(answer.goals_xy_m, dtype=float).reshape(-1, 2)
-            lp = answer.goal_log_prob
-            colours = goal_colours(lp, len(goals))
-            order = np.argsort(lp, kind="stable") if lp is not None and len(lp) == len(goals) else None
-            if order is not None:
-                goals, colours = goals[order], colours[order]
-            for (a, b), c in zip(to_top(goals).tolist(), colours.tolist(), strict=True):
-                draw.ellipse((a - 2.0, b - 2.0, a + 2.0, b + 2.0), fill=tuple(c))
-            _dots(camera, to_camera(goals), colours)
+        draw.polygon([tuple(p) for p in views.to_top(_ego_box(obs.ego)).tolist()], outline=EGO_RGB)
+        chosen = _draw_candidates(draw, views, answer)
+        _draw_goals(draw, camera, views, answer)
         if chosen is not None:
-            draw.line([tuple(p) for p in to_top(chosen).tolist()], fill=CHOSEN_RGB, width=2)
-            _dots(camera, to_camera(chosen), CHOSEN_RGB)
-        caption = f"step {obs.step}  t {obs.step * SIM_STEP_S:.2f} s  v {obs.ego.speed_mps:.1f} m/s"
-        at = (3, h - 13)
-        draw.rectangle(draw.textbbox(at, caption), fill=(0, 0, 0))
-        draw.text(at, caption, fill=(255, 255, 255))
+            draw.line([tuple(p) for p in views.to_top(chosen).tolist()], fill=CHOSEN_RGB, width=2)
+            dots(camera, views.to_camera(chosen), CHOSEN_RGB)
+        _draw_caption(draw, obs, h)
         frame = np.concatenate([camera, np.asarray(image)], axis=1)
-        if answer.fail_safe:
-            frame[:4, : camera.shape[1]] = FAIL_SAFE_RGB
-        elif answer.service_fail_safe:
-            frame[:4, : camera.shape[1]] = SERVICE_FAIL_SAFE_RGB
+        _mark_fail_safe(frame, answer, camera.shape[1])
         return frame
 
     def _covering(self, failure_step: int | None) -> list[_Snapshot] | None:

@@ -129,7 +129,7 @@ class Calibration:
             )
         os.chmod(tmp.name, 0o644)
         os.replace(tmp.name, path)
-        return _file_hash(path)
+        return file_hash(path)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Calibration:
@@ -154,7 +154,7 @@ class Calibration:
             yield slice(start, min(start + size, len(self.images)))
 
 
-def _file_hash(path: Path) -> str:
+def file_hash(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
@@ -369,7 +369,7 @@ def load_int8(
             f"no int8 calibration frames at {calibration_path} (`dgp train perception-int8`)"
         )
     key_text = json.dumps(
-        [model_version, _file_hash(calibration_path), ort.__version__, OPSET, QUANT_SETTINGS], sort_keys=True
+        [model_version, file_hash(calibration_path), ort.__version__, OPSET, QUANT_SETTINGS], sort_keys=True
     )
     key = hashlib.sha256(key_text.encode()).hexdigest()[:16]
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()

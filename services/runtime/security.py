@@ -196,6 +196,131 @@ def _write_private(path: Path, data: bytes, mode: int) -> None:
     os.chmod(path, mode)
 
 
+def _key_bytes(key: Any) -> bytes:
+    """A private key as unencrypted PKCS#8 PEM."""
+    from cryptography.hazmat.primitives import serialization
+
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+
+
+def _new_ca(now: datetime.datetime) -> tuple[Any, Any]:
+    """A fresh self-signed CA (``dgp-local-ca``, ECDSA P-256, valid ``_CA_DAYS`` days): ``(cert, key)``."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "dgp-local-ca")])
+    ca_cert = (
+        x509.CertificateBuilder()
+        .subject_name(name)
+        .issuer_name(name)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=_CA_DAYS))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    return ca_cert, ca_key
+
+
+def _load_or_make_ca(
+    ca: Path, d: Path, force: bool, now: datetime.datetime
+) -> tuple[Any, Any, list[Path], bool]:
+    """Reuse the CA in ``ca`` (copying ``ca.pem`` into ``d`` when missing) or make a new one there.
+
+    Returns ``(cert, key, files written, whether a new CA was made)``.
+    """
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    pem = serialization.Encoding.PEM
+    written: list[Path] = []
+    if (ca / "ca.pem").is_file() and (ca / "ca.key").is_file() and not force:
+        ca_cert = x509.load_pem_x509_certificate((ca / "ca.pem").read_bytes())
+        ca_key = serialization.load_pem_private_key((ca / "ca.key").read_bytes(), password=None)
+        if not (d / "ca.pem").is_file():
+            (d / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
+            written.append(d / "ca.pem")
+        return ca_cert, ca_key, written, False
+    ca_cert, ca_key = _new_ca(now)
+    _write_private(ca / "ca.key", _key_bytes(ca_key), 0o600)
+    for where in {ca, d}:
+        (where / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
+        written.append(where / "ca.pem")
+    written.append(ca / "ca.key")
+    return ca_cert, ca_key, written, True
+
+
+def _subject_alt_names(hosts: Sequence[str]) -> list[Any]:
+    """``hosts`` as subject alternative names: IP addresses where they parse, else DNS names."""
+    from cryptography import x509
+
+    sans: list[Any] = []
+    for host in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(host)))
+        except ValueError:
+            sans.append(x509.DNSName(host))
+    return sans
+
+
+def _role_cert(
+    role: str, ca_cert: Any, ca_key: Any, sans: list[Any], now: datetime.datetime, days: int
+) -> tuple[Any, Any]:
+    """A new ECDSA P-256 key and a ``days``-day server+client certificate for ``role``: ``(cert, key)``."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=days))
+        .add_extension(x509.SubjectAlternativeName(sans), critical=False)
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            critical=False,
+        )
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    return cert, key
+
+
+def _write_router_files(d: Path, router_listen: str) -> list[Path]:
+    """Write ``router-acl.json5`` and ``router.json5`` into ``d``; returns their paths."""
+    acl_path = d / "router-acl.json5"
+    acl_path.write_text(json.dumps({"access_control": acl_config()}, indent=2) + "\n")
+    router_path = d / "router.json5"
+    router_path.write_text(json.dumps(router_config(d.resolve(), router_listen), indent=2) + "\n")
+    return [acl_path, router_path]
+
+
 def make_certs(
     folder: str | os.PathLike[str],
     *,
@@ -220,10 +345,7 @@ def make_certs(
     ``router_listen`` with mTLS, the access-control list, no scouting, no plugins) for the
     official ``eclipse/zenoh`` image (``-c router.json5``), with this folder's absolute paths.
     """
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from cryptography.hazmat.primitives import serialization
 
     d = Path(folder)
     folder_mode, key_mode = (0o750, 0o640) if group_readable else (0o700, 0o600)
@@ -231,87 +353,18 @@ def make_certs(
     ca = Path(ca_dir) if ca_dir is not None else d
     ca.mkdir(mode=0o700, parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.UTC)
-    written: list[Path] = []
-    pem = serialization.Encoding.PEM
-
-    def key_bytes(key: Any) -> bytes:
-        return key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-
-    if (ca / "ca.pem").is_file() and (ca / "ca.key").is_file() and not force:
-        ca_cert = x509.load_pem_x509_certificate((ca / "ca.pem").read_bytes())
-        ca_key = serialization.load_pem_private_key((ca / "ca.key").read_bytes(), password=None)
-        if not (d / "ca.pem").is_file():
-            (d / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
-            written.append(d / "ca.pem")
-    else:
-        ca_key = ec.generate_private_key(ec.SECP256R1())
-        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "dgp-local-ca")])
-        ca_cert = (
-            x509.CertificateBuilder()
-            .subject_name(name)
-            .issuer_name(name)
-            .public_key(ca_key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=_CA_DAYS))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(
-                x509.KeyUsage(
-                    digital_signature=True,
-                    key_cert_sign=True,
-                    crl_sign=True,
-                    content_commitment=False,
-                    key_encipherment=False,
-                    data_encipherment=False,
-                    key_agreement=False,
-                    encipher_only=False,
-                    decipher_only=False,
-                ),
-                critical=True,
-            )
-            .sign(ca_key, hashes.SHA256())
-        )
-        _write_private(ca / "ca.key", key_bytes(ca_key), 0o600)
-        for where in {ca, d}:
-            (where / "ca.pem").write_bytes(ca_cert.public_bytes(pem))
-            written.append(where / "ca.pem")
-        written.append(ca / "ca.key")
-        force = True  # certificates of an old CA would not verify
-    sans: list[Any] = []
-    for host in hosts:
-        try:
-            sans.append(x509.IPAddress(ipaddress.ip_address(host)))
-        except ValueError:
-            sans.append(x509.DNSName(host))
+    ca_cert, ca_key, written, new_ca = _load_or_make_ca(ca, d, force, now)
+    force = force or new_ca  # certificates of an old CA would not verify
+    sans = _subject_alt_names(hosts)
     for role in roles:
         cert_path, key_path = d / f"{role}.pem", d / f"{role}.key"
         if cert_path.is_file() and key_path.is_file() and not force:
             continue
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
-            .issuer_name(ca_cert.subject)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.SubjectAlternativeName(sans), critical=False)
-            .add_extension(
-                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                critical=False,
-            )
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .sign(ca_key, hashes.SHA256())
-        )
-        _write_private(key_path, key_bytes(key), key_mode)
-        cert_path.write_bytes(cert.public_bytes(pem))
+        cert, key = _role_cert(role, ca_cert, ca_key, sans, now, days)
+        _write_private(key_path, _key_bytes(key), key_mode)
+        cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         written += [key_path, cert_path]
-    acl_path = d / "router-acl.json5"
-    acl_path.write_text(json.dumps({"access_control": acl_config()}, indent=2) + "\n")
-    router_path = d / "router.json5"
-    router_path.write_text(json.dumps(router_config(d.resolve(), router_listen), indent=2) + "\n")
-    written += [acl_path, router_path]
+    written += _write_router_files(d, router_listen)
     return written
 
 

@@ -341,8 +341,45 @@ class Supervisor:
             self.router.proc = None
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``dgp up``: returns 0 after a clean stop, 1 if the router cannot start, 2 on bad options."""
+def _add_secure_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``--secure`` and ``--certs`` to ``parser``."""
+    parser.add_argument(
+        "--secure",
+        action="store_true",
+        help="the secured bus: mTLS and the access-control list (services/runtime/security.py), with "
+        "the certificates in --certs (made there if missing); the router listens on "
+        "tls/localhost:7447 unless --listen says otherwise",
+    )
+    parser.add_argument(
+        "--certs",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="certificate folder for --secure (default ~/.config/dgp/certs)",
+    )
+
+
+def _add_restart_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``--no-restart``, ``--unresponsive-restart`` [s] and ``--stop-timeout`` [s] to ``parser``."""
+    parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
+    parser.add_argument(
+        "--unresponsive-restart",
+        type=float,
+        default=15.0,
+        metavar="S",
+        help="kill and restart a service whose liveliness token has been gone this long while its "
+        "process still runs (stopped or stuck); 0 = never (default 15)",
+    )
+    parser.add_argument(
+        "--stop-timeout",
+        type=float,
+        default=10.0,
+        help="seconds between SIGTERM and SIGKILL on stop (default 10)",
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The command line of ``dgp up``."""
     parser = argparse.ArgumentParser(
         prog="dgp up",
         description=__doc__.split("\n\n")[1].replace("\n", " ").replace("``", "").replace("*", ""),
@@ -377,54 +414,39 @@ def main(argv: list[str] | None = None) -> int:
         help="run N instances of a service that share the vehicles (replica group 'up', instance ids "
         "<name>-0 .. <name>-<N-1>), e.g. --replicas perception=2",
     )
-    parser.add_argument(
-        "--secure",
-        action="store_true",
-        help="the secured bus: mTLS and the access-control list (services/runtime/security.py), with "
-        "the certificates in --certs (made there if missing); the router listens on "
-        "tls/localhost:7447 unless --listen says otherwise",
-    )
-    parser.add_argument(
-        "--certs",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="certificate folder for --secure (default ~/.config/dgp/certs)",
-    )
-    parser.add_argument("--no-restart", action="store_true", help="do not restart services that exit")
-    parser.add_argument(
-        "--unresponsive-restart",
-        type=float,
-        default=15.0,
-        metavar="S",
-        help="kill and restart a service whose liveliness token has been gone this long while its "
-        "process still runs (stopped or stuck); 0 = never (default 15)",
-    )
-    parser.add_argument(
-        "--stop-timeout",
-        type=float,
-        default=10.0,
-        help="seconds between SIGTERM and SIGKILL on stop (default 10)",
-    )
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    _add_secure_options(parser)
+    _add_restart_options(parser)
+    return parser
 
-    if args.services is None:
-        services = default_services()
-    else:
-        services = [s.strip() for s in args.services.split(",") if s.strip()]
-        unknown = [s for s in services if s not in ALL_SERVICES]
-        if unknown:
-            parser.error(f"unknown service(s) {', '.join(unknown)}; choose from {', '.join(ALL_SERVICES)}")
+
+def _services(parser: argparse.ArgumentParser, option: str | None) -> list[str]:
+    """The services ``--services`` names (default :func:`default_services`); a parser error for unknown ones."""
+    if option is None:
+        return default_services()
+    services = [s.strip() for s in option.split(",") if s.strip()]
+    unknown = [s for s in services if s not in ALL_SERVICES]
+    if unknown:
+        parser.error(f"unknown service(s) {', '.join(unknown)}; choose from {', '.join(ALL_SERVICES)}")
+    return services
+
+
+def _replicas(
+    parser: argparse.ArgumentParser, items: Sequence[str], services: Sequence[str]
+) -> dict[str, int]:
+    """``--replicas NAME=N ...`` as ``{name: N}``; a parser error for a bad item or the gateway."""
     replicas: dict[str, int] = {}
-    for item in args.replicas:
+    for item in items:
         name, _, count = item.partition("=")
         if name not in services or not count.isdigit() or int(count) < 1:
             parser.error(f"--replicas {item!r}: expected NAME=N with N >= 1 for a service that runs here")
         if name == "gateway":
             parser.error("--replicas: the gateway listens on one HTTP port; run more behind a proxy instead")
         replicas[name] = int(count)
-    tls_dir = None
+    return replicas
+
+
+def _tls_dir(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Path | None:
+    """The certificate folder with ``--secure`` (certificates made there when missing), else ``None``."""
     if args.secure:
         from services.runtime.security import default_certs_dir, make_certs, missing_certs
 
@@ -432,8 +454,21 @@ def main(argv: list[str] | None = None) -> int:
         if missing_certs(tls_dir):
             made = make_certs(tls_dir)
             print(f"[dgp up] made {len(made)} certificate files in {tls_dir} (dgp certs)", flush=True)
-    elif args.certs is not None:
+        return tls_dir
+    if args.certs is not None:
         parser.error("--certs needs --secure")
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``dgp up``: returns 0 after a clean stop, 1 if the router cannot start, 2 on bad options."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+    services = _services(parser, args.services)
+    replicas = _replicas(parser, args.replicas, services)
+    tls_dir = _tls_dir(parser, args)
     listen = args.listen or (SECURE_ROUTER_ENDPOINT if args.secure else DEFAULT_ROUTER_ENDPOINT)
     supervisor = Supervisor(
         services,

@@ -10,7 +10,7 @@ import pytest
 from PIL import Image
 
 from clients.drill.bombs import PNG_BOMB_SIDE_PX, png_bomb
-from clients.drill.fuzz import _fuzz_one, run_fuzz
+from clients.drill.fuzz import fuzz_one, run_fuzz
 from clients.drill.report import DrillReport
 from clients.drill.samples import PAYLOAD_DECODERS, valid_messages
 from services.runtime import codec
@@ -38,7 +38,7 @@ def test_the_fuzzer_catches_a_decoder_that_raises_anything_but_decode_error() ->
         return codec.decode_control(payload)
 
     report = DrillReport("fuzz")
-    figures = _fuzz_one("Control", fragile, valid_messages()["Control"], 300, 0.5, 0, report)
+    figures = fuzz_one("Control", fragile, valid_messages()["Control"], 300, 0.5, 0, report)
     assert not report.held and figures["inputs"] == 300
     assert "KeyError" in report.claims[0].detail
 

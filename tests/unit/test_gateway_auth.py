@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from services.gateway.app import create_app
 from services.gateway.auth import default_api_key_path, read_api_key_file, resolve_api_key
 from services.gateway.settings import GatewaySettings
-from tests.unit.test_gateway_inflight import _Session
+from tests.unit.gateway_session import Session
 
 
 def test_no_key_given_makes_a_private_key_file_once_and_reuses_it(tmp_path) -> None:
@@ -41,7 +41,7 @@ def test_the_default_path_follows_xdg_config_home(monkeypatch, tmp_path) -> None
 
 def test_by_default_predictions_and_metrics_need_the_key_and_docs_are_off(tmp_path) -> None:
     settings = GatewaySettings(instance_id="t-auth", api_key_file=tmp_path / "key", allowed_hosts=["*"])
-    with TestClient(create_app(settings, session=_Session())) as client:
+    with TestClient(create_app(settings, session=Session())) as client:
         key = read_api_key_file(tmp_path / "key")
         assert key
         assert client.get("/v2/health/live").status_code == 200  # health stays open for probes
@@ -59,9 +59,9 @@ def test_opened_on_purpose_metrics_and_docs_are_served_without_a_key(tmp_path) -
     settings = GatewaySettings(
         instance_id="t-open", auth="none", metrics_public=True, docs=True, allowed_hosts=["*"]
     )
-    with TestClient(create_app(settings, session=_Session())) as client:
+    with TestClient(create_app(settings, session=Session())) as client:
         assert client.get("/metrics").status_code == 200
         assert client.get("/docs").status_code == 200
     public = GatewaySettings(instance_id="t-pub", api_key="k", metrics_public=True, allowed_hosts=["*"])
-    with TestClient(create_app(public, session=_Session())) as client:
+    with TestClient(create_app(public, session=Session())) as client:
         assert client.get("/metrics").status_code == 200

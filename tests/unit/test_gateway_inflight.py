@@ -13,23 +13,7 @@ from services.gateway.app import create_app
 from services.gateway.pipeline import Pipeline
 from services.gateway.schemas import PredictGoalsResponse
 from services.gateway.settings import GatewaySettings
-
-
-class _Token:
-    def undeclare(self) -> None:
-        pass
-
-
-class _Liveliness:
-    def declare_token(self, _key: object) -> _Token:
-        return _Token()
-
-
-class _Session:
-    """Just enough of a zenoh session for the app's lifespan (a liveliness token)."""
-
-    def liveliness(self) -> _Liveliness:
-        return _Liveliness()
+from tests.unit.gateway_session import Session
 
 
 def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_slot(monkeypatch) -> None:
@@ -46,7 +30,7 @@ def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_s
         max_inflight_predictions=2, instance_id="t-inflight", allowed_hosts=["testserver"], auth="none"
     )
     body = {"image": {"data": "AAAA"}, "waypoints": [[0.0, 0.0], [5.0, 0.0]], "speed_mps": 1.0}
-    with TestClient(create_app(settings, session=_Session()), raise_server_exceptions=False) as client:
+    with TestClient(create_app(settings, session=Session()), raise_server_exceptions=False) as client:
         with ThreadPoolExecutor(2) as pool:
             busy = [pool.submit(client.post, "/v1/predict-goals", json=body) for _ in range(2)]
             for _ in range(2):
@@ -65,7 +49,7 @@ def test_the_ninth_concurrent_prediction_gets_503_and_a_finished_one_frees_its_s
 
 def test_a_host_header_the_gateway_does_not_serve_is_refused_in_the_error_envelope() -> None:
     settings = GatewaySettings(instance_id="t-host")  # default: the loopback names only
-    with TestClient(create_app(settings, session=_Session()), base_url="http://127.0.0.1:8080") as client:
+    with TestClient(create_app(settings, session=Session()), base_url="http://127.0.0.1:8080") as client:
         assert client.get("/v2/health/live").status_code == 200
         assert client.get("/v2/health/live", headers={"Host": "localhost:8080"}).status_code == 200
         rebound = client.get("/v2/health/live", headers={"Host": "evil.example:8080"})
@@ -73,5 +57,5 @@ def test_a_host_header_the_gateway_does_not_serve_is_refused_in_the_error_envelo
         post = client.post("/v1/predict-goals", headers={"Host": "evil.example"}, json={})
         assert post.status_code == 400 and post.json()["error"]["code"] == "bad_host"
     anything = GatewaySettings(instance_id="t-host", allowed_hosts=["*"])
-    with TestClient(create_app(anything, session=_Session())) as client:
+    with TestClient(create_app(anything, session=Session())) as client:
         assert client.get("/v2/health/live", headers={"Host": "evil.example"}).status_code == 200

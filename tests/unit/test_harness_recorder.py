@@ -11,7 +11,7 @@ import pytest
 
 from clients.harness.agents import FAIL_SAFE, AgentStep
 from clients.harness.episode import Hooks
-from clients.harness.recorder import GOAL_RGB, EpisodeRecorder, _dots, goal_colours
+from clients.harness.recorder import GOAL_RGB, EpisodeRecorder, dots, goal_colours
 
 
 class FakeEnv:
@@ -96,7 +96,7 @@ def test_goal_colours_follow_viridis_over_the_frame_range():
 def test_dots_paint_in_bounds_only():
     image = np.zeros((10, 10, 3), dtype=np.uint8)
     uv = np.array([[0.2, 0.4], [5.0, 5.0], [np.nan, 1.0], [50.0, 3.0]])
-    _dots(image, uv, np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9], [9, 9, 9]]), radius=1)
+    dots(image, uv, np.array([[1, 2, 3], [4, 5, 6], [7, 8, 9], [9, 9, 9]]), radius=1)
     assert tuple(image[0, 0]) == (1, 2, 3) and tuple(image[1, 1]) == (1, 2, 3)
     assert tuple(image[6, 6]) == (4, 5, 6) and tuple(image[4, 4]) == (4, 5, 6)
     assert not (image == 9).any() and not (image == 7).any()

@@ -175,7 +175,7 @@ def test_the_service_default_configuration_picks_the_path_auto_says(tmp_path, mo
         assert runtime.int8_models is not None and tmp_path in runtime.int8_models.parents
     metrics = json.loads((repo / "models" / "perception.int8.metrics.json").read_text())
     assert metrics["model_version"] == version
-    from services.perception.int8 import _file_hash
+    from services.perception.int8 import file_hash
 
-    assert metrics["calibration_sha256_12"] == _file_hash(DEFAULT_CALIBRATION)
+    assert metrics["calibration_sha256_12"] == file_hash(DEFAULT_CALIBRATION)
     assert metrics["embedding_cosine_mean"] > 0.999  # the card's figure for the shipped files
