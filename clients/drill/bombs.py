@@ -98,24 +98,34 @@ def run_bombs(
 ) -> DrillReport:
     """Send the bombs (module docstring) and check the claims."""
     from clients.drill.samples import valid_messages
-    from protos.dgp.v1 import embedding_pb2, error_pb2, goals_pb2, sensors_pb2
-    from services.runtime import codec
 
     report = DrillReport("bombs")
     observation = valid_messages()["Observation"]
     embedding, goals, _plan = _normal_chain(session, observation)
     bomb_png = png_bomb()
     report.figures["png_bomb_bytes"] = len(bomb_png)
+    for service, what, payload in _bus_bombs(observation, embedding, goals, bomb_png):
+        _send_bus_bomb(report, session, service, what, payload, answer_within_s, max_rss_growth_mb)
+    _check_normal_after_bombs(report, session, observation)
+    if gateway_url:
+        _http_bombs(report, session, gateway_url, api_key, bomb_png, answer_within_s, max_rss_growth_mb)
+    return report
 
-    def route_bomb(msg: Any) -> None:
-        del msg.route.x_m[:]
-        del msg.route.y_m[:]
-        msg.route.x_m.extend([0.0, ROUTE_BOMB_M])
-        msg.route.y_m.extend([0.0, 0.0])
 
-    def image_bomb(msg: Any) -> None:
-        msg.camera.image.encoding = sensors_pb2.Image.ENCODING_PNG
-        msg.camera.image.data = bomb_png
+def _bomb_route(msg: Any) -> None:
+    """Replace the route of ``msg`` by one straight segment of :data:`ROUTE_BOMB_M` metres."""
+    del msg.route.x_m[:]
+    del msg.route.y_m[:]
+    msg.route.x_m.extend([0.0, ROUTE_BOMB_M])
+    msg.route.y_m.extend([0.0, 0.0])
+
+
+def _bus_bombs(
+    observation: Any, embedding: bytes, goals: bytes, bomb_png: bytes
+) -> list[tuple[str, str, bytes]]:
+    """``(service, what, payload)`` of each bus bomb: the route bomb in each service's input, then the PNG
+    bomb in an observation."""
+    from protos.dgp.v1 import embedding_pb2, goals_pb2, sensors_pb2
 
     bombs: list[tuple[str, str, bytes]] = []
     for service, base, parse in (
@@ -125,11 +135,12 @@ def run_bombs(
     ):
         msg = parse()
         msg.ParseFromString(base)
-        route_bomb(msg)
+        _bomb_route(msg)
         bombs.append((service, f"route of {ROUTE_BOMB_M:.0e} m", msg.SerializeToString()))
     msg = type(observation)()
     msg.CopyFrom(observation)
-    image_bomb(msg)
+    msg.camera.image.encoding = sensors_pb2.Image.ENCODING_PNG
+    msg.camera.image.data = bomb_png
     bombs.append(
         (
             "perception",
@@ -137,38 +148,61 @@ def run_bombs(
             msg.SerializeToString(),
         )
     )
+    return bombs
 
-    for service, what, payload in bombs:
-        pid = _pid_of(session, service)
-        before = _rss_mb(pid)
-        seconds, ok, reply = _query(session, service, payload)
-        after = _rss_mb(pid)
-        label = f"bus {service}: {what}"
-        report.tried.append(f"{label}: answered in {seconds * 1000:.1f} ms")
-        code = message = ""
-        if not ok:
-            try:
-                err = codec.decode_error(reply)
-                code, message = error_pb2.Error.Code.Name(err.code), err.message
-            except (codec.DecodeError, ValueError):
-                message = "<undecodable error reply>"
-        clear = (not ok) and ("INVALID_ARGUMENT" in code or "MALFORMED" in code)
+
+def _error_reply(reply: bytes) -> tuple[str, str]:
+    """``(code name, message)`` of an ``Error`` reply; ``("", "<undecodable error reply>")`` if it is none."""
+    from protos.dgp.v1 import error_pb2
+    from services.runtime import codec
+
+    try:
+        err = codec.decode_error(reply)
+        return error_pb2.Error.Code.Name(err.code), err.message
+    except (codec.DecodeError, ValueError):
+        return "", "<undecodable error reply>"
+
+
+def _send_bus_bomb(
+    report: DrillReport,
+    session: Any,
+    service: str,
+    what: str,
+    payload: bytes,
+    answer_within_s: float,
+    max_rss_growth_mb: float,
+) -> None:
+    """Query ``service`` with one bomb; check for a clear error in time and the resident memory growth [MB]."""
+    pid = _pid_of(session, service)
+    before = _rss_mb(pid)
+    seconds, ok, reply = _query(session, service, payload)
+    after = _rss_mb(pid)
+    label = f"bus {service}: {what}"
+    report.tried.append(f"{label}: answered in {seconds * 1000:.1f} ms")
+    code = message = ""
+    if not ok:
+        code, message = _error_reply(reply)
+    clear = (not ok) and ("INVALID_ARGUMENT" in code or "MALFORMED" in code)
+    report.check(
+        f"{label}: a clear error within {answer_within_s * 1000:.0f} ms",
+        clear and seconds <= answer_within_s,
+        f"{'accepted!' if ok else code + ': ' + message[:120]}; {seconds * 1000:.1f} ms",
+    )
+    if before is not None and after is not None:
         report.check(
-            f"{label}: a clear error within {answer_within_s * 1000:.0f} ms",
-            clear and seconds <= answer_within_s,
-            f"{'accepted!' if ok else code + ': ' + message[:120]}; {seconds * 1000:.1f} ms",
+            f"{label}: resident memory up by < {max_rss_growth_mb:g} MB",
+            after - before < max_rss_growth_mb,
+            f"{before:.0f} -> {after:.0f} MB",
         )
-        if before is not None and after is not None:
-            report.check(
-                f"{label}: resident memory up by < {max_rss_growth_mb:g} MB",
-                after - before < max_rss_growth_mb,
-                f"{before:.0f} -> {after:.0f} MB",
-            )
-        report.figures[label] = {
-            "answer_s": round(seconds, 4),
-            "rss_before_mb": before,
-            "rss_after_mb": after,
-        }
+    report.figures[label] = {
+        "answer_s": round(seconds, 4),
+        "rss_before_mb": before,
+        "rss_after_mb": after,
+    }
+
+
+def _check_normal_after_bombs(report: DrillReport, session: Any, observation: Any) -> None:
+    """Check that a normal request still goes through perception, goal-flow and mpc after the bombs."""
     t0 = time.perf_counter()
     try:
         _normal_chain(session, observation)
@@ -181,9 +215,6 @@ def run_bombs(
         report.check(
             "a normal request through all three services is answered after the bombs", False, str(exc)
         )
-    if gateway_url:
-        _http_bombs(report, session, gateway_url, api_key, bomb_png, answer_within_s, max_rss_growth_mb)
-    return report
 
 
 def _http_bombs(

@@ -26,7 +26,12 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from clients.drill.report import DrillReport
 
 __all__ = ["build_parser", "main"]
 
@@ -105,90 +110,17 @@ def main(argv: list[str] | None = None) -> int:
     import json
 
     args = build_parser().parse_args(argv)
-    names = ["fuzz", "bombs", "stop", "spoof", "episode", "kill"] if args.name == "all" else [args.name]
-    if args.name == "all" and args.gateway:
-        names.insert(-1, "schema")
-    for needs in ("schema", "load"):
-        if needs in names and not args.gateway:
-            print(f"dgp drill {needs}: needs --gateway URL", file=sys.stderr)
-            return 2
-    for name, module in (("fuzz", "hypothesis"), ("schema", "schemathesis")):
-        if name in names and importlib.util.find_spec(module) is None:
-            print(
-                f"dgp drill {name}: needs {module}: pip install -e '.[drill]' (or '.[dev]')", file=sys.stderr
-            )
-            return 2
-    api_key = args.api_key
-    if args.gateway and api_key is None:
-        from services.gateway.auth import default_api_key_path, read_api_key_file
-
-        api_key = read_api_key_file(default_api_key_path())
+    names = _drill_names(args)
+    problem = _unmet_need(names, args.gateway)
+    if problem is not None:
+        print(problem, file=sys.stderr)
+        return 2
+    api_key = _api_key(args)
     reports = []
-    sessions = []
+    sessions: list[Any] = []
     try:
         for name in names:
-            if name == "fuzz":
-                from clients.drill.fuzz import run_fuzz
-
-                report = run_fuzz(args.inputs, seed=args.seed)
-            elif name == "episode":
-                from clients.drill.episode import run_episode_drill
-
-                if not sessions:
-                    sessions.append(_open(args.router, args.tls_dir, "harness"))
-                report = run_episode_drill(
-                    sessions[0],
-                    args.router,
-                    service=args.service,
-                    agent=args.agent or "route-mpc",
-                    tls_dir=args.tls_dir,
-                    pid=args.pid,
-                )
-            elif name == "load":
-                from clients.drill.load import run_load
-
-                report = run_load(
-                    args.router,
-                    args.gateway,
-                    api_key=api_key,
-                    agent=args.agent or "dgp",
-                    concurrency=args.clients,
-                    num_goals=args.num_goals,
-                    tls_dir=args.tls_dir,
-                )
-            elif name == "schema":
-                from clients.drill.schema import run_schema
-
-                report = run_schema(args.gateway, api_key=api_key, max_examples=args.examples, seed=args.seed)
-            else:
-                if not sessions:
-                    # the harness's view: on the secured bus, with the harness certificate
-                    sessions.append(_open(args.router, args.tls_dir, "harness"))
-                session = sessions[0]
-                if name == "bombs":
-                    from clients.drill.bombs import run_bombs
-
-                    report = run_bombs(session, gateway_url=args.gateway, api_key=api_key)
-                elif name == "stop":
-                    from clients.drill.liveness import run_stop
-
-                    report = run_stop(session, args.service, pid=args.pid, hold_s=args.hold)
-                elif name == "kill":
-                    from clients.drill.liveness import run_kill
-
-                    report = run_kill(
-                        session, args.service, pid=args.pid, restart_budget_s=args.restart_budget
-                    )
-                else:
-                    from clients.drill.spoof import run_spoof
-
-                    spoofer = _open(args.router, args.tls_dir, "drill")
-                    sessions.append(spoofer)
-                    report = run_spoof(
-                        session,
-                        spoofer,
-                        plain_connect=(lambda: _plain_connects(args.router)) if args.tls_dir else None,
-                    )
+            report = _RUNNERS[name](args, api_key, sessions)
             print(report.render(), flush=True)
             reports.append(report)
     except (ConnectionError, LookupError, TimeoutError, RuntimeError) as exc:
@@ -201,6 +133,137 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps([r.to_dict() for r in reports], indent=2) + "\n")
     return 0 if all(r.held for r in reports) else 1
+
+
+def _drill_names(args: argparse.Namespace) -> list[str]:
+    """The drills to run, in order: the one named, or for ``all`` every one (``schema`` only with a gateway)."""
+    names = ["fuzz", "bombs", "stop", "spoof", "episode", "kill"] if args.name == "all" else [args.name]
+    if args.name == "all" and args.gateway:
+        names.insert(-1, "schema")
+    return names
+
+
+def _unmet_need(names: list[str], gateway: str | None) -> str | None:
+    """The message for the first drill of ``names`` that lacks its ``--gateway`` or module; None if none does."""
+    for needs in ("schema", "load"):
+        if needs in names and not gateway:
+            return f"dgp drill {needs}: needs --gateway URL"
+    for name, module in (("fuzz", "hypothesis"), ("schema", "schemathesis")):
+        if name in names and importlib.util.find_spec(module) is None:
+            return f"dgp drill {name}: needs {module}: pip install -e '.[drill]' (or '.[dev]')"
+    return None
+
+
+def _api_key(args: argparse.Namespace) -> str | None:
+    """``--api-key``, else with ``--gateway`` the key in the gateway's key file, else None."""
+    api_key = args.api_key
+    if args.gateway and api_key is None:
+        from services.gateway.auth import default_api_key_path, read_api_key_file
+
+        api_key = read_api_key_file(default_api_key_path())
+    return api_key
+
+
+def _harness_session(args: argparse.Namespace, sessions: list[Any]) -> Any:
+    """The harness's session, opened on first use and kept as ``sessions[0]``."""
+    if not sessions:
+        # the harness's view: on the secured bus, with the harness certificate
+        sessions.append(_open(args.router, args.tls_dir, "harness"))
+    return sessions[0]
+
+
+def _drill_fuzz(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The fuzz drill (no stack needed)."""
+    from clients.drill.fuzz import run_fuzz
+
+    return run_fuzz(args.inputs, seed=args.seed)
+
+
+def _drill_episode(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The episode drill, through the harness's session."""
+    from clients.drill.episode import run_episode_drill
+
+    return run_episode_drill(
+        _harness_session(args, sessions),
+        args.router,
+        service=args.service,
+        agent=args.agent or "route-mpc",
+        tls_dir=args.tls_dir,
+        pid=args.pid,
+    )
+
+
+def _drill_load(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The load drill (HTTP clients on ``--gateway`` during an eval)."""
+    from clients.drill.load import run_load
+
+    return run_load(
+        args.router,
+        args.gateway,
+        api_key=api_key,
+        agent=args.agent or "dgp",
+        concurrency=args.clients,
+        num_goals=args.num_goals,
+        tls_dir=args.tls_dir,
+    )
+
+
+def _drill_schema(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The schema drill on ``--gateway``."""
+    from clients.drill.schema import run_schema
+
+    return run_schema(args.gateway, api_key=api_key, max_examples=args.examples, seed=args.seed)
+
+
+def _drill_bombs(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The bombs drill, through the harness's session (and on ``--gateway`` when given)."""
+    session = _harness_session(args, sessions)
+    from clients.drill.bombs import run_bombs
+
+    return run_bombs(session, gateway_url=args.gateway, api_key=api_key)
+
+
+def _drill_stop(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The SIGSTOP / SIGCONT drill of ``--service``, through the harness's session."""
+    session = _harness_session(args, sessions)
+    from clients.drill.liveness import run_stop
+
+    return run_stop(session, args.service, pid=args.pid, hold_s=args.hold)
+
+
+def _drill_kill(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The SIGKILL drill of ``--service``, through the harness's session."""
+    session = _harness_session(args, sessions)
+    from clients.drill.liveness import run_kill
+
+    return run_kill(session, args.service, pid=args.pid, restart_budget_s=args.restart_budget)
+
+
+def _drill_spoof(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The spoof drill: a second session with the drill's certificate publishes, the harness's watches."""
+    session = _harness_session(args, sessions)
+    from clients.drill.spoof import run_spoof
+
+    spoofer = _open(args.router, args.tls_dir, "drill")
+    sessions.append(spoofer)
+    return run_spoof(
+        session,
+        spoofer,
+        plain_connect=(lambda: _plain_connects(args.router)) if args.tls_dir else None,
+    )
+
+
+_RUNNERS: dict[str, Callable[[argparse.Namespace, str | None, list[Any]], DrillReport]] = {
+    "fuzz": _drill_fuzz,
+    "bombs": _drill_bombs,
+    "stop": _drill_stop,
+    "kill": _drill_kill,
+    "spoof": _drill_spoof,
+    "schema": _drill_schema,
+    "episode": _drill_episode,
+    "load": _drill_load,
+}
+"""``{drill name: runner(args, api key, open sessions) -> report}`` (``all`` is expanded by :func:`_drill_names`)."""
 
 
 if __name__ == "__main__":

@@ -147,6 +147,25 @@ def _stage_ms(timings: Any, prefix: str = "") -> dict[str, float]:
     return out
 
 
+def _merged_goals(goal_sets: list[codec.GoalSetMessage], num_goals: int) -> GoalSet:
+    """The first ``num_goals`` goals of the goal-flow replies, most likely (highest ``log_prob``) first."""
+    frenet = np.concatenate([g.goals.frenet for g in goal_sets])[:num_goals]
+    cartesian = np.concatenate([g.goals.cartesian for g in goal_sets])[:num_goals]
+    log_prob = np.concatenate([g.goals.log_prob for g in goal_sets])[:num_goals]
+    order = np.argsort(-log_prob, kind="stable")
+    return GoalSet(frenet=frenet[order], cartesian=cartesian[order], log_prob=log_prob[order])
+
+
+def _service_timings_ms(last_header: Any, goal_sets: list[codec.GoalSetMessage]) -> dict[str, float]:
+    """Stage durations [ms] the services reported in the last reply's header, plus the goal-flow stages
+    of the repeated goal-flow queries."""
+    service_ms = _stage_ms(last_header.timings)
+    for extra in goal_sets[1:]:
+        for stage, ms in _stage_ms(extra.header.timings, "goal-flow/").items():
+            service_ms[stage] += ms
+    return dict(service_ms)
+
+
 class Pipeline:
     """Run predict-goals requests through the services (see the module docstring).
 
@@ -215,56 +234,18 @@ class Pipeline:
         payload = obs.SerializeToString()
         t_decoded = time.perf_counter()
 
-        emb_bytes = self.bus.query("perception", payload)
-        t_perceived = time.perf_counter()
-        emb_msg = self._parse_reply("perception", embedding_pb2.SceneEmbedding, emb_bytes)
-        emb = self._checked("perception", codec.decode_embedding, emb_msg)
-        emb_msg.header.send_time_unix_s = time.time()
-        emb_payload = emb_msg.SerializeToString()
-
-        goal_sets: list[codec.GoalSetMessage] = []
-        collected = 0
-        while collected < num_goals:
-            if len(goal_sets) == MAX_GOAL_QUERIES:
-                raise GatewayError(
-                    502,
-                    "upstream_error",
-                    f"goal-flow gave {collected} goals in {MAX_GOAL_QUERIES} queries, fewer than "
-                    f"num_goals={num_goals}",
-                )
-            gs = self._checked("goal-flow", codec.decode_goal_set, self.bus.query("goal-flow", emb_payload))
-            goal_sets.append(gs)
-            collected += len(gs.goals)
+        emb, emb_payload, t_perceived = self._perceive(payload)
+        goal_sets = self._goal_sets(emb_payload, num_goals)
         t_goals = time.perf_counter()
         first = goal_sets[0]
-        frenet = np.concatenate([g.goals.frenet for g in goal_sets])[:num_goals]
-        cartesian = np.concatenate([g.goals.cartesian for g in goal_sets])[:num_goals]
-        log_prob = np.concatenate([g.goals.log_prob for g in goal_sets])[:num_goals]
-        order = np.argsort(-log_prob, kind="stable")
-        goals = GoalSet(frenet=frenet[order], cartesian=cartesian[order], log_prob=log_prob[order])
+        goals = _merged_goals(goal_sets, num_goals)
 
         plan_out: PlanOut | None = None
         last_header = first.header
         t_planned = t_goals
         if options.plan:
-            msg = codec.encode_goal_set(
-                codec.answer_header(first.header),
-                goals,
-                first.route,
-                first.ego,
-                model_version=first.model_version,
-                horizon_s=first.horizon_s,
-            )
-            out = self.bus.query("mpc", msg.SerializeToString())
-            t_planned = time.perf_counter()
-            control, plan = self._checked("mpc", codec.decode_planner_output, out)
-            plan_out = self._plan_out(control, plan.plan)
-            last_header = control.header
+            plan_out, last_header, t_planned = self._plan(first, goals)
 
-        service_ms = _stage_ms(last_header.timings)
-        for extra in goal_sets[1:]:
-            for stage, ms in _stage_ms(extra.header.timings, "goal-flow/").items():
-                service_ms[stage] += ms
         response = PredictGoalsResponse(
             request_id=request_id,
             num_goals=len(goals),
@@ -273,7 +254,7 @@ class Pipeline:
             plan=plan_out,
             model_version=ModelVersions(perception=emb.model_version, goal_flow=first.model_version),
             timings_ms={},
-            service_timings_ms=dict(service_ms),
+            service_timings_ms=_service_timings_ms(last_header, goal_sets),
         )
         t_end = time.perf_counter()
         stages = {
@@ -288,6 +269,50 @@ class Pipeline:
             self._observe(stage, seconds)
         response.timings_ms = {k: round(v * 1e3, 4) for k, v in stages.items()}
         return response
+
+    def _perceive(self, payload: bytes) -> tuple[Any, bytes, float]:
+        """Query perception with the observation ``payload``: ``(decoded embedding, the embedding re-stamped
+        with the send time and serialised, perf_counter time [s] of the reply)``."""
+        emb_bytes = self.bus.query("perception", payload)
+        t_perceived = time.perf_counter()
+        emb_msg = self._parse_reply("perception", embedding_pb2.SceneEmbedding, emb_bytes)
+        emb = self._checked("perception", codec.decode_embedding, emb_msg)
+        emb_msg.header.send_time_unix_s = time.time()
+        return emb, emb_msg.SerializeToString(), t_perceived
+
+    def _goal_sets(self, emb_payload: bytes, num_goals: int) -> list[codec.GoalSetMessage]:
+        """Query goal-flow with the embedding until the replies hold ``num_goals`` goals (502 after
+        :data:`MAX_GOAL_QUERIES` queries)."""
+        goal_sets: list[codec.GoalSetMessage] = []
+        collected = 0
+        while collected < num_goals:
+            if len(goal_sets) == MAX_GOAL_QUERIES:
+                raise GatewayError(
+                    502,
+                    "upstream_error",
+                    f"goal-flow gave {collected} goals in {MAX_GOAL_QUERIES} queries, fewer than "
+                    f"num_goals={num_goals}",
+                )
+            gs = self._checked("goal-flow", codec.decode_goal_set, self.bus.query("goal-flow", emb_payload))
+            goal_sets.append(gs)
+            collected += len(gs.goals)
+        return goal_sets
+
+    def _plan(self, first: codec.GoalSetMessage, goals: GoalSet) -> tuple[PlanOut, Any, float]:
+        """Query the mpc with ``goals`` (and the route, ego and model of the first goal-flow reply):
+        ``(plan, the control's header, perf_counter time [s] of the reply)``."""
+        msg = codec.encode_goal_set(
+            codec.answer_header(first.header),
+            goals,
+            first.route,
+            first.ego,
+            model_version=first.model_version,
+            horizon_s=first.horizon_s,
+        )
+        out = self.bus.query("mpc", msg.SerializeToString())
+        t_planned = time.perf_counter()
+        control, plan = self._checked("mpc", codec.decode_planner_output, out)
+        return self._plan_out(control, plan.plan), control.header, t_planned
 
     @staticmethod
     def _goal_fields(goals: GoalSet, k: int) -> dict[str, float]:

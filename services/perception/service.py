@@ -327,7 +327,27 @@ def build_spec(perceiver: Perceiver) -> ServiceSpec:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the perception service until SIGINT/SIGTERM; returns the exit status."""
-    p = env_prefix(SERVICE)
+    settings = settings_from_args(SERVICE, PerceptionSettings, _parser().parse_args(argv))
+    if settings is None:
+        return 2
+    problem = _settings_problem(settings)
+    if problem is not None:
+        print(problem, file=sys.stderr)
+        return 2
+    configure_logging(settings)
+    try:
+        runtime, version, source = load_runtime(settings)
+    except (OSError, ValueError) as exc:
+        log.error("cannot load the perception checkpoint: %s", exc)
+        return 2
+    _log_start(settings, runtime, version, source)
+    max_batch = settings.max_batch or (1 if runtime.compiled else 8)
+    log.info("perception: up to %d vehicle(s) per forward pass", max_batch)
+    return run_service(build_spec(Perceiver(runtime, version, max_batch)), settings)
+
+
+def _parser() -> argparse.ArgumentParser:
+    """The ``dgp serve perception`` argument parser (the shared service options, the model's settings)."""
     parser = service_parser(
         SERVICE,
         "The perception service. Subscribes to dgp/v1/<vehicle>/obs, embeds the front camera\n"
@@ -358,38 +378,39 @@ def main(argv: list[str] | None = None) -> int:
         "--torch-threads", "--threads", dest="torch_threads", type=int, help="torch intra-op threads"
     )
     parser.add_argument("--occupancy", help="occupancy network checkpoint (safetensors), or none")
-    settings = settings_from_args(SERVICE, PerceptionSettings, parser.parse_args(argv))
-    if settings is None:
-        return 2
+    return parser
+
+
+def _settings_problem(settings: PerceptionSettings) -> str | None:
+    """Why the settings cannot be served (the renamed ``THREADS`` variable set, bad thread or batch
+    counts), as the message for stderr; None when they can."""
     if os.environ.get(f"{env_prefix(SERVICE)}THREADS") is not None:
-        print(
+        return (
             f"dgp serve perception: {env_prefix(SERVICE)}THREADS was renamed {env_prefix(SERVICE)}TORCH_THREADS "
-            "(the goal-flow and cil services' name); set that instead",
-            file=sys.stderr,
+            "(the goal-flow and cil services' name); set that instead"
         )
-        return 2
     if settings.torch_threads < 1 or settings.max_batch < 0:
-        print(
+        return (
             f"dgp serve perception: bad settings: torch_threads must be >= 1 and max_batch >= 0, got "
-            f"{settings.torch_threads} and {settings.max_batch}",
-            file=sys.stderr,
+            f"{settings.torch_threads} and {settings.max_batch}"
         )
-        return 2
-    configure_logging(settings)
-    try:
-        runtime, version, source = load_runtime(settings)
-    except (OSError, ValueError) as exc:
-        log.error("cannot load the perception checkpoint: %s", exc)
-        return 2
-    info = runtime.describe()
+    return None
+
+
+def _compile_note(runtime: PerceptionRuntime, settings: PerceptionSettings) -> str:
+    """How the model runs, for the start-up log: int8 ONNX models, compiled, or why not compiled."""
     if runtime.precision == "int8":
-        compiled = f"int8 ONNX Runtime models in {runtime.int8_models}"
-    elif runtime.compiled:
-        compiled = "compiled (torch.compile, Inductor)"
-    elif settings.compile:
-        compiled = f"NOT compiled (fell back: {runtime.fallback_reason})"
-    else:
-        compiled = f"NOT compiled ({p}COMPILE=0)"
+        return f"int8 ONNX Runtime models in {runtime.int8_models}"
+    if runtime.compiled:
+        return "compiled (torch.compile, Inductor)"
+    if settings.compile:
+        return f"NOT compiled (fell back: {runtime.fallback_reason})"
+    return f"NOT compiled ({env_prefix(SERVICE)}COMPILE=0)"
+
+
+def _log_start(settings: PerceptionSettings, runtime: PerceptionRuntime, version: str, source: str) -> None:
+    """Log the model (version, source, precision, compilation, threads, image size) and the bus settings."""
+    info = runtime.describe()
     log.info(
         "perception starting: model %s from %s, precision %s (%s), %s, %d thread(s), image %s; "
         "connect %s, vehicle %r, instance %r, metrics port %d",
@@ -397,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
         source,
         info["precision"],
         info["precision_reason"],
-        compiled,
+        _compile_note(runtime, settings),
         info["threads"],
         info["image"],
         ",".join(settings.zenoh_connect),
@@ -405,9 +426,6 @@ def main(argv: list[str] | None = None) -> int:
         settings.instance_id,
         settings.metrics_port,
     )
-    max_batch = settings.max_batch or (1 if runtime.compiled else 8)
-    log.info("perception: up to %d vehicle(s) per forward pass", max_batch)
-    return run_service(build_spec(Perceiver(runtime, version, max_batch)), settings)
 
 
 if __name__ == "__main__":
