@@ -32,7 +32,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -302,10 +302,6 @@ def evaluate(net: Any, cache: dict, spec: Any, limit: int | None = None) -> dict
 def train(args: Args) -> dict[str, Any]:
     """Fit the network; write the checkpoint, args and metrics; returns the metrics."""
     import torch
-    from tqdm import tqdm
-
-    from services.perception.occupancy import OccupancyNet
-    from training.schedule import warmup_cosine_lr
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -314,6 +310,26 @@ def train(args: Args) -> dict[str, Any]:
     stem = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path = Path(f"{stem}.train.pt")
+    net = _initial_net(args)
+    frames = _load_frames(args, net.config.spec)
+    run = _new_run(args, net, rng)
+    if args.resume and state_path.exists():
+        _resume(run, args, state_path)
+    net.train()
+    t1 = time.perf_counter()
+    _fit(run, frames.train, args, state_path)
+    train_s = time.perf_counter() - t1
+    metrics = _final_metrics(args, out, net, frames, run.losses, train_s)
+    write_json(Path(f"{stem}.metrics.json"), metrics, sort_keys=False)
+    write_json(Path(f"{stem}.args.json"), asdict(args), sort_keys=False)
+    return metrics
+
+
+def _initial_net(args: Args) -> Any:
+    """A fresh :class:`~services.perception.occupancy.OccupancyNet` of the network options, with the
+    weights of ``--init`` when given (``ValueError`` if its network differs)."""
+    from services.perception.occupancy import OccupancyNet
+
     net = OccupancyNet(net_config(args))
     if args.init:
         init = OccupancyNet.load(args.init)
@@ -323,67 +339,131 @@ def train(args: Args) -> dict[str, Any]:
             )
         net.load_state_dict(init.state_dict())
         print(f"initialised from {args.init}")
-    spec = net.config.spec
+    return net
+
+
+@dataclass
+class _Frames:
+    """The in-memory frames (:func:`build_cache`) of both splits, their episodes and the load time."""
+
+    train: dict
+    held_out: dict
+    train_names: list[str]
+    held_out_names: list[str]
+    seconds: float
+    """wall-clock seconds to build both caches"""
+
+
+def _load_frames(args: Args, spec: Any) -> _Frames:
+    """The training frames (``--stride``, ``--max-frames``) and the held-out ones (``--eval-stride``)."""
     train_names, held_out = split(args)
     t0 = time.perf_counter()
     cache = build_cache(args.data, _frame_plan(args.data, train_names, args.stride, args.max_frames), spec)
     eval_cache = build_cache(args.data, _frame_plan(args.data, held_out, args.eval_stride, 10**9), spec)
-    cache_s = time.perf_counter() - t0
+    return _Frames(cache, eval_cache, train_names, held_out, time.perf_counter() - t0)
+
+
+@dataclass
+class _Run:
+    """A training run's mutable state: network, optimiser, schedule, minibatch draw, next step, losses."""
+
+    net: Any
+    opt: Any
+    sched: Any
+    rng: np.random.Generator
+    start: int = 0
+    losses: list[float] = field(default_factory=list)
+
+
+def _new_run(args: Args, net: Any, rng: np.random.Generator) -> _Run:
+    """AdamW with warm-up and cosine decay (:mod:`training.schedule`) over ``args.steps`` steps."""
+    import torch
+
+    from training.schedule import warmup_cosine_lr
+
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: warmup_cosine_lr(1.0, k, args.steps, args.warmup_steps)
     )
-    start, losses = 0, []
-    if args.resume and state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        sched.load_state_dict(state["sched"])
-        start, losses = int(state["step"]), list(state["losses"])
-        rng = np.random.default_rng([args.seed, start])  # fresh batches, not a replay of the first ones
-        print(f"resumed from {state_path} at step {start}")
-    net.train()
+    return _Run(net, opt, sched, rng)
+
+
+def _resume(run: _Run, args: Args, state_path: Path) -> None:
+    """Continue ``run`` from the training state at ``state_path``, with a fresh minibatch draw."""
+    import torch
+
+    state = torch.load(state_path, weights_only=True)
+    run.net.load_state_dict(state["net"])
+    run.opt.load_state_dict(state["opt"])
+    run.sched.load_state_dict(state["sched"])
+    run.start, run.losses = int(state["step"]), list(state["losses"])
+    run.rng = np.random.default_rng([args.seed, run.start])  # fresh batches, not a replay of the first ones
+    print(f"resumed from {state_path} at step {run.start}")
+
+
+def _fit(run: _Run, cache: dict, args: Args, state_path: Path) -> None:
+    """The optimiser steps from ``run.start`` to ``args.steps`` on random minibatches of ``cache``,
+    saving the training state every ``--checkpoint-every`` steps and at the end."""
+    import torch
+    from tqdm import tqdm
+
     n = len(cache["labels"])
-    t1 = time.perf_counter()
-    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, unit="step", dynamic_ncols=True)
+    bar = tqdm(
+        range(run.start, args.steps), initial=run.start, total=args.steps, unit="step", dynamic_ncols=True
+    )
     for step in bar:
-        index = torch.from_numpy(rng.integers(0, n, args.batch_size))
-        loss = _loss(net, cache, index, args.pos_weight, args.ped_weight)
-        opt.zero_grad(set_to_none=True)
+        index = torch.from_numpy(run.rng.integers(0, n, args.batch_size))
+        loss = _loss(run.net, cache, index, args.pos_weight, args.ped_weight)
+        run.opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+        run.opt.step()
+        run.sched.step()
+        run.losses.append(float(loss.detach()))
+        bar.set_postfix(loss=f"{np.mean(run.losses[-50:]):.4f}")
         if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
-            state = {
-                "net": net.state_dict(),
-                "opt": opt.state_dict(),
-                "sched": sched.state_dict(),
-                "step": step + 1,
-                "losses": losses,
-            }
-            tmp = state_path.with_suffix(".tmp")
-            torch.save(state, tmp)
-            tmp.replace(state_path)
-    train_s = time.perf_counter() - t1
+            _save_state(run, step + 1, state_path)
+
+
+def _save_state(run: _Run, step: int, state_path: Path) -> None:
+    """The resumable state after ``step`` steps, through ``<stem>.train.tmp`` (its name is part of
+    the bytes ``torch.save`` writes)."""
+    import torch
+
+    state = {
+        "net": run.net.state_dict(),
+        "opt": run.opt.state_dict(),
+        "sched": run.sched.state_dict(),
+        "step": step,
+        "losses": run.losses,
+    }
+    tmp = state_path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(state_path)
+
+
+def _final_metrics(
+    args: Args, out: Path, net: Any, frames: _Frames, losses: list[float], train_s: float
+) -> dict[str, Any]:
+    """Save ``net`` to ``out`` and score the written (float16) file: held-out metrics, the run's
+    facts and the metrics on (at most 1000) training frames."""
+    from services.perception.occupancy import OccupancyNet
+
     version = net.save(out)
     loaded = OccupancyNet.load(out)  # the metrics are those of the written (float16) file
-    metrics = evaluate(loaded, eval_cache, spec)
+    spec = net.config.spec
+    metrics = evaluate(loaded, frames.held_out, spec)
     metrics |= {
         "model_version": version,
         "steps": args.steps,
-        "train_frames": n,
-        "train_episodes": len(train_names),
-        "held_out_episodes": len(held_out),
-        "cache_seconds": round(cache_s, 1),
+        "train_frames": len(frames.train["labels"]),
+        "train_episodes": len(frames.train_names),
+        "held_out_episodes": len(frames.held_out_names),
+        "cache_seconds": round(frames.seconds, 1),
         "train_seconds_this_run": round(train_s, 1),
         "loss_first_50": round(float(np.mean(losses[:50])), 5) if losses else None,
         "loss_last_50": round(float(np.mean(losses[-50:])), 5) if losses else None,
-        "train_metrics": evaluate(loaded, cache, spec, limit=1000),
+        "train_metrics": evaluate(loaded, frames.train, spec, limit=1000),
     }
-    write_json(Path(f"{stem}.metrics.json"), metrics, sort_keys=False)
-    write_json(Path(f"{stem}.args.json"), asdict(args), sort_keys=False)
     return metrics
 
 

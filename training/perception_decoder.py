@@ -410,13 +410,50 @@ def train(args: Args) -> dict[str, Any]:
     """Run stage 2 (module docstring); returns the metrics dict."""
     import torch
 
-    from clients.harness.dataset import read_manifest, split_episodes
-    from services.perception.model import PerceptionNet, VaeParams
-    from training.perception import SAMPLE_HISTORY, evaluate, training_precision
-
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     paths = output_paths(args.out)
+    inputs = _load_inputs(args)
+    key = _cache_key(args, inputs)
+    t0 = time.perf_counter()
+    cache = build_cache(
+        inputs.model, args, inputs.train_eps, inputs.held_out, inputs.cameras, inputs.precision, key
+    )
+    cache_seconds = time.perf_counter() - t0
+    tr, ho = cache["train"], cache["held_out"]
+    model = inputs.model.cpu().float()
+    q = tr["context"]
+    model.set_context_normalisation(q.mean(0), q.std(0, unbiased=False))
+    paths["args"].parent.mkdir(parents=True, exist_ok=True)
+    write_json(paths["args"], dataclasses.asdict(args))
+    fit = _fit_decoder(model, args, tr, ho)
+    metrics = _shipped_metrics(model, args, paths, inputs, tr["mean"].shape[0], fit, cache_seconds)
+    write_json(paths["metrics"], metrics)
+    return metrics
+
+
+@dataclass
+class _Inputs:
+    """Stage 2's inputs: the frozen encoder (on ``--device``), its provenance and the episode split."""
+
+    model: Any
+    init: dict[str, Any]
+    """:func:`load_encoder`'s ``{"init_model_version", "kept_decoder", "new_decoder"}``"""
+    digest: str
+    """:func:`encoder_digest` of the encoder as loaded"""
+    precision: str
+    """the encoder's compute while caching ("bf16" or "fp32")"""
+    cameras: dict
+    train_eps: list[str]
+    held_out: list[str]
+
+
+def _load_inputs(args: Args) -> _Inputs:
+    """The episode split of ``--data`` and the encoder of ``--init`` with ``--config-json`` applied
+    (``ValueError`` for a bad override, fewer than two episodes or too long a context history)."""
+    from clients.harness.dataset import read_manifest, split_episodes
+    from training.perception import SAMPLE_HISTORY, training_precision
+
     overrides = json.loads(args.config_json) if args.config_json else {}
     if not isinstance(overrides, dict):
         raise ValueError("--config-json must be a JSON object")
@@ -435,31 +472,45 @@ def train(args: Args) -> dict[str, Any]:
         f"dgp train perception-decoder: encoder of {init['init_model_version']} ({precision})",
         file=sys.stderr,
     )
-    key = {
+    return _Inputs(model, init, digest, precision, cameras, train_eps, held_out)
+
+
+def _cache_key(args: Args, inputs: _Inputs) -> dict[str, Any]:
+    """What the cached posteriors depend on (:func:`build_cache` reuses a cache of the same key)."""
+    cfg = inputs.model.config
+    return {
         "format": _CACHE_FORMAT,
-        "encoder": digest,
+        "encoder": inputs.digest,
         "data": str(Path(args.data).resolve()),
-        "train": train_eps,
-        "held_out": held_out,
+        "train": inputs.train_eps,
+        "held_out": inputs.held_out,
         "stride": args.stride,
         "eval_max_samples": args.eval_max_samples,
-        "precision": precision,
+        "precision": inputs.precision,
         "context": [
-            model.config.context_headings,
-            model.config.context_curvatures,
-            model.config.context_history,
-            model.config.context_route_points,
+            cfg.context_headings,
+            cfg.context_curvatures,
+            cfg.context_history,
+            cfg.context_route_points,
         ],
     }
-    t0 = time.perf_counter()
-    cache = build_cache(model, args, train_eps, held_out, cameras, precision, key)
-    cache_seconds = time.perf_counter() - t0
-    tr, ho = cache["train"], cache["held_out"]
-    model = model.cpu().float()
-    q = tr["context"]
-    model.set_context_normalisation(q.mean(0), q.std(0, unbiased=False))
-    paths["args"].parent.mkdir(parents=True, exist_ok=True)
-    write_json(paths["args"], dataclasses.asdict(args))
+
+
+@dataclass
+class _DecoderFit:
+    """What the decoder fit leaves: the cached held-out curve, the per-step losses and its duration."""
+
+    curve: list[dict[str, float]]
+    losses: list[float]
+    seconds: float
+    """wall-clock seconds of the optimiser steps"""
+
+
+def _fit_decoder(model: Any, args: Args, tr: dict[str, Any], ho: dict[str, Any]) -> _DecoderFit:
+    """``--steps`` AdamW steps of the decoder alone on the cached training samples ``tr``, with the
+    cached held-out metrics of ``ho`` every ``--eval-every`` steps; leaves ``model`` in eval mode
+    with every parameter trainable again."""
+    import torch
 
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
@@ -469,30 +520,13 @@ def train(args: Args) -> dict[str, Any]:
     for p in decoder.parameters():
         p.requires_grad_(True)
     opt = torch.optim.AdamW(decoder.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    n = tr["mean"].shape[0]
     curve: list[dict[str, float]] = [{"step": 0, **_cached_metrics(model, ho)}]
     losses: list[float] = []
-    bar: Any = range(args.steps)
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(bar, desc="decoder", unit="step", dynamic_ncols=True)
+    bar = _step_bar(args)
     decoder.train()
     t1 = time.perf_counter()
     for step in bar:
-        idx = torch.randint(0, n, (args.batch_size,), generator=gen)
-        mu, lv = tr["mean"][idx], tr["log_var"][idx]
-        z = mu + torch.exp(0.5 * lv) * torch.randn(mu.shape, generator=gen)
-        batch = {k: tr[k][idx] for k in ("next_speed_mps", "next_steer")}
-        batch["next_image"] = tr["next_image"][idx[: args.image_batch]]
-        for group in opt.param_groups:
-            group["lr"] = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)
-        terms = model.decoder_loss(
-            z, VaeParams(mu, lv), tr["context"][idx], batch, image_rows=args.image_batch
-        )
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        opt.step()
+        terms = _decoder_step(model, opt, args, tr, step, gen)
         loss = float(terms["loss"].detach())
         if not math.isfinite(loss):
             raise FloatingPointError(f"decoder loss is {loss} at step {step}")
@@ -504,33 +538,84 @@ def train(args: Args) -> dict[str, Any]:
             decoder.eval()
             curve.append({"step": done, **_cached_metrics(model, ho)})
             decoder.train()
-    train_seconds = time.perf_counter() - t1
+    seconds = time.perf_counter() - t1
     model.eval()
     for p in model.parameters():
         p.requires_grad_(True)
+    return _DecoderFit(curve, losses, seconds)
+
+
+def _step_bar(args: Args) -> Any:
+    """``range(args.steps)``, in a tqdm progress bar unless ``--quiet``."""
+    bar: Any = range(args.steps)
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc="decoder", unit="step", dynamic_ncols=True)
+    return bar
+
+
+def _decoder_step(
+    model: Any, opt: Any, args: Args, tr: dict[str, Any], step: int, gen: Any
+) -> dict[str, Any]:
+    """One optimiser step on ``--batch-size`` cached samples drawn with ``gen`` at
+    ``z = mu + sigma * eps`` (the first ``--image-batch`` with the frame term); returns the loss terms."""
+    import torch
+
+    from services.perception.model import VaeParams
+
+    n = tr["mean"].shape[0]
+    idx = torch.randint(0, n, (args.batch_size,), generator=gen)
+    mu, lv = tr["mean"][idx], tr["log_var"][idx]
+    z = mu + torch.exp(0.5 * lv) * torch.randn(mu.shape, generator=gen)
+    batch = {k: tr[k][idx] for k in ("next_speed_mps", "next_steer")}
+    batch["next_image"] = tr["next_image"][idx[: args.image_batch]]
+    for group in opt.param_groups:
+        group["lr"] = warmup_cosine_lr(args.lr, step, args.steps, args.warmup_steps)
+    terms = model.decoder_loss(z, VaeParams(mu, lv), tr["context"][idx], batch, image_rows=args.image_batch)
+    opt.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    opt.step()
+    return terms
+
+
+def _shipped_metrics(
+    model: Any,
+    args: Args,
+    paths: dict[str, Path],
+    inputs: _Inputs,
+    train_samples: int,
+    fit: _DecoderFit,
+    cache_seconds: float,
+) -> dict[str, Any]:
+    """Write the checkpoint, load it back and return the held-out metrics of the written file
+    (:func:`training.perception.evaluate`) with the run's facts."""
+    from services.perception.model import PerceptionNet
+    from training.perception import evaluate
+
     version = model.save(paths["checkpoint"], half=args.half)
     shipped = PerceptionNet.load(paths["checkpoint"])
-    metrics = evaluate(shipped, _eval_args(args), held_out, cameras, paths["recon"])
+    metrics = evaluate(shipped, _eval_args(args), inputs.held_out, inputs.cameras, paths["recon"])
+    losses = fit.losses
     window = max(1, min(100, len(losses) // 5))
     metrics.update(
         stage=2,
         model_version=version,
         checkpoint=str(paths["checkpoint"]),
-        init=init,
-        encoder_digest=digest,
-        encoder_unchanged=encoder_digest(shipped) == digest,
-        train_episodes=train_eps,
-        held_out_episodes=held_out,
-        train_samples=n,
+        init=inputs.init,
+        encoder_digest=inputs.digest,
+        encoder_unchanged=encoder_digest(shipped) == inputs.digest,
+        train_episodes=inputs.train_eps,
+        held_out_episodes=inputs.held_out,
+        train_samples=train_samples,
         steps=args.steps,
         train_loss_first=float(np.mean(losses[:window])),
         train_loss_last=float(np.mean(losses[-window:])),
         cache_seconds=cache_seconds,
-        train_seconds=train_seconds,
-        encoder_precision=precision,
-        held_out_curve_cached=curve,
+        train_seconds=fit.seconds,
+        encoder_precision=inputs.precision,
+        held_out_curve_cached=fit.curve,
     )
-    write_json(paths["metrics"], metrics)
     return metrics
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -226,8 +227,6 @@ def test_the_network_learns_occupancy_on_a_few_rendered_frames(dataset: Path) ->
 def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
     dataset: Path, tmp_path: Path, monkeypatch, capsys
 ) -> None:
-    from services.perception.inference import PerceptionRuntime
-    from services.perception.model import PerceptionConfig, PerceptionNet
     from services.perception.occupancy import OccupancyNet, OccupancyNetConfig
 
     out = tmp_path / "occ.safetensors"
@@ -238,7 +237,17 @@ def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
 
     net = OccupancyNet.load(out)
     assert net.config == OccupancyNetConfig() and net.config.spec.shape == (5, 80, 80)
-    # it serves beside a perception model of the data set's image size, on its frames and camera
+    _assert_serves_beside_a_perception_model(net, dataset)
+    metrics = _assert_tiny_metrics_and_args(tmp_path, net)
+    _assert_training_frames_and_held_out_metrics(net, dataset, metrics)
+    _assert_resumes_for_two_more_steps(argv, out, net, monkeypatch, capsys)
+
+
+def _assert_serves_beside_a_perception_model(net: Any, dataset: Path) -> None:
+    """The network serves beside a perception model of the data set's image size, on its frames and camera."""
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionConfig, PerceptionNet
+
     torch.manual_seed(0)
     runtime = PerceptionRuntime(
         PerceptionNet(PerceptionConfig(**TINY_PERCEPTION), load_pretrained=False),
@@ -252,6 +261,9 @@ def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
     _, probs = runtime.embed_one_with_occupancy(frame, entry["camera"], waypoints, 5.0, 8.0)
     assert probs.shape == (5, 80, 80) and np.isfinite(probs).all()
 
+
+def _assert_tiny_metrics_and_args(tmp_path: Path, net: Any) -> dict[str, Any]:
+    """The metrics and args JSON of the 4-step run beside ``occ.safetensors``; returns the metrics."""
     metrics = json.loads((tmp_path / "occ.metrics.json").read_text())
     assert metrics["model_version"] == net.model_version and "perception_model_version" not in metrics
     assert metrics["steps"] == 4 and metrics["train_frames"] == 6
@@ -265,9 +277,13 @@ def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
     assert np.isfinite(metrics["loss_first_50"]) and np.isfinite(metrics["loss_last_50"])
     args = json.loads((tmp_path / "occ.args.json").read_text())
     assert args["steps"] == 4 and "perception" not in args
+    return metrics
 
-    # the training frames: the planned ones, with frame_labels; the 1.5 s and 2 s channels of a
-    # 1.5 s episode lie past its end for every frame
+
+def _assert_training_frames_and_held_out_metrics(net: Any, dataset: Path, metrics: dict[str, Any]) -> None:
+    """The training frames are the planned ones, with frame_labels; the written metrics are those of
+    :func:`to.evaluate` on the held-out frames."""
+    # the 1.5 s and 2 s channels of a 1.5 s episode lie past its end for every frame
     train_names, held_out = split_episodes(read_manifest(dataset))
     plan = to._frame_plan(str(dataset), train_names, 3, 6)
     assert len(plan) == 6
@@ -284,11 +300,15 @@ def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
     net.train()
     assert to.evaluate(net, cache, net.config.spec, limit=2)["frames"] == 2 and net.training
 
-    state = torch.load(tmp_path / "occ.train.pt", weights_only=True)
+
+def _assert_resumes_for_two_more_steps(argv: list[str], out: Path, net: Any, monkeypatch, capsys) -> None:
+    """The 4-step training state resumes to 6 steps: two more optimiser steps from the saved state."""
+    from services.perception.occupancy import OccupancyNet
+
+    state = torch.load(out.parent / "occ.train.pt", weights_only=True)
     assert state["step"] == 4 and len(state["losses"]) == 4 and set(state["net"]) == set(net.state_dict())
     first_losses = list(state["losses"])
 
-    # resume to 6 steps: two more optimiser steps from the saved state
     calls = []
     original = to._loss
 
@@ -304,9 +324,9 @@ def test_tiny_training_writes_a_loadable_network_and_metrics_and_resumes(
     printed = capsys.readouterr().out
     assert "resumed from" in printed and "at step 4" in printed
     assert len(calls) == 2
-    state = torch.load(tmp_path / "occ.train.pt", weights_only=True)
+    state = torch.load(out.parent / "occ.train.pt", weights_only=True)
     assert state["step"] == 6 and len(state["losses"]) == 6 and state["losses"][:4] == first_losses
-    metrics = json.loads((tmp_path / "occ.metrics.json").read_text())
+    metrics = json.loads((out.parent / "occ.metrics.json").read_text())
     assert metrics["steps"] == 6 and OccupancyNet.load(out).model_version == metrics["model_version"]
     assert metrics["model_version"] != net.model_version
 
