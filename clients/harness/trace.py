@@ -39,9 +39,19 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from clients.sim.env import Obs, SimEnv, StepInfo
+    from services.core.occupancy import OccupancySpec
+    from services.core.types import Plan
+    from services.goal_flow.service import GoalSampler
+    from services.mpc.planner import Planner, PlannerConfig
+    from services.mpc.service import MpcResult, VehiclePlanners
+    from services.perception.service import Perceiver, Perception
+    from services.runtime.codec import GoalSetMessage
 
 __all__ = ["main", "parse_planner_overrides", "trace_episode"]
 
@@ -69,6 +79,186 @@ def parse_planner_overrides(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class _Pipeline:
+    """The served stack's classes, run in process: perception, goal sampler and the mpc's planners
+    (``planner`` the one every step's compute uses), with the planner settings in force."""
+
+    perceiver: Perceiver
+    sampler: GoalSampler
+    planners: VehiclePlanners
+    planner: Planner
+    config: PlannerConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class _Corridor:
+    """The ground-truth corridor ahead of the vehicle on the present-time occupancy grid: the grid
+    spec, its cell-centre ``x`` [m] and the ``(X, Y)`` mask of cells in the corridor."""
+
+    present: OccupancySpec
+    xc: np.ndarray
+    mask: np.ndarray
+
+
+@dataclasses.dataclass
+class _Tally:
+    """What the summary counts over the steps: lane invasions ``[step, kind]``, the fail-safe,
+    creeping and patient plans, and the largest |longitudinal correction| [m/s^2]."""
+
+    invasions: list[list[Any]] = dataclasses.field(default_factory=list)
+    fail_safe_steps: int = 0
+    creeping_steps: int = 0
+    patient_steps: int = 0
+    max_abs_accel_offset: float = 0.0
+
+    def count(self, plan: Plan, row: dict[str, Any]) -> None:
+        """Add one step's plan and its row."""
+        self.fail_safe_steps += int(plan.fail_safe)
+        self.creeping_steps += int(plan.creeping)
+        self.patient_steps += int(plan.patient)
+        self.max_abs_accel_offset = max(self.max_abs_accel_offset, abs(row["accel_offset_mps2"]))
+
+
+def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -> _Pipeline:
+    """Load perception, the goal sampler (``num_goals`` samples, seed 0) and the planners with the
+    overrides, on one torch thread."""
+    import torch
+
+    from services.goal_flow.service import load_sampler
+    from services.mpc.service import MpcSettings, VehiclePlanners
+    from services.perception.service import Perceiver, PerceptionSettings, load_runtime
+    from services.runtime.settings import load_settings
+
+    torch.set_num_threads(1)
+    runtime, version, _ = load_runtime(load_settings("perception", PerceptionSettings))
+    perceiver = Perceiver(runtime, version)
+    sampler = load_sampler(None, num_goals=num_goals, seed=0)
+    config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
+    planners = VehiclePlanners(config)
+    planner = planners.get("ego", "trace")  # the one every step's compute uses
+    return _Pipeline(perceiver=perceiver, sampler=sampler, planners=planners, planner=planner, config=config)
+
+
+def _corridor() -> _Corridor:
+    """The ground-truth corridor ``0 <= x < CORRIDOR_X_M``, ``|y| < CORRIDOR_HALF_WIDTH_M``."""
+    from services.core.occupancy import OccupancySpec
+
+    present = OccupancySpec(times_s=(0.0,))
+    xc, yc = present.cell_centres()
+    mask = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
+    return _Corridor(present=present, xc=xc, mask=mask)
+
+
+def _run_pipeline(
+    pipeline: _Pipeline, obs: Obs, sequence: int
+) -> tuple[Perception, GoalSetMessage, MpcResult]:
+    """One observation through perception, goal sampling and planning, every message encoded and
+    decoded as the services do; returns ``(perceived, goal message, planner result)``."""
+    from clients.harness.remote import encode_sim_observation
+    from services.runtime import codec
+
+    header = codec.make_header("ego", episode_id="trace", sequence=sequence, sim_time_s=obs.sim_time_s)
+    observation = encode_sim_observation(header, obs)
+    msg = codec.decode_observation(observation.SerializeToString())
+    perceiver, sampler = pipeline.perceiver, pipeline.sampler
+    perceived = perceiver.compute(msg)
+    embedding = codec.decode_embedding(
+        next(iter(perceiver.encode(msg, perceived).values())).SerializeToString()
+    )
+    goals = sampler.sample_goals(embedding)
+    goal_msg = codec.decode_goal_set(
+        next(iter(sampler.encode(embedding, goals).values())).SerializeToString()
+    )
+    return perceived, goal_msg, pipeline.planners.compute(goal_msg)
+
+
+def _plan_row(obs: Obs, result: MpcResult, goal_msg: GoalSetMessage, planner: Planner) -> dict[str, Any]:
+    """The step's fields and the plan's (module docstring), rounded as logged."""
+    plan = result.plan
+    return {
+        "step": obs.step,
+        "time_s": round(obs.sim_time_s, 3),
+        "speed_mps": round(obs.ego.speed_mps, 3),
+        "target_speed_mps": round(obs.target_speed_mps, 3),
+        "fail_safe": bool(plan.fail_safe),
+        "creeping": bool(plan.creeping),
+        "patient": bool(plan.patient),
+        "admissible": int(plan.admissible.sum()),
+        "chosen": int(plan.chosen),
+        "chosen_clearance_m": round(float(min(plan.clearance_m[plan.chosen], 99.0)), 3),
+        "chosen_score": round(float(plan.scores[plan.chosen]), 3),
+        "chosen_log_prob": round(float(plan.goal_log_prob[plan.chosen]), 3),
+        "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
+        "accel_mps2": round(result.accel_mps2, 3),
+        "accel_offset_mps2": round(planner.accel_correction_mps2, 3),
+        "steer_rad": round(result.steer_rad, 4),
+        "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
+    }
+
+
+def _perception_fields(
+    row: dict[str, Any], perceived: Perception, threshold: float, env: SimEnv, obs: Obs, corridor: _Corridor
+) -> None:
+    """Add to ``row`` the occupied cells per time channel at ``threshold`` and the ground-truth
+    corridor fields (module docstring)."""
+    from services.core.occupancy import rasterize_boxes
+
+    occupancy = perceived.occupancy
+    if occupancy is not None:
+        row["occupied_cells"] = [int(n) for n in (occupancy.probs >= threshold).sum(axis=(1, 2))]
+    truth = rasterize_boxes(
+        corridor.present, (obs.ego.x_m, obs.ego.y_m, obs.ego.yaw_rad), [env.actor_boxes()]
+    )
+    ahead = (truth.probs[0] > 0.5) & corridor.mask
+    row["gt_ahead_cells"] = int(ahead.sum())
+    row["gt_ahead_x_m"] = (
+        round(float(np.broadcast_to(corridor.xc[:, None], ahead.shape)[ahead].min()), 2)
+        if ahead.any()
+        else None
+    )
+    row["predicted_p_on_gt"] = (
+        round(float(occupancy.probs[0][ahead].max()), 3) if occupancy is not None and ahead.any() else None
+    )
+
+
+def _summary(
+    suite: str,
+    route: int,
+    seed: int,
+    env: SimEnv,
+    obs: Obs,
+    info: StepInfo,
+    tally: _Tally,
+    planner_overrides: dict[str, float] | None,
+    t0: float,
+) -> dict[str, Any]:
+    """The episode's summary (:func:`trace_episode`) once it is done; ``t0`` its start
+    (``time.perf_counter``, [s])."""
+    from clients.harness.diagnosis import world_collision
+
+    collision_with = sorted({hit.kind for hit in info.events.collisions})
+    collision = world_collision(env.world, info.events.collisions) if info.events.collisions else None
+    return {
+        "suite": suite,
+        "route": route,
+        "seed": seed,
+        "reason": info.reason,
+        "collision_with": collision_with,
+        "collision": collision,
+        "steps": obs.step,
+        "distance_m": round(info.distance_m, 2),
+        "route_progress": round(info.route_progress, 4),
+        "lane_invasions": tally.invasions,
+        "fail_safe_steps": tally.fail_safe_steps,
+        "creeping_steps": tally.creeping_steps,
+        "patient_steps": tally.patient_steps,
+        "max_abs_accel_offset_mps2": tally.max_abs_accel_offset,
+        "planner_overrides": planner_overrides or {},
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
 def trace_episode(
     suite: str,
     route: int,
@@ -84,120 +274,31 @@ def trace_episode(
     without a collision, ``collision``: the first hit's geometry
     (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
     ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``wall_s``)."""
-    import torch
-
-    from clients.harness.diagnosis import world_collision
-    from clients.harness.remote import encode_sim_observation
     from clients.sim.env import SimEnv
-    from services.core.occupancy import OccupancySpec, rasterize_boxes
-    from services.goal_flow.service import load_sampler
-    from services.mpc.service import MpcSettings, VehiclePlanners
-    from services.perception.service import Perceiver, PerceptionSettings, load_runtime
-    from services.runtime import codec
-    from services.runtime.settings import load_settings
 
-    torch.set_num_threads(1)
-    runtime, version, _ = load_runtime(load_settings("perception", PerceptionSettings))
-    perceiver = Perceiver(runtime, version)
-    sampler = load_sampler(None, num_goals=num_goals, seed=0)
-    config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
-    planners = VehiclePlanners(config)
-    planner = planners.get("ego", "trace")  # the one every step's compute uses
+    pipeline = _load_pipeline(num_goals, planner_overrides)
     env = SimEnv(suite, route, seed, render=True, max_steps=max_steps)
     obs = env.reset()
-    present = OccupancySpec(times_s=(0.0,))
-    xc, yc = present.cell_centres()
-    corridor = (xc[:, None] < CORRIDOR_X_M) & (np.abs(yc)[None, :] < CORRIDOR_HALF_WIDTH_M)
-    invasions: list[list[Any]] = []
-    fail_safe_steps = creeping_steps = patient_steps = 0
-    max_abs_accel_offset = 0.0
-    collision: dict[str, Any] | None = None
+    corridor = _corridor()
+    tally = _Tally()
     t0 = time.perf_counter()
     sequence = 0
     while True:
         sequence += 1
-        header = codec.make_header("ego", episode_id="trace", sequence=sequence, sim_time_s=obs.sim_time_s)
-        observation = encode_sim_observation(header, obs)
-        msg = codec.decode_observation(observation.SerializeToString())
-        perceived = perceiver.compute(msg)
-        embedding = codec.decode_embedding(
-            next(iter(perceiver.encode(msg, perceived).values())).SerializeToString()
-        )
-        goals = sampler.sample_goals(embedding)
-        goal_msg = codec.decode_goal_set(
-            next(iter(sampler.encode(embedding, goals).values())).SerializeToString()
-        )
-        result = planners.compute(goal_msg)
-        plan = result.plan
-        row: dict[str, Any] = {
-            "step": obs.step,
-            "time_s": round(obs.sim_time_s, 3),
-            "speed_mps": round(obs.ego.speed_mps, 3),
-            "target_speed_mps": round(obs.target_speed_mps, 3),
-            "fail_safe": bool(plan.fail_safe),
-            "creeping": bool(plan.creeping),
-            "patient": bool(plan.patient),
-            "admissible": int(plan.admissible.sum()),
-            "chosen": int(plan.chosen),
-            "chosen_clearance_m": round(float(min(plan.clearance_m[plan.chosen], 99.0)), 3),
-            "chosen_score": round(float(plan.scores[plan.chosen]), 3),
-            "chosen_log_prob": round(float(plan.goal_log_prob[plan.chosen]), 3),
-            "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
-            "accel_mps2": round(result.accel_mps2, 3),
-            "accel_offset_mps2": round(planner.accel_correction_mps2, 3),
-            "steer_rad": round(result.steer_rad, 4),
-            "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
-        }
-        occupancy = perceived.occupancy
-        if occupancy is not None:
-            row["occupied_cells"] = [
-                int(n) for n in (occupancy.probs >= config.occupancy_threshold).sum(axis=(1, 2))
-            ]
-        truth = rasterize_boxes(present, (obs.ego.x_m, obs.ego.y_m, obs.ego.yaw_rad), [env.actor_boxes()])
-        ahead = (truth.probs[0] > 0.5) & corridor
-        row["gt_ahead_cells"] = int(ahead.sum())
-        row["gt_ahead_x_m"] = (
-            round(float(np.broadcast_to(xc[:, None], ahead.shape)[ahead].min()), 2) if ahead.any() else None
-        )
-        row["predicted_p_on_gt"] = (
-            round(float(occupancy.probs[0][ahead].max()), 3)
-            if occupancy is not None and ahead.any()
-            else None
-        )
-        fail_safe_steps += int(plan.fail_safe)
-        creeping_steps += int(plan.creeping)
-        patient_steps += int(plan.patient)
-        max_abs_accel_offset = max(max_abs_accel_offset, abs(row["accel_offset_mps2"]))
+        perceived, goal_msg, result = _run_pipeline(pipeline, obs, sequence)
+        row = _plan_row(obs, result, goal_msg, pipeline.planner)
+        _perception_fields(row, perceived, pipeline.config.occupancy_threshold, env, obs, corridor)
+        tally.count(result.plan, row)
         obs, info = env.step(result.control)
         kind = info.events.lane_invasion
         row["lane_invasion"] = kind or None
         if kind:
-            invasions.append([obs.step, kind])
+            tally.invasions.append([obs.step, kind])
         if out is not None:
             out.write(json.dumps(row) + "\n")
         if info.done:
-            collision_with = sorted({hit.kind for hit in info.events.collisions})
-            if info.events.collisions:
-                collision = world_collision(env.world, info.events.collisions)
             break
-    return {
-        "suite": suite,
-        "route": route,
-        "seed": seed,
-        "reason": info.reason,
-        "collision_with": collision_with,
-        "collision": collision,
-        "steps": obs.step,
-        "distance_m": round(info.distance_m, 2),
-        "route_progress": round(info.route_progress, 4),
-        "lane_invasions": invasions,
-        "fail_safe_steps": fail_safe_steps,
-        "creeping_steps": creeping_steps,
-        "patient_steps": patient_steps,
-        "max_abs_accel_offset_mps2": max_abs_accel_offset,
-        "planner_overrides": planner_overrides or {},
-        "wall_s": round(time.perf_counter() - t0, 1),
-    }
+    return _summary(suite, route, seed, env, obs, info, tally, planner_overrides, t0)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -89,6 +89,21 @@ class EgoInput:
     speed_mps: float = 0.0
 
 
+@dataclass(frozen=True)
+class _TicketRows:
+    """Every ticket held, one row each (NPC tickets first, then the ego's): holder ``ids``
+    (:data:`EGO_ID` for the ego), ``lane``, ``ticket`` number, the holder's ``rear`` and ``front``
+    relative to the lane's start [m] (the front as a distance to it, < 0 once on the lane), and
+    whether its stop needs computing (``usable``)."""
+
+    ids: np.ndarray
+    lane: np.ndarray
+    ticket: np.ndarray
+    rear: np.ndarray
+    front: np.ndarray
+    usable: np.ndarray
+
+
 def _expand(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For ranges ``[starts[i], starts[i] + counts[i])``: owner index and element index of every member."""
     counts = np.asarray(counts, dtype=np.int64)
@@ -206,7 +221,23 @@ class JunctionManager:
         """Stop gaps (written into ``gap``) and ``ego_stop`` from the conflict zones, vectorised over
         every (ticket, zone, other ticket) triple; overtakes are tried for a quarter of the waiting
         vehicles each step."""
-        net = self.net
+        rows = self._npc_ticket_rows(tr, D, half, has, k_need)
+        if self.ego:
+            rows = self._with_ego_rows(rows, ego)
+        self._refresh_fronts(rows)
+        m = np.flatnonzero(rows.usable)
+        if len(m) == 0 or len(rows.ids) < 2:
+            return
+        triples = self._blocking_triples(rows, m)
+        if triples is None:
+            return
+        self._apply_stops(rows, *triples, tr, ego, gap)
+
+    def _npc_ticket_rows(
+        self, tr: VehicleArrays, D: np.ndarray, half: np.ndarray, has: np.ndarray, k_need: np.ndarray
+    ) -> _TicketRows:
+        """One row per NPC ticket: the holder's front and rear relative to the ticket's lane [m],
+        and whether its stop needs computing."""
         rows_t, cols_t = np.nonzero(self.lane >= 0)
         t_lane = self.lane[rows_t, cols_t]
         match = tr.path[rows_t] == t_lane[:, None]
@@ -217,31 +248,50 @@ class JunctionManager:
         rear = np.where(
             on_path,
             -(front + tr.length[rows_t]),
-            np.where(leaving, net.length[t_lane] + tr.s[rows_t] - half[rows_t], -np.inf),
+            np.where(leaving, self.net.length[t_lane] + tr.s[rows_t] - half[rows_t], -np.inf),
         )
         # Lanes whose zone entries are all behind the front (it can no longer stop), or that lie
         # beyond an unticketed junction lane, need no yielding.
         usable = on_path & ~(has[rows_t] & (k > k_need[rows_t])) & (-front < self.last_entry[t_lane] + 0.5)
-        ids = rows_t.astype(np.int64)
-        tickets = self.ticket[rows_t, cols_t]
-        if self.ego:
-            e_lane = np.array(list(self.ego), dtype=np.int64)
-            e_rear = np.array([ego.rear_on.get(ln, self._ego_phys_rear(ln, ego)) for ln in e_lane.tolist()])
-            ids = np.concatenate([ids, np.full(len(e_lane), EGO_ID)])
-            t_lane = np.concatenate([t_lane, e_lane])
-            tickets = np.concatenate([tickets, [self.ego[ln][0] for ln in e_lane.tolist()]])
-            rear = np.concatenate([rear, e_rear])
-            front = np.concatenate([front, -(e_rear + ego.length_m)])
-            usable = np.concatenate([usable, np.ones(len(e_lane), dtype=bool)])
+        return _TicketRows(
+            ids=rows_t.astype(np.int64),
+            lane=t_lane,
+            ticket=self.ticket[rows_t, cols_t],
+            rear=rear,
+            front=front,
+            usable=usable,
+        )
+
+    def _with_ego_rows(self, rows: _TicketRows, ego: EgoInput) -> _TicketRows:
+        """``rows`` followed by one row per ego ticket (always usable)."""
+        e_lane = np.array(list(self.ego), dtype=np.int64)
+        e_rear = np.array([ego.rear_on.get(ln, self._ego_phys_rear(ln, ego)) for ln in e_lane.tolist()])
+        return _TicketRows(
+            ids=np.concatenate([rows.ids, np.full(len(e_lane), EGO_ID)]),
+            lane=np.concatenate([rows.lane, e_lane]),
+            ticket=np.concatenate([rows.ticket, [self.ego[ln][0] for ln in e_lane.tolist()]]),
+            rear=np.concatenate([rows.rear, e_rear]),
+            front=np.concatenate([rows.front, -(e_rear + ego.length_m)]),
+            usable=np.concatenate([rows.usable, np.ones(len(e_lane), dtype=bool)]),
+        )
+
+    def _refresh_fronts(self, rows: _TicketRows) -> None:
+        """Record every ticket holder's front, drop the overtakes of tickets no longer held and
+        clear ``ego_stop``."""
         self._front = {
-            (i, ln): f for i, ln, f in zip(ids.tolist(), t_lane.tolist(), front.tolist(), strict=True)
+            (i, ln): f
+            for i, ln, f in zip(rows.ids.tolist(), rows.lane.tolist(), rows.front.tolist(), strict=True)
         }
         live = {(i, ln) for i, ln in self._front}
         self.precede = {p for p in self.precede if (p[0], p[2]) in live and (p[1], p[3]) in live}
         self.ego_stop = {}
-        m = np.flatnonzero(usable)
-        if len(m) == 0 or len(ids) < 2:
-            return
+
+    def _blocking_triples(
+        self, rows: _TicketRows, m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(pm, z, r)``: every usable row ``pm`` (of ``m``), zone ``z`` of its lane and row ``r``
+        on the zone's other lane that goes first and has not cleared the zone; None if there are none."""
+        ids, t_lane = rows.ids, rows.lane
         # (plan entry, zone) pairs, then (plan entry, zone, ticket on the zone's other lane) triples.
         pm, z = _expand(self.zone_ptr[t_lane[m]], self.zone_ptr[t_lane[m] + 1] - self.zone_ptr[t_lane[m]])
         pm = m[pm]
@@ -253,7 +303,7 @@ class JunctionManager:
         q, r = _expand(lo, hi - lo)
         r = by_lane[r]
         pm, z = pm[q], z[q]
-        t_me, t_it = tickets[pm], tickets[r]
+        t_me, t_it = rows.ticket[pm], rows.ticket[r]
         first = (t_it < t_me) | ((t_it == t_me) & (ids[r] < ids[pm]))
         if self.precede:
             for n_ in range(len(pm)):
@@ -262,11 +312,25 @@ class JunctionManager:
                     first[n_] = False
                 elif (b, a, lb, la) in self.precede:
                     first[n_] = True
-        block = first & (ids[r] != ids[pm]) & (rear[r] < self.zone_bout[z] + 1.0)
+        block = first & (ids[r] != ids[pm]) & (rows.rear[r] < self.zone_bout[z] + 1.0)
         if not block.any():
-            return
-        pm, z, r = pm[block], z[block], r[block]
-        dist = front[pm] + self.zone_ain[z]
+            return None
+        return pm[block], z[block], r[block]
+
+    def _apply_stops(
+        self,
+        rows: _TicketRows,
+        pm: np.ndarray,
+        z: np.ndarray,
+        r: np.ndarray,
+        tr: VehicleArrays,
+        ego: EgoInput,
+        gap: np.ndarray,
+    ) -> None:
+        """Per blocked vehicle, nearest zone first: an overtake if one is tried and allowed, else
+        its stop before the nearest blocked zone (``gap`` [m] of an NPC, ``ego_stop`` of the ego)."""
+        ids, t_lane = rows.ids, rows.lane
+        dist = rows.front[pm] + self.zone_ain[z]
         order = np.lexsort((dist, ids[pm]))
         pm, z, r, dist = pm[order], z[order], r[order], dist[order]
         starts = np.flatnonzero(np.concatenate([[True], ids[pm][1:] != ids[pm][:-1]]))

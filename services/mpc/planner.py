@@ -321,6 +321,55 @@ def goal_set_from_frenet(route: Route, frenet: np.ndarray, log_prob: np.ndarray 
     return GoalSet(frenet=f, cartesian=frenet_to_states(path, f), log_prob=lp)
 
 
+@dataclass(frozen=True)
+class _RouteFit:
+    """The candidates against the route, each ``(K,)``: largest and mean |lateral offset| of the
+    rear axle [m], progress ``s_N - s_0`` [m], largest body-corner |offset| [m], in the road band."""
+
+    max_offset: np.ndarray
+    mean_offset: np.ndarray
+    progress: np.ndarray
+    body_max: np.ndarray
+    in_band: np.ndarray
+
+
+@dataclass(frozen=True)
+class _ClearanceChecks:
+    """The candidates against obstacles: ``admissible``, ``clearance`` [m], ``soft_penalty`` and
+    ``static_ok`` ``(K,)``; the occupancy as checked (after tracking, memory and near boost) and
+    the extended states it was checked on (None without occupancy)."""
+
+    admissible: np.ndarray
+    clearance: np.ndarray
+    soft_penalty: np.ndarray
+    static_ok: np.ndarray
+    occupancy: OccupancyGrid | None
+    extended: np.ndarray | None
+
+
+def _check_goals(goals: GoalSet) -> None:
+    """``ValueError`` for an empty goal set or non-finite goal log-probabilities."""
+    if len(goals) == 0:
+        raise ValueError("goal set is empty")
+    if not np.all(np.isfinite(goals.log_prob)):
+        raise ValueError("goal log-probabilities must be finite")
+
+
+def _choose(
+    admissible: np.ndarray, scores: np.ndarray, fit: _RouteFit, clearance: np.ndarray, *, creeping: bool
+) -> int:
+    """Index of the chosen candidate: the best-scoring admissible one (creeping: the most progress,
+    the score breaking ties); with none admissible the least bad (largest clearance, then
+    smallest body offset)."""
+    if admissible.any():
+        candidates = np.flatnonzero(admissible)
+        if creeping:  # most progress first, the score breaks ties
+            order = np.lexsort((-scores[candidates], -fit.progress[candidates]))
+            return int(candidates[order[0]])
+        return int(candidates[np.argmax(scores[candidates])])
+    return int(np.lexsort((fit.body_max, -np.minimum(clearance, 1e9)))[0])
+
+
 class Planner:
     """Goals -> trajectories -> choice -> control, for one vehicle (it keeps a warm start).
 
@@ -468,87 +517,34 @@ class Planner:
             ValueError: for an empty goal set, non-finite ego state, goals or log-probabilities.
         """
         cfg = self.config
-        if len(goals) == 0:
-            raise ValueError("goal set is empty")
-        if not np.all(np.isfinite(goals.log_prob)):
-            raise ValueError("goal log-probabilities must be finite")
+        _check_goals(goals)
         x0 = ego.as_array()
-        if cfg.solver == "mpc-pytorch":
-            from services.mpc import reference
-
-            sol = reference.solve(x0, goals.cartesian, cfg.ilqr)
-        else:
-            sol = ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
-
-        k = sol.states.shape[0]
+        sol = self._solve(x0, goals)
         path = self._route_path(route)
-        s_along, d = path.to_frenet(sol.states[..., :2])
-        abs_d = np.abs(d.reshape(k, -1))
-        max_offset = abs_d.max(axis=1)
-        mean_offset = abs_d.mean(axis=1)
-        progress = s_along.reshape(k, -1)[:, -1] - s_along.reshape(k, -1)[:, 0]
-        half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
-        body = self._body_offsets(sol.states, path)  # (K, N + 1): max |d| over the body corners
-        body_max = body.max(axis=1)
-        in_band = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
-        admissible = in_band.copy()
-        clearance = np.full(k, np.inf)
-        soft_penalty = np.zeros(k)
-        static_ok = np.ones(k, dtype=bool)
-        if cfg.clearance_fn is not None:
-            static = np.asarray(cfg.clearance_fn(sol.states), dtype=float).reshape(-1)
-            if static.shape != (k,):
-                raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
-            static_ok = static >= cfg.min_clearance_m
-        if occupancy is not None:
-            occupancy = self._motion.update(occupancy, time_s)
-            occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
-            extended = self._extended(sol.states)
-            clearance = self._clearance(extended, occupancy)
-            admissible &= clearance >= self._hold_clearance(x0, occupancy)
-            soft_penalty = self._soft_clearance_penalty(extended, occupancy)
-        admissible &= static_ok
-        if cfg.clearance_fn is not None:
-            clearance = np.minimum(clearance, static)
+        fit = self._route_fit(sol.states, path, route)
+        checks = self._clearance_checks(sol.states, x0, fit.in_band, occupancy, time_s)
         scores = (
             cfg.w_log_prob * goals.log_prob
             - cfg.w_cost * sol.costs
-            - cfg.w_route_offset * mean_offset
-            + cfg.w_progress * progress
-            - soft_penalty
+            - cfg.w_route_offset * fit.mean_offset
+            + cfg.w_progress * fit.progress
+            - checks.soft_penalty
         )
         creeping = self._update_creep(ego.speed_mps, time_s)
         self._accel.update(time_s, ego.speed_mps)
-        patient = False
-        if not admissible.any() and self._patient() and occupancy is not None:
-            lenient = self._clearance(extended, occupancy, threshold=cfg.patience_threshold)
-            admissible = in_band & static_ok & (lenient >= cfg.min_clearance_m)
-            patient = bool(admissible.any())
+        admissible, patient = self._patient_admissible(checks, fit.in_band)
         fail_safe = not admissible.any()
         self._last_fail_safe = fail_safe
-        stop_decel, stop_steer = 0.0, 0.0
-        if fail_safe:
-            stop_decel, stop_steer = self._stop(x0, path, occupancy)
-        if not fail_safe:
-            candidates = np.flatnonzero(admissible)
-            if creeping:  # most progress first, the score breaks ties
-                order = np.lexsort((-scores[candidates], -progress[candidates]))
-                chosen = int(candidates[order[0]])
-            else:
-                chosen = int(candidates[np.argmax(scores[candidates])])
-        else:
-            chosen = int(np.lexsort((body_max, -np.minimum(clearance, 1e9)))[0])
-
-        if fail_safe:
-            self._previous_controls = None  # the stop is not a candidate: the next solve starts cold
-        else:
-            self._previous_controls = sol.controls[chosen].copy()
+        stop_decel, stop_steer = self._stop(x0, path, checks.occupancy) if fail_safe else (0.0, 0.0)
+        chosen = _choose(admissible, scores, fit, checks.clearance, creeping=creeping)
+        # the stop is not a candidate: after a fail-safe the next solve starts cold
+        self._previous_controls = None if fail_safe else sol.controls[chosen].copy()
         return Plan(
             states=sol.states,
             controls=sol.controls,
             costs=sol.costs,
             goal_log_prob=goals.log_prob,
-            max_route_offset_m=max_offset,
+            max_route_offset_m=fit.max_offset,
             admissible=admissible,
             chosen=chosen,
             iterations=int(sol.iterations.max()),
@@ -556,13 +552,98 @@ class Planner:
             solve_time_ms=sol.solve_time_ms,
             dt_s=cfg.ilqr.dt_s,
             scores=scores,
-            clearance_m=clearance,
+            clearance_m=checks.clearance,
             fail_safe=fail_safe,
             stop_decel_mps2=stop_decel,
             stop_steer_rad=stop_steer,
             creeping=creeping and not fail_safe,
             patient=patient,
         )
+
+    def _solve(self, x0: np.ndarray, goals: GoalSet) -> ilqr.ILQRSolution:
+        """The K candidate trajectories from ``x0`` to the goals, by the configured solver (ours
+        warm-started from the last plan, or the reference ``mpc-pytorch`` one)."""
+        cfg = self.config
+        if cfg.solver == "mpc-pytorch":
+            from services.mpc import reference
+
+            return reference.solve(x0, goals.cartesian, cfg.ilqr)
+        return ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
+
+    def _route_fit(self, states: np.ndarray, path: CubicSplinePath, route: Route) -> _RouteFit:
+        """How the candidates ``states (K, N + 1, 4)`` lie along the route: lateral offsets [m],
+        progress [m] and whether their bodies stay in the road band."""
+        cfg = self.config
+        k = states.shape[0]
+        s_along, d = path.to_frenet(states[..., :2])
+        abs_d = np.abs(d.reshape(k, -1))
+        max_offset = abs_d.max(axis=1)
+        mean_offset = abs_d.mean(axis=1)
+        progress = s_along.reshape(k, -1)[:, -1] - s_along.reshape(k, -1)[:, 0]
+        half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
+        body = self._body_offsets(states, path)  # (K, N + 1): max |d| over the body corners
+        body_max = body.max(axis=1)
+        in_band = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
+        return _RouteFit(
+            max_offset=max_offset,
+            mean_offset=mean_offset,
+            progress=progress,
+            body_max=body_max,
+            in_band=in_band,
+        )
+
+    def _clearance_checks(
+        self,
+        states: np.ndarray,
+        x0: np.ndarray,
+        in_band: np.ndarray,
+        occupancy: OccupancyGrid | None,
+        time_s: float | None,
+    ) -> _ClearanceChecks:
+        """Admissibility of the candidates ``states (K, N + 1, 4)`` in the road band (``in_band``)
+        against the static clearance hook and the (tracked, remembered, near-boosted) occupancy,
+        with their clearances [m] and soft clearance costs."""
+        cfg = self.config
+        k = states.shape[0]
+        admissible = in_band.copy()
+        clearance = np.full(k, np.inf)
+        soft_penalty = np.zeros(k)
+        static_ok = np.ones(k, dtype=bool)
+        extended = None
+        if cfg.clearance_fn is not None:
+            static = np.asarray(cfg.clearance_fn(states), dtype=float).reshape(-1)
+            if static.shape != (k,):
+                raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
+            static_ok = static >= cfg.min_clearance_m
+        if occupancy is not None:
+            occupancy = self._motion.update(occupancy, time_s)
+            occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
+            extended = self._extended(states)
+            clearance = self._clearance(extended, occupancy)
+            admissible &= clearance >= self._hold_clearance(x0, occupancy)
+            soft_penalty = self._soft_clearance_penalty(extended, occupancy)
+        admissible &= static_ok
+        if cfg.clearance_fn is not None:
+            clearance = np.minimum(clearance, static)
+        return _ClearanceChecks(
+            admissible=admissible,
+            clearance=clearance,
+            soft_penalty=soft_penalty,
+            static_ok=static_ok,
+            occupancy=occupancy,
+            extended=extended,
+        )
+
+    def _patient_admissible(self, checks: _ClearanceChecks, in_band: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``(admissible (K,), patient)``: the checks' admissibility, or, with nothing admissible
+        while the patience rule applies, the re-judgement against the confident occupancy only."""
+        cfg = self.config
+        admissible = checks.admissible
+        if not admissible.any() and self._patient() and checks.occupancy is not None:
+            lenient = self._clearance(checks.extended, checks.occupancy, threshold=cfg.patience_threshold)
+            admissible = in_band & checks.static_ok & (lenient >= cfg.min_clearance_m)
+            return admissible, bool(admissible.any())
+        return admissible, False
 
     def _patient(self) -> bool:
         """Whether the patience rule applies now (held by the fail-safe for ``patience_after_s``)."""

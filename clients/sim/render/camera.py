@@ -53,12 +53,13 @@ Example:
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from clients.sim.render.geometry import pixel_rays_camera, rotation_world_from_optical
-from clients.sim.scene import CameraInfo, GroundTexture, SceneDescription
+from clients.sim.scene import Boxes, CameraInfo, GroundTexture, SceneDescription, Weather
 
 __all__ = ["GRASS_RGB", "LIGHT_DIR", "render_camera", "render_camera_and_depth"]
 
@@ -144,6 +145,143 @@ def _inv_ray_norms(camera: CameraInfo) -> np.ndarray:
     return inv
 
 
+@dataclass(frozen=True)
+class _View:
+    """The camera's pose and intrinsics as the kernels take them: ``R`` world-from-optical,
+    ``position`` [m], focal lengths and principal point [px], per-pixel ray norms and their
+    inverses (Euclidean range per unit optical depth)."""
+
+    R: np.ndarray
+    position: np.ndarray
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    norms: np.ndarray
+    inv_norms: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Ground:
+    """The ground raster's cached constants (:class:`_GroundCache`: the packed mip pyramid, the
+    float64 elevation or None and its maximum [m]) and the elevation resolution [m]."""
+
+    flat: np.ndarray
+    offsets: np.ndarray
+    heights: np.ndarray
+    widths: np.ndarray
+    elev: np.ndarray | None
+    elev_max: float
+    elev_res: float
+
+
+@dataclass(frozen=True)
+class _Shading:
+    """The weather as the kernels take it: ``light`` (``light_scale`` x tint), the sky's top and
+    horizon colours and the fog rate ``fog_k`` [1/m] (0: no fog)."""
+
+    light: np.ndarray
+    sky_top: np.ndarray
+    sky_horizon: np.ndarray
+    fog_k: float
+
+
+def _camera_view(scene: SceneDescription) -> _View:
+    """The camera of ``scene`` as the kernels take it."""
+    cam = scene.camera
+    pose = scene.camera_pose
+    return _View(
+        R=np.ascontiguousarray(rotation_world_from_optical(pose)),
+        position=np.array([pose.x_m, pose.y_m, pose.z_m]),
+        fx_px=float(cam.fx_px),
+        fy_px=float(cam.fy_px),
+        cx_px=float(cam.cx_px),
+        cy_px=float(cam.cy_px),
+        norms=_ray_norms(cam),
+        inv_norms=_inv_ray_norms(cam),
+    )
+
+
+def _ground_constants(ground: GroundTexture) -> _Ground:
+    """The cached constants of ``ground`` (built on first sight of its arrays)."""
+    flat, offsets, heights, widths, elev, elev_max = _GROUND_CACHE.get(ground)
+    return _Ground(flat, offsets, heights, widths, elev, elev_max, float(ground.elevation_resolution_m))
+
+
+def _shading(weather: Weather) -> _Shading:
+    """Lighting, sky colours and fog rate of ``weather``."""
+    light = float(weather.light_scale) * np.asarray(weather.tint_rgb, dtype=np.float64)
+    sky_top = np.asarray(weather.sky_top_rgb, dtype=np.float64)
+    sky_horizon = np.asarray(weather.sky_horizon_rgb, dtype=np.float64)
+    fog_d = float(weather.fog_distance_m)
+    fog_k = math.log(2.0) / fog_d if math.isfinite(fog_d) and fog_d > 0.0 else 0.0
+    return _Shading(light=light, sky_top=sky_top, sky_horizon=sky_horizon, fog_k=fog_k)
+
+
+def _ground_kernel_args(
+    texture: GroundTexture, view: _View, ground: _Ground, shading: _Shading, max_distance_m: float
+) -> tuple[object, ...]:
+    """The arguments of :func:`_kernels.render_ground` after ``img`` and ``depth``, in its order."""
+    has_elev = ground.elev is not None
+    elev_res = ground.elev_res
+    return (
+        view.R,
+        view.position,
+        view.fx_px,
+        view.fy_px,
+        view.cx_px,
+        view.cy_px,
+        view.norms,
+        view.inv_norms,
+        ground.flat,
+        ground.offsets,
+        ground.heights,
+        ground.widths,
+        float(texture.resolution_m),
+        float(texture.origin_xy_m[0]),
+        float(texture.origin_xy_m[1]),
+        ground.elev if has_elev else _FLAT,
+        1.0 / elev_res if has_elev else 1.0,
+        ground.elev_max,
+        has_elev,
+        np.asarray(GRASS_RGB, dtype=np.float64),
+        shading.light,
+        shading.sky_top,
+        shading.sky_horizon,
+        shading.fog_k,
+        float(max_distance_m),
+        math.sin(SKY_TOP_ELEVATION_RAD),
+        max(0.25, 0.5 * elev_res),
+        0.02,
+    )
+
+
+def _box_kernel_args(
+    boxes: Boxes, view: _View, shading: _Shading, near_m: float, box_cull_distance_m: float
+) -> tuple[object, ...]:
+    """The arguments of :func:`_kernels.draw_boxes` after ``img`` and ``depth``, in its order."""
+    light_dir = np.asarray(LIGHT_DIR, dtype=np.float64)
+    return (
+        np.ascontiguousarray(boxes.centers_xyz_m, dtype=np.float64).reshape(-1, 3),
+        np.ascontiguousarray(boxes.sizes_lwh_m, dtype=np.float64).reshape(-1, 3),
+        np.ascontiguousarray(boxes.yaws_rad, dtype=np.float64).reshape(-1),
+        np.ascontiguousarray(boxes.colors_rgb, dtype=np.float64).reshape(-1, 3),
+        view.R,
+        view.position,
+        view.fx_px,
+        view.fy_px,
+        view.cx_px,
+        view.cy_px,
+        view.norms,
+        float(near_m),
+        float(box_cull_distance_m),
+        light_dir / np.linalg.norm(light_dir),
+        shading.light,
+        shading.sky_horizon,
+        shading.fog_k,
+    )
+
+
 def render_camera_and_depth(
     scene: SceneDescription,
     *,
@@ -163,83 +301,21 @@ def render_camera_and_depth(
     from clients.sim.render import _kernels  # numba: imported and compiled on first use
 
     cam = scene.camera
-    pose = scene.camera_pose
-    weather = scene.weather
     H, W = int(cam.height_px), int(cam.width_px)
     if H <= 0 or W <= 0:
         raise ValueError(f"image size must be positive, got {W}x{H}")
-    R = np.ascontiguousarray(rotation_world_from_optical(pose))
-    position = np.array([pose.x_m, pose.y_m, pose.z_m])
-    norms = _ray_norms(cam)
-    inv_norms = _inv_ray_norms(cam)
-    flat, offsets, heights, widths, elev, elev_max = _GROUND_CACHE.get(scene.ground)
-    has_elev = elev is not None
-    elev_res = float(scene.ground.elevation_resolution_m)
-    light = float(weather.light_scale) * np.asarray(weather.tint_rgb, dtype=np.float64)
-    sky_top = np.asarray(weather.sky_top_rgb, dtype=np.float64)
-    sky_horizon = np.asarray(weather.sky_horizon_rgb, dtype=np.float64)
-    fog_d = float(weather.fog_distance_m)
-    fog_k = math.log(2.0) / fog_d if math.isfinite(fog_d) and fog_d > 0.0 else 0.0
-    grass = np.asarray(GRASS_RGB, dtype=np.float64)
+    view = _camera_view(scene)
+    ground = _ground_constants(scene.ground)
+    shading = _shading(scene.weather)
 
     img = np.empty((H, W, 3), dtype=np.uint8)
     depth = np.empty((H, W), dtype=np.float64)
     _kernels.render_ground(
-        img,
-        depth,
-        R,
-        position,
-        float(cam.fx_px),
-        float(cam.fy_px),
-        float(cam.cx_px),
-        float(cam.cy_px),
-        norms,
-        inv_norms,
-        flat,
-        offsets,
-        heights,
-        widths,
-        float(scene.ground.resolution_m),
-        float(scene.ground.origin_xy_m[0]),
-        float(scene.ground.origin_xy_m[1]),
-        elev if has_elev else _FLAT,
-        1.0 / elev_res if has_elev else 1.0,
-        elev_max,
-        has_elev,
-        grass,
-        light,
-        sky_top,
-        sky_horizon,
-        fog_k,
-        float(max_distance_m),
-        math.sin(SKY_TOP_ELEVATION_RAD),
-        max(0.25, 0.5 * elev_res),
-        0.02,
+        img, depth, *_ground_kernel_args(scene.ground, view, ground, shading, max_distance_m)
     )
     boxes = scene.boxes
     if len(boxes):
-        light_dir = np.asarray(LIGHT_DIR, dtype=np.float64)
-        _kernels.draw_boxes(
-            img,
-            depth,
-            np.ascontiguousarray(boxes.centers_xyz_m, dtype=np.float64).reshape(-1, 3),
-            np.ascontiguousarray(boxes.sizes_lwh_m, dtype=np.float64).reshape(-1, 3),
-            np.ascontiguousarray(boxes.yaws_rad, dtype=np.float64).reshape(-1),
-            np.ascontiguousarray(boxes.colors_rgb, dtype=np.float64).reshape(-1, 3),
-            R,
-            position,
-            float(cam.fx_px),
-            float(cam.fy_px),
-            float(cam.cx_px),
-            float(cam.cy_px),
-            norms,
-            float(near_m),
-            float(box_cull_distance_m),
-            light_dir / np.linalg.norm(light_dir),
-            light,
-            sky_horizon,
-            fog_k,
-        )
+        _kernels.draw_boxes(img, depth, *_box_kernel_args(boxes, view, shading, near_m, box_cull_distance_m))
     return img, depth
 
 

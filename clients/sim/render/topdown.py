@@ -21,10 +21,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clients.sim.scene import SceneDescription
+from clients.sim.scene import Boxes, CameraPose, SceneDescription
+
+if TYPE_CHECKING:
+    from PIL import ImageDraw
 
 __all__ = ["Polyline", "Points", "Overlay", "world_to_topdown", "render_topdown"]
 
@@ -75,6 +79,98 @@ def world_to_topdown(
     return np.stack([c + (q @ right) / m, c - (q @ up) / m], axis=-1)
 
 
+@dataclass(frozen=True)
+class _PixelMap:
+    """The world -> pixel mapping of one top-down view (:func:`world_to_topdown`'s arguments)."""
+
+    center_xy_m: Sequence[float]
+    yaw_rad: float | None
+    extent_m: float
+    size_px: int
+
+    def to_px(self, points: np.ndarray) -> list[tuple[float, float]]:
+        """World points ``(N, 2)`` [m] -> ``(col, row)`` pixel tuples for ``ImageDraw``."""
+        uv = world_to_topdown(points, self.center_xy_m, self.yaw_rad, self.extent_m, self.size_px)
+        return [(float(a), float(b)) for a, b in uv]
+
+
+def _ground_crop(
+    scene: SceneDescription,
+    center_xy_m: Sequence[float],
+    yaw_rad: float | None,
+    extent_m: float,
+    size_px: int,
+) -> np.ndarray:
+    """``(size_px, size_px, 3)`` uint8: the nearest ground raster cell under every pixel centre,
+    grass outside the raster."""
+    up, right = _axes(yaw_rad)
+    m = extent_m / size_px
+    c = (size_px - 1) / 2.0
+    k = (np.arange(size_px, dtype=float) - c) * m
+    # World xy of every pixel centre: center + col_offset * e_right - row_offset * e_up.
+    wx = center_xy_m[0] + k[None, :] * right[0] - k[:, None] * up[0]
+    wy = center_xy_m[1] + k[None, :] * right[1] - k[:, None] * up[1]
+    g = scene.ground
+    res = g.resolution_m
+    jj = np.floor((wx - g.origin_xy_m[0]) / res).astype(np.int64)
+    ii = np.floor((wy - g.origin_xy_m[1]) / res).astype(np.int64)
+    gh, gw = g.rgb.shape[:2]
+    inside = (ii >= 0) & (ii < gh) & (jj >= 0) & (jj < gw)
+    out = np.empty((size_px, size_px, 3), dtype=np.uint8)
+    out[...] = _GRASS_RGB
+    out[inside] = g.rgb[ii[inside], jj[inside]]
+    return out
+
+
+def _draw_boxes(draw: ImageDraw.ImageDraw, boxes: Boxes, pixels: _PixelMap) -> None:
+    """Draw the boxes near the view (centre within ``0.75 extent_m`` plus their length [m]) as filled
+    oriented rectangles with a dark outline."""
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=float) * 0.5
+    reach = 0.75 * pixels.extent_m
+    for centre, size, yaw, colour in zip(
+        boxes.centers_xyz_m, boxes.sizes_lwh_m, boxes.yaws_rad, boxes.colors_rgb, strict=True
+    ):
+        if np.abs(centre[:2] - np.asarray(pixels.center_xy_m[:2], dtype=float)).max() > reach + size[0]:
+            continue
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        pts = local * size[:2]
+        world = centre[:2] + np.stack([cy * pts[:, 0] - sy * pts[:, 1], sy * pts[:, 0] + cy * pts[:, 1]], -1)
+        fill = tuple(int(v) for v in colour)
+        draw.polygon(pixels.to_px(world), fill=fill, outline=(20, 20, 20))
+
+
+def _draw_overlays(draw: ImageDraw.ImageDraw, overlays: Sequence[Overlay], pixels: _PixelMap) -> None:
+    """Draw ``overlays`` in order (``TypeError`` for anything but :class:`Polyline` and :class:`Points`)."""
+    for overlay in overlays:
+        pts = np.asarray(overlay.points_xy_m, dtype=float).reshape(-1, 2)
+        if len(pts) == 0:
+            continue
+        if isinstance(overlay, Polyline):
+            if len(pts) >= 2:
+                draw.line(
+                    pixels.to_px(pts),
+                    fill=tuple(overlay.color_rgb),
+                    width=int(overlay.width_px),
+                    joint="curve",
+                )
+        elif isinstance(overlay, Points):
+            r = float(overlay.radius_px)
+            for a, b in pixels.to_px(pts):
+                draw.ellipse((a - r, b - r, a + r, b + r), fill=tuple(overlay.color_rgb))
+        else:
+            raise TypeError(f"unknown overlay {type(overlay).__name__}")
+
+
+def _draw_camera(draw: ImageDraw.ImageDraw, pose: CameraPose, pixels: _PixelMap) -> None:
+    """Draw the camera as a white triangle pointing along its yaw, of half-size max(1.2 m, 4 pixels)."""
+    fwd = np.array([np.cos(pose.yaw_rad), np.sin(pose.yaw_rad)])
+    left = np.array([-fwd[1], fwd[0]])
+    p = np.array([pose.x_m, pose.y_m])
+    s = max(1.2, 4.0 * (pixels.extent_m / pixels.size_px))
+    tri = np.stack([p + 1.5 * s * fwd, p - s * fwd + s * left, p - s * fwd - s * left])
+    draw.polygon(pixels.to_px(tri), fill=(255, 255, 255), outline=(0, 0, 0))
+
+
 def render_topdown(
     scene: SceneDescription,
     center_xy_m: Sequence[float],
@@ -96,69 +192,12 @@ def render_topdown(
 
     if size_px <= 0 or extent_m <= 0:
         raise ValueError("size_px and extent_m must be positive")
-    up, right = _axes(yaw_rad)
-    m = extent_m / size_px
-    c = (size_px - 1) / 2.0
-    k = (np.arange(size_px, dtype=float) - c) * m
-    # World xy of every pixel centre: center + col_offset * e_right - row_offset * e_up.
-    wx = center_xy_m[0] + k[None, :] * right[0] - k[:, None] * up[0]
-    wy = center_xy_m[1] + k[None, :] * right[1] - k[:, None] * up[1]
-    g = scene.ground
-    res = g.resolution_m
-    jj = np.floor((wx - g.origin_xy_m[0]) / res).astype(np.int64)
-    ii = np.floor((wy - g.origin_xy_m[1]) / res).astype(np.int64)
-    gh, gw = g.rgb.shape[:2]
-    inside = (ii >= 0) & (ii < gh) & (jj >= 0) & (jj < gw)
-    out = np.empty((size_px, size_px, 3), dtype=np.uint8)
-    out[...] = _GRASS_RGB
-    out[inside] = g.rgb[ii[inside], jj[inside]]
-
-    image = Image.fromarray(out)
+    image = Image.fromarray(_ground_crop(scene, center_xy_m, yaw_rad, extent_m, size_px))
     draw = ImageDraw.Draw(image)
-
-    def to_px(points: np.ndarray) -> list[tuple[float, float]]:
-        uv = world_to_topdown(points, center_xy_m, yaw_rad, extent_m, size_px)
-        return [(float(a), float(b)) for a, b in uv]
-
-    boxes = scene.boxes
-    if draw_boxes and len(boxes):
-        local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=float) * 0.5
-        reach = 0.75 * extent_m
-        for centre, size, yaw, colour in zip(
-            boxes.centers_xyz_m, boxes.sizes_lwh_m, boxes.yaws_rad, boxes.colors_rgb, strict=True
-        ):
-            if np.abs(centre[:2] - np.asarray(center_xy_m[:2], dtype=float)).max() > reach + size[0]:
-                continue
-            cy, sy = np.cos(yaw), np.sin(yaw)
-            pts = local * size[:2]
-            world = centre[:2] + np.stack(
-                [cy * pts[:, 0] - sy * pts[:, 1], sy * pts[:, 0] + cy * pts[:, 1]], -1
-            )
-            fill = tuple(int(v) for v in colour)
-            draw.polygon(to_px(world), fill=fill, outline=(20, 20, 20))
-
-    for overlay in overlays:
-        pts = np.asarray(overlay.points_xy_m, dtype=float).reshape(-1, 2)
-        if len(pts) == 0:
-            continue
-        if isinstance(overlay, Polyline):
-            if len(pts) >= 2:
-                draw.line(
-                    to_px(pts), fill=tuple(overlay.color_rgb), width=int(overlay.width_px), joint="curve"
-                )
-        elif isinstance(overlay, Points):
-            r = float(overlay.radius_px)
-            for a, b in to_px(pts):
-                draw.ellipse((a - r, b - r, a + r, b + r), fill=tuple(overlay.color_rgb))
-        else:
-            raise TypeError(f"unknown overlay {type(overlay).__name__}")
-
+    pixels = _PixelMap(center_xy_m, yaw_rad, extent_m, size_px)
+    if draw_boxes and len(scene.boxes):
+        _draw_boxes(draw, scene.boxes, pixels)
+    _draw_overlays(draw, overlays, pixels)
     if draw_camera:
-        pose = scene.camera_pose
-        fwd = np.array([np.cos(pose.yaw_rad), np.sin(pose.yaw_rad)])
-        left = np.array([-fwd[1], fwd[0]])
-        p = np.array([pose.x_m, pose.y_m])
-        s = max(1.2, 4.0 * m)
-        tri = np.stack([p + 1.5 * s * fwd, p - s * fwd + s * left, p - s * fwd - s * left])
-        draw.polygon(to_px(tri), fill=(255, 255, 255), outline=(0, 0, 0))
+        _draw_camera(draw, scene.camera_pose, pixels)
     return np.asarray(image)
