@@ -14,8 +14,8 @@ import pytest
 from protos.dgp.v1 import error_pb2
 from services.runtime import codec
 from services.runtime.topics import CONTROL, EMBEDDING, ERROR, RPC
-from tests.integration.conftest import start_process, start_service, stop_process, tail
-from tests.integration.test_goal_flow_service import DIM, collect, embedding, publish_until
+from tests.integration.conftest import publish_until, start_process, start_service, stop_process, tail
+from tests.integration.messages import DIM, collect, embedding
 
 
 @pytest.fixture(scope="module")

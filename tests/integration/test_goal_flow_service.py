@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import os
-import queue
 import subprocess
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -13,27 +12,12 @@ import pytest
 from protos.dgp.v1 import error_pb2
 from services.core.frenet import frenet_to_states
 from services.core.spline import CubicSplinePath
-from services.core.types import EgoState, Route
 from services.runtime import codec
 from services.runtime.topics import CONTROL, EMBEDDING, ERROR, GOALS, RPC
 from tests.integration.conftest import publish_until, start_service, stop_process, tail
+from tests.integration.messages import DIM, ROUTE, collect, embedding
 
 K_GOALS = 12
-DIM = 256
-ROUTE = Route(np.column_stack([np.arange(0.0, 60.0, 2.0), np.zeros(30)]), road_half_width_m=3.5)
-
-
-def embedding(vehicle: str, sequence: int, values: np.ndarray | None = None) -> bytes:
-    """A SceneEmbedding: random 256-d values (or ``values``), a straight route along +x, ego at 5 m/s."""
-    rng = np.random.default_rng(sequence)
-    vec = rng.standard_normal(DIM).astype(np.float32) if values is None else values
-    header = codec.make_header(
-        vehicle, episode_id="it-episode", sequence=sequence, sim_time_s=sequence * 0.05
-    )
-    ego = EgoState(0.0, 0.0, 5.0, 0.0, time_s=sequence * 0.05)
-    return codec.encode_embedding(
-        header, vec, ROUTE, ego, model_version="test-perception"
-    ).SerializeToString()
 
 
 def nan_embedding(vehicle: str, sequence: int) -> bytes:
@@ -41,12 +25,6 @@ def nan_embedding(vehicle: str, sequence: int) -> bytes:
     msg = codec.parse(codec.embedding_pb2.SceneEmbedding, embedding(vehicle, sequence))
     msg.values[3] = float("nan")
     return msg.SerializeToString()
-
-
-def collect(session, key: str, decode: Callable[[bytes], object]) -> tuple[object, queue.Queue]:
-    q: queue.Queue = queue.Queue()
-    sub = session.declare_subscriber(key, lambda s: q.put(decode(s.payload.to_bytes())))
-    return sub, q
 
 
 @pytest.fixture(scope="module")

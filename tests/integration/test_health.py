@@ -14,8 +14,7 @@ from services.runtime.loop import Service
 from services.runtime.settings import load_settings
 from services.runtime.topics import GOALS
 from tests.integration.conftest import start_service, stop_process, tail
-from tests.unit.test_runtime_loop import goals_payload
-from tests.unit.test_watchdog import hung_spec
+from tests.unit.loop_helpers import goals_payload, hung_spec
 
 
 def test_a_hung_compute_withdraws_the_token_and_progress_restores_it(router_endpoint, zclient):

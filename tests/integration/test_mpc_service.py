@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import queue
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -15,6 +13,7 @@ from services.runtime import codec
 from services.runtime.liveliness import alive_instances, wait_gone
 from services.runtime.topics import CONTROL, ERROR, GOALS, PLAN, RPC
 from tests.integration.conftest import client_settings, publish_until, start_service, stop_process, tail
+from tests.integration.messages import collect
 
 K_GOALS = 6
 
@@ -31,12 +30,6 @@ def goal_set(vehicle: str, sequence: int, episode: str = "it-episode") -> bytes:
     return codec.encode_goal_set(
         header, goals, route, ego, model_version="test", horizon_s=2.0
     ).SerializeToString()
-
-
-def collect(session, key: str, decode: Callable[[bytes], object]) -> tuple[object, queue.Queue]:
-    q: queue.Queue = queue.Queue()
-    sub = session.declare_subscriber(key, lambda s: q.put(decode(s.payload.to_bytes())))
-    return sub, q
 
 
 def test_goal_set_is_answered_by_control_and_plan_for_the_same_sequence(mpc_service, zclient):

@@ -13,18 +13,10 @@ import pytest
 import zenoh
 
 from protos.dgp.v1 import error_pb2
-from services.core.types import EgoState, Route
 from services.runtime import codec
 from services.runtime.topics import EMBEDDING, ERROR, OBS, RPC
-from tests.integration.conftest import start_service, stop_process, tail
-from tests.integration.test_mpc_service import collect, publish_until
-
-ENV = {
-    "DGP_PERCEPTION_PRECISION": "fp32",
-    "DGP_PERCEPTION_COMPILE": "0",
-    "DGP_PERCEPTION_CHECKPOINT": "none",  # the untrained network, deliberately
-    "DGP_PERCEPTION_OCCUPANCY": "none",
-}
+from tests.integration.conftest import publish_until, start_service, stop_process, tail
+from tests.integration.messages import PERCEPTION_ENV, collect, observation
 
 
 @pytest.fixture(scope="module")
@@ -40,26 +32,12 @@ def perception_service(
 ) -> Iterator[tuple[subprocess.Popen, Path]]:
     workdir = tmp_path_factory.mktemp("perception")
     log_path = workdir / "perception.log"
-    proc = start_service("perception", router_endpoint, log_path, instance=f"it-{os.getpid()}", extra_env=ENV)
+    proc = start_service(
+        "perception", router_endpoint, log_path, instance=f"it-{os.getpid()}", extra_env=PERCEPTION_ENV
+    )
     yield proc, log_path
     assert proc.poll() is None, f"perception died during the tests:\n{tail(log_path)}"
     stop_process(proc)
-
-
-def observation(
-    obs, vehicle: str, sequence: int, image: np.ndarray | None = None, route: Route | None = None
-):
-    header = codec.make_header(vehicle, episode_id="it-episode", sequence=sequence, sim_time_s=obs.sim_time_s)
-    history = [EgoState(*row) for row in obs.ego_history]
-    return codec.encode_observation(
-        header,
-        obs.image if image is None else image,
-        obs.camera,
-        obs.route if route is None else route,
-        obs.ego,
-        history,
-        target_speed_mps=obs.target_speed_mps,
-    )
 
 
 def test_observation_is_answered_by_an_embedding_for_the_same_sequence(perception_service, zclient, sim_obs):
@@ -148,7 +126,7 @@ def test_checkpointed_service_matches_local_inference_in_the_vehicle_frame(
     ckpt = tmp_path / "perception.safetensors"
     version = PerceptionNet(PerceptionConfig()).save(ckpt)
     log_path = tmp_path / "perception-ckpt.log"
-    env = {**ENV, "DGP_PERCEPTION_CHECKPOINT": str(ckpt)}
+    env = {**PERCEPTION_ENV, "DGP_PERCEPTION_CHECKPOINT": str(ckpt)}
     proc = start_service(
         "perception", router_endpoint, log_path, instance=f"it-ckpt-{os.getpid()}", extra_env=env
     )

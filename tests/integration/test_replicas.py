@@ -13,9 +13,8 @@ import pytest
 from services.runtime import codec
 from services.runtime.partition import owner
 from services.runtime.topics import EMBEDDING, OBS
-from tests.integration.conftest import free_port, start_service, stop_process, tail
-from tests.integration.test_mpc_service import collect, publish_until
-from tests.integration.test_perception_service import ENV, observation
+from tests.integration.conftest import free_port, publish_until, start_service, stop_process, tail
+from tests.integration.messages import PERCEPTION_ENV, collect, observation
 
 VEHICLES = [f"it-rep-{i}" for i in range(8)]
 
@@ -36,7 +35,7 @@ def test_replicas_share_the_vehicles_and_take_over_a_killed_ones(router_endpoint
     names, ports, procs = ["it-rep-a", "it-rep-b"], [free_port(), free_port()], []
     for name, port in zip(names, ports, strict=True):
         env = {
-            **ENV,  # untrained perception, no occupancy
+            **PERCEPTION_ENV,  # untrained perception, no occupancy
             "DGP_PERCEPTION_REPLICA_GROUP": "it-group",
             "DGP_PERCEPTION_METRICS_PORT": str(port),
         }

@@ -20,7 +20,7 @@ from services.runtime.loop import Service, ServiceSpec
 from services.runtime.settings import load_settings
 from services.runtime.topics import CONTROL, GOALS
 from tests.integration.conftest import free_port
-from tests.unit.test_runtime_loop import goals_payload
+from tests.unit.loop_helpers import goals_payload
 
 
 def echo_spec() -> ServiceSpec:

@@ -16,7 +16,7 @@ from services.runtime.liveliness import alive_instances, wait_alive
 from services.runtime.security import make_certs
 from services.runtime.topics import ALIVE, CONTROL, GOALS
 from tests.integration.conftest import free_port, start_process, start_router, stop_process, tail
-from tests.unit.test_runtime_loop import goals_payload
+from tests.unit.loop_helpers import goals_payload
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import pytest
 from protos.dgp.v1 import error_pb2
 from services.runtime import codec
 from services.runtime.topics import GOALS
-from tests.unit.test_runtime_loop import goals_payload, make_loop
+from tests.unit.loop_helpers import goals_payload, make_loop
 
 
 class Clock:

@@ -8,24 +8,9 @@ import time
 
 import pytest
 
-from services.core.types import NormalisedControl
-from services.runtime import codec
-from services.runtime.loop import ServiceLoop, ServiceSpec
-from services.runtime.topics import CONTROL, GOALS
+from services.runtime.loop import ServiceLoop
 from services.runtime.watchdog import Watchdog
-from tests.unit.test_runtime_loop import goals_payload
-
-
-def hung_spec(release: threading.Event, timeout_s: float = 30.0) -> ServiceSpec:
-    """A service whose compute blocks until ``release`` is set (at most ``timeout_s``)."""
-    return ServiceSpec(
-        name="hung",
-        input=GOALS,
-        outputs=(CONTROL,),
-        decode=codec.decode_goal_set,
-        compute=lambda inp: (release.wait(timeout_s), len(inp.goals))[1],
-        encode=lambda inp, k: {CONTROL: codec.encode_control(inp.header, NormalisedControl(k / 10, 0, 0))},
-    )
+from tests.unit.loop_helpers import goals_payload, hung_spec
 
 
 class Events:
