@@ -43,6 +43,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from clients.harness.diagnosis import STUCK_SPEED_MPS
+
 if TYPE_CHECKING:
     from clients.sim.env import Obs, SimEnv, StepInfo
     from services.core.occupancy import OccupancySpec
@@ -104,13 +106,17 @@ class _Corridor:
 @dataclasses.dataclass
 class _Tally:
     """What the summary counts over the steps: lane invasions ``[step, kind]``, the fail-safe,
-    creeping and patient plans, and the largest |longitudinal correction| [m/s^2]."""
+    creeping and patient plans, the largest |longitudinal correction| [m/s^2], and the steps
+    the ego stood (below :data:`STUCK_SPEED_MPS`) with something (``held_blocked_steps``) or nothing
+    (``held_free_steps``) of the ground truth in the corridor ahead."""
 
     invasions: list[list[Any]] = dataclasses.field(default_factory=list)
     fail_safe_steps: int = 0
     creeping_steps: int = 0
     patient_steps: int = 0
     max_abs_accel_offset: float = 0.0
+    held_blocked_steps: int = 0
+    held_free_steps: int = 0
 
     def count(self, plan: Plan, row: dict[str, Any]) -> None:
         """Add one step's plan and its row."""
@@ -118,6 +124,11 @@ class _Tally:
         self.creeping_steps += int(plan.creeping)
         self.patient_steps += int(plan.patient)
         self.max_abs_accel_offset = max(self.max_abs_accel_offset, abs(row["accel_offset_mps2"]))
+        if row["speed_mps"] < STUCK_SPEED_MPS:
+            if row["gt_ahead_cells"] > 0:
+                self.held_blocked_steps += 1
+            else:
+                self.held_free_steps += 1
 
 
 def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -> _Pipeline:
@@ -254,6 +265,8 @@ def _summary(
         "creeping_steps": tally.creeping_steps,
         "patient_steps": tally.patient_steps,
         "max_abs_accel_offset_mps2": tally.max_abs_accel_offset,
+        "held_blocked_steps": tally.held_blocked_steps,
+        "held_free_steps": tally.held_free_steps,
         "planner_overrides": planner_overrides or {},
         "wall_s": round(time.perf_counter() - t0, 1),
     }
@@ -273,7 +286,8 @@ def trace_episode(
     returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
     without a collision, ``collision``: the first hit's geometry
     (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
-    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``wall_s``)."""
+    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``held_blocked_steps`` and
+    ``held_free_steps`` (below 0.5 m/s with / without ground truth in the corridor ahead), ``wall_s``)."""
     from clients.sim.env import SimEnv
 
     pipeline = _load_pipeline(num_goals, planner_overrides)

@@ -40,7 +40,7 @@ def test_summary_rates_are_per_seed_means_with_population_std() -> None:
         _row("hills", 1, 1, "success", invasions=1),
         _row("hills", 0, 2, "collision", ["pedestrian"], fail_safe=3),
         _row("hills", 1, 2, "success"),
-        _row("busy_town", 0, 1, "timeout", fail_safe=10),
+        {**_row("busy_town", 0, 1, "timeout", fail_safe=10), "held_blocked_steps": 7, "held_free_steps": 5},
         _row("busy_town", 0, 2, "collision", ["pedestrian", "vehicle"]),
         _row("busy_town", 1, 2, "off_route"),
     ]
@@ -49,6 +49,8 @@ def test_summary_rates_are_per_seed_means_with_population_std() -> None:
     assert hills["success_mean"] == pytest.approx(0.75) and hills["success_std"] == pytest.approx(0.25)
     assert hills["collisions"] == {"pedestrian": 1} and hills["fail_safe_steps"] == 3
     busy = table["busy_town"]
+    assert (busy["held_blocked_steps"], busy["held_free_steps"]) == (7, 5)  # older rows count 0
+    assert "| 7 / 5 |" in ts.format_table(table)
     assert busy["successes"] == 0 and busy["timeouts"] == 1 and busy["other"] == {"off_route": 1}
     assert busy["collision_episodes"] == 1 and busy["collisions"] == {"pedestrian": 1, "vehicle": 1}
     everything = table["all"]
