@@ -9,7 +9,13 @@ Choice rule. A candidate is *admissible* when its body stays in the road band,
 corners at state ``k`` (``body_*`` settings; the rear axle alone lets the front corners cut a
 bend off the road), or, when the ego is already out of the band, gets no further out than
 ``b_0 + recovery_slack_m`` (a car that left the road may still plan its way back; its rear
-swings out a little as it turns), and its clearance is at least
+swings out a little as it turns). With ``swept_path_allowance > 0`` each ``b_k`` is first reduced
+by that times the *swept-path widening* of a car whose rear axle follows the route at state
+``k``: its outer front corner lies ``e(kappa) = f^2 |kappa| / (sqrt((1 + w|kappa|)^2 + f^2 kappa^2)
++ 1 + w|kappa|)`` further out than on a straight road (``f = body_front_m``, ``w =
+body_half_width_m``, ``kappa`` the route's curvature at the state; ``sqrt((R + w)^2 + f^2) - (R +
+w)`` with ``R = 1 / |kappa|``), so that following a tight junction turn exactly stays
+admissible (off by default, models/README.md). Its clearance is at least
 ``min_clearance_m``: the clearance against the predicted
 occupancy grid the goal set carries (:meth:`services.core.occupancy.OccupancyGrid.clearance`:
 the smallest gap between the ego's footprint discs and an occupied cell of the channel nearest
@@ -156,6 +162,8 @@ class PlannerConfig:
             axle alone.
         front_margin_m: the clearance also holds for a disc reaching this far past the front
             bumper [m] (:meth:`Planner._clearance`); 0 turns it off.
+        swept_path_allowance: the road band widens by this times the swept-path widening of a
+            car following the route's curvature (module docstring); 0 (the default) turns it off.
         recovery_slack_m: out of the road band, a candidate may take its corners this much
             further out than they are now [m] (the rear swings out while the car turns back).
         memory_near_m, memory_corridor_half_width_m, memory_support_p, memory_support_radius_m,
@@ -221,6 +229,7 @@ class PlannerConfig:
     body_rear_m: float = 0.85
     body_half_width_m: float = 0.85
     recovery_slack_m: float = 0.3
+    swept_path_allowance: float = 0.0
     front_margin_m: float = 1.0
     memory_near_m: float = 0.0
     memory_support_p: float = 0.2
@@ -268,6 +277,7 @@ class PlannerConfig:
             "body_rear_m",
             "body_half_width_m",
             "recovery_slack_m",
+            "swept_path_allowance",
             "front_margin_m",
             "near_range_m",
             "memory_near_m",
@@ -583,7 +593,11 @@ class Planner:
         half_width = route.road_half_width_m if cfg.road_half_width_m is None else cfg.road_half_width_m
         body = self._body_offsets(states, path)  # (K, N + 1): max |d| over the body corners
         body_max = body.max(axis=1)
-        in_band = body_max <= np.maximum(half_width, body[:, 0] + cfg.recovery_slack_m)
+        if cfg.swept_path_allowance > 0.0:
+            beyond = body - cfg.swept_path_allowance * self._swept_widening(path, s_along.reshape(body.shape))
+        else:
+            beyond = body
+        in_band = beyond.max(axis=1) <= np.maximum(half_width, beyond[:, 0] + cfg.recovery_slack_m)
         return _RouteFit(
             max_offset=max_offset,
             mean_offset=mean_offset,
@@ -747,6 +761,15 @@ class Planner:
         y = states[..., 1:2] + along * s + across * c
         _, d = path.to_frenet(np.stack([x, y], axis=-1))
         return np.abs(d).max(axis=-1)
+
+    def _swept_widening(self, path: CubicSplinePath, s_m: np.ndarray) -> np.ndarray:
+        """How much further out [m] the outer front corner of a car whose rear axle follows the
+        route at arc length ``s_m`` lies than on a straight road (module docstring), same shape."""
+        cfg = self.config
+        kappa = np.abs(path.curvature(s_m))
+        f, w = cfg.body_front_m, cfg.body_half_width_m
+        inner = 1.0 + w * kappa
+        return f * f * kappa / (np.sqrt(inner * inner + (f * kappa) ** 2) + inner)
 
     def _extended(self, states: np.ndarray) -> np.ndarray:
         """``states (K, N + 1, 4)`` continued for ``clearance_extension_s`` at the final speed and

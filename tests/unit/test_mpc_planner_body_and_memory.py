@@ -64,6 +64,40 @@ def test_a_car_with_a_corner_out_of_the_band_may_turn_back_in() -> None:
     assert plan.admissible.tolist() == [True, False] and not plan.fail_safe
 
 
+def test_swept_widening_is_the_outer_front_corner_geometry_of_a_car_on_the_curve() -> None:
+    planner = _planner()
+    cfg = planner.config
+    radius_m = 7.0
+    theta = np.linspace(0.0, np.pi / 2.0, 60)
+    arc = Route(np.column_stack([radius_m * np.sin(theta), radius_m * (1.0 - np.cos(theta))]), 1.75)
+    path = CubicSplinePath(arc.waypoints_xy_m)
+    f, w = cfg.body_front_m, cfg.body_half_width_m
+    expected = math.hypot(radius_m + w, f) - (radius_m + w)  # rear axle on the arc, body tangent
+    widening = planner._swept_widening(path, np.array([path.length_m / 2.0]))[0]
+    assert widening == pytest.approx(expected, rel=0.02)
+    assert planner._swept_widening(CubicSplinePath(LANE.waypoints_xy_m), np.array([20.0]))[0] == 0.0
+
+
+def test_following_a_tight_turn_exactly_is_admissible_only_with_the_swept_path_allowance() -> None:
+    radius_m = 5.0  # a tight junction turn: the outer front corner sweeps 1.84 m out, past 1.75 m
+    theta = np.linspace(0.0, np.pi / 2.0, 40)[1:]
+    lead_in = np.column_stack([np.linspace(-10.0, 0.0, 11), np.zeros(11)])
+    turn = np.column_stack([radius_m * np.sin(theta), radius_m * (1.0 - np.cos(theta))])
+    bend = Route(np.concatenate([lead_in, turn]), 1.75)
+    path = CubicSplinePath(bend.waypoints_xy_m)
+    s = np.linspace(4.0, path.length_m - 1.0, 25)  # from the straight into the turn
+    xy = path.position(s)
+    states = np.concatenate([xy, np.full((25, 1), 3.0), path.heading(s)[:, None]], axis=1)[None]
+    strict, allowed = _planner(), _planner(swept_path_allowance=1.0)
+    assert strict._body_offsets(states, path)[0, 0] < 1.0  # it starts inside the band
+    assert strict._route_fit(states, path, bend).in_band.tolist() == [False]
+    assert allowed._route_fit(states, path, bend).in_band.tolist() == [True]
+    # on a straight road the allowance changes nothing
+    goals = goal_set_from_frenet(LANE, np.array([[12.0, 0.0, 5.0, 0.0], [12.0, -1.2, 5.0, 0.0]]))
+    ego = EgoState(0.0, 0.0, 5.0, 0.0)
+    assert _planner(swept_path_allowance=1.0).plan(ego, LANE, goals).admissible.tolist() == [True, False]
+
+
 # ---------------------------------------------------------------- the margin ahead of the bumper
 
 
