@@ -132,7 +132,8 @@ class PlannerConfig:
         w_progress: weight of the route arc length of the final state in the score [1/m].
         clearance_fn: optional static obstacle clearance hook (:data:`ClearanceFn`).
         min_clearance_m: candidates whose clearance is below this [m] are inadmissible.
-        occupancy_threshold: probability from which an occupancy cell counts as occupied.
+        occupancy_threshold: probability from which an occupancy cell counts as occupied
+            (0.6 since 2026-12-21; with the near range at 0.5, models/README.md "Ninth round").
         near_range_m, near_occupancy_threshold: closer than ``near_range_m`` ahead [m] a cell
             counts as occupied from ``near_occupancy_threshold`` on (:meth:`Planner._near_boosted`);
             a threshold >= ``occupancy_threshold`` turns this off.
@@ -215,7 +216,7 @@ class PlannerConfig:
     road_half_width_m: float | None = None
     clearance_fn: ClearanceFn | None = None
     min_clearance_m: float = 0.3
-    occupancy_threshold: float = 0.5
+    occupancy_threshold: float = 0.6
     near_range_m: float = 8.0
     near_occupancy_threshold: float = 0.5
     clearance_extension_s: float = 1.0

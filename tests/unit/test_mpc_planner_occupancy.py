@@ -306,3 +306,17 @@ def test_the_motion_tracker_rules_out_crossing_in_front_of_a_car_the_network_see
     )
     tracked.reset()  # a new episode forgets the tracks
     assert tracked.plan(EGO, STRAIGHT, goals, seen_at(0.5), time_s=0.5).admissible[0]
+
+
+def test_the_default_thresholds_count_a_faint_cell_only_within_the_near_range() -> None:
+    """Defaults: occupied from p >= 0.6, within ``near_range_m`` (8 m) ahead from p >= 0.5."""
+    cfg = PlannerConfig()
+    assert (cfg.occupancy_threshold, cfg.near_occupancy_threshold, cfg.near_range_m) == (0.6, 0.5, 8.0)
+    goals = _goals(FAST_TO_STOP, [2.0, 0.0, 0.0, 0.0])
+    for car_x_m, blocks in ((14.0, False), (7.0, True)):  # rear bumper at 11.75 m / 4.75 m ahead
+        faint = _parked_car(car_x_m)
+        faint = OccupancyGrid(spec=faint.spec, probs=0.55 * faint.probs, pose=faint.pose)
+        plan = _planner().plan(EGO, STRAIGHT, goals, faint)
+        assert bool(plan.fail_safe or not plan.admissible[0]) == blocks, car_x_m
+        strong = _planner().plan(EGO, STRAIGHT, goals, _parked_car(car_x_m))
+        assert not strong.admissible[0]  # a confident car rules out the fast candidate at any range
