@@ -69,8 +69,16 @@ def test_malformed_payload_yields_an_error_and_the_service_keeps_serving(mpc_ser
 
         bad = codec.parse(codec.goals_pb2.GoalSet, goal_set(vehicle, 3))
         bad.ego.speed_mps = float("inf")
-        err = publish_until(zclient, GOALS.key(vehicle), bad.SerializeToString(), errors, lambda m: True)
-        assert err.code == error_pb2.Error.CODE_INVALID_ARGUMENT and "ego.speed_mps" in err.message
+        # the first payload went out every 0.1 s until answered: late answers to it may still queue
+        invalid = error_pb2.Error.CODE_INVALID_ARGUMENT
+        err = publish_until(
+            zclient,
+            GOALS.key(vehicle),
+            bad.SerializeToString(),
+            errors,
+            lambda m: m.code != error_pb2.Error.CODE_MALFORMED,
+        )
+        assert err.code == invalid and "ego.speed_mps" in err.message
         assert err.header.sequence == 0  # the header is reported only for decodable inputs
 
         out = publish_until(

@@ -49,7 +49,8 @@ def test_pinhole_from_fov_is_the_textbook_pinhole() -> None:
     k = pinhole_from_fov(320, 240, 60.0)
     assert k["fx_px"] == k["fy_px"] == pytest.approx(160.0 / math.tan(math.radians(30.0)))
     assert (k["cx_px"], k["cy_px"]) == (159.5, 119.5)
-    assert DEFAULT_CAMERA.fx_px == 128.0  # 90 degrees across 256 px: f = W / 2
+    # 90 degrees across 256 px: f = W / 2 (to the ulp: numpy's tan differs by one ulp between CPUs)
+    assert DEFAULT_CAMERA.fx_px == pytest.approx(128.0, rel=1e-12)
 
 
 @pytest.mark.parametrize(
