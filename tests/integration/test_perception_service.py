@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -132,12 +133,21 @@ def test_checkpointed_service_matches_local_inference_in_the_vehicle_frame(
     )
     try:
         payload = observation(sim_obs, "it-perc-4", 12).SerializeToString()
-        # the module's untrained perception may answer the same queryable: ask every instance
-        replies = list(
-            zclient.get(RPC("perception").key, payload=payload, timeout=30.0, target=zenoh.QueryTarget.ALL)
-        )
-        answers = [codec.decode_embedding(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
-        mine = [a for a in answers if a.model_version == version]
+        # the module's untrained perception may answer the same queryable: ask every instance, and
+        # ask again until the new instance's queryable has reached the router (its liveliness
+        # token can arrive before its queryable's declaration does)
+        deadline = time.monotonic() + 30.0
+        while True:
+            replies = list(
+                zclient.get(
+                    RPC("perception").key, payload=payload, timeout=30.0, target=zenoh.QueryTarget.ALL
+                )
+            )
+            answers = [codec.decode_embedding(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+            mine = [a for a in answers if a.model_version == version]
+            if mine or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
         assert len(mine) == 1, [a.model_version for a in answers]
         out = mine[0]
     finally:
