@@ -10,12 +10,18 @@ Drills:
 * ``spoof``: a publisher without credentials sends controls and a fake liveliness token;
 * ``schema``: schemathesis requests from the gateway's OpenAPI (``--gateway URL``, ``--examples``
   per operation): no undocumented 5xx, errors in the envelope, answers as documented;
-* ``episode``: SIGSTOP of ``--service`` while an eval (``--agent``, default route-mpc) drives
-  through it, then the resume: infrastructure failure recorded, episode driven again;
+* ``episode``: SIGSTOP (or with ``--signal kill`` SIGKILL) of ``--service`` while an eval
+  (``--agent``, default route-mpc) drives through it, then the resume: infrastructure failure
+  recorded, (kill) a new instance within ``--restart-budget``, episode driven again;
+* ``twin``: two evals of ``--agent`` (default route-mpc) at once on one router with their default
+  vehicle ids: the same outcome each, no deadline missed;
+* ``router``: SIGKILL of the router (the process listening on ``--router``'s port, or ``--router-pid``):
+  the router, every service and an mpc plan answer back within ``--restart-budget`` (needs a
+  supervisor);
 * ``load``: ``--clients`` (64) HTTP clients posting K = ``--num-goals`` (256) with a plan during
   an eval of ``--agent`` (default dgp; ``--gateway URL``): the vehicle must miss no deadline;
-* ``all``: every one of them in that order (``kill`` last, it restarts a service; ``schema``
-  only with ``--gateway``).
+* ``all``: fuzz, bombs, stop, spoof, episode, twin, (schema with ``--gateway``), kill, router
+  (the last two restart a service and the router).
 
 Exit status: 0 when every claim held, 1 when one did not, 2 on bad arguments or when the stack
 cannot be reached.
@@ -35,7 +41,7 @@ if TYPE_CHECKING:
 
 __all__ = ["build_parser", "main"]
 
-DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "episode", "load", "all")
+DRILLS = ("fuzz", "bombs", "stop", "kill", "spoof", "schema", "episode", "twin", "router", "load", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,16 +58,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agent",
         default=None,
-        help="the agent evaluated by the episode drill (default route-mpc) and the load drill (default dgp)",
+        help="the agent evaluated by the episode and twin drills (default route-mpc) and the load drill "
+        "(default dgp)",
+    )
+    p.add_argument(
+        "--signal",
+        choices=("stop", "kill"),
+        default="stop",
+        help="episode drill: SIGSTOP (for 6 s, then SIGCONT) or SIGKILL the service mid-episode (default stop)",
     )
     p.add_argument(
         "--pid", type=int, default=None, help="its process id, when its instance id is not <host>-<pid>"
     )
     p.add_argument(
+        "--router-pid",
+        type=int,
+        default=None,
+        help="router drill: the router's process id (default: the process listening on --router's port)",
+    )
+    p.add_argument(
         "--hold", type=float, default=3.0, help="seconds the stop drill keeps it stopped (default 3)"
     )
     p.add_argument(
-        "--restart-budget", type=float, default=30.0, help="kill drill: seconds a new instance may take"
+        "--restart-budget",
+        type=float,
+        default=30.0,
+        help="kill, episode --signal kill and router drills: seconds a new instance (or router) may take",
     )
     p.add_argument("--inputs", type=int, default=5000, help="fuzz drill: inputs per decoder (default 5000)")
     p.add_argument("--seed", type=int, default=0, help="fuzz drill: hypothesis seed (default 0)")
@@ -137,9 +159,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def _drill_names(args: argparse.Namespace) -> list[str]:
     """The drills to run, in order: the one named, or for ``all`` every one (``schema`` only with a gateway)."""
-    names = ["fuzz", "bombs", "stop", "spoof", "episode", "kill"] if args.name == "all" else [args.name]
-    if args.name == "all" and args.gateway:
-        names.insert(-1, "schema")
+    names = ["fuzz", "bombs", "stop", "spoof", "episode", "twin", "kill", "router"]
+    if args.name != "all":
+        return [args.name]
+    if args.gateway:
+        names.insert(-2, "schema")
     return names
 
 
@@ -188,9 +212,26 @@ def _drill_episode(args: argparse.Namespace, api_key: str | None, sessions: list
         args.router,
         service=args.service,
         agent=args.agent or "route-mpc",
+        signal_name=args.signal,
+        restart_budget_s=args.restart_budget,
         tls_dir=args.tls_dir,
         pid=args.pid,
     )
+
+
+def _drill_twin(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The twin-evaluation drill (two ``dgp eval`` processes on ``--router``)."""
+    from clients.drill.twin import run_twin_evals
+
+    return run_twin_evals(args.router, agent=args.agent or "route-mpc", tls_dir=args.tls_dir)
+
+
+def _drill_router(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
+    """The router-restart drill, through the harness's session (it reconnects by itself)."""
+    from clients.drill.router import run_router_restart
+
+    session = _harness_session(args, sessions)
+    return run_router_restart(session, args.router, pid=args.router_pid, restart_budget_s=args.restart_budget)
 
 
 def _drill_load(args: argparse.Namespace, api_key: str | None, sessions: list[Any]) -> DrillReport:
@@ -261,6 +302,8 @@ _RUNNERS: dict[str, Callable[[argparse.Namespace, str | None, list[Any]], DrillR
     "spoof": _drill_spoof,
     "schema": _drill_schema,
     "episode": _drill_episode,
+    "twin": _drill_twin,
+    "router": _drill_router,
     "load": _drill_load,
 }
 """``{drill name: runner(args, api key, open sessions) -> report}`` (``all`` is expanded by :func:`_drill_names`)."""

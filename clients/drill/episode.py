@@ -1,13 +1,19 @@
-"""Mid-episode drill: SIGSTOP a service while a real evaluation drives through it.
+"""Mid-episode drill: SIGSTOP or SIGKILL a service while a real evaluation drives through it.
 
 An evaluation of ``agent`` (default ``route-mpc``, which needs only the mpc) starts on the
-running stack; ``stop_after_s`` into it the drill SIGSTOPs ``service`` for ``stop_for_s``
-(longer than the 40 missed deadlines that end an episode as an infrastructure failure), then
-SIGCONTs it and runs the same evaluation again, as a user resuming would.
+running stack; ``stop_after_s`` into it the drill signals ``service``:
+
+* ``signal_name="stop"``: SIGSTOP for ``stop_for_s`` (longer than the 40 missed deadlines that
+  end an episode as an infrastructure failure), then SIGCONT;
+* ``signal_name="kill"``: SIGKILL, and the service's supervisor (``dgp up``, compose) must start
+  a new instance within ``restart_budget_s``;
+
+then it runs the same evaluation again, as a user resuming would.
 
 Claims: the service's liveliness token is gone within 1 s; the harness answered every missed
 step with its fail-safe brake and stored the episode as an ``infrastructure`` failure, not a
-timeout, and not counted; the resumed evaluation drove that episode again and counted it.
+timeout, and not counted; (kill) a new instance is alive within the restart budget; the resumed
+evaluation drove that episode again and counted it.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ def run_episode_drill(
     agent: str = "route-mpc",
     stop_after_s: float = 3.0,
     stop_for_s: float = 6.0,
+    signal_name: str = "stop",
+    restart_budget_s: float = 30.0,
     tls_dir: str | None = None,
     out: str | os.PathLike[str] | None = None,
     pid: int | None = None,
@@ -49,7 +57,9 @@ def run_episode_drill(
     from clients.harness.eval import main as eval_main
     from clients.harness.metrics import EpisodeStore
 
-    report = DrillReport(f"episode ({agent}, SIGSTOP {service})")
+    if signal_name not in ("stop", "kill"):
+        raise ValueError(f"signal_name must be 'stop' or 'kill', got {signal_name!r}")
+    report = DrillReport(f"episode ({agent}, SIG{signal_name.upper()} {service})")
     instance, pid = find_local_instance(session, service, pid)
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="dgp-drill-episode-"))
     args = _eval_args(router, folder, agent=agent, tls_dir=tls_dir)
@@ -59,16 +69,28 @@ def run_episode_drill(
     runner = threading.Thread(target=_evaluate, args=(eval_main, args, status, "first"), daemon=True)
     runner.start()
     time.sleep(stop_after_s)
-    gone = _stop_for(watch, pid, instance, stop_for_s)
-    report.tried.append(
-        f"an eval of {agent} (hills r0 s0) through {service} {instance!r}; SIGSTOP after {stop_after_s:g} s "
-        f"for {stop_for_s:g} s, then SIGCONT"
-    )
+    if signal_name == "stop":
+        gone, back = _stop_for(watch, pid, instance, stop_for_s), None
+        what = f"SIGSTOP after {stop_after_s:g} s for {stop_for_s:g} s, then SIGCONT"
+    else:
+        gone, back = _kill(watch, pid, instance, restart_budget_s)
+        what = f"SIGKILL after {stop_after_s:g} s"
+    report.tried.append(f"an eval of {agent} (hills r0 s0) through {service} {instance!r}; {what}")
     runner.join(300.0)
     stored = EpisodeStore(folder).load_all(infrastructure=True)
     first = stored[0] if stored else None
     check_gone(report, gone)
-    _check_first(report, first, status.get("first"), INFRASTRUCTURE_STREAK_STEPS)
+    if signal_name == "stop":
+        _check_first(report, first, status.get("first"), INFRASTRUCTURE_STREAK_STEPS)
+    else:
+        _check_first_after_kill(report, first, status.get("first"), INFRASTRUCTURE_STREAK_STEPS)
+    if signal_name == "kill":
+        report.check(
+            f"a new instance is alive within the restart budget ({restart_budget_s:g} s; needs a "
+            "supervisor: dgp up or compose)",
+            back is not None,
+            "none came back" if back is None else f"alive after {back:.2f} s",
+        )
     report.tried.append("the same eval again (a resume)")
     _evaluate(eval_main, args, status, "again")
     again = EpisodeStore(folder).load_all()
@@ -76,6 +98,7 @@ def run_episode_drill(
     report.figures.update(
         {
             "token_gone_after_s": None if gone is None else round(gone, 3),
+            "new_instance_alive_after_s": None if back is None else round(back, 3),
             "first_termination": None if first is None else first.termination,
             "first_fail_safe_steps": None if first is None else first.deadline_misses,
             "resumed_termination": again[0].termination if again else None,
@@ -116,6 +139,21 @@ def _stop_for(watch: TokenWatch, pid: int, instance: str, stop_for_s: float) -> 
     return gone
 
 
+def _kill(
+    watch: TokenWatch, pid: int, instance: str, restart_budget_s: float
+) -> tuple[float | None, float | None]:
+    """SIGKILL ``pid``; ``(seconds until its token was gone, seconds until another instance of the
+    service was alive)``, each None when it did not happen in time. Closes ``watch``."""
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGKILL)
+    try:
+        gone = watch.wait(t0, 5.0, lambda i, a: i == instance and not a)
+        back = watch.wait(t0, restart_budget_s, lambda i, a: a and i != instance)
+    finally:
+        watch.close()
+    return gone, back
+
+
 def _check_first(report: DrillReport, first: Any, eval_status: int | None, streak_steps: int) -> None:
     """Check that the interrupted episode ``first`` is stored as an uncounted infrastructure failure."""
     report.check(
@@ -129,6 +167,31 @@ def _check_first(report: DrillReport, first: Any, eval_status: int | None, strea
         if first is None
         else f"termination {first.termination}, {first.deadline_misses} fail-safe "
         f"steps, streaks {first.fail_safe_streaks[-1:] if first.fail_safe_streaks else []}, eval exit {eval_status}",
+    )
+
+
+def _check_first_after_kill(
+    report: DrillReport, first: Any, eval_status: int | None, streak_steps: int
+) -> None:
+    """Check the episode driven through a SIGKILL and restart: the harness braked on every missed
+    step, and the episode either went on once the new instance answered (fewer than
+    ``streak_steps`` misses in a row: counted, the misses on its record) or ended as an uncounted
+    infrastructure failure (a restart slower than ``streak_steps`` steps)."""
+    if first is None:
+        report.check(
+            "the harness braked on every missed step until the new instance answered", False, "no record"
+        )
+        return
+    streak = max((s["steps"] for s in first.fail_safe_streaks), default=0)
+    went_on = first.counted and first.termination != "infrastructure" and 0 < streak < streak_steps
+    ended = first.termination == "infrastructure" and not first.counted and streak >= streak_steps
+    report.check(
+        "the harness braked on every missed step; the episode went on once the new instance "
+        f"answered (under {streak_steps} misses in a row), or else ended as an uncounted "
+        "infrastructure failure",
+        (went_on or ended) and first.deadline_misses >= streak,
+        f"termination {first.termination}, counted {first.counted}, {first.deadline_misses} fail-safe steps, "
+        f"longest streak {streak}, eval exit {eval_status}",
     )
 
 

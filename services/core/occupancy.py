@@ -189,7 +189,7 @@ class OccupancyGrid:
     spec: OccupancySpec
     probs: np.ndarray
     pose: tuple[float, float, float]
-    _distance: dict[float, np.ndarray] = field(default_factory=dict, repr=False)
+    _distance: dict[float, np.ndarray] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         p = np.asarray(self.probs, dtype=np.float32)

@@ -361,3 +361,14 @@ def test_grid_and_clearance_reject_bad_input() -> None:
     for states in (np.zeros((3, 4)), np.zeros((2, 3, 3)), np.zeros((1, 2, 3, 4))):
         with pytest.raises(ValueError, match="states"):
             grid.clearance(states, 0.1)
+
+
+def test_a_replaced_grid_does_not_keep_the_distance_maps_of_the_old_probabilities() -> None:
+    import dataclasses
+
+    empty = OccupancyGrid(SMALL, np.zeros(SMALL.shape, np.float32), (0.0, 0.0, 0.0))
+    assert np.isinf(empty.distance_maps(0.5)).all()  # cached for the empty grid
+    probs = np.zeros(SMALL.shape, np.float32)
+    probs[0, 10, 12] = 1.0
+    full = dataclasses.replace(empty, probs=probs)
+    assert full.distance_maps(0.5)[0, 10, 12] == 0.0 and np.isfinite(full.distance_maps(0.5)).all()
