@@ -9,6 +9,7 @@ suite           routes  vehicles          pedestrians  what is new
 ==============  ======  ================  ===========  =====================================
 town01          any     30-60             50-100       training town (grid, 90 deg junctions)
 town01_hills    any     30-60             50-100       training town: town01's roads on slopes
+town01_busy     any     70-80             60-100       training town: town01 in dense traffic
 abnormal_turns  7       25-40             40-60        junctions at odd angles, hairpins
 busy_town       11      95-105            80-100       dense grid, heavy traffic
 hills           4       15-30             30-50        road grade up to ~9 %
@@ -90,6 +91,9 @@ def _r(o: tuple, d: tuple) -> RouteSpec:
 SUITES: dict[str, SuiteSpec] = {
     "town01": SuiteSpec("town01", "town01", (), (30, 60), (50, 100)),
     "town01_hills": SuiteSpec("town01_hills", "town01_hills", (), (30, 60), (50, 100)),
+    # town01's roads with about busy_town's vehicles per km of road (37-42): junction traffic
+    # that the expert yields to, for the goal flow's data (a training town, not a test suite)
+    "town01_busy": SuiteSpec("town01_busy", "town01", (), (70, 80), (60, 100)),
     "abnormal_turns": SuiteSpec(
         "abnormal_turns",
         "abnormal_turns",
@@ -152,7 +156,7 @@ SUITES: dict[str, SuiteSpec] = {
 }
 """All suites by name."""
 SUITE_NAMES = tuple(SUITES)
-"""``("town01", "town01_hills", "abnormal_turns", "busy_town", "hills", "roundabouts")``."""
+"""``("town01", "town01_hills", "town01_busy", "abnormal_turns", "busy_town", "hills", "roundabouts")``."""
 UNSEEN_SUITES = ("abnormal_turns", "busy_town", "hills", "roundabouts")
 """The test suites (never used for training)."""
 

@@ -1,5 +1,6 @@
-"""The slope training town: town01's roads over rolling terrain, graded like the hills test
-town but not it, never a test suite, and drivable by the expert (so its data is demonstrations)."""
+"""The training towns beside town01: town01_hills (town01's roads over rolling terrain, graded like
+the hills test town but not it) and town01_busy (town01 in dense traffic); never test suites, and
+drivable by the expert (so their data is demonstrations)."""
 
 from __future__ import annotations
 
@@ -39,3 +40,29 @@ def test_the_expert_drives_a_sampled_route_of_town01_hills_up_and_down_slopes() 
             break
     assert info.reason == "success", info.reason
     assert max(heights) - min(heights) > 1.0  # it climbed or descended
+
+
+def _road_km(town: str) -> float:
+    # two lanes per road: half the lane length is the road length
+    return sum(lane.length_m for lane in get_town(town).network.lanes if not lane.is_junction) / 2000.0
+
+
+def test_town01_busy_is_town01_with_about_busy_towns_traffic_per_km_of_road() -> None:
+    busy, test = SUITES["town01_busy"], SUITES["busy_town"]
+    assert busy.town == "town01" and not busy.routes and "town01_busy" not in UNSEEN_SUITES
+    per_km = np.array(busy.vehicles) / _road_km("town01")
+    test_per_km = np.array(test.vehicles) / _road_km("busy_town")
+    assert per_km[0] > 0.8 * test_per_km[0] and per_km[1] < 1.2 * test_per_km[1], (per_km, test_per_km)
+    assert SUITES["town01"].vehicles[1] / _road_km("town01") < 0.85 * test_per_km[0]  # town01 itself is light
+
+
+def test_the_expert_drives_a_sampled_route_of_town01_busy() -> None:
+    env = SimEnv("town01_busy", 201, 201, render=False, max_steps=1500)
+    obs = env.reset()
+    expert = Expert(env)
+    while True:
+        obs, info = env.step(expert.act(obs))
+        if info.done:
+            break
+    assert info.reason == "success", info.reason
+    assert len(env.world.traffic.lane) >= SUITES["town01_busy"].vehicles[0]
