@@ -1,8 +1,9 @@
 """The ``dgp`` command: one entry point that dispatches to the module doing the work.
 
 Every subcommand imports its target lazily (``importlib``) and passes the remaining arguments
-through, so ``dgp serve mpc --help`` shows the mpc service's own options. A target that does not
-exist yet fails with ``dgp <cmd>: not implemented yet`` and exit status 2.
+through, so ``dgp serve mpc --help`` shows the mpc service's own options. A target whose module
+does not exist fails with ``dgp <cmd>: no such target (module ... does not exist)`` and exit
+status 2.
 
 =====================================  ====================================
 command                                runs ``main(argv)`` of
