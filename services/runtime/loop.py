@@ -67,6 +67,13 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+ACTIVE_VEHICLE_S = 1.0
+"""A vehicle that sent a stream sample within this long [s] is active: queries wait for its slack."""
+PERIOD_WEIGHT = 0.3
+"""Weight of the newest gap in a vehicle's mean period between samples (exponential average)."""
+SLACK_MARGIN = 1.25
+"""A query starts only if ``SLACK_MARGIN`` times its mean compute time fits before the next sample."""
+
 
 class HasHeader(Protocol):
     """A decoded input: anything with a protobuf ``header`` (all ``codec.*Message`` classes)."""
@@ -163,6 +170,14 @@ class ServiceLoop(Generic[InT, OutT]):
         streams_per_query: while queries wait, at most this many stream samples go before one.
         max_query_wait_s: a query that waited longer [s] is refused with ``CODE_OVERLOADED``
             instead of computed.
+        queries_in_slack: queries are computed only in the vehicles' slack: with no stream
+            sample waiting, and only when every vehicle that sent a sample within the last
+            :data:`ACTIVE_VEHICLE_S` would get its next one no earlier than the query ends,
+            ``last arrival + period >= now + SLACK_MARGIN * query_cost_s`` (``period`` the
+            vehicle's mean time between samples, an exponential average with weight
+            :data:`PERIOD_WEIGHT`; ``query_cost_s`` the same average of the queries' compute times).
+            A query that never fits waits, and after ``max_query_wait_s`` is refused as
+            overloaded. Off: a waiting query goes after at most ``streams_per_query`` samples.
         clock: wall clock [s since the Unix epoch] (injectable for tests).
     """
 
@@ -176,6 +191,7 @@ class ServiceLoop(Generic[InT, OutT]):
         max_pending_vehicles: int = 256,
         streams_per_query: int = 4,
         max_query_wait_s: float = 2.0,
+        queries_in_slack: bool = False,
         clock: Callable[[], float] = time.time,
     ) -> None:
         if max_queries < 1 or max_pending_vehicles < 1 or streams_per_query < 1 or not max_query_wait_s > 0.0:
@@ -202,6 +218,10 @@ class ServiceLoop(Generic[InT, OutT]):
         self._thread: threading.Thread | None = None
         self._errors_logged = 0
         self._busy_since: float | None = None
+        self._queries_in_slack = queries_in_slack
+        self._arrivals: dict[str, tuple[float, float]] = {}  # vehicle -> (last arrival, mean period) [s]
+        self.query_cost_s = 0.0
+        """Exponential average of the queries' compute times [s] (0 until the first query)."""
 
     def busy_s(self) -> float:
         """How long the worker has been handling its current item [s] (monotonic); 0 when it is
@@ -221,6 +241,7 @@ class ServiceLoop(Generic[InT, OutT]):
             vehicle = key_expr
         self._count("received", "stream")
         with self._lock:
+            self._note_arrival(vehicle, now)
             item = self._pending.get(vehicle)
             if item is not None:
                 item.key_expr, item.payload, item.arrival_unix_s = key_expr, payload, now
@@ -285,7 +306,10 @@ class ServiceLoop(Generic[InT, OutT]):
                     lambda: self._queries or self._pending or self._stop.is_set(), timeout=timeout_s
                 )
             batch: list[_StreamItem] = []
-            query_turn = not self._pending or self._streams_since_query >= self._streams_per_query
+            if self._queries_in_slack:
+                query_turn = not self._pending and self._query_may_start()
+            else:
+                query_turn = not self._pending or self._streams_since_query >= self._streams_per_query
             if self._queries and query_turn:
                 item: _StreamItem | _QueryItem = self._queries.popleft()
                 self._streams_since_query = 0
@@ -298,6 +322,11 @@ class ServiceLoop(Generic[InT, OutT]):
                     while self._pending and len(batch) < self.spec.max_batch:
                         batch.append(self._pending.popitem(last=False)[1])
             else:
+                if self._queries and timeout_s > 0.0:  # a query waits for slack: sleep until it may fit
+                    self._lock.wait_for(
+                        lambda: self._pending or self._stop.is_set(),
+                        timeout=min(timeout_s, self._slack_wait_s()),
+                    )
                 return False
         self._busy_since = time.monotonic()
         try:
@@ -311,6 +340,45 @@ class ServiceLoop(Generic[InT, OutT]):
             log.exception("%s: unexpected failure while handling %s", self.spec.name, item.key_expr)
         finally:
             self._busy_since = None
+        return True
+
+    def _note_arrival(self, vehicle: str, now: float) -> None:
+        """Update ``vehicle``'s last arrival and mean period (under the lock); forget idle ones."""
+        last = self._arrivals.get(vehicle)
+        period = 0.0
+        if last is not None:
+            gap = now - last[0]
+            period = last[1]
+            if 0.0 < gap <= ACTIVE_VEHICLE_S:
+                period = gap if period <= 0.0 else (1.0 - PERIOD_WEIGHT) * period + PERIOD_WEIGHT * gap
+        self._arrivals[vehicle] = (now, period)
+        if len(self._arrivals) > self._max_pending_vehicles:
+            for v in [v for v, (t, _) in self._arrivals.items() if now - t > ACTIVE_VEHICLE_S]:
+                del self._arrivals[v]
+
+    def _slack_wait_s(self) -> float:
+        """Seconds until a waiting query may start without a new sample arriving (under the lock):
+        until the oldest one expires or an active vehicle turns idle, at least 1 ms."""
+        now = self._clock()
+        wake = self._queries[0].arrival_unix_s + self._max_query_wait_s if self._queries else now + 1.0
+        for last, _ in self._arrivals.values():
+            if now - last <= ACTIVE_VEHICLE_S:
+                wake = min(wake, last + ACTIVE_VEHICLE_S)
+        return max(wake - now, 0.001)
+
+    def _query_may_start(self) -> bool:
+        """Whether the oldest query may be computed now (``queries_in_slack``; under the lock): it
+        has waited too long (it is then refused, which costs nothing), or it ends before any active
+        vehicle's next sample is due."""
+        now = self._clock()
+        if self._queries and now - self._queries[0].arrival_unix_s > self._max_query_wait_s:
+            return True
+        need = SLACK_MARGIN * self.query_cost_s
+        for last, period in self._arrivals.values():
+            if now - last > ACTIVE_VEHICLE_S:
+                continue  # idle: an episode ended, or the vehicle is gone
+            if period <= 0.0 or now + need > last + period:
+                return False
         return True
 
     def start(self) -> None:
@@ -495,6 +563,7 @@ class ServiceLoop(Generic[InT, OutT]):
                 f"{self.spec.name}: query waited {waited_s:.2f} s, over {self._max_query_wait_s:g} s; not computed",
             )
             return
+        t0 = time.perf_counter()
         try:
             inp, out, messages = self._process(item.payload, item.arrival_unix_s)
             messages |= self._late(inp, out, messages)
@@ -508,6 +577,8 @@ class ServiceLoop(Generic[InT, OutT]):
             err = self._report(exc, item.key_expr, vehicle=vehicle)
             self._answer_query(item, None, err.SerializeToString())
             return
+        cost = time.perf_counter() - t0
+        self.query_cost_s = cost if self.query_cost_s <= 0.0 else 0.7 * self.query_cost_s + 0.3 * cost
         self._answer_query(item, reply.SerializeToString(), None)
         self._count("processed", "rpc")
 
@@ -682,6 +753,7 @@ class Service(Generic[InT, OutT]):
                 self.metrics,
                 max_pending_vehicles=self.settings.max_pending_vehicles,
                 max_query_wait_s=self.settings.max_query_wait_s,
+                queries_in_slack=getattr(self.settings, "queries_in_slack", True),
             )
             self.loop.start()
             loop = self.loop

@@ -84,6 +84,10 @@ class ServiceSettings(BaseSettings):
             is refused with ``CODE_OVERLOADED`` instead of computed (its client has given up; the
             gateway's query timeouts are 2 s by default: keep this at least as long as them).
         max_pending_vehicles: most vehicles with a waiting stream sample at once.
+        queries_in_slack: compute queries (HTTP predictions through the gateway, other clients'
+            RPCs) only in the vehicles' slack, when each one ends before any active vehicle's next
+            sample is due (:class:`services.runtime.loop.ServiceLoop`); off: a waiting query goes
+            after at most 4 stream samples, which delays the vehicles by the query's compute time.
         zenoh_lease_ms: the session's lease [ms]: the router drops a session it has not heard
             from for this long (a stopped, frozen or cut-off process), and its liveliness
             token with it. Keep-alives go 4 times per lease.
@@ -111,6 +115,7 @@ class ServiceSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     max_query_wait_s: float = Field(default=2.0, gt=0.0, le=600.0)
     max_pending_vehicles: int = Field(default=256, ge=1, le=100_000)
+    queries_in_slack: bool = True
     zenoh_lease_ms: int = Field(default=750, ge=200, le=600_000)
     watchdog_stall_s: float = Field(default=3.0, ge=0.0, le=3600.0)
     watchdog_exit_s: float = Field(default=30.0, ge=0.0, le=86_400.0)

@@ -81,3 +81,97 @@ def test_the_vehicles_waiting_at_once_are_bounded_and_known_vehicles_still_get_t
 def test_bad_bounds_are_refused(kwargs) -> None:
     with pytest.raises(ValueError):
         make_loop(**kwargs)
+
+
+def _stream(loop, clock, vehicle: str, sequence: int) -> None:
+    loop.offer(GOALS.key(vehicle), goals_payload(vehicle=vehicle, sequence=sequence))
+
+
+def test_in_slack_a_query_waits_until_it_ends_before_the_vehicles_next_sample() -> None:
+    clock = Clock()
+    loop, _, _, seen = make_loop(queries_in_slack=True, clock=clock)
+    answers: list = []
+    for k in range(3):  # a vehicle at 20 Hz: period 0.05 s
+        _stream(loop, clock, "car", k)
+        assert loop.process_once()
+        clock.now += 0.05
+    loop.query_cost_s = 0.02  # queries take 20 ms, 25 ms with the margin
+    clock.now -= 0.05 - 0.01  # 10 ms after the last sample: 10 + 25 <= 50 ms, it fits
+    _query(loop, answers, 100)
+    assert loop.process_once() and seen[-1] == 100 and answers == [("ok", 100)]
+    loop.query_cost_s = 0.02
+    clock.now += 0.02  # 30 ms after the last sample: 30 + 25 > 50 ms, it would delay the vehicle
+    _query(loop, answers, 101)
+    assert not loop.process_once() and seen[-1] == 100
+    clock.now += 0.02  # the next sample (50 ms) comes first and is computed first
+    _stream(loop, clock, "car", 3)
+    assert loop.process_once() and seen[-1] == 3
+    assert loop.process_once() and seen[-1] == 101  # right after it there is slack again
+    assert answers[-1] == ("ok", 101)
+
+
+def test_in_slack_a_query_that_never_fits_is_refused_after_max_query_wait_s() -> None:
+    clock = Clock()
+    loop, _, metrics, seen = make_loop(queries_in_slack=True, max_query_wait_s=1.0, clock=clock)
+    answers: list = []
+    loop.query_cost_s = 0.5  # longer than the vehicle's whole period
+    _query(loop, answers, 100)
+    for k in range(30):  # 1.5 s of a 20 Hz vehicle
+        _stream(loop, clock, "car", k)
+        while loop.process_once():
+            pass
+        clock.now += 0.05
+    assert 100 not in seen and answers == [("err", error_pb2.Error.CODE_OVERLOADED)]
+    assert metrics.value("dgp_messages_dropped_total", source="rpc") == 1
+
+
+def test_in_slack_queries_run_at_once_when_no_vehicle_is_active() -> None:
+    clock = Clock()
+    loop, _, _, seen = make_loop(queries_in_slack=True, clock=clock)
+    answers: list = []
+    _stream(loop, clock, "car", 0)
+    assert loop.process_once()
+    loop.query_cost_s = 10.0
+    clock.now += 1.5  # the vehicle has been silent for longer than ACTIVE_VEHICLE_S
+    _query(loop, answers, 100)
+    assert loop.process_once() and seen[-1] == 100 and answers == [("ok", 100)]
+
+
+def test_the_worker_thread_sleeps_while_a_query_waits_for_slack() -> None:
+    import threading
+    import time
+
+    loop, _, _, seen = make_loop(queries_in_slack=True)
+    calls = 0
+    original = loop._slack_wait_s
+
+    def counting() -> float:
+        nonlocal calls
+        calls += 1
+        return original()
+
+    loop._slack_wait_s = counting
+    loop.query_cost_s = 10.0  # never fits while the vehicle streams
+    answers: list = []
+    loop.start()
+    try:
+        stop = threading.Event()
+
+        def vehicle() -> None:
+            k = 0
+            while not stop.is_set():
+                loop.offer(GOALS.key("car"), goals_payload(vehicle="car", sequence=k))
+                k += 1
+                time.sleep(0.05)
+
+        feeder = threading.Thread(target=vehicle, daemon=True)
+        feeder.start()
+        time.sleep(0.2)
+        _query(loop, answers, 100)
+        time.sleep(0.5)
+        stop.set()
+        feeder.join()
+        assert answers == [] and 100 not in seen  # still waiting: the vehicle never left slack
+        assert calls < 40  # it slept between samples instead of spinning (0.5 s at 20 Hz: ~10 wake-ups)
+    finally:
+        loop.stop()
