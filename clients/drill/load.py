@@ -2,11 +2,16 @@
 ``num_goals`` goals and a plan, back to back, while an evaluation drives one episode through the
 same services.
 
-The claim: the vehicle misses no deadline (the services serve streams before queries and take
-a query only after at most 4 stream samples, the gateway computes at most
-``max_inflight_predictions`` requests at once and answers the rest 503 at once; see
-docs/reliability.md). The HTTP side is reported, not judged: how many were answered 200, how
-many 503 ``overloaded``, and their latency.
+The claim: the vehicle misses no deadline (the services compute a query only in the vehicles'
+slack, when it ends before an active vehicle's next sample is due, and refuse it as overloaded
+after 2 s of waiting; the gateway computes at most ``max_inflight_predictions`` requests at once
+and answers the rest 503 at once; see docs/reliability.md). The HTTP side is reported, not
+judged beyond "some were answered": how many were answered 200, how many 503 ``overloaded``, and
+their latency.
+
+The client threads stand for remote clients: on Linux each lowers its own scheduling priority to
+nice 19, so that the load generator's JSON and socket work, on the same few cores as the stack,
+does not take the CPU from the services it is meant to load.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import os
 import statistics
 import tempfile
 import threading
@@ -150,6 +156,8 @@ class _HttpLoad:
 
     def client(self) -> None:
         """One client: post, count the status (and a 200's latency), wait 50 ms after anything but a 200."""
+        with contextlib.suppress(AttributeError, OSError):  # Linux: this thread alone, to nice 19
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
         with self.open_client() as http:
             while not self.done.is_set():
                 t0 = time.perf_counter()
