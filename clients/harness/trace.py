@@ -136,7 +136,7 @@ def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -
     overrides, on one torch thread."""
     import torch
 
-    from services.goal_flow.service import load_sampler
+    from services.goal_flow.service import GoalFlowSettings, load_sampler
     from services.mpc.service import MpcSettings, VehiclePlanners
     from services.perception.service import Perceiver, PerceptionSettings, load_runtime
     from services.runtime.settings import load_settings
@@ -144,7 +144,13 @@ def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -
     torch.set_num_threads(1)
     runtime, version, _ = load_runtime(load_settings("perception", PerceptionSettings))
     perceiver = Perceiver(runtime, version)
-    sampler = load_sampler(None, num_goals=num_goals, seed=0)
+    flow_settings = load_settings("goal-flow", GoalFlowSettings)  # DGP_GOAL_FLOW_CHECKPOINT, as the service
+    sampler = load_sampler(
+        flow_settings.checkpoint or None,
+        num_goals=num_goals,
+        seed=0,
+        route_proposals=flow_settings.route_proposals,
+    )
     config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
     planners = VehiclePlanners(config)
     planner = planners.get("ego", "trace")  # the one every step's compute uses

@@ -54,3 +54,14 @@ def test_a_short_trace_logs_every_step_with_the_planner_view() -> None:
     assert summary["held_blocked_steps"] == sum(r["gt_ahead_cells"] > 0 for r in held)
     assert summary["held_free_steps"] == len(held) - summary["held_blocked_steps"]
     assert summary["distance_m"] > 0.0  # it drove off
+
+
+def test_the_trace_reads_the_goal_flow_checkpoint_from_the_services_environment(
+    monkeypatch: pytest.MonkeyPatch, tmp_path
+) -> None:
+    from clients.harness.trace import trace_episode
+
+    missing = tmp_path / "no_such_flow.safetensors"
+    monkeypatch.setenv("DGP_GOAL_FLOW_CHECKPOINT", str(missing))
+    with pytest.raises(ValueError, match="does not exist"):
+        trace_episode("town01", 0, 0, max_steps=1)
