@@ -4,8 +4,9 @@ The router is the one process every message passes through. The drill lists the 
 on it, SIGKILLs the router's process (found as the process of this machine that listens on the
 endpoint's TCP port, or ``pid``), and then times:
 
-* until a router accepts connections on the endpoint again (``dgp up`` restarts its router
-  child after a 1 s back-off; compose's ``restart:`` policy does the same);
+* until a router accepts connections on the endpoint again, once the port was seen closed
+  (``dgp up`` restarts its router child after a 1 s back-off; compose's ``restart:`` policy
+  does the same);
 * until every service instance that was alive before has its liveliness token back (zenoh client
   sessions reconnect to the endpoint by themselves, so the same instances return; a service that
   was restarted instead comes back under a new instance id, which also counts);
@@ -117,7 +118,11 @@ def run_router_restart(
     t0 = time.monotonic()
     os.kill(pid, signal.SIGKILL)
     report.tried.append(f"SIGKILL of the router at {router} (pid {pid}) under {', '.join(services)}")
-    router_back = _wait_until(lambda: wait_for_port(router, 0.5), t0, restart_budget_s)
+    # the dying process may still accept for a moment: first see the port closed, then open again
+    router_down = _wait_until(lambda: not wait_for_port(router, 0.05), t0, 5.0, poll_s=0.02)
+    router_back = None
+    if router_down is not None:
+        router_back = _wait_until(lambda: wait_for_port(router, 0.5), t0, restart_budget_s)
 
     def all_back() -> bool:
         now = {svc for svc, _ in alive_instances(session, timeout_s=0.5)}
@@ -131,6 +136,7 @@ def run_router_restart(
         answered = _wait_until(lambda: _plan_answered(session), t0, restart_budget_s + 10.0, poll_s=0.3)
     report.figures.update(
         {
+            "router_down_after_s": None if router_down is None else round(router_down, 2),
             "router_back_after_s": None if router_back is None else round(router_back, 2),
             "services_back_after_s": None if services_back is None else round(services_back, 2),
             "plan_answered_after_s": None if answered is None else round(answered, 2),
@@ -143,7 +149,13 @@ def run_router_restart(
         f"a router accepts connections on the endpoint again within {restart_budget_s:g} s "
         "(needs a supervisor: dgp up or compose)",
         router_back is not None,
-        "not back" if router_back is None else f"back after {router_back:.2f} s",
+        "never closed within 5 s of the kill"
+        if router_down is None
+        else (
+            "not back"
+            if router_back is None
+            else f"closed after {router_down:.2f} s, back after {router_back:.2f} s"
+        ),
     )
     report.check(
         f"every service ({', '.join(services)}) is alive on it again within {restart_budget_s:g} s",

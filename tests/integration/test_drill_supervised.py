@@ -79,7 +79,13 @@ def test_the_router_drill_kills_the_router_under_dgp_up_and_everything_comes_bac
         report = json.loads(out.read_text())[0]
         assert [c["held"] for c in report["claims"]] == [True, True, True]
         figures = report["figures"]
-        assert 0.0 < figures["router_back_after_s"] <= figures["services_back_after_s"]
+        assert (
+            0.0
+            <= figures["router_down_after_s"]
+            < figures["router_back_after_s"]
+            <= figures["services_back_after_s"]
+        )
+        assert figures["router_back_after_s"] >= 1.0  # dgp up restarts after a 1 s back-off
         assert figures["plan_answered_after_s"] is not None
         text = log_path.read_text()
         assert "router: exited with status -9; restarting" in text
