@@ -14,6 +14,8 @@ Examples::
     dgp collect --town town01 --episodes 2 --max-steps 200 --out /tmp/tiny --noise-std 0
     dgp collect --town town01 --episodes 80 --out data/mix            # flat and sloping roads:
     dgp collect --town town01_hills --episodes 50 --out data/mix      # the occupancy network's data
+    dgp collect --town town01 --episodes 120 --out data/gf-mix        # town01 and dense traffic:
+    dgp collect --town town01_busy --episodes 60 --seed-start 200 --successes-only --out data/gf-mix
 """
 
 from __future__ import annotations
@@ -129,6 +131,12 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default 1500)")
     p.add_argument("--no-images", action="store_true", help="skip the camera (state-only data, much faster)")
+    p.add_argument(
+        "--successes-only",
+        action="store_true",
+        help="keep only the episodes the expert finished (drop its timeouts and collisions: a "
+        "demonstration that deadlocks teaches standing still)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -162,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     done = {e["name"] for e in manifest["episodes"]}
     seeds = range(args.seed_start, args.seed_start + args.episodes)
     bar = tqdm(seeds, unit="ep", disable=args.quiet, dynamic_ncols=True)
+    dropped: list[str] = []
     for seed in bar:
         name = f"{args.town}_{seed:05d}"
         if name in done and (out / "episodes" / f"{name}.npz").exists():
@@ -170,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
         arrays, meta = collect_episode(
             args.town, seed, images=not args.no_images, noise_std=args.noise_std, max_steps=args.max_steps
         )
+        if args.successes_only and meta["termination"] != "success":
+            dropped.append(f"{name} ({meta['termination']})")
+            continue
         write_episode(out / "episodes" / f"{name}.npz", arrays)
         manifest["episodes"] = [e for e in manifest["episodes"] if e["name"] != name]
         manifest["episodes"].append(
@@ -185,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         write_manifest(out, manifest)
         bar.set_postfix(steps=meta["steps"], end=meta["termination"])
     frames = sum(e["steps"] for e in manifest["episodes"])
+    if dropped:
+        write_manifest(out, manifest)  # the towns list, even if every episode was dropped
+        print(f"dgp collect: dropped {len(dropped)} the expert did not finish: {', '.join(dropped)}")
     print(f"dgp collect: {len(manifest['episodes'])} episodes, {frames} frames in {out}")
     return 0
 

@@ -88,3 +88,15 @@ def test_iter_interleaved_yields_every_step_once_mixing_episodes_with_copied_ima
     assert sorted((s.episode, s.t) for s in got) == sorted(want)
     assert {s.episode for s in got[: len(got) // 2]} == set(episodes)
     assert all(s.image.base is None and s.next_image.base is None for s in got)
+
+
+def test_successes_only_drops_the_episodes_the_expert_did_not_finish(tmp_path, capsys) -> None:
+    out = tmp_path / "ds"
+    # 20 steps end every episode at the step limit: a timeout, not a demonstration of the route
+    args = ["--town", "town01_busy", "--episodes", "2", "--max-steps", "20", "--no-images", "--quiet"]
+    assert main([*args, "--successes-only", "--out", str(out)]) == 0
+    manifest = read_manifest(out)
+    assert manifest["episodes"] == [] and not list((out / "episodes").glob("*.npz"))
+    assert "dropped 2 the expert did not finish: town01_busy_00000 (timeout)" in capsys.readouterr().out
+    assert main([*args, "--out", str(out)]) == 0  # without the flag the timeouts are kept
+    assert [e["termination"] for e in read_manifest(out)["episodes"]] == ["timeout", "timeout"]
