@@ -29,6 +29,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from clients.drill.evals import eval_args
 from clients.drill.report import DrillReport
 
 if TYPE_CHECKING:
@@ -52,7 +53,7 @@ def run_episode_drill(
     pid: int | None = None,
 ) -> DrillReport:
     """Run the drill (module docstring) on the stack at ``router``."""
-    from clients.drill.liveness import TokenWatch, check_gone, find_local_instance
+    from clients.drill.liveness import TokenWatch, check_back, check_gone, find_local_instance, kill_timed
     from clients.harness.episode import INFRASTRUCTURE_STREAK_STEPS
     from clients.harness.eval import main as eval_main
     from clients.harness.metrics import EpisodeStore
@@ -62,7 +63,7 @@ def run_episode_drill(
     report = DrillReport(f"episode ({agent}, SIG{signal_name.upper()} {service})")
     instance, pid = find_local_instance(session, service, pid)
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="dgp-drill-episode-"))
-    args = _eval_args(router, folder, agent=agent, tls_dir=tls_dir)
+    args = eval_args(router, folder, agent=agent, tls_dir=tls_dir)
     status: dict[str, int] = {}
 
     watch = TokenWatch(session, service)
@@ -73,7 +74,7 @@ def run_episode_drill(
         gone, back = _stop_for(watch, pid, instance, stop_for_s), None
         what = f"SIGSTOP after {stop_after_s:g} s for {stop_for_s:g} s, then SIGCONT"
     else:
-        gone, back = _kill(watch, pid, instance, restart_budget_s)
+        gone, back = kill_timed(watch, pid, instance, restart_budget_s)
         what = f"SIGKILL after {stop_after_s:g} s"
     report.tried.append(f"an eval of {agent} (hills r0 s0) through {service} {instance!r}; {what}")
     runner.join(300.0)
@@ -84,13 +85,7 @@ def run_episode_drill(
         _check_first(report, first, status.get("first"), INFRASTRUCTURE_STREAK_STEPS)
     else:
         _check_first_after_kill(report, first, status.get("first"), INFRASTRUCTURE_STREAK_STEPS)
-    if signal_name == "kill":
-        report.check(
-            f"a new instance is alive within the restart budget ({restart_budget_s:g} s; needs a "
-            "supervisor: dgp up or compose)",
-            back is not None,
-            "none came back" if back is None else f"alive after {back:.2f} s",
-        )
+        check_back(report, back, restart_budget_s)
     report.tried.append("the same eval again (a resume)")
     _evaluate(eval_main, args, status, "again")
     again = EpisodeStore(folder).load_all()
@@ -106,15 +101,6 @@ def run_episode_drill(
         }
     )
     return report
-
-
-def _eval_args(router: str, folder: Path, *, agent: str, tls_dir: str | None) -> list[str]:
-    """``dgp eval`` arguments for one quiet episode (hills r0 s0) of ``agent``, stored in ``folder``."""
-    args = ["--suite", "hills", "--routes", "0", "--seeds", "1", "--seed-start", "0", "--agent", agent]
-    args += ["--router", router, "--out", str(folder), "--quiet", "--no-video"]
-    if tls_dir is not None:
-        args += ["--tls-dir", str(tls_dir)]
-    return args
 
 
 def _evaluate(
@@ -137,21 +123,6 @@ def _stop_for(watch: TokenWatch, pid: int, instance: str, stop_for_s: float) -> 
         os.kill(pid, signal.SIGCONT)
         watch.close()
     return gone
-
-
-def _kill(
-    watch: TokenWatch, pid: int, instance: str, restart_budget_s: float
-) -> tuple[float | None, float | None]:
-    """SIGKILL ``pid``; ``(seconds until its token was gone, seconds until another instance of the
-    service was alive)``, each None when it did not happen in time. Closes ``watch``."""
-    t0 = time.monotonic()
-    os.kill(pid, signal.SIGKILL)
-    try:
-        gone = watch.wait(t0, 5.0, lambda i, a: i == instance and not a)
-        back = watch.wait(t0, restart_budget_s, lambda i, a: a and i != instance)
-    finally:
-        watch.close()
-    return gone, back
 
 
 def _check_first(report: DrillReport, first: Any, eval_status: int | None, streak_steps: int) -> None:

@@ -20,7 +20,15 @@ from typing import Any
 
 from clients.drill.report import DrillReport
 
-__all__ = ["TokenWatch", "check_gone", "find_local_instance", "run_stop", "run_kill"]
+__all__ = [
+    "TokenWatch",
+    "check_back",
+    "check_gone",
+    "find_local_instance",
+    "kill_timed",
+    "run_kill",
+    "run_stop",
+]
 
 
 class TokenWatch:
@@ -136,21 +144,41 @@ def run_stop(
     return report
 
 
+def kill_timed(
+    watch: TokenWatch, pid: int, instance: str, restart_budget_s: float
+) -> tuple[float | None, float | None]:
+    """SIGKILL ``pid`` (the process of ``instance``); ``(seconds until its token was gone, seconds
+    until another instance of the service was alive)``, each None when it did not happen in time
+    (10 s, ``restart_budget_s``). Closes ``watch``."""
+    try:
+        t0 = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        gone = watch.wait(t0, 10.0, lambda i, a: i == instance and not a)
+        back = watch.wait(t0, restart_budget_s, lambda i, a: a and i != instance)
+    finally:
+        watch.close()
+    return gone, back
+
+
+def check_back(report: DrillReport, back_s: float | None, restart_budget_s: float) -> bool:
+    """Record the claim "a new instance is alive within the restart budget" for one that was alive
+    ``back_s`` seconds after the kill (``None``: none came back)."""
+    return report.check(
+        f"a new instance is alive within the restart budget ({restart_budget_s:g} s; needs a "
+        "supervisor: dgp up or compose)",
+        back_s is not None,
+        "none came back" if back_s is None else f"alive after {back_s:.2f} s",
+    )
+
+
 def run_kill(
     session: Any, service: str, *, pid: int | None = None, restart_budget_s: float = 30.0
 ) -> DrillReport:
     """SIGKILL drill (module docstring)."""
     report = DrillReport(f"kill {service}")
     instance, pid = find_local_instance(session, service, pid)
-    watch = TokenWatch(session, service)
-    try:
-        t0 = time.monotonic()
-        os.kill(pid, signal.SIGKILL)
-        report.tried.append(f"SIGKILL of {service} instance {instance!r} (pid {pid})")
-        gone = watch.wait(t0, 10.0, lambda i, a: i == instance and not a)
-        back = watch.wait(t0, restart_budget_s, lambda i, a: a and i != instance)
-    finally:
-        watch.close()
+    report.tried.append(f"SIGKILL of {service} instance {instance!r} (pid {pid})")
+    gone, back = kill_timed(TokenWatch(session, service), pid, instance, restart_budget_s)
     report.figures.update(
         {
             "token_gone_after_s": None if gone is None else round(gone, 3),
@@ -158,10 +186,5 @@ def run_kill(
         }
     )
     check_gone(report, gone)
-    report.check(
-        f"a new instance is alive within the restart budget ({restart_budget_s:g} s; needs a "
-        "supervisor: dgp up or compose)",
-        back is not None,
-        "none came back" if back is None else f"alive after {back:.2f} s",
-    )
+    check_back(report, back, restart_budget_s)
     return report

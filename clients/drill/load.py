@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from clients.drill.evals import eval_args
 from clients.drill.report import DrillReport
 
 __all__ = ["run_load"]
@@ -55,7 +56,7 @@ def run_load(
 
     report = DrillReport(f"load ({concurrency} HTTP clients, K = {num_goals}, during a {agent} eval)")
     folder = Path(tempfile.mkdtemp(prefix="dgp-drill-load-"))
-    args = _eval_args(
+    args = eval_args(
         router, folder, agent=agent, max_steps=max_steps, deadline_ms=deadline_ms, tls_dir=tls_dir
     )
     done = threading.Event()
@@ -92,18 +93,6 @@ def run_load(
         deadline_ms=deadline_ms,
     )
     return report
-
-
-def _eval_args(
-    router: str, folder: Path, *, agent: str, max_steps: int, deadline_ms: float, tls_dir: str | None
-) -> list[str]:
-    """``dgp eval`` arguments for one quiet episode (hills r0 s0) of ``agent``, stored in ``folder``."""
-    args = ["--suite", "hills", "--routes", "0", "--seeds", "1", "--agent", agent, "--router", router]
-    args += ["--out", str(folder), "--quiet", "--no-video", "--max-steps", str(max_steps)]
-    args += ["--deadline-ms", str(deadline_ms)]
-    if tls_dir is not None:
-        args += ["--tls-dir", str(tls_dir)]
-    return args
 
 
 def _predict_body(image_base64: str, num_goals: int) -> dict[str, Any]:

@@ -69,14 +69,6 @@ def listening_pid(port: int) -> int:
     raise LookupError(f"the process listening on TCP port {port} is not visible to this user; pass --pid")
 
 
-def _tcp_port(endpoint: str) -> int:
-    """The port of a ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` endpoint."""
-    try:
-        return int(endpoint.rsplit(":", 1)[1])
-    except (IndexError, ValueError):
-        raise LookupError(f"cannot read a TCP port from the router endpoint {endpoint!r}") from None
-
-
 def _wait_until(predicate: Any, since: float, timeout_s: float, poll_s: float = 0.2) -> float | None:
     """Seconds from ``since`` until ``predicate()`` first held; None if not within ``timeout_s``."""
     while True:
@@ -106,14 +98,17 @@ def run_router_restart(
 ) -> DrillReport:
     """Run the drill (module docstring) on the stack at ``router`` through ``session``."""
     from services.runtime.liveliness import alive_instances
-    from services.runtime.supervisor import wait_for_port
+    from services.runtime.supervisor import tcp_address, wait_for_port
 
     report = DrillReport("router restart")
     before = alive_instances(session, timeout_s=1.0)
     if not before:
         raise LookupError(f"no service is alive on the router at {router}")
     if pid is None:
-        pid = listening_pid(_tcp_port(router))
+        address = tcp_address(router)
+        if address is None:
+            raise LookupError(f"the router endpoint {router!r} is not tcp/... or tls/...: pass --router-pid")
+        pid = listening_pid(address[1])
     services = sorted({svc for svc, _ in before})
     t0 = time.monotonic()
     os.kill(pid, signal.SIGKILL)

@@ -21,11 +21,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+from clients.drill.evals import eval_args
 from clients.drill.report import DrillReport
 
 __all__ = ["run_twin_evals"]
-
-_EPISODE = ["--suite", "hills", "--routes", "0", "--seeds", "1", "--seed-start", "0"]
 
 
 def run_twin_evals(
@@ -44,10 +43,13 @@ def run_twin_evals(
     folders = [root / "a", root / "b"]
     procs = []
     for folder in folders:
-        argv = [sys.executable, "-m", "clients.cli", "eval", *_EPISODE, "--agent", agent]
-        argv += ["--router", router, "--out", str(folder), "--quiet", "--no-video"]
-        if tls_dir is not None:
-            argv += ["--tls-dir", str(tls_dir)]
+        argv = [
+            sys.executable,
+            "-m",
+            "clients.cli",
+            "eval",
+            *eval_args(router, folder, agent=agent, tls_dir=tls_dir),
+        ]
         procs.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True))
     report.tried.append(
         f"two dgp eval processes of {agent} on hills r0 s0 at once through {router}, default vehicle ids"

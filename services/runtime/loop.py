@@ -69,10 +69,16 @@ log = logging.getLogger(__name__)
 
 ACTIVE_VEHICLE_S = 1.0
 """A vehicle that sent a stream sample within this long [s] is active: queries wait for its slack."""
-PERIOD_WEIGHT = 0.3
-"""Weight of the newest gap in a vehicle's mean period between samples (exponential average)."""
+AVERAGE_WEIGHT = 0.3
+"""Weight of the newest value in the exponential averages of a vehicle's period between samples
+and of the queries' compute time."""
 SLACK_MARGIN = 1.25
 """A query starts only if ``SLACK_MARGIN`` times its mean compute time fits before the next sample."""
+
+
+def _averaged(mean: float, value: float) -> float:
+    """One step of the exponential average: ``(1 - w) mean + w value``, ``w =`` :data:`AVERAGE_WEIGHT`."""
+    return (1.0 - AVERAGE_WEIGHT) * mean + AVERAGE_WEIGHT * value
 
 
 class HasHeader(Protocol):
@@ -175,7 +181,7 @@ class ServiceLoop(Generic[InT, OutT]):
             :data:`ACTIVE_VEHICLE_S` would get its next one no earlier than the query ends,
             ``last arrival + period >= now + SLACK_MARGIN * query_cost_s`` (``period`` the
             vehicle's mean time between samples, an exponential average with weight
-            :data:`PERIOD_WEIGHT`; ``query_cost_s`` the same average of the queries' compute times).
+            :data:`AVERAGE_WEIGHT`; ``query_cost_s`` the same average of the queries' compute times).
             A query that never fits waits, and after ``max_query_wait_s`` is refused as
             overloaded. Off: a waiting query goes after at most ``streams_per_query`` samples.
         clock: wall clock [s since the Unix epoch] (injectable for tests).
@@ -350,7 +356,7 @@ class ServiceLoop(Generic[InT, OutT]):
             gap = now - last[0]
             period = last[1]
             if 0.0 < gap <= ACTIVE_VEHICLE_S:
-                period = gap if period <= 0.0 else (1.0 - PERIOD_WEIGHT) * period + PERIOD_WEIGHT * gap
+                period = gap if period <= 0.0 else _averaged(period, gap)
         self._arrivals[vehicle] = (now, period)
         if len(self._arrivals) > self._max_pending_vehicles:
             for v in [v for v, (t, _) in self._arrivals.items() if now - t > ACTIVE_VEHICLE_S]:
@@ -578,7 +584,7 @@ class ServiceLoop(Generic[InT, OutT]):
             self._answer_query(item, None, err.SerializeToString())
             return
         cost = time.perf_counter() - t0
-        self.query_cost_s = cost if self.query_cost_s <= 0.0 else 0.7 * self.query_cost_s + 0.3 * cost
+        self.query_cost_s = cost if self.query_cost_s <= 0.0 else _averaged(self.query_cost_s, cost)
         self._answer_query(item, reply.SerializeToString(), None)
         self._count("processed", "rpc")
 
@@ -753,7 +759,7 @@ class Service(Generic[InT, OutT]):
                 self.metrics,
                 max_pending_vehicles=self.settings.max_pending_vehicles,
                 max_query_wait_s=self.settings.max_query_wait_s,
-                queries_in_slack=getattr(self.settings, "queries_in_slack", True),
+                queries_in_slack=self.settings.queries_in_slack,
             )
             self.loop.start()
             loop = self.loop

@@ -44,6 +44,8 @@ __all__ = [
     "Child",
     "Supervisor",
     "main",
+    "tcp_address",
+    "wait_for_port",
 ]
 
 log = logging.getLogger("dgp.up")
@@ -66,7 +68,7 @@ def default_services() -> list[str]:
     return [name for name in ALL_SERVICES if name not in OPT_IN_SERVICES]
 
 
-def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
     """``tcp/host:port`` or ``tls/host:port`` -> ``(host, port)``; ``None`` for other protocols."""
     if not endpoint.startswith(("tcp/", "tls/")):
         return None
@@ -79,7 +81,7 @@ def _tcp_address(endpoint: str) -> tuple[str, int] | None:
 
 def wait_for_port(endpoint: str, timeout_s: float = 10.0) -> bool:
     """Wait until a TCP endpoint accepts connections (non-TCP endpoints: return at once)."""
-    address = _tcp_address(endpoint)
+    address = tcp_address(endpoint)
     if address is None:
         return True
     deadline = time.monotonic() + timeout_s

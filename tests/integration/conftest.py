@@ -162,3 +162,12 @@ def mpc_service(router_endpoint: str, tmp_path_factory: pytest.TempPathFactory) 
     yield proc
     assert proc.poll() is None, f"mpc died during the tests:\n{tail(log_path)}"
     stop_process(proc)
+
+
+def wait_for(predicate, timeout_s: float, what: str, log_path) -> None:
+    """Poll ``predicate`` every 0.1 s; fail the test with the tail of ``log_path`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}:\n{tail(log_path)}")
+        time.sleep(0.1)

@@ -7,7 +7,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -22,6 +21,7 @@ from tests.integration.conftest import (
     start_process,
     stop_process,
     tail,
+    wait_for,
 )
 
 
@@ -63,14 +63,6 @@ def test_target_modules():
     assert cli.target_module("train", "goal-flow") == "training.goal_flow"
     assert cli.target_module("up") == "services.runtime.supervisor"
     assert cli.target_module("predict-goals") == "clients.http.cli"
-
-
-def wait_for(predicate, timeout_s: float, what: str, log_path) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}:\n{tail(log_path)}")
-        time.sleep(0.1)
 
 
 def test_up_restarts_a_crashed_service_and_stops_everything_on_sigterm(tmp_path):

@@ -24,8 +24,8 @@ from tests.integration.conftest import (
     start_process,
     start_service,
     stop_process,
+    wait_for,
 )
-from tests.integration.test_cli_supervisor import wait_for
 
 
 def test_listening_pid_finds_the_process_that_listens_on_a_port():
