@@ -61,11 +61,15 @@ def listening_pid(port: int) -> int:
         if not proc.name.isdigit():
             continue
         try:
-            for fd in (proc / "fd").iterdir():
+            fds = list((proc / "fd").iterdir())
+        except OSError:  # gone, or not ours to inspect
+            continue
+        for fd in fds:
+            try:
                 if os.readlink(fd) in targets:
                     return int(proc.name)
-        except OSError:
-            continue
+            except OSError:  # that descriptor was closed meanwhile: only it is skipped
+                continue
     raise LookupError(f"the process listening on TCP port {port} is not visible to this user; pass --pid")
 
 

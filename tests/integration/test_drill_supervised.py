@@ -38,6 +38,29 @@ def test_listening_pid_finds_the_process_that_listens_on_a_port():
         listening_pid(port)
 
 
+def test_listening_pid_is_not_thrown_off_by_descriptors_closing_while_it_looks() -> None:
+    import threading
+
+    stop = threading.Event()
+
+    def churn() -> None:  # another thread opening and closing files, as a busy process does
+        while not stop.is_set():
+            for fd in [os.open(os.devnull, os.O_RDONLY) for _ in range(50)]:
+                os.close(fd)
+
+    worker = threading.Thread(target=churn, daemon=True)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        worker.start()
+        try:
+            found = [listening_pid(server.getsockname()[1]) for _ in range(100)]
+        finally:
+            stop.set()
+            worker.join()
+    assert found == [os.getpid()] * 100
+
+
 def _up_mpc(tmp_path, *extra: str):
     """``dgp up --services mpc`` on a free port: ``(process, endpoint, log path)``, once the mpc is alive."""
     port = free_port()
