@@ -1085,7 +1085,7 @@ def train(args: Args) -> dict[str, Any]:
     """
     import torch
 
-    from clients.harness.dataset import read_manifest, split_episodes
+    from clients.harness.dataset import expert_episodes, read_manifest, split_episodes
 
     finetune = args.finetune_perception
     if finetune and args.context != "perception":
@@ -1099,7 +1099,14 @@ def train(args: Args) -> dict[str, Any]:
     device = torch.device(args.device)
     ctx = _load_context(args, device)
 
-    manifest = read_manifest(args.data)
+    manifest, on_policy = expert_episodes(read_manifest(args.data))
+    if on_policy:
+        print(
+            f"dgp train goal-flow: skipping {len(on_policy)} episodes not driven by the expert "
+            f"(their future is not a demonstration): {', '.join(on_policy[:5])}{' ...' if len(on_policy) > 5 else ''}"
+        )
+    if not manifest["episodes"]:
+        raise ValueError(f"{args.data}: no expert-driven episodes (goal-flow training imitates the expert)")
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
     train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
     if not held_eps:

@@ -8,6 +8,17 @@ recoveries, while the *recorded label* stays the clean expert command. Format an
 town may be collected into the same folder: episode names carry their town
 (``town01_hills_00007``) and the manifest's ``towns`` lists every town in it.
 
+**On-policy data** (``--driver dgp``, the DAgger idea of Ross et al. 2011 and "learning by
+cheating"): the learned DGP agent drives (in process, exactly as ``dgp trace`` drives it, the
+shipped models and planner defaults), and the record keeps what a label needs at the states *it*
+visits: the simulator's ground-truth ``actors`` (the occupancy network's labels) and the expert's
+command at that state (``expert_controls``), while ``applied_controls`` is the agent's. Such
+episodes go into their own folder, with ``driver: "dgp"`` in each manifest entry; their own
+future is the agent's, not an expert's, so goal-flow and perception training refuse them
+(:func:`clients.harness.dataset.expert_episodes`). An expert demonstration never gets close to a
+crossing pedestrian or a standing car; the learned agent does, which is what the near range of
+the occupancy network lacks (models/README.md, "Eleventh round").
+
 Examples::
 
     dgp collect --town town01 --episodes 40 --out data/town01
@@ -16,6 +27,7 @@ Examples::
     dgp collect --town town01_hills --episodes 50 --out data/mix      # the occupancy network's data
     dgp collect --town town01 --episodes 120 --out data/gf-mix        # town01 and dense traffic:
     dgp collect --town town01_busy --episodes 60 --seed-start 200 --successes-only --out data/gf-mix
+    dgp collect --driver dgp --town town01_busy --episodes 24 --seed-start 300 --out data/onpolicy
 """
 
 from __future__ import annotations
@@ -31,7 +43,10 @@ import numpy as np
 
 from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
 
-__all__ = ["main", "collect_episode", "OrnsteinUhlenbeck"]
+__all__ = ["DRIVERS", "main", "collect_episode", "OrnsteinUhlenbeck"]
+
+DRIVERS = ("expert", "dgp")
+"""Who drives a collected episode: the privileged expert, or the learned DGP agent (on-policy)."""
 
 
 class OrnsteinUhlenbeck:
@@ -59,8 +74,11 @@ def collect_episode(
     noise_std: float = 0.0,
     noise_tau_s: float = 0.6,
     max_steps: int | None = None,
+    driver: str = "expert",
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """Drive one episode with the expert; returns ``(arrays, info)`` (see the dataset format)."""
+    """Drive one episode with the expert (``driver="expert"``) or the learned DGP agent
+    (``"dgp"``: the expert still labels every state, the agent's command is applied, no action
+    noise); returns ``(arrays, info)`` (see the dataset format)."""
     from clients.sim.env import SimEnv
     from clients.sim.expert import Expert
     from services.core.types import NormalisedControl
@@ -68,6 +86,15 @@ def collect_episode(
     env = SimEnv(town, route_seed, route_seed, render=images, max_steps=max_steps)
     obs = env.reset()
     expert = Expert(env, noise_std=0.0)
+    if driver not in DRIVERS:
+        raise ValueError(f"driver must be one of {DRIVERS}, got {driver!r}")
+    agent = None
+    if driver == "dgp":
+        if not images:
+            raise ValueError("the dgp driver needs images (its perception reads the camera)")
+        from clients.harness.trace import InProcessAgent
+
+        agent = InProcessAgent()
     noise = OrnsteinUhlenbeck(noise_std, noise_tau_s, env.dt_s, 2, np.random.default_rng(route_seed + 7919))
     rows: dict[str, list] = {
         k: [] for k in ("images", "ego_states", "ego_z_m", "ego_pitch_rad", "waypoints_xy_m")
@@ -78,7 +105,9 @@ def collect_episode(
     while True:
         clean = expert.act(obs)
         applied = clean
-        if noise_std > 0:
+        if agent is not None:
+            applied = agent.act(obs).control
+        elif noise_std > 0:
             n_steer, n_long = noise()
             longitudinal = clean.throttle - clean.brake + n_long
             applied = NormalisedControl(
@@ -110,6 +139,7 @@ def collect_episode(
         "lane_invasions": int(info.lane_invasions),
         "camera": asdict(env.camera),
         "dt_s": env.dt_s,
+        "driver": driver,
     }
     return arrays, meta
 
@@ -137,12 +167,24 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         help="keep only the episodes the expert finished (drop its timeouts and collisions: a "
         "demonstration that deadlocks teaches standing still)",
     )
+    p.add_argument(
+        "--driver",
+        choices=DRIVERS,
+        default="expert",
+        help="who drives: the privileged expert (demonstrations), or the learned DGP agent "
+        "(on-policy data: ground-truth actors and the expert's command at the states the agent "
+        "visits; no action noise; for the occupancy network, not for goal-flow training)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     if args.noise_std < 0:
         p.error("--noise-std must be >= 0")
+    if args.driver == "dgp" and args.no_images:
+        p.error("--driver dgp needs the camera (the agent sees only its observation): drop --no-images")
+    if args.driver == "dgp" and args.successes_only:
+        p.error("--successes-only keeps expert demonstrations; on-policy data keeps its failures")
     return args
 
 
@@ -177,7 +219,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         bar.set_description(name)
         arrays, meta = collect_episode(
-            args.town, seed, images=not args.no_images, noise_std=args.noise_std, max_steps=args.max_steps
+            args.town,
+            seed,
+            images=not args.no_images,
+            noise_std=args.noise_std if args.driver == "expert" else 0.0,
+            max_steps=args.max_steps,
+            driver=args.driver,
         )
         if args.successes_only and meta["termination"] != "success":
             dropped.append(f"{name} ({meta['termination']})")
@@ -188,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             {
                 "name": name,
                 "route_seed": seed,
-                "noise_std": args.noise_std,
+                "noise_std": args.noise_std if args.driver == "expert" else 0.0,
                 "images": not args.no_images,
                 **meta,
             }

@@ -52,6 +52,7 @@ __all__ = [
     "write_manifest",
     "load_episode",
     "split_episodes",
+    "expert_episodes",
     "Sample",
     "iter_samples",
     "iter_interleaved",
@@ -130,6 +131,19 @@ def split_episodes(
     else:
         n_hold = 0
     return sorted(order[n_hold:]), sorted(order[:n_hold])
+
+
+def expert_episodes(manifest: dict) -> tuple[dict, list[str]]:
+    """``(manifest with only the expert-driven episodes, names of the others)``.
+
+    An episode's ``driver`` (``dgp collect --driver``; absent in data sets collected before it
+    existed, which the expert drove) says whose future its later states are. Training that
+    imitates the episode's own future (goal flow: the goal of step ``t`` is ``ego_states[t +
+    horizon]``) must see the expert's only; on-policy episodes (``driver: "dgp"``) carry valid
+    labels for the rest (ground-truth actors, the expert's command at each state)."""
+    keep = [e for e in manifest["episodes"] if e.get("driver", "expert") == "expert"]
+    others = sorted(e["name"] for e in manifest["episodes"] if e.get("driver", "expert") != "expert")
+    return {**manifest, "episodes": keep}, others
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ if TYPE_CHECKING:
     from services.perception.service import Perceiver, Perception
     from services.runtime.codec import GoalSetMessage
 
-__all__ = ["main", "parse_planner_overrides", "trace_episode"]
+__all__ = ["InProcessAgent", "main", "parse_planner_overrides", "trace_episode"]
 
 CORRIDOR_X_M = 12.0
 """Forward extent of the ground-truth corridor [m]."""
@@ -155,6 +155,23 @@ def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -
     planners = VehiclePlanners(config)
     planner = planners.get("ego", "trace")  # the one every step's compute uses
     return _Pipeline(perceiver=perceiver, sampler=sampler, planners=planners, planner=planner, config=config)
+
+
+class InProcessAgent:
+    """The DGP agent as :func:`trace_episode` drives it (the served stack's classes in one
+    process, every message encoded and decoded as the services do), for a caller that runs its
+    own simulator loop (``dgp collect --driver dgp``). Loading is done once per agent; make one
+    per episode so that the goal samples' random draws and the planner's state start afresh (an
+    episode then drives exactly as ``dgp trace`` drives it)."""
+
+    def __init__(self, num_goals: int = 64, planner_overrides: dict[str, float] | None = None) -> None:
+        self._pipeline = _load_pipeline(num_goals, planner_overrides)
+        self._sequence = 0
+
+    def act(self, obs: Obs) -> MpcResult:
+        """Plan for ``obs``; the result's ``control`` is the command to apply."""
+        self._sequence += 1
+        return _run_pipeline(self._pipeline, obs, self._sequence)[2]
 
 
 def _corridor() -> _Corridor:

@@ -100,3 +100,47 @@ def test_successes_only_drops_the_episodes_the_expert_did_not_finish(tmp_path, c
     assert "dropped 2 the expert did not finish: town01_busy_00000 (timeout)" in capsys.readouterr().out
     assert main([*args, "--out", str(out)]) == 0  # without the flag the timeouts are kept
     assert [e["termination"] for e in read_manifest(out)["episodes"]] == ["timeout", "timeout"]
+
+
+def test_on_policy_episodes_drive_as_dgp_trace_does_and_keep_the_experts_labels(tmp_path) -> None:
+    """``--driver dgp``: the learned agent's commands are applied (the episode is the one ``dgp
+    trace`` drives for that town and seed), the expert's command at each visited state is the
+    label, and the manifest says who drove."""
+    import json
+
+    from clients.harness.trace import trace_episode
+
+    out = tmp_path / "onp"
+    steps = 12
+    argv = ["--driver", "dgp", "--town", "town01", "--episodes", "1", "--seed-start", "5"]
+    assert main([*argv, "--max-steps", str(steps), "--out", str(out), "--quiet"]) == 0
+    (entry,) = read_manifest(out)["episodes"]
+    assert entry["driver"] == "dgp" and entry["noise_std"] == 0.0
+    arrays = load_episode(out, entry["name"])
+    log = tmp_path / "trace.jsonl"
+    with log.open("w") as fh:
+        trace_episode("town01", 5, 5, max_steps=steps, out=fh)
+    speeds = [json.loads(line)["speed_mps"] for line in log.read_text().splitlines()]
+    np.testing.assert_allclose(arrays["ego_states"][:, 2], speeds, atol=1e-3)
+    # the agent drove: its commands are not the expert's labels at the same states
+    assert np.abs(arrays["applied_controls"] - arrays["expert_controls"]).max() > 0.05
+    assert arrays["actors"].shape == (steps, 48, 7)
+
+
+def test_on_policy_options_are_checked(capsys) -> None:
+    for extra in (["--no-images"], ["--successes-only"]):
+        with pytest.raises(SystemExit):
+            main(["--driver", "dgp", "--episodes", "1", "--out", "/nonexistent", *extra])
+    assert "needs the camera" in capsys.readouterr().err
+
+
+def test_expert_episodes_keeps_only_what_the_expert_drove() -> None:
+    from clients.harness.dataset import expert_episodes
+
+    manifest = {
+        "format_version": 1,
+        "episodes": [{"name": "a"}, {"name": "b", "driver": "expert"}, {"name": "c", "driver": "dgp"}],
+    }
+    kept, others = expert_episodes(manifest)
+    assert [e["name"] for e in kept["episodes"]] == ["a", "b"] and others == ["c"]
+    assert len(manifest["episodes"]) == 3  # the input is not changed

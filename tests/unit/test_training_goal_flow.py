@@ -435,3 +435,24 @@ def test_junction_flags_follow_the_towns_junction_areas():
         True,
         False,
     ]
+
+
+def test_goal_flow_training_refuses_episodes_the_expert_did_not_drive(data_dir, tmp_path, capsys):
+    """An on-policy episode's future is the learned agent's, not a demonstration: with every
+    episode marked ``driver: dgp`` there is nothing to imitate (a clear error, nothing written)."""
+    import shutil
+
+    from clients.harness.dataset import read_manifest, write_manifest
+
+    copy = tmp_path / "onp"
+    shutil.copytree(data_dir, copy)
+    manifest = read_manifest(copy)
+    for entry in manifest["episodes"]:
+        entry["driver"] = "dgp"
+    write_manifest(copy, manifest)
+    out = tmp_path / "gf.safetensors"
+    assert tgf.main(_argv(copy, out)) == 2
+    captured = capsys.readouterr()
+    assert "skipping 2 episodes not driven by the expert" in captured.out
+    assert "no expert-driven episodes" in captured.err
+    assert not out.exists()
