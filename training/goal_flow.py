@@ -12,6 +12,11 @@ route the agent saw at ``t``:
     x_{goal} = \mathrm{states\_to\_frenet}(\mathrm{CubicSplinePath}(w_t), s_{t+H})
              = [s_m, d_m, speed_mps, dyaw_rad].
 
+Episodes the expert did not drive (``dgp collect --driver dgp``) are skipped, since their future
+is not a demonstration; with ``--on-policy`` those that carry expert goal labels at this horizon
+train too, with ``s_{t+H}`` the label (the state the expert reaches from the visited state, on a
+copy of the simulator): the DAgger aggregate. They are never held out.
+
 **Context** ``m`` (256-d: the perception's embedding size), one of
 
 * ``--context perception`` (DGP's context): the frozen perception encoder's embedding,
@@ -148,6 +153,10 @@ class Args:
     """``perception`` (DGP's context, needs --perception) or ``state`` (non-visual stand-in)"""
     perception: str = ""
     """perception checkpoint (.safetensors): its embedding is the context (frozen unless fine-tuned)"""
+    on_policy: bool = False
+    """also train on the on-policy episodes of --data (``dgp collect --driver dgp``) whose expert goal
+    labels have this horizon: DAgger's aggregate (every labelled step, thinned by --stride; they
+    are never held out, so the held-out metrics stay those of expert episodes)"""
     finetune_perception: bool = False
     """fine-tune the perception encoder jointly: minimise NLL(goal | m) + w * VAE loss on image minibatches"""
     finetune_batch_size: int = 16
@@ -438,7 +447,14 @@ def load_goal_data(
             rows["ctx"].extend(embed_frames(perception, pending, cameras))
             pending.clear()
 
-    samples = iter_samples(args.data, episodes, horizon=args.horizon, images=images, stride=args.stride)
+    samples = iter_samples(
+        args.data,
+        episodes,
+        horizon=args.horizon,
+        images=images,
+        stride=args.stride,
+        goal_labels=args.on_policy,
+    )
     for sample in tqdm(samples, desc="frames", unit="fr", disable=not progress, leave=False):
         found = _frame_goal(sample)
         if found is None:
@@ -1085,7 +1101,7 @@ def train(args: Args) -> dict[str, Any]:
     """
     import torch
 
-    from clients.harness.dataset import expert_episodes, read_manifest, split_episodes
+    from clients.harness.dataset import expert_episodes, goal_labelled_episodes, read_manifest, split_episodes
 
     finetune = args.finetune_perception
     if finetune and args.context != "perception":
@@ -1099,11 +1115,23 @@ def train(args: Args) -> dict[str, Any]:
     device = torch.device(args.device)
     ctx = _load_context(args, device)
 
-    manifest, on_policy = expert_episodes(read_manifest(args.data))
-    if on_policy:
+    full_manifest = read_manifest(args.data)
+    manifest, not_expert = expert_episodes(full_manifest)
+    labelled = goal_labelled_episodes(full_manifest, args.horizon) if args.on_policy else []
+    skipped = sorted(set(not_expert) - set(labelled))
+    if skipped:
         print(
-            f"dgp train goal-flow: skipping {len(on_policy)} episodes not driven by the expert "
-            f"(their future is not a demonstration): {', '.join(on_policy[:5])}{' ...' if len(on_policy) > 5 else ''}"
+            f"dgp train goal-flow: skipping {len(skipped)} episodes not driven by the expert "
+            f"(their future is not a demonstration{'' if args.on_policy else '; --on-policy takes those with goal labels'}): "
+            f"{', '.join(skipped[:5])}{' ...' if len(skipped) > 5 else ''}"
+        )
+    if args.on_policy and not labelled:
+        raise ValueError(
+            f"{args.data}: --on-policy, but no on-policy episodes with goal labels at horizon {args.horizon}"
+        )
+    if args.on_policy and finetune:
+        raise ValueError(
+            "--on-policy with --finetune-perception is not supported (the image batches read expert episodes)"
         )
     if not manifest["episodes"]:
         raise ValueError(f"{args.data}: no expert-driven episodes (goal-flow training imitates the expert)")
@@ -1111,6 +1139,7 @@ def train(args: Args) -> dict[str, Any]:
     train_eps, held_eps = split_episodes(manifest, args.holdout_fraction, args.split_seed)
     if not held_eps:
         raise ValueError(f"{args.data}: need at least 2 episodes for a held-out split by episode")
+    train_eps = sorted(train_eps + labelled)
     # fine-tuning reads the training goals alone here (the normaliser), and embeds the held-out
     # frames with the encoder as it is when they are evaluated
     train_data = load_goal_data(args, train_eps, ctx.runtime, progress, contexts=not finetune)

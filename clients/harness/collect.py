@@ -14,8 +14,11 @@ shipped models and planner defaults), and the record keeps what a label needs at
 visits: the simulator's ground-truth ``actors`` (the occupancy network's labels) and the expert's
 command at that state (``expert_controls``), while ``applied_controls`` is the agent's. Such
 episodes go into their own folder, with ``driver: "dgp"`` in each manifest entry; their own
-future is the agent's, not an expert's, so goal-flow and perception training refuse them
-(:func:`clients.harness.dataset.expert_episodes`). An expert demonstration never gets close to a
+future is the agent's, not an expert's, so goal-flow training does not imitate it
+(:func:`clients.harness.dataset.expert_episodes`); instead every 6th step carries the expert's
+goal label (``--goal-labels-every``: the state the expert reaches 40 steps later when it drives a
+copy of the simulator from there, :func:`expert_goal_label`), which goal-flow training takes
+with ``--on-policy`` (the DAgger aggregate). An expert demonstration never gets close to a
 crossing pedestrian or a standing car; the learned agent does, which is what the near range of
 the occupancy network lacks (models/README.md, "Eleventh round").
 
@@ -33,17 +36,27 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
 
+if TYPE_CHECKING:
+    from clients.sim.env import SimEnv
+
 __all__ = ["DRIVERS", "main", "collect_episode", "OrnsteinUhlenbeck"]
+
+GOAL_LABEL_HORIZON_STEPS = 40
+"""Horizon of the expert goal labels [steps]: the goal flow's (``dgp train goal-flow --horizon``)."""
+DEFAULT_GOAL_LABELS_EVERY = 6
+"""Goal labels on every this many steps of an on-policy episode (goal-flow training's stride)."""
 
 DRIVERS = ("expert", "dgp")
 """Who drives a collected episode: the privileged expert, or the learned DGP agent (on-policy)."""
@@ -66,6 +79,26 @@ class OrnsteinUhlenbeck:
         return self.state
 
 
+def expert_goal_label(env: SimEnv, horizon_steps: int) -> np.ndarray:
+    """The state ``[x_m, y_m, speed_mps, yaw_rad]`` the expert reaches ``horizon_steps`` steps
+    from ``env``'s current state, driving a copy of the simulator (``env`` is not touched; the
+    copy does not render); NaN when the copy's episode ends within those steps. For an episode
+    the expert drives without noise this is exactly ``ego_states[t + horizon_steps]``: the
+    goal-flow label of step ``t``, now also for states the expert would not have visited."""
+    from clients.sim.expert import Expert
+
+    twin = copy.deepcopy(env)
+    twin.render = False
+    expert = Expert(twin, noise_std=0.0)
+    obs = None
+    for _ in range(horizon_steps):
+        obs, info = twin.step(expert.act(obs))
+        if info.done:
+            return np.full(4, np.nan)
+    assert obs is not None
+    return obs.ego.as_array()
+
+
 def collect_episode(
     town: str,
     route_seed: int,
@@ -75,10 +108,14 @@ def collect_episode(
     noise_tau_s: float = 0.6,
     max_steps: int | None = None,
     driver: str = "expert",
+    goal_labels_every: int = 0,
+    goal_label_horizon: int = GOAL_LABEL_HORIZON_STEPS,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Drive one episode with the expert (``driver="expert"``) or the learned DGP agent
     (``"dgp"``: the expert still labels every state, the agent's command is applied, no action
-    noise); returns ``(arrays, info)`` (see the dataset format)."""
+    noise); returns ``(arrays, info)`` (see the dataset format). With ``goal_labels_every = K >
+    0`` every K-th step also gets :func:`expert_goal_label` at ``goal_label_horizon`` steps
+    (``expert_goal_states``)."""
     from clients.sim.env import SimEnv
     from clients.sim.expert import Expert
     from services.core.types import NormalisedControl
@@ -101,6 +138,7 @@ def collect_episode(
     }
     rows |= {k: [] for k in ("target_speed_mps", "sim_time_s", "expert_controls", "applied_controls")}
     rows["actors"] = []
+    labels: list[np.ndarray] = []
     info = None
     while True:
         clean = expert.act(obs)
@@ -126,11 +164,16 @@ def collect_episode(
         rows["expert_controls"].append((clean.throttle, clean.brake, clean.steer))
         rows["applied_controls"].append((applied.throttle, applied.brake, applied.steer))
         rows["actors"].append(env.actor_boxes())
+        if goal_labels_every > 0:
+            due = obs.step % goal_labels_every == 0
+            labels.append(expert_goal_label(env, goal_label_horizon) if due else np.full(4, np.nan))
         obs, info = env.step(applied)
         if info.done:
             break
     dtypes = {"images": np.uint8, "ego_states": np.float64, "sim_time_s": np.float64}
     arrays = {k: np.asarray(v, dtype=dtypes.get(k, np.float32)) for k, v in rows.items() if v}
+    if labels:
+        arrays["expert_goal_states"] = np.asarray(labels, dtype=np.float64)
     meta = {
         "termination": info.reason,
         "steps": len(rows["ego_states"]),
@@ -141,6 +184,8 @@ def collect_episode(
         "dt_s": env.dt_s,
         "driver": driver,
     }
+    if goal_labels_every > 0:
+        meta["goal_labels"] = {"every": goal_labels_every, "horizon_steps": goal_label_horizon}
     return arrays, meta
 
 
@@ -175,12 +220,31 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         "(on-policy data: ground-truth actors and the expert's command at the states the agent "
         "visits; no action noise; for the occupancy network, not for goal-flow training)",
     )
+    p.add_argument(
+        "--goal-labels-every",
+        type=int,
+        default=None,
+        help="every K-th step also gets the expert's goal label: the state the expert reaches "
+        "--goal-label-horizon steps later driving a copy of the simulator from there "
+        f"(default {DEFAULT_GOAL_LABELS_EVERY} with --driver dgp, 0 = none with the expert, whose "
+        "own future is its label)",
+    )
+    p.add_argument(
+        "--goal-label-horizon",
+        type=int,
+        default=GOAL_LABEL_HORIZON_STEPS,
+        help=f"steps ahead of the goal labels (default {GOAL_LABEL_HORIZON_STEPS}, the goal flow's --horizon)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     if args.noise_std < 0:
         p.error("--noise-std must be >= 0")
+    if args.goal_labels_every is None:
+        args.goal_labels_every = DEFAULT_GOAL_LABELS_EVERY if args.driver == "dgp" else 0
+    if args.goal_labels_every < 0 or args.goal_label_horizon < 1:
+        p.error("--goal-labels-every must be >= 0 and --goal-label-horizon >= 1")
     if args.driver == "dgp" and args.no_images:
         p.error("--driver dgp needs the camera (the agent sees only its observation): drop --no-images")
     if args.driver == "dgp" and args.successes_only:
@@ -225,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             noise_std=args.noise_std if args.driver == "expert" else 0.0,
             max_steps=args.max_steps,
             driver=args.driver,
+            goal_labels_every=args.goal_labels_every,
+            goal_label_horizon=args.goal_label_horizon,
         )
         if args.successes_only and meta["termination"] != "success":
             dropped.append(f"{name} ({meta['termination']})")

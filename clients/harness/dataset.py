@@ -20,6 +20,11 @@ key                 shape, dtype    meaning
 ``sim_time_s``      (T,) f64        simulation time [s]
 ``expert_controls`` (T,3) f32       the clean expert command ``[throttle, brake, steer]`` (labels)
 ``applied_controls`` (T,3) f32      the command applied (expert + action noise)
+``expert_goal_states`` (T,4) f64   optional (``dgp collect --goal-labels-every K``): at every
+                                    K-th step, the state the expert reaches ``horizon_steps`` (the
+                                    manifest entry's ``goal_labels``) later when it drives from a
+                                    copy of that step's simulator; NaN elsewhere and where the copy's
+                                    episode ended first (the goal-flow label of on-policy data)
 ``actors``          (T,A,7) f32     optional (data sets collected since format 1.1): the
                                     A=48 nearest NPC vehicles and pedestrians within 60 m,
                                     ``[x_m, y_m, yaw_rad, length_m, width_m, speed_mps, kind]``
@@ -30,7 +35,8 @@ key                 shape, dtype    meaning
 
 Future trajectories are the episode's own later states: :func:`iter_samples` slices
 ``ego_states[t + 1 : t + 1 + horizon]`` rather than storing them twice. The goal of step ``t``
-for goal-flow training is ``ego_states[t + horizon]``.
+for goal-flow training is ``ego_states[t + horizon]`` in an expert-driven episode, and
+``expert_goal_states[t]`` in an on-policy one (``iter_samples(..., goal_labels=True)``).
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ __all__ = [
     "load_episode",
     "split_episodes",
     "expert_episodes",
+    "goal_labelled_episodes",
     "Sample",
     "iter_samples",
     "iter_interleaved",
@@ -146,6 +153,18 @@ def expert_episodes(manifest: dict) -> tuple[dict, list[str]]:
     return {**manifest, "episodes": keep}, others
 
 
+def goal_labelled_episodes(manifest: dict, horizon: int) -> list[str]:
+    """Names of the episodes not driven by the expert that carry expert goal labels
+    (``expert_goal_states``) at ``horizon`` steps: on-policy data a goal flow of that horizon can
+    learn from (the DAgger aggregate)."""
+    return sorted(
+        e["name"]
+        for e in manifest["episodes"]
+        if e.get("driver", "expert") != "expert"
+        and (e.get("goal_labels") or {}).get("horizon_steps") == horizon
+    )
+
+
 @dataclass(frozen=True)
 class Sample:
     """One training example at step ``t`` of an episode.
@@ -190,11 +209,15 @@ def iter_samples(
     images: bool = True,
     stride: int = 1,
     shuffle_seed: int | None = None,
+    goal_labels: bool = False,
 ) -> Iterator[Sample]:
     """Stream samples episode by episode (one archive in memory at a time).
 
     Steps without ``horizon`` future states are skipped. With ``shuffle_seed`` the episode
-    order and the step order within each episode are shuffled reproducibly.
+    order and the step order within each episode are shuffled reproducibly. With
+    ``goal_labels`` an episode that has ``expert_goal_states`` yields only its labelled steps
+    (every ``stride``-th of them, up to the second-to-last step) with ``goal_state`` the label;
+    their ``future_states`` are the episode's own (the driver's, up to ``horizon`` of them).
     """
     manifest = read_manifest(root)
     names = episodes if episodes is not None else sorted(e["name"] for e in manifest["episodes"])
@@ -205,7 +228,12 @@ def iter_samples(
         ep = load_episode(root, name, images=images)
         states = ep["ego_states"]
         n = len(states)
-        steps = np.arange(0, n - horizon, stride)
+        labels = ep.get("expert_goal_states") if goal_labels else None
+        if labels is not None:
+            labelled = np.flatnonzero(np.all(np.isfinite(labels), axis=1))
+            steps = labelled[labelled < n - 1][::stride]
+        else:
+            steps = np.arange(0, n - horizon, stride)
         if rng is not None:
             steps = rng.permutation(steps)
         has_images = images and "images" in ep
@@ -228,7 +256,7 @@ def iter_samples(
                 waypoints_xy_m=ep["waypoints_xy_m"][t],
                 target_speed_mps=float(ep["target_speed_mps"][t]),
                 future_states=future,
-                goal_state=future[-1],
+                goal_state=labels[t] if labels is not None else future[-1],
                 expert_control=ep["expert_controls"][t],
                 next_expert_control=ep["expert_controls"][t + 1],
                 next_speed_mps=float(states[t + 1, 2]),

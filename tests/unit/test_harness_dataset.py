@@ -144,3 +144,31 @@ def test_expert_episodes_keeps_only_what_the_expert_drove() -> None:
     kept, others = expert_episodes(manifest)
     assert [e["name"] for e in kept["episodes"]] == ["a", "b"] and others == ["c"]
     assert len(manifest["episodes"]) == 3  # the input is not changed
+
+
+def test_expert_goal_labels_are_the_experts_own_future_when_it_drives() -> None:
+    """A goal label rolls the expert out on a copy of the simulator: where the expert itself drives
+    (no noise) the label of step t is exactly the episode's state at t + horizon, and NaN where
+    the copy's episode ends first (here: the step limit)."""
+    arrays, meta = collect_episode(
+        "town01", 3, images=False, noise_std=0.0, max_steps=90, goal_labels_every=10, goal_label_horizon=20
+    )
+    labels, states = arrays["expert_goal_states"], arrays["ego_states"]
+    assert meta["goal_labels"] == {"every": 10, "horizon_steps": 20} and labels.shape == (90, 4)
+    labelled = np.flatnonzero(np.all(np.isfinite(labels), axis=1))
+    assert list(labelled) == list(range(0, 70, 10))  # 70 + 20 reaches the step limit: no label
+    np.testing.assert_allclose(labels[labelled], states[labelled + 20], rtol=0, atol=1e-9)
+    assert np.isnan(labels[np.setdiff1d(np.arange(90), labelled)]).all()
+
+
+def test_iter_samples_takes_the_goal_labels_where_asked(tmp_path) -> None:
+    assert main(["--town", "town01", "--episodes", "1", "--max-steps", "60", "--no-images", "--quiet",
+                 "--noise-std", "0.3", "--goal-labels-every", "7", "--out", str(tmp_path)]) == 0  # fmt: skip
+    (entry,) = read_manifest(tmp_path)["episodes"]
+    labels = load_episode(tmp_path, entry["name"])["expert_goal_states"]
+    plain = list(iter_samples(tmp_path, horizon=40, images=False))
+    assert [s.t for s in plain] == list(range(20))  # the episode's own future, 40 steps on
+    labelled = list(iter_samples(tmp_path, horizon=40, images=False, goal_labels=True))
+    assert [s.t for s in labelled] == [0, 7, 14]  # 21 + 40 > 60: the step limit ends the copy first
+    for sample in labelled:
+        np.testing.assert_array_equal(sample.goal_state, labels[sample.t])

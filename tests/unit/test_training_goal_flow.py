@@ -456,3 +456,35 @@ def test_goal_flow_training_refuses_episodes_the_expert_did_not_drive(data_dir, 
     assert "skipping 2 episodes not driven by the expert" in captured.out
     assert "no expert-driven episodes" in captured.err
     assert not out.exists()
+
+
+def test_on_policy_episodes_with_goal_labels_join_the_training_set(data_dir, tmp_path, capsys):
+    """``--on-policy``: episodes another driver drove that carry expert goal labels at the
+    flow's horizon train too (never held out); without the flag they are skipped."""
+    import shutil
+
+    from clients.harness import collect
+    from clients.harness.dataset import read_manifest, write_manifest
+
+    data = tmp_path / "mixed"
+    shutil.copytree(data_dir, data)
+    argv = ["--town", "town01", "--episodes", "1", "--seed-start", "9", "--max-steps", "80", "--no-images"]
+    labels = ["--goal-labels-every", "3", "--goal-label-horizon", str(HORIZON)]
+    assert collect.main([*argv, *labels, "--out", str(data), "--quiet"]) == 0
+    manifest = read_manifest(data)
+    (entry,) = [e for e in manifest["episodes"] if e["name"] == "town01_00009"]
+    entry["driver"] = "dgp"  # the expert drove it, with noise; it stands in for an on-policy episode
+    write_manifest(data, manifest)
+
+    out = tmp_path / "plain.safetensors"
+    assert tgf.main(_argv(data, out, "--steps", "20")) == 0
+    plain = json.loads(tgf.output_paths(out)["metrics"].read_text())
+    assert "town01_00009" not in plain["train_episodes"] and "skipping 1 episodes" in capsys.readouterr().out
+    out = tmp_path / "onp.safetensors"
+    assert tgf.main(_argv(data, out, "--steps", "20", "--on-policy")) == 0
+    onp = json.loads(tgf.output_paths(out)["metrics"].read_text())
+    assert "town01_00009" in onp["train_episodes"]
+    assert (
+        onp["train_frames"] > plain["train_frames"]
+        and onp["held_out"]["frames"] == plain["held_out"]["frames"]
+    )
