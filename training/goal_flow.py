@@ -153,6 +153,9 @@ class Args:
     """``perception`` (DGP's context, needs --perception) or ``state`` (non-visual stand-in)"""
     perception: str = ""
     """perception checkpoint (.safetensors): its embedding is the context (frozen unless fine-tuned)"""
+    embedding_cache: bool = True
+    """keep the frozen perception's frame embeddings under <data>/embeddings/ and reuse them
+    (training.embedding_cache; --no-embedding-cache computes every one afresh)"""
     on_policy: bool = False
     """also train on the on-policy episodes of --data (``dgp collect --driver dgp``) whose expert goal
     labels have this horizon: DAgger's aggregate (every labelled step, thinned by --stride; they
@@ -430,22 +433,33 @@ def load_goal_data(
     ``perception`` (for ``--context perception``) is anything with the
     :meth:`PerceptionRuntime.embed` signature. With ``contexts=False`` no images are read and
     ``context`` is ``(N, 0)`` (the goals alone, e.g. to fit the normaliser before fine-tuning).
+    A versioned frozen encoder's embeddings are read from and added to the data set's
+    :class:`~training.embedding_cache.EmbeddingCache` (unless ``--no-embedding-cache``).
     """
     from tqdm import tqdm
 
     from clients.harness.dataset import iter_samples, read_manifest
+    from training.embedding_cache import EmbeddingCache
 
     manifest = read_manifest(args.data)
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
     images = contexts and args.context == "perception"
     rows: dict[str, list[Any]] = {k: [] for k in ("goals", "xy", "ctx", "wp", "ego", "kmax", "frames")}
-    # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps))
+    # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps)) and the frame's row
     pending: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]] = []
+    pending_rows: list[int] = []
+    cache = EmbeddingCache.for_encoder(args.data, perception) if images and args.embedding_cache else None
 
     def flush() -> None:
         if pending:
-            rows["ctx"].extend(embed_frames(perception, pending, cameras))
+            for row, frame, m in zip(
+                pending_rows, pending, embed_frames(perception, pending, cameras), strict=True
+            ):
+                rows["ctx"][row] = m
+                if cache is not None:
+                    cache.put(frame[2], rows["frames"][row][1], m)
             pending.clear()
+            pending_rows.clear()
 
     samples = iter_samples(
         args.data,
@@ -473,14 +487,24 @@ def load_goal_data(
                 raise ValueError(_no_images_message(args, sample.episode))
             from services.perception.waypoints import waypoints_to_vehicle
 
-            local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
-            speeds = (float(sample.ego_state[2]), float(sample.target_speed_mps))
-            pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
+            cached = cache.get(sample.episode, sample.t) if cache is not None else None
+            rows["ctx"].append(cached)
+            if cached is None:
+                local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
+                speeds = (float(sample.ego_state[2]), float(sample.target_speed_mps))
+                pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
+                pending_rows.append(len(rows["ctx"]) - 1)
             if len(pending) >= 32:
                 flush()
         elif contexts:
             rows["ctx"].append(state_context(sample.ego_state, wp, sample.target_speed_mps, path, ego_f))
     flush()
+    if cache is not None:
+        cache.save()
+        if progress and cache.hits:
+            print(
+                f"dgp train goal-flow: {cache.hits} embeddings from {cache.folder}, {cache.misses} computed"
+            )
     if not rows["goals"]:
         raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
     kmax = np.asarray(rows["kmax"])

@@ -488,3 +488,45 @@ def test_on_policy_episodes_with_goal_labels_join_the_training_set(data_dir, tmp
         onp["train_frames"] > plain["train_frames"]
         and onp["held_out"]["frames"] == plain["held_out"]["frames"]
     )
+
+
+def test_a_second_run_reads_the_frozen_embeddings_from_the_cache(
+    image_data, perception_ckpt, tmp_path, monkeypatch
+):
+    """The frozen encoder's embeddings are kept under <data>/embeddings/ and reused: the second
+    run computes none and trains to the same held-out figures; a re-written episode archive
+    invalidates its own file only, and --no-embedding-cache neither reads nor writes."""
+    import os
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(image_data, data, ignore=shutil.ignore_patterns("embeddings"))
+    perception, version = perception_ckpt
+    embedded = []
+    real_embed = tgf.embed_frames
+    monkeypatch.setattr(tgf, "embed_frames", lambda *a: embedded.append(len(a[1])) or real_embed(*a))
+    runs, counts = [], []
+    for name in ("first", "second"):
+        out = tmp_path / name / "goal_flow.safetensors"
+        assert tgf.main(_perception_argv(data, out, perception, 10, "--no-figure")) == 0
+        runs.append(json.loads(tgf.output_paths(out)["metrics"].read_text())["held_out"])
+        counts.append(sum(embedded))
+        embedded.clear()
+    (folder,) = (data / "embeddings").iterdir()
+    assert folder.name.startswith(version) and len(list(folder.glob("*.npz"))) == 2
+    assert counts[0] == 2 * (IMAGE_STEPS - IMAGE_HORIZON) and counts[1] == 0
+    assert runs[0] == runs[1]
+
+    from training.embedding_cache import EmbeddingCache
+
+    episode = sorted(p.stem for p in (data / "episodes").glob("*.npz"))[0]
+    archive = data / "episodes" / f"{episode}.npz"
+    cache = EmbeddingCache(data, *folder.name.rsplit("-", 1))
+    assert cache.get(episode, 0) is not None
+    os.utime(archive, ns=(archive.stat().st_atime_ns, archive.stat().st_mtime_ns + 10**9))
+    assert EmbeddingCache(data, *folder.name.rsplit("-", 1)).get(episode, 0) is None
+
+    shutil.rmtree(data / "embeddings")
+    out = tmp_path / "uncached" / "goal_flow.safetensors"
+    assert tgf.main(_perception_argv(data, out, perception, 10, "--no-figure", "--no-embedding-cache")) == 0
+    assert not (data / "embeddings").exists()
