@@ -76,6 +76,11 @@ class EmbeddingCache:
         self._episode(episode)[int(t)] = value
         self._new.setdefault(episode, {})[int(t)] = value
 
+    @property
+    def unsaved(self) -> int:
+        """Embeddings computed since the last :meth:`save`."""
+        return sum(len(table) for table in self._new.values())
+
     def save(self) -> None:
         """Write every episode that got new embeddings (atomically, with the archive's stamp)."""
         self.folder.mkdir(parents=True, exist_ok=True)

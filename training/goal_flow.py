@@ -421,6 +421,10 @@ def junction_flags(
     return flags
 
 
+CACHE_SAVE_EVERY = 1024
+"""New embeddings after which :func:`load_goal_data` writes the cache (not only at the end)."""
+
+
 def load_goal_data(
     args: Args,
     episodes: list[str],
@@ -460,6 +464,8 @@ def load_goal_data(
                     cache.put(frame[2], rows["frames"][row][1], m)
             pending.clear()
             pending_rows.clear()
+            if cache is not None and cache.unsaved >= CACHE_SAVE_EVERY:
+                cache.save()  # an interrupted run keeps what it embedded
 
     samples = iter_samples(
         args.data,
