@@ -158,7 +158,7 @@ class Args:
     (training.embedding_cache; --no-embedding-cache computes every one afresh)"""
     on_policy: bool = False
     """also train on the on-policy episodes of --data (``dgp collect --driver dgp``) whose expert goal
-    labels have this horizon: DAgger's aggregate (every labelled step, thinned by --stride; they
+    labels have this horizon: DAgger's aggregate (every labelled step, thinned to --stride steps apart; they
     are never held out, so the held-out metrics stay those of expert episodes)"""
     finetune_perception: bool = False
     """fine-tune the perception encoder jointly: minimise NLL(goal | m) + w * VAE loss on image minibatches"""

@@ -200,6 +200,16 @@ class Sample:
     last_control: np.ndarray
 
 
+def _spaced(steps: np.ndarray, stride: int) -> np.ndarray:
+    """The increasing ``steps`` thinned greedily so that kept ones are at least ``stride`` apart
+    (labels every 6 steps with stride 6 keep all of them; with stride 12, every other)."""
+    kept: list[int] = []
+    for t in steps:
+        if not kept or t - kept[-1] >= stride:
+            kept.append(int(t))
+    return np.asarray(kept, dtype=np.int64)
+
+
 def iter_samples(
     root: Path | str,
     episodes: list[str] | None = None,
@@ -216,7 +226,7 @@ def iter_samples(
     Steps without ``horizon`` future states are skipped. With ``shuffle_seed`` the episode
     order and the step order within each episode are shuffled reproducibly. With
     ``goal_labels`` an episode that has ``expert_goal_states`` yields only its labelled steps
-    (every ``stride``-th of them, up to the second-to-last step) with ``goal_state`` the label;
+    (at least ``stride`` steps apart, up to the second-to-last step) with ``goal_state`` the label;
     their ``future_states`` are the episode's own (the driver's, up to ``horizon`` of them).
     """
     manifest = read_manifest(root)
@@ -231,7 +241,7 @@ def iter_samples(
         labels = ep.get("expert_goal_states") if goal_labels else None
         if labels is not None:
             labelled = np.flatnonzero(np.all(np.isfinite(labels), axis=1))
-            steps = labelled[labelled < n - 1][::stride]
+            steps = _spaced(labelled[labelled < n - 1], stride)
         else:
             steps = np.arange(0, n - horizon, stride)
         if rng is not None:

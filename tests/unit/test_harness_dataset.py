@@ -172,3 +172,13 @@ def test_iter_samples_takes_the_goal_labels_where_asked(tmp_path) -> None:
     assert [s.t for s in labelled] == [0, 7, 14]  # 21 + 40 > 60: the step limit ends the copy first
     for sample in labelled:
         np.testing.assert_array_equal(sample.goal_state, labels[sample.t])
+    # the stride thins in time, not in labels: labels 7 apart pass a stride of 7, a stride of 14 keeps every other
+    assert [s.t for s in iter_samples(tmp_path, horizon=40, images=False, stride=7, goal_labels=True)] == [
+        0,
+        7,
+        14,
+    ]
+    assert [s.t for s in iter_samples(tmp_path, horizon=40, images=False, stride=14, goal_labels=True)] == [
+        0,
+        14,
+    ]
