@@ -13,7 +13,7 @@ cheating"): the learned DGP agent drives (in process, exactly as ``dgp trace`` d
 shipped models and planner defaults), and the record keeps what a label needs at the states *it*
 visits: the simulator's ground-truth ``actors`` (the occupancy network's labels) and the expert's
 command at that state (``expert_controls``), while ``applied_controls`` is the agent's. Such
-episodes go into their own folder, with ``driver: "dgp"`` in each manifest entry; their own
+episodes may share a folder with demonstrations: each manifest entry says ``driver: "dgp"``; their own
 future is the agent's, not an expert's, so goal-flow training does not imitate it
 (:func:`clients.harness.dataset.expert_episodes`); instead every 6th step carries the expert's
 goal label (``--goal-labels-every``: the state the expert reaches 40 steps later when it drives a
@@ -120,15 +120,15 @@ def collect_episode(
     from clients.sim.expert import Expert
     from services.core.types import NormalisedControl
 
+    if driver not in DRIVERS:
+        raise ValueError(f"driver must be one of {DRIVERS}, got {driver!r}")
+    if driver == "dgp" and not images:
+        raise ValueError("the dgp driver needs images (its perception reads the camera)")
     env = SimEnv(town, route_seed, route_seed, render=images, max_steps=max_steps)
     obs = env.reset()
     expert = Expert(env, noise_std=0.0)
-    if driver not in DRIVERS:
-        raise ValueError(f"driver must be one of {DRIVERS}, got {driver!r}")
     agent = None
     if driver == "dgp":
-        if not images:
-            raise ValueError("the dgp driver needs images (its perception reads the camera)")
         from clients.harness.trace import InProcessAgent
 
         agent = InProcessAgent()
