@@ -153,6 +153,11 @@ class Args:
     """``perception`` (DGP's context, needs --perception) or ``state`` (non-visual stand-in)"""
     perception: str = ""
     """perception checkpoint (.safetensors): its embedding is the context (frozen unless fine-tuned)"""
+    perception_precision: str = "fp32"
+    """path of the frozen perception that embeds the frames: fp32 (the same embeddings on every CPU), or
+    auto / int8 / bf16 as the perception service picks them (auto with the shipped int8 calibration frames,
+    models/perception.calibration.npz: the embeddings the service will give on this CPU, and int8 is about
+    four times faster than fp32 on a CPU without BF16)"""
     embedding_cache: bool = True
     """keep the frozen perception's frame embeddings under <data>/embeddings/ and reuse them
     (training.embedding_cache; --no-embedding-cache computes every one afresh)"""
@@ -249,6 +254,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
     args = Args(**vars(parser.parse_args(argv)))
     if args.junction_source not in ("auto", "town", "curvature"):
         parser.error(f"--junction-source must be auto, town or curvature, got {args.junction_source!r}")
+    if args.perception_precision not in ("auto", "bf16", "int8", "fp32"):
+        parser.error(
+            f"--perception-precision must be auto, bf16, int8 or fp32, got {args.perception_precision!r}"
+        )
     if args.context not in ("perception", "state"):
         parser.error(f"--context must be perception or state, got {args.context!r}")
     if args.context == "perception" and not args.perception:
@@ -875,8 +884,8 @@ class _Context:
     """Where the flow's context ``m`` comes from.
 
     Attributes:
-        runtime: frozen mode: the service's own inference path (bf16 where the CPU has it, else
-            fp32, uncompiled), so that the flow trains on the context it is served; else None.
+        runtime: frozen mode: the service's own inference path at ``--perception-precision``
+            (uncompiled); else None.
         net: fine-tuning mode: the perception network trained with the flow; else None.
         version: the perception model version the context comes from ("" for ``--context state``).
         precision: the fine-tuning autocast precision ("fp32" when not fine-tuning).
@@ -903,8 +912,14 @@ def _load_context(args: Args, device: Any) -> _Context:
         return _Context(net=net, version=net.model_version, precision=precision)
     if args.context == "perception":
         from services.perception.inference import PerceptionRuntime
+        from services.perception.int8 import DEFAULT_CALIBRATION
 
-        runtime = PerceptionRuntime.from_checkpoint(args.perception, compile=False)
+        runtime = PerceptionRuntime.from_checkpoint(
+            args.perception,
+            compile=False,
+            precision=args.perception_precision,
+            calibration=DEFAULT_CALIBRATION,
+        )
         print(
             f"dgp train goal-flow: perception {runtime.model_version}, {runtime.precision} "
             f"({runtime.precision_reason})",
@@ -1249,6 +1264,7 @@ def _finish(
         "perception_model_version": perception_version,
         "perception_initial_model_version": ctx.version,
         "finetuned_perception": finetune,
+        "encoder_precision": ctx.runtime.precision if ctx.runtime is not None else ctx.precision,
         "perception_checkpoint": str(paths["perception"]) if finetune else args.perception,
         "horizon_steps": args.horizon,
         "steps": run.step,

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+from clients.harness.dataset import FORMAT_VERSION, add_to_manifest, write_episode
 
 if TYPE_CHECKING:
     from clients.sim.env import SimEnv
@@ -218,7 +218,9 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         default="expert",
         help="who drives: the privileged expert (demonstrations), or the learned DGP agent "
         "(on-policy data: ground-truth actors and the expert's command at the states the agent "
-        "visits; no action noise; for the occupancy network, not for goal-flow training)",
+        "visits, and the expert's goal every --goal-labels-every steps; no action noise; for the "
+        "occupancy network and `dgp train goal-flow --on-policy`). Several collects may fill one "
+        "--out folder at once (the manifest is updated under a lock)",
     )
     p.add_argument(
         "--goal-labels-every",
@@ -296,23 +298,21 @@ def main(argv: list[str] | None = None) -> int:
             dropped.append(f"{name} ({meta['termination']})")
             continue
         write_episode(out / "episodes" / f"{name}.npz", arrays)
-        manifest["episodes"] = [e for e in manifest["episodes"] if e["name"] != name]
-        manifest["episodes"].append(
-            {
-                "name": name,
-                "route_seed": seed,
-                "noise_std": args.noise_std if args.driver == "expert" else 0.0,
-                "images": not args.no_images,
-                **meta,
-            }
-        )
-        manifest["episodes"].sort(key=lambda e: e["name"])
-        write_manifest(out, manifest)
+        entry = {
+            "name": name,
+            "route_seed": seed,
+            "noise_std": args.noise_std if args.driver == "expert" else 0.0,
+            "images": not args.no_images,
+            **meta,
+        }
+        manifest = add_to_manifest(
+            out, entry, args.town
+        )  # re-read under a lock: other collects may share `out`
         bar.set_postfix(steps=meta["steps"], end=meta["termination"])
-    frames = sum(e["steps"] for e in manifest["episodes"])
     if dropped:
-        write_manifest(out, manifest)  # the towns list, even if every episode was dropped
+        manifest = add_to_manifest(out, None, args.town)  # the towns list, even if every episode was dropped
         print(f"dgp collect: dropped {len(dropped)} the expert did not finish: {', '.join(dropped)}")
+    frames = sum(e["steps"] for e in manifest["episodes"])
     print(f"dgp collect: {len(manifest['episodes'])} episodes, {frames} frames in {out}")
     return 0
 

@@ -102,6 +102,38 @@ def write_manifest(root: Path, manifest: dict) -> None:
     atomic_write_json(Path(root) / "manifest.json", manifest)
 
 
+def add_to_manifest(root: Path, entry: dict | None, town: str) -> dict:
+    """Add one episode's ``entry`` (replacing an entry of the same name; None: add none) and its
+    ``town`` to the manifest of ``root`` and return the manifest written.
+
+    The manifest is re-read from disk under an exclusive ``flock`` on ``root/.manifest.lock``, so
+    several ``dgp collect`` processes may fill one folder at once (two towns on two cores) without
+    one overwriting the episodes another added since it started."""
+    import fcntl
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / ".manifest.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            path = root / "manifest.json"
+            manifest = json.loads(path.read_text()) if path.exists() else None
+            if manifest is not None and manifest.get("format_version") != FORMAT_VERSION:
+                raise ValueError(
+                    f"{path}: format version {manifest.get('format_version')}, not {FORMAT_VERSION}"
+                )
+            manifest = manifest or {"format_version": FORMAT_VERSION, "town": town, "episodes": []}
+            manifest["towns"] = sorted({*manifest.get("towns", [manifest["town"]]), town})
+            if entry is not None:
+                manifest["episodes"] = [e for e in manifest["episodes"] if e["name"] != entry["name"]]
+                manifest["episodes"].append(entry)
+                manifest["episodes"].sort(key=lambda e: e["name"])
+            write_manifest(root, manifest)
+            return manifest
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def read_manifest(root: Path | str) -> dict:
     """The manifest of a data set; ``ValueError`` if absent or of another format version."""
     path = Path(root) / "manifest.json"

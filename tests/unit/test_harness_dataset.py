@@ -182,3 +182,24 @@ def test_iter_samples_takes_the_goal_labels_where_asked(tmp_path) -> None:
         0,
         14,
     ]
+
+
+def test_two_collects_into_one_folder_keep_each_others_episodes(tmp_path) -> None:
+    """Two ``dgp collect`` processes filling one folder at once: each re-reads the manifest under a
+    lock before it adds an episode, so neither overwrites what the other added since it started."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "data"
+    common = ["--episodes", "3", "--max-steps", "30", "--no-images", "--quiet", "--out", str(out)]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "clients.harness.collect", "--town", town, *common])
+        for town in ("town01", "town01_hills")
+    ]
+    assert [p.wait(timeout=300) for p in procs] == [0, 0]
+    manifest = read_manifest(out)
+    names = sorted(e["name"] for e in manifest["episodes"])
+    assert names == [f"{town}_0000{i}" for town in ("town01", "town01_hills") for i in range(3)]
+    assert manifest["towns"] == ["town01", "town01_hills"]
+    for name in names:
+        assert load_episode(out, name)["ego_states"].shape == (30, 4)

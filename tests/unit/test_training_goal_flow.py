@@ -530,3 +530,27 @@ def test_a_second_run_reads_the_frozen_embeddings_from_the_cache(
     out = tmp_path / "uncached" / "goal_flow.safetensors"
     assert tgf.main(_perception_argv(data, out, perception, 10, "--no-figure", "--no-embedding-cache")) == 0
     assert not (data / "embeddings").exists()
+
+
+def test_perception_precision_picks_the_embedding_path_and_keys_the_cache(
+    image_data, perception_ckpt, tmp_path, capsys
+):
+    """--perception-precision int8 embeds through the service's int8 path (built from the
+    shipped calibration frames), records it, and caches apart from fp32; bad values are refused."""
+    import shutil
+
+    with pytest.raises(SystemExit):
+        tgf.parse_args(["--data", str(image_data), "--perception", "x", "--perception-precision", "fp16"])
+    assert "--perception-precision must be" in capsys.readouterr().err
+
+    data = tmp_path / "data"
+    shutil.copytree(image_data, data, ignore=shutil.ignore_patterns("embeddings"))
+    perception, version = perception_ckpt
+    precisions = []
+    for precision in ("fp32", "int8"):
+        out = tmp_path / precision / "goal_flow.safetensors"
+        argv = _perception_argv(data, out, perception, 4, "--no-figure", "--perception-precision", precision)
+        assert tgf.main(argv) == 0
+        precisions.append(json.loads(tgf.output_paths(out)["metrics"].read_text())["encoder_precision"])
+    assert precisions == ["fp32", "int8"]
+    assert sorted(p.name for p in (data / "embeddings").iterdir()) == [f"{version}-fp32", f"{version}-int8"]
