@@ -390,6 +390,7 @@ def junction_flags(
     waypoints: list[np.ndarray],
     egos: list[np.ndarray],
     kmax: np.ndarray,
+    episodes: list[str] | None = None,
 ) -> np.ndarray:
     """``(N,)`` bool: frames **approaching or inside a junction**.
 
@@ -398,6 +399,10 @@ def junction_flags(
     inside one of the town's junction areas (:attr:`clients.sim.builder.Town.junction_polygons`;
     roundabouts included). ``curvature`` source: ``max |kappa|`` of the route over the same
     stretch exceeds ``--junction-curvature`` (catches turns, misses straight crossings).
+
+    The town of each frame is that of its episode (``episodes[i]``, named ``<town>_<seed>`` by
+    ``dgp collect``), mapped to its road map (``town01_busy`` drives on town01's roads): a folder
+    may mix towns. Without ``episodes`` every frame is of the manifest's ``town``.
     """
     source = args.junction_source
     town = manifest.get("town")
@@ -409,12 +414,24 @@ def junction_flags(
         raise ValueError(f"--junction-source must be auto, town or curvature, got {source!r}")
     from matplotlib.path import Path as PolygonPath
 
+    from clients.sim.suites import SUITES
     from clients.sim.towns import get_town
 
-    try:
-        polygons = [PolygonPath(np.asarray(poly)[:, :2]) for poly in get_town(str(town)).junction_polygons]
-    except (KeyError, ValueError) as exc:
-        raise ValueError(f"--junction-source town: unknown town {town!r} in the manifest ({exc})") from exc
+    polygons_of: dict[str, list[Any]] = {}
+
+    def polygons(name: str) -> list[Any]:
+        road_map = SUITES[name].town if name in SUITES else name
+        if road_map not in polygons_of:
+            try:
+                found = get_town(road_map).junction_polygons
+            except (KeyError, ValueError) as exc:
+                raise ValueError(
+                    f"--junction-source town: unknown town {name!r} in the data set ({exc})"
+                ) from exc
+            polygons_of[road_map] = [PolygonPath(np.asarray(poly)[:, :2]) for poly in found]
+        return polygons_of[road_map]
+
+    towns = [str(town)] * len(waypoints) if episodes is None else [e.rsplit("_", 1)[0] for e in episodes]
     flags = np.zeros(len(waypoints), dtype=bool)
     for i, (wp, ego) in enumerate(zip(waypoints, egos, strict=True)):
         wp = wp[np.all(np.isfinite(wp), axis=1)]
@@ -426,7 +443,7 @@ def junction_flags(
         arc = np.concatenate([[0.0], np.cumsum(steps)])
         dense_s = np.arange(0.0, min(arc[-1], args.junction_lookahead_m) + 1e-9, 0.5)
         pts = np.column_stack([np.interp(dense_s, arc, seg[:, 0]), np.interp(dense_s, arc, seg[:, 1])])
-        flags[i] = any(poly.contains_points(pts).any() for poly in polygons)
+        flags[i] = any(poly.contains_points(pts).any() for poly in polygons(towns[i]))
     return flags
 
 
@@ -524,7 +541,7 @@ def load_goal_data(
         raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
     kmax = np.asarray(rows["kmax"])
     n = len(rows["goals"])
-    junction = junction_flags(args, manifest, rows["wp"], rows["ego"], kmax)
+    junction = junction_flags(args, manifest, rows["wp"], rows["ego"], kmax, [e for e, _ in rows["frames"]])
     return GoalData(
         goals=np.stack(rows["goals"]),
         goal_xy=np.stack(rows["xy"]),

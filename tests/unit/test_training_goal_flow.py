@@ -435,6 +435,20 @@ def test_junction_flags_follow_the_towns_junction_areas():
         True,
         False,
     ]
+    # a mixed folder: each frame is judged on its own episode's roads (town01_busy is town01's map;
+    # abnormal_turns has other junctions), whatever the manifest's first town is
+    other = np.asarray(get_town("abnormal_turns").junction_polygons[5])[:, :2].mean(axis=0)
+    other_wp = other + np.column_stack([np.arange(-15.0, 25.0, 2.0), np.zeros(20)])
+    ego_other = np.array([*other_wp[0], 5.0, 0.0])
+    wps, egos = [near_wp, near_wp, other_wp], [ego_near, ego_near, ego_other]
+    names = ["town01_busy_00400", "town01_00003", "abnormal_turns_00001"]
+    mixed = tgf.junction_flags(args, {"town": "town01_busy"}, wps, egos, np.zeros(3), names)
+    assert mixed.tolist() == [True, True, True]
+    assert not tgf.junction_flags(args, {"town": "town01"}, [other_wp], [ego_other], np.zeros(1))[
+        0
+    ]  # not town01's
+    with pytest.raises(ValueError, match="unknown town 'nowhere'"):
+        tgf.junction_flags(args, {"town": "town01"}, [near_wp], [ego_near], np.zeros(1), ["nowhere_00001"])
 
 
 def test_goal_flow_training_refuses_episodes_the_expert_did_not_drive(data_dir, tmp_path, capsys):
