@@ -384,6 +384,14 @@ def _frame_goal(sample: Any) -> tuple[np.ndarray, np.ndarray, Any] | None:
     return goal, ego_f, path
 
 
+def road_map(town: str) -> str:
+    """The road map a training town drives on (``town01_busy`` -> ``town01``; a map's own name
+    otherwise): :attr:`clients.sim.suites.SuiteSpec.town`."""
+    from clients.sim.suites import SUITES
+
+    return SUITES[town].town if town in SUITES else town
+
+
 def junction_flags(
     args: Args,
     manifest: dict[str, Any],
@@ -414,22 +422,21 @@ def junction_flags(
         raise ValueError(f"--junction-source must be auto, town or curvature, got {source!r}")
     from matplotlib.path import Path as PolygonPath
 
-    from clients.sim.suites import SUITES
     from clients.sim.towns import get_town
 
     polygons_of: dict[str, list[Any]] = {}
 
     def polygons(name: str) -> list[Any]:
-        road_map = SUITES[name].town if name in SUITES else name
-        if road_map not in polygons_of:
+        roads = road_map(name)
+        if roads not in polygons_of:
             try:
-                found = get_town(road_map).junction_polygons
+                found = get_town(roads).junction_polygons
             except (KeyError, ValueError) as exc:
                 raise ValueError(
                     f"--junction-source town: unknown town {name!r} in the data set ({exc})"
                 ) from exc
-            polygons_of[road_map] = [PolygonPath(np.asarray(poly)[:, :2]) for poly in found]
-        return polygons_of[road_map]
+            polygons_of[roads] = [PolygonPath(np.asarray(poly)[:, :2]) for poly in found]
+        return polygons_of[roads]
 
     towns = [str(town)] * len(waypoints) if episodes is None else [e.rsplit("_", 1)[0] for e in episodes]
     flags = np.zeros(len(waypoints), dtype=bool)
@@ -1301,7 +1308,7 @@ def _finish(
     write_json(paths["args"], dataclasses.asdict(args))
     write_json(paths["metrics"], metrics)
     if args.figure and fig_data:
-        fig_data["town"] = manifest.get("town")
+        fig_data["town"] = road_map(fig_data["frame"][0].rsplit("_", 1)[0])  # the frame's own town
         _figure(paths["figure"], fig_data, args)
     return metrics
 
