@@ -504,6 +504,19 @@ def test_on_policy_episodes_with_goal_labels_join_the_training_set(data_dir, tmp
     )
 
 
+def test_a_folder_led_by_a_training_town_on_another_map_trains_and_draws_its_figure(tmp_path):
+    """A folder whose first town is ``town01_busy`` (town01's roads in dense traffic): junction
+    flags and the figure use each frame's own road map (this crashed once, after the checkpoint)."""
+    from clients.harness import collect
+
+    data = tmp_path / "busy"
+    argv = ["--town", "town01_busy", "--episodes", "2", "--max-steps", "80", "--no-images", "--quiet"]
+    assert collect.main([*argv, "--out", str(data)]) == 0
+    out = tmp_path / "goal_flow.safetensors"
+    assert tgf.main(_argv(data, out, "--steps", "20")) == 0
+    assert tgf.output_paths(out)["figure"].stat().st_size > 0
+
+
 def test_a_second_run_reads_the_frozen_embeddings_from_the_cache(
     image_data, perception_ckpt, tmp_path, monkeypatch
 ):
