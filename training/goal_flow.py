@@ -156,8 +156,8 @@ class Args:
     perception_precision: str = "fp32"
     """path of the frozen perception that embeds the frames: fp32 (the same embeddings on every CPU), or
     auto / int8 / bf16 as the perception service picks them (auto with the shipped int8 calibration frames,
-    models/perception.calibration.npz: the embeddings the service will give on this CPU, and int8 is about
-    four times faster than fp32 on a CPU without BF16)"""
+    models/perception.calibration.npz: the embeddings the service will give on this CPU; int8 embedded about
+    twice as fast as fp32 in batches of 8 on a 2-core AVX2 CPU)"""
     embedding_cache: bool = True
     """keep the frozen perception's frame embeddings under <data>/embeddings/ and reuse them
     (training.embedding_cache; --no-embedding-cache computes every one afresh)"""
@@ -254,10 +254,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
     args = Args(**vars(parser.parse_args(argv)))
     if args.junction_source not in ("auto", "town", "curvature"):
         parser.error(f"--junction-source must be auto, town or curvature, got {args.junction_source!r}")
-    if args.perception_precision not in ("auto", "bf16", "int8", "fp32"):
-        parser.error(
-            f"--perception-precision must be auto, bf16, int8 or fp32, got {args.perception_precision!r}"
-        )
+    from services.perception.inference import PRECISIONS
+
+    if args.perception_precision not in PRECISIONS:
+        parser.error(f"--perception-precision must be one of {PRECISIONS}, got {args.perception_precision!r}")
     if args.context not in ("perception", "state"):
         parser.error(f"--context must be perception or state, got {args.context!r}")
     if args.context == "perception" and not args.perception:

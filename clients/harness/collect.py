@@ -305,9 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             "images": not args.no_images,
             **meta,
         }
-        manifest = add_to_manifest(
-            out, entry, args.town
-        )  # re-read under a lock: other collects may share `out`
+        # re-read under a lock: other collects may share `out`
+        manifest = add_to_manifest(out, entry, args.town)
         bar.set_postfix(steps=meta["steps"], end=meta["termination"])
     if dropped:
         manifest = add_to_manifest(out, None, args.town)  # the towns list, even if every episode was dropped

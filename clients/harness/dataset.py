@@ -116,12 +116,7 @@ def add_to_manifest(root: Path, entry: dict | None, town: str) -> dict:
     with open(root / ".manifest.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            path = root / "manifest.json"
-            manifest = json.loads(path.read_text()) if path.exists() else None
-            if manifest is not None and manifest.get("format_version") != FORMAT_VERSION:
-                raise ValueError(
-                    f"{path}: format version {manifest.get('format_version')}, not {FORMAT_VERSION}"
-                )
+            manifest = read_manifest(root) if (root / "manifest.json").exists() else None
             manifest = manifest or {"format_version": FORMAT_VERSION, "town": town, "episodes": []}
             manifest["towns"] = sorted({*manifest.get("towns", [manifest["town"]]), town})
             if entry is not None:
