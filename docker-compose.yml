@@ -140,7 +140,7 @@ services:
       DGP_PERCEPTION_LOG_LEVEL: INFO
       # models/perception.safetensors (baked into the image) if present, else an untrained model
       DGP_PERCEPTION_CHECKPOINT: ""
-      # bf16 where the CPU has amx_bf16/avx512_bf16, else int8 (AVX2/VNNI, ONNX Runtime), else fp32
+      # bf16 where the CPU has amx_bf16, else int8 (AVX2/VNNI, ONNX Runtime; also on AVX512-BF16 without AMX, measured faster), else fp32
       DGP_PERCEPTION_PRECISION: auto
       DGP_PERCEPTION_COMPILE: "1"
       DGP_PERCEPTION_TORCH_THREADS: "1"

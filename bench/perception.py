@@ -195,7 +195,7 @@ def _parser() -> argparse.ArgumentParser:
         "--precision",
         choices=("auto", "bf16", "int8", "fp32"),
         default="auto",
-        help="inference precision (default auto: bf16 with AMX/AVX512-BF16, else int8, else fp32)",
+        help="inference precision (default auto: bf16 with AMX, else int8 (AVX2/VNNI), else bf16 with AVX512-BF16, else fp32)",
     )
     parser.add_argument(
         "--reference",

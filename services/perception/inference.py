@@ -2,16 +2,19 @@
 
 Three paths, chosen automatically (``precision="auto"``) or by argument:
 
-* ``"bf16"`` — where the CPU has native bfloat16 arithmetic (``amx_bf16`` / ``avx512_bf16`` in
-  ``/proc/cpuinfo``, or an ``AMX``/``AVX512_BF16`` capability reported by torch): the image front
-  end and the BEV encoder run under ``torch.autocast("cpu", torch.bfloat16)``, compiled with
-  ``torch.compile`` (Inductor, weights frozen as constants so convolution + batch-norm are
-  folded and pre-packed for oneDNN).
-* ``"int8"`` — where there is no native bfloat16 but the CPU has AVX2 (or VNNI) and the
-  runtime is given calibration frames (``calibration=``; the service passes the shipped
+* ``"bf16"`` — where the CPU has AMX (``amx_bf16`` in ``/proc/cpuinfo``, or an ``AMX``
+  capability reported by torch): the image front end and the BEV encoder run under
+  ``torch.autocast("cpu", torch.bfloat16)``, compiled with ``torch.compile`` (Inductor, weights
+  frozen as constants so convolution + batch-norm are folded and pre-packed for oneDNN).
+* ``"int8"`` — where there is no AMX but the CPU has AVX2 (or VNNI) and the runtime is given
+  calibration frames (``calibration=``; the service passes the shipped
   ``models/perception.calibration.npz``): the front end and the BEV encoder run as statically
   quantised ONNX Runtime models built from the loaded checkpoint (:mod:`services.perception.int8`,
-  cached after the first start).
+  cached after the first start). This includes CPUs with AVX512-BF16 but no AMX (AMD Zen 4/5):
+  there the int8 path measured faster than compiled bf16 (p50 8.5 against 9.1 ms on two
+  threads, 11.2 against 15.1 ms on one; observation -> control through the services 38.5
+  against 56.2 ms; models/README.md, "perception, int8 path"). Without calibration frames such
+  a CPU still runs bf16.
 * ``"fp32"`` — everywhere else: the compiled stages in float32.
 
 The OFT between the stages (integral images + one ``embedding_bag`` over a cached per-camera plan)
@@ -46,7 +49,7 @@ from torch import Tensor
 from services.perception.model import PerceptionConfig, PerceptionNet
 from services.perception.oft import CameraBatch, as_camera_batch
 
-__all__ = ["PRECISIONS", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
+__all__ = ["PRECISIONS", "cpu_amx_support", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
 
 PRECISIONS = ("auto", "bf16", "int8", "fp32")
 """Accepted values of the ``precision`` argument."""
@@ -74,13 +77,37 @@ def cpu_bf16_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> 
     return False, f"no cpuinfo flags; torch cpu capability {capability}"
 
 
-def resolve_precision(requested: str, calibration: str | os.PathLike[str] | None = None) -> tuple[str, str]:
-    """``("bf16" | "int8" | "fp32", reason)`` for ``requested`` in :data:`PRECISIONS`. ``"auto"``
-    picks bf16 where :func:`cpu_bf16_support` says so, else int8 where
+def cpu_amx_support(cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo") -> tuple[bool, str]:
+    """Whether this CPU has AMX bfloat16 tiles (``amx_bf16``), and the evidence; where
+    ``cpuinfo_path`` does not exist, asks ``torch.backends.cpu.get_cpu_capability()``."""
+    from services.perception.cpu import cpu_flags
+
+    flags = cpu_flags(cpuinfo_path)
+    if flags is not None:
+        if "amx_bf16" in flags:
+            return True, "cpu flags: amx_bf16"
+        return False, "cpu flags lack amx_bf16"
+    capability = str(torch.backends.cpu.get_cpu_capability())
+    if "AMX" in capability.upper():
+        return True, f"torch cpu capability {capability}"
+    return False, f"no cpuinfo flags; torch cpu capability {capability}"
+
+
+def resolve_precision(
+    requested: str,
+    calibration: str | os.PathLike[str] | None = None,
+    cpuinfo_path: str | os.PathLike[str] = "/proc/cpuinfo",
+) -> tuple[str, str]:
+    """``("bf16" | "int8" | "fp32", reason)`` for ``requested`` in :data:`PRECISIONS`.
+
+    ``"auto"`` picks, in order: bf16 where the CPU has AMX (:func:`cpu_amx_support`); int8 where
     :func:`~services.perception.int8.cpu_int8_support` says so and ``calibration`` (the int8
-    calibration frames) is an existing file, else fp32. An explicit ``"bf16"`` is honoured even
-    without native support (it then runs emulated and slowly); an explicit ``"int8"`` needs the
-    calibration file (``ValueError`` otherwise)."""
+    calibration frames) is an existing file; bf16 where the CPU has native bfloat16 without AMX
+    (AVX512-BF16, :func:`cpu_bf16_support`), i.e. without calibration frames; else fp32. The
+    order is measured, not assumed: without AMX the int8 models beat compiled bf16 (module
+    docstring). An explicit ``"bf16"`` is honoured even without native support (it then runs
+    emulated and slowly); an explicit ``"int8"`` needs the calibration file (``ValueError``
+    otherwise). ``cpuinfo_path`` is the flags file (tests pass their own)."""
     if requested not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {requested!r}")
     has_calibration = calibration is not None and Path(calibration).is_file()
@@ -88,17 +115,19 @@ def resolve_precision(requested: str, calibration: str | os.PathLike[str] | None
         raise ValueError(f"precision int8 needs the calibration frames, not found: {calibration}")
     if requested != "auto":
         return requested, "requested"
-    supported, why = cpu_bf16_support()
-    if supported:
-        return "bf16", f"auto: {why}"
+    amx, amx_why = cpu_amx_support(cpuinfo_path)
+    if amx:
+        return "bf16", f"auto: {amx_why}"
     from services.perception.int8 import cpu_int8_support
 
-    int8, int8_why = cpu_int8_support()
+    int8, int8_why = cpu_int8_support(cpuinfo_path)
     if int8 and has_calibration:
-        return "int8", f"auto: {why}; {int8_why}"
-    if int8:
-        return "fp32", f"auto: {why}; no int8 calibration frames ({calibration})"
-    return "fp32", f"auto: {why}; {int8_why}"
+        return "int8", f"auto: {amx_why}; {int8_why}"
+    bf16, bf16_why = cpu_bf16_support(cpuinfo_path)
+    no_frames = f"no int8 calibration frames ({calibration})" if int8 else int8_why
+    if bf16:
+        return "bf16", f"auto: {amx_why}; {no_frames}; {bf16_why}"
+    return "fp32", f"auto: {amx_why}; {no_frames}; {bf16_why}"
 
 
 class PerceptionRuntime:

@@ -1,6 +1,6 @@
 """The int8 path of perception: ONNX Runtime with statically quantised front end and BEV encoder.
 
-Where the CPU has no native bfloat16 (no AMX / AVX512-BF16), :class:`Int8Stages` runs the two
+Where the CPU has no AMX (``inference.resolve_precision``), :class:`Int8Stages` runs the two
 dense stages of :class:`~services.perception.model.PerceptionNet` in int8 with ONNX Runtime's
 CPU kernels (MLAS: ``VPDPBUSD`` where the CPU has VNNI, ``VPMADDUBSW`` on AVX2):
 

@@ -88,8 +88,9 @@ class PerceptionSettings(ServiceSettings):
         checkpoint: safetensors checkpoint path; empty = the shipped ``<repo>/models/perception.safetensors``
             if present (found from any working directory); ``none`` = an untrained model, deliberately
             (tests, latency without weights).
-        precision: ``auto`` (bf16 where the CPU has it natively, else int8 where it has AVX2/VNNI and
-            there are calibration frames, else fp32), ``bf16``, ``int8`` or ``fp32``.
+        precision: ``auto`` (bf16 where the CPU has AMX, else int8 where it has AVX2/VNNI and
+            there are calibration frames, else bf16 where it has AVX512-BF16, else fp32; see
+            :func:`services.perception.inference.resolve_precision`), ``bf16``, ``int8`` or ``fp32``.
         int8_calibration: the int8 calibration frames; empty = the shipped
             ``models/perception.calibration.npz``. The int8 models built from them and the
             checkpoint are cached in ``$DGP_CACHE_DIR`` (default ``~/.cache/dgp``).

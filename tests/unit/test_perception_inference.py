@@ -48,7 +48,7 @@ def test_cpu_flags_decide_bf16_support(tmp_path) -> None:
     assert not supported and "lack" in why
     assert cpu_bf16_support(tmp_path / "missing")[1].startswith("no cpuinfo flags")
     assert resolve_precision("fp32") == ("fp32", "requested")
-    assert resolve_precision("auto")[0] == ("bf16" if BF16 else "fp32")
+    assert resolve_precision("auto")[0] == ("bf16" if BF16 else "fp32")  # no calibration frames
     with pytest.raises(ValueError):
         resolve_precision("fp16")
 

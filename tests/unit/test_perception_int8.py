@@ -66,18 +66,39 @@ def test_explicit_int8_needs_calibration_frames(tmp_path) -> None:
     assert resolve_precision("int8", DEFAULT_CALIBRATION) == ("int8", "requested")
 
 
-def test_auto_picks_int8_only_with_calibration_and_without_bf16(tmp_path) -> None:
-    from services.perception.inference import cpu_bf16_support
+def test_auto_picks_int8_only_with_calibration_and_without_amx(tmp_path) -> None:
+    from services.perception.inference import cpu_amx_support
 
     with_frames, reason = resolve_precision("auto", DEFAULT_CALIBRATION)
     without, why_not = resolve_precision("auto", tmp_path / "absent.npz")
-    if cpu_bf16_support()[0]:
+    if cpu_amx_support()[0]:
         assert with_frames == without == "bf16"
     elif cpu_int8_support()[0]:
         assert with_frames == "int8" and "int8" in reason
-        assert without == "fp32" and "calibration" in why_not
+        assert without in ("bf16", "fp32") and "calibration" in why_not
     else:
         assert with_frames == without == "fp32"
+
+
+@pytest.mark.parametrize(
+    ("flags", "with_frames", "without_frames"),
+    [
+        ("avx512f avx512_bf16 amx_bf16 amx_tile avx512_vnni avx2", "bf16", "bf16"),  # Sapphire Rapids
+        ("avx512f avx512_bf16 avx512_vnni avx2", "int8", "bf16"),  # Zen 4/5: int8 measured faster
+        ("avx512f avx512_vnni avx2", "int8", "fp32"),  # Ice Lake
+        ("avx2 fma", "int8", "fp32"),  # AVX2 only
+        ("sse4_2", "fp32", "fp32"),
+    ],
+)
+def test_auto_order_by_cpu_flags(tmp_path, flags: str, with_frames: str, without_frames: str) -> None:
+    """AMX -> bf16; else int8 with calibration frames; else native bf16; else fp32."""
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(f"processor : 0\nflags\t\t: fpu {flags}\n")
+    got, reason = resolve_precision("auto", DEFAULT_CALIBRATION, cpuinfo_path=cpuinfo)
+    assert got == with_frames, reason
+    got, reason = resolve_precision("auto", tmp_path / "absent.npz", cpuinfo_path=cpuinfo)
+    assert got == without_frames, reason
+    assert reason.startswith("auto: ")
 
 
 def test_a_broken_int8_path_falls_back_to_fp32_and_says_why(tmp_path) -> None:
