@@ -17,6 +17,7 @@ command                                runs ``main(argv)`` of
 ``dgp collect``                        ``clients.harness.collect``
 ``dgp trace``                          ``clients.harness.trace``
 ``dgp trace-suite``                    ``clients.harness.trace_suite``
+``dgp table``                          ``clients.harness.table``
 ``dgp train <perception|perception-``  ``training.<name>``
 ``decoder|perception-int8|``
 ``occupancy|goal-flow|actuation|cil>``
@@ -64,6 +65,7 @@ _PASS_THROUGH = {
         "clients.harness.trace_suite",
         "drive every route of the suites in process for several seeds, in parallel, with a results table",
     ),
+    "table": ("clients.harness.table", "several `dgp eval` folders side by side in the paper's layout"),
     "predict-goals": ("clients.http.cli", "ask the HTTP gateway for goal predictions"),
     "certs": ("services.runtime.certs", "make the local CA and role certificates of the secured bus"),
     "drill": (
