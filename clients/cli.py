@@ -20,7 +20,8 @@ command                                runs ``main(argv)`` of
 ``dgp table``                          ``clients.harness.table``
 ``dgp train <perception|perception-``  ``training.<name>``
 ``decoder|perception-int8|``
-``occupancy|goal-flow|actuation|cil>``
+``occupancy|pedestrians|goal-flow|``
+``actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
 ``dgp drill <name>``                   ``clients.drill.cli``
 ``dgp certs``                          ``services.runtime.certs``
@@ -47,6 +48,7 @@ TRAIN_TARGETS = (
     "perception-decoder",
     "perception-int8",
     "occupancy",
+    "pedestrians",
     "goal-flow",
     "actuation",
     "cil",

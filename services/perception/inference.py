@@ -182,6 +182,8 @@ class PerceptionRuntime:
         self._model_version: str | None = None
         self.occupancy_net: Any = None
         """The attached occupancy network (:meth:`attach_occupancy`), or None."""
+        self.pedestrian_net: Any = None
+        """The attached pedestrian detector (:meth:`attach_pedestrians`), or None."""
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         self.int8_models: Path | None = None
@@ -313,6 +315,39 @@ class PerceptionRuntime:
         for p in net.parameters():
             p.requires_grad_(False)
         self.occupancy_net = net
+
+    def attach_pedestrians(self, net: Any) -> None:
+        """Also detect pedestrians with ``net`` (a :class:`~services.perception.pedestrians.PedestrianNet`)
+        in :meth:`detect_pedestrians`. ``ValueError`` if it expects another image size."""
+        cfg, ped = self.config, net.config
+        if (ped.image_height_px, ped.image_width_px) != (cfg.image_height_px, cfg.image_width_px):
+            raise ValueError(
+                f"pedestrian detector {net.model_version} takes {ped.image_width_px}x{ped.image_height_px} "
+                f"images, perception {cfg.image_width_px}x{cfg.image_height_px}"
+            )
+        net.eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        self.pedestrian_net = net
+
+    def detect_pedestrians(self, images: Tensor) -> list[np.ndarray]:
+        """Per image of ``images (B, 3, H, W)`` uint8 the attached detector's pedestrians as
+        ``(n, 3)`` rows ``[u_px, v_px, score]`` at its threshold
+        (:func:`~services.perception.pedestrians.decode_detections`); ``ValueError`` without one."""
+        from services.perception.pedestrians import decode_detections
+
+        net = self.pedestrian_net
+        if net is None:
+            raise ValueError("no pedestrian detector attached")
+        with torch.inference_mode():
+            return decode_detections(net(images), net.config.score_threshold)
+
+    @property
+    def occupancy_version(self) -> str:
+        """What produced the occupancy grid: the occupancy network's version, ``+`` the pedestrian
+        detector's when one is attached (empty with neither)."""
+        parts = [n.model_version for n in (self.occupancy_net, self.pedestrian_net) if n is not None]
+        return "+".join(parts)
 
     def embed_one_with_occupancy(
         self,

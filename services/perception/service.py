@@ -43,7 +43,7 @@ import numpy as np
 from google.protobuf.message import Message
 from pydantic_settings import SettingsConfigDict
 
-from services.core.occupancy import OccupancyGrid
+from services.core.occupancy import DEFAULT_SPEC, OccupancyGrid, OccupancySpec
 from services.core.paths import MODELS_DIR
 from services.runtime import codec
 from services.runtime.cli import configure_logging, service_parser, settings_from_args
@@ -62,6 +62,7 @@ __all__ = [
     "Perceiver",
     "Perception",
     "load_occupancy",
+    "load_pedestrians",
     "load_runtime",
     "build_spec",
     "main",
@@ -74,6 +75,8 @@ DEFAULT_CHECKPOINT = MODELS_DIR / "perception.safetensors"
 """Checkpoint used when ``DGP_PERCEPTION_CHECKPOINT`` is not set (the shipped one, found from any working directory)."""
 DEFAULT_OCCUPANCY = MODELS_DIR / "occupancy.safetensors"
 """Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (the shipped one)."""
+DEFAULT_PEDESTRIANS = MODELS_DIR / "pedestrians.safetensors"
+"""Pedestrian detector used when ``DGP_PERCEPTION_PEDESTRIANS`` is not set (if it exists)."""
 
 UNTRAINED_VERSION = "untrained"
 """``model_version`` published when no checkpoint was found."""
@@ -99,6 +102,9 @@ class PerceptionSettings(ServiceSettings):
             and cil services use too).
         occupancy: occupancy network checkpoint; empty = the shipped ``<repo>/models/occupancy.safetensors``
             if present; ``none`` = no occupancy.
+        pedestrians: image pedestrian detector (:mod:`services.perception.pedestrians`) whose
+            detections are painted into the occupancy grid; empty = ``<repo>/models/pedestrians.safetensors``
+            if present (skipped quietly otherwise); ``none`` = off.
         max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
             8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
             second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
@@ -110,6 +116,7 @@ class PerceptionSettings(ServiceSettings):
 
     checkpoint: str = ""
     occupancy: str = ""
+    pedestrians: str = ""
     precision: Literal["auto", "bf16", "int8", "fp32"] = "auto"
     int8_calibration: str = ""
     compile: bool = True
@@ -132,6 +139,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
         calibration = Path(settings.int8_calibration) if settings.int8_calibration else DEFAULT_CALIBRATION
         runtime = PerceptionRuntime.from_checkpoint(path, calibration=calibration, **kwargs)
         load_occupancy(runtime, settings.occupancy)
+        load_pedestrians(runtime, settings.pedestrians)
         return runtime, runtime.model_version, str(path)
     if untrained_asked:
         log.warning("%sCHECKPOINT=none: serving an UNTRAINED model, as asked", env_prefix(SERVICE))
@@ -169,6 +177,30 @@ def load_occupancy(runtime: PerceptionRuntime, setting: str) -> None:
     log.info("occupancy: network %s from %s", net.model_version, path)
 
 
+def load_pedestrians(runtime: PerceptionRuntime, setting: str) -> None:
+    """Attach the pedestrian detector named by ``setting`` (see :class:`PerceptionSettings`). A
+    named file that is missing or unreadable raises ``ValueError``; a missing default is skipped."""
+    from services.perception.pedestrians import PedestrianNet
+
+    if setting.strip().lower() == "none":
+        log.info("pedestrians: detector disabled (%sPEDESTRIANS=none)", env_prefix(SERVICE))
+        return
+    path = Path(setting) if setting else DEFAULT_PEDESTRIANS
+    if not path.is_file():
+        if setting:
+            raise ValueError(f"pedestrian detector {path} does not exist")
+        log.info("pedestrians: no detector at %s (the occupancy network alone)", path)
+        return
+    net = PedestrianNet.load(path)
+    runtime.attach_pedestrians(net)
+    log.info(
+        "pedestrians: detector %s from %s (threshold %.2f)",
+        net.model_version,
+        path,
+        net.config.score_threshold,
+    )
+
+
 @dataclass(frozen=True)
 class Perception:
     """What perception computes for one observation: the embedding ``m`` and, with an occupancy
@@ -201,6 +233,11 @@ class Perceiver:
         model's ``H x W``, the route is not finite or the speeds are not finite."""
         image, local, speeds = self._prepare(msg)
         m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
+        if self.runtime.pedestrian_net is not None:
+            import torch
+
+            batch = torch.from_numpy(image).permute(2, 0, 1)[None]
+            probs = self._with_pedestrians(msg, local, probs, self.runtime.detect_pedestrians(batch)[0])
         return self._result(msg, m, probs)
 
     def compute_batch(self, msgs: Sequence[codec.ObservationMessage]) -> list[Perception]:
@@ -221,7 +258,38 @@ class Perceiver:
         target = torch.tensor([s[1] for _, _, s in prepared], dtype=torch.float32)
         cameras = CameraBatch.from_infos([msg.camera for msg in msgs])
         ms, probs = self.runtime.embed_batch_with_occupancy(images, cameras, waypoints, speed, target)
-        return [self._result(msg, ms[i], None if probs is None else probs[i]) for i, msg in enumerate(msgs)]
+        grids = [None if probs is None else probs[i] for i in range(len(msgs))]
+        if self.runtime.pedestrian_net is not None:
+            detections = self.runtime.detect_pedestrians(images)
+            grids = [
+                self._with_pedestrians(msg, wp, grid, dets)
+                for msg, (_, wp, _), grid, dets in zip(msgs, prepared, grids, detections, strict=True)
+            ]
+        return [self._result(msg, ms[i], grids[i]) for i, msg in enumerate(msgs)]
+
+    def _with_pedestrians(
+        self,
+        msg: codec.ObservationMessage,
+        local: np.ndarray,
+        probs: np.ndarray | None,
+        detections: np.ndarray,
+    ) -> np.ndarray:
+        """``probs (C, X, Y)`` (zeros without an occupancy network) with the detector's pedestrians
+        ``detections (n, 3)`` ``[u_px, v_px, score]`` placed on the ground with the observation's
+        camera and painted in (:func:`services.perception.pedestrians.paint_pedestrians`; the route
+        ``local (P, 2)`` in the vehicle frame, the lane's half width from the route)."""
+        from services.perception.pedestrians import foot_points_to_vehicle, paint_pedestrians
+
+        net = self.runtime.pedestrian_net
+        xy, valid = foot_points_to_vehicle(detections[:, :2], msg.camera)
+        keep = valid & (np.hypot(xy[:, 0], xy[:, 1]) <= net.config.max_range_m)
+        return paint_pedestrians(probs, self.grid_spec, xy[keep], local, float(msg.route.road_half_width_m))
+
+    @property
+    def grid_spec(self) -> OccupancySpec:
+        """The occupancy grid's geometry: the occupancy network's, else perception's BEV grid."""
+        net = self.runtime.occupancy_net
+        return net.config.spec if net is not None else DEFAULT_SPEC
 
     def _prepare(self, msg: codec.ObservationMessage) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
         """Check one observation; ``(image (H, W, 3) uint8 writable, waypoints (P, 2) float32 in
@@ -254,14 +322,12 @@ class Perceiver:
         grid = None
         if probs is not None:
             ego = msg.ego
-            net = self.runtime.occupancy_net
-            grid = OccupancyGrid(spec=net.config.spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
+            grid = OccupancyGrid(spec=self.grid_spec, probs=probs, pose=(ego.x_m, ego.y_m, ego.yaw_rad))
         return Perception(m, grid)
 
     def encode(self, msg: codec.ObservationMessage, out: Perception) -> dict[Topic, Message]:
         """``{EMBEDDING: SceneEmbedding}`` with the observation's route, ego, history, target
         speed and the predicted occupancy."""
-        net = self.runtime.occupancy_net
         return {
             EMBEDDING: codec.encode_embedding(
                 msg.header,
@@ -271,7 +337,7 @@ class Perceiver:
                 msg.history,
                 model_version=self.model_version,
                 occupancy=out.occupancy,
-                occupancy_version=net.model_version if net is not None else "",
+                occupancy_version=self.runtime.occupancy_version,
                 target_speed_mps=msg.target_speed_mps,
             )
         }
@@ -368,6 +434,7 @@ def _parser() -> argparse.ArgumentParser:
             ("TORCH_THREADS", "torch intra-op threads (default 1)"),
             ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
+            ("PEDESTRIANS", f"pedestrian detector (default {DEFAULT_PEDESTRIANS} if present; none = off)"),
         ),
     )
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")
@@ -379,6 +446,7 @@ def _parser() -> argparse.ArgumentParser:
         "--torch-threads", "--threads", dest="torch_threads", type=int, help="torch intra-op threads"
     )
     parser.add_argument("--occupancy", help="occupancy network checkpoint (safetensors), or none")
+    parser.add_argument("--pedestrians", help="pedestrian detector checkpoint (safetensors), or none")
     return parser
 
 
