@@ -262,13 +262,15 @@ class PipelineAgent(RemoteAgent):
     def __init__(self, session, vehicle_id: str = "ego", deadline_ms: float = 100.0) -> None:
         super().__init__(session, vehicle_id, deadline_ms)
         self._goal_set: codec.GoalSetMessage | None = None
-        self._subs.append(session.declare_subscriber(topics.GOALS.key(self.vehicle_id), self._on_goals))
 
     def _on_goals(self, sample) -> None:
+        """The base class's version record (the goal flow's ``model_version``) plus the goals
+        themselves, for drawing (the base class subscribes ``GOALS`` to this method)."""
         try:
             msg = codec.decode_goal_set(bytes(sample.payload))
         except codec.DecodeError:
             return
+        self._seen(msg.header.episode_id, {"goal-flow": msg.model_version})
         with self._lock:
             if msg.header.episode_id == self._episode_id:
                 self._goal_set = msg

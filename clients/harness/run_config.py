@@ -73,7 +73,9 @@ def check_run_config(out: Path, config: dict[str, Any], *, fresh: bool = False) 
 
 
 def check_model_versions(out: Path, versions: dict[str, str]) -> None:
-    """Pin the first episode's model ``versions`` in ``run.json``; afterwards refuse others.
+    """Pin the first episode's model ``versions`` in ``run.json``; afterwards refuse others (a
+    pinned model answered by another version, or missing). A model the pin lacks is added to it:
+    harnesses before 2026-12-24 did not record the dgp agent's goal-flow version.
 
     Raises:
         RunConfigError: the services answered with other models than the folder's episodes.
@@ -84,8 +86,12 @@ def check_model_versions(out: Path, versions: dict[str, str]) -> None:
         if versions:
             atomic_write_json(out / RUN_FILE, {**stored, "model_versions": dict(versions)})
         return
-    if versions and versions != pinned:
+    if not versions:
+        return
+    if any(versions.get(name) != version for name, version in pinned.items()):
         raise RunConfigError(
             f"the services now answer with models {versions}, but the episodes in {out} were driven "
             f"with {pinned}; use another --out (or --fresh to drive them all again)"
         )
+    if set(versions) - set(pinned):  # a model the pin did not record (records of an older harness)
+        atomic_write_json(out / RUN_FILE, {**stored, "model_versions": {**pinned, **versions}})

@@ -358,6 +358,8 @@ class Perceiver:
         route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
         for _ in range(2):
             self.runtime.embed_one_with_occupancy(frame, self.runtime.default_camera(), route, 5.0, 9.0)
+            if self.runtime.pedestrian_net is not None:
+                self.runtime.detect_pedestrians(torch.from_numpy(frame).permute(2, 0, 1)[None])
         if self.max_batch > 1:
             # a second batch size makes torch.compile build its dynamic-batch graph now, not at the
             # first two vehicles (the batch-1 graph stays cached beside it)

@@ -34,7 +34,9 @@ class FakeSession:
             agent.vehicle_id, episode_id=agent._episode_id, sequence=agent._sequence, sim_time_s=0.0
         )
         goals = route_goals(obs.ego, obs.route, obs.target_speed_mps, 2.0)
-        msg = codec.encode_goal_set(header, goals, obs.route, obs.ego, horizon_s=2.0)
+        msg = codec.encode_goal_set(
+            header, goals, obs.route, obs.ego, horizon_s=2.0, model_version="goal-flow-test"
+        )
         self.callbacks[topics.GOALS.key(agent.vehicle_id)](SimpleNamespace(payload=msg.SerializeToString()))
         control = codec.encode_control(header, NormalisedControl(0.0, 0.3, 0.0), fail_safe=self.fail_safe)
         self.callbacks[topics.CONTROL.key(agent.vehicle_id)](
@@ -58,6 +60,8 @@ def test_pipeline_agent_draws_goals_with_log_probs_and_passes_the_service_fail_s
     np.testing.assert_allclose(step.goals_xy_m, session.goals.cartesian[:, :2])
     np.testing.assert_allclose(step.goal_log_prob, session.goals.log_prob)
     assert step.trajectories_xy_m is None  # no Plan was published
+    # the goal flow's version is recorded (a regression: the drawing subscription once shadowed it)
+    assert agent.model_versions == {"goal-flow": "goal-flow-test"}
     session.fail_safe = False
     assert not agent.act(obs).service_fail_safe
     # A new episode forgets the last one's goals.

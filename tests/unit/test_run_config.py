@@ -50,6 +50,12 @@ def test_the_first_episode_pins_the_model_versions_and_others_stop_the_run(tmp_p
     check_model_versions(tmp_path, dict(versions))
     with pytest.raises(RunConfigError, match="now answer with models"):
         check_model_versions(tmp_path, {**versions, "goal-flow": "goal-flow-ccc"})
+    with pytest.raises(RunConfigError, match="now answer with models"):
+        check_model_versions(tmp_path, {"goal-flow": "goal-flow-bbb"})  # perception missing
+    # a model the pin lacks (an older harness did not record it) joins the pin
+    check_model_versions(tmp_path, {**versions, "occupancy": "occupancy-ddd"})
+    with pytest.raises(RunConfigError, match="now answer with models"):
+        check_model_versions(tmp_path, {**versions, "occupancy": "occupancy-eee"})
 
 
 def test_dgp_eval_refuses_a_second_agent_in_the_same_out_before_driving(tmp_path, capsys) -> None:
