@@ -13,12 +13,15 @@ avoids that, and its value is recorded.
 
 With ``--occupancy`` (default: the shipped network when ``--checkpoint`` is given) the attached
 occupancy network is timed too (``occupancy_p50_ms``) and ``service_p50_ms`` is what the service
-computes per observation (embedding + occupancy). ``--reference fp32`` also measures the
+computes per observation (embedding + occupancy, + the pedestrian detector's forward pass and
+decoding when one is attached: ``--pedestrians``, default the shipped detector with
+``--checkpoint``, timed alone as ``pedestrians_p50_ms``; placing and painting its detections, a
+few numpy calls, is in ``dgp bench pipeline``'s figures, not here). ``--reference fp32`` also measures the
 compiled float32 path in the same run and reports the speed-up of the chosen path over it.
 
 Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|int8|fp32]
 [--reference fp32] [--repeats 200] [--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]
-[--occupancy PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
+[--occupancy PATH|none] [--pedestrians PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
 thread counts (``--threads 1,2``) each is measured and the fastest is reported at the top level.
 Budget (docs/design.md §3): p50 <= 12 ms.
 """
@@ -56,6 +59,7 @@ def _make_runtime(
     checkpoint: Path | None,
     occupancy: Path | None,
     calibration: Path | None,
+    pedestrians: Path | None = None,
 ) -> PerceptionRuntime:
     """The runtime to time: ``threads`` torch threads, seeded, untrained or ``checkpoint``'s model."""
     import torch
@@ -70,6 +74,10 @@ def _make_runtime(
     runtime = PerceptionRuntime(model, precision=precision, compile=compile_, calibration=calibration)
     if occupancy is not None:
         runtime.attach_occupancy(OccupancyNet.load(occupancy))
+    if pedestrians is not None:
+        from services.perception.pedestrians import PedestrianNet
+
+        runtime.attach_pedestrians(PedestrianNet.load(pedestrians).eval())
     return runtime
 
 
@@ -122,6 +130,9 @@ def _time_stages(
         if runtime.occupancy_net is not None:
             occ = runtime.occupancy_net
             stages["occupancy_p50_ms"] = time_calls(lambda i: occ(images[i % _POOL], camera), n, w)["p50_ms"]
+    if runtime.pedestrian_net is not None:
+        detect = runtime.detect_pedestrians
+        stages["pedestrians_p50_ms"] = time_calls(lambda i: detect(images[i % _POOL]), n, w)["p50_ms"]
     return stages, layers
 
 
@@ -133,14 +144,18 @@ def _time_service(
     repeats: int,
     warmup: int,
 ) -> dict[str, float]:
-    """p50/p99 [ms] of what the service computes per observation (embedding + occupancy)."""
+    """p50/p99 [ms] of what the service computes per observation (embedding + occupancy, +
+    pedestrian detection when a detector is attached)."""
     frames = [img[0].permute(1, 2, 0).numpy() for img in images]
     wp = route[0].numpy()
-    service = time_calls(
-        lambda i: runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0),
-        repeats,
-        warmup,
-    )
+
+    def service_call(i: int) -> object:
+        out = runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0)
+        if runtime.pedestrian_net is not None:
+            runtime.detect_pedestrians(images[i % _POOL])
+        return out
+
+    service = time_calls(service_call, repeats, warmup)
     return {"service_p50_ms": service["p50_ms"], "service_p99_ms": service["p99_ms"]}
 
 
@@ -153,9 +168,10 @@ def _measure(
     checkpoint: Path | None,
     occupancy: Path | None = None,
     calibration: Path | None = None,
+    pedestrians: Path | None = None,
 ) -> dict[str, Any]:
     """One run at ``precision`` with ``threads`` threads: end-to-end and per-stage timings [ms]."""
-    runtime = _make_runtime(precision, threads, compile_, checkpoint, occupancy, calibration)
+    runtime = _make_runtime(precision, threads, compile_, checkpoint, occupancy, calibration, pedestrians)
     cfg = runtime.config
     camera = runtime.default_camera()
     images, route = _inputs(cfg)
@@ -165,7 +181,7 @@ def _measure(
 
     full = time_calls(lambda i: runtime.embed(images[i % _POOL], camera, route, 5.0, 9.0), repeats, warmup)
     stages, layers = _time_stages(runtime, images, camera, route, repeats, warmup)
-    if runtime.occupancy_net is not None:
+    if runtime.occupancy_net is not None or runtime.pedestrian_net is not None:
         stages.update(_time_service(runtime, images, camera, route, repeats, warmup))
     plan = runtime.model.oft.plan(camera, tuple(layers.shape[-2:]))
     info = runtime.describe()
@@ -184,6 +200,7 @@ def _measure(
         "oft_lookups": int(plan.indices.numel()),
         "load_average_1min": os.getloadavg()[0],
         "model_version": info["model_version"],
+        "pedestrians_version": getattr(runtime.pedestrian_net, "model_version", None),
     }
 
 
@@ -209,6 +226,11 @@ def _parser() -> argparse.ArgumentParser:
         help="occupancy network to time with it, or none (default: models/occupancy.safetensors with --checkpoint)",
     )
     parser.add_argument(
+        "--pedestrians",
+        default="",
+        help="pedestrian detector to time with it, or none (default: models/pedestrians.safetensors with --checkpoint, when it exists)",
+    )
+    parser.add_argument(
         "--calibration",
         type=Path,
         default=None,
@@ -226,18 +248,23 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _occupancy_path(option: str, checkpoint: Path | None) -> Path | None:
-    """The occupancy network ``--occupancy`` names: none, a path, or the shipped one with ``--checkpoint``."""
+def _attached_path(option: str, checkpoint: Path | None, shipped_name: str) -> Path | None:
+    """The network ``--occupancy`` / ``--pedestrians`` names: none, a path, or the shipped
+    ``models/<shipped_name>`` with ``--checkpoint`` (when it exists)."""
     if option.strip().lower() == "none":
         return None
     if option:
         return Path(option)
-    shipped = MODELS_DIR / "occupancy.safetensors"
+    shipped = MODELS_DIR / shipped_name
     return shipped if checkpoint is not None and shipped.is_file() else None
 
 
 def _measure_threads(
-    args: argparse.Namespace, precision: str, occupancy: Path | None, calibration: Path
+    args: argparse.Namespace,
+    precision: str,
+    occupancy: Path | None,
+    calibration: Path,
+    pedestrians: Path | None = None,
 ) -> list[dict[str, Any]]:
     """One :func:`_measure` run at ``precision`` for each ``--threads`` count."""
     return [
@@ -250,6 +277,7 @@ def _measure_threads(
             args.checkpoint,
             occupancy,
             calibration,
+            pedestrians,
         )
         for t in args.threads
     ]
@@ -258,7 +286,8 @@ def _measure_threads(
 def _print_run(r: dict[str, Any]) -> None:
     """Print one run's summary line (timings in ms)."""
     occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
-    svc = f"; with occupancy p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
+    occ += f", pedestrians {r['pedestrians_p50_ms']:.2f}" if "pedestrians_p50_ms" in r else ""
+    svc = f"; as the service computes it p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
     print(
         f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
         f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
@@ -350,12 +379,15 @@ def main(argv: list[str] | None = None) -> int:
     from services.perception.int8 import DEFAULT_CALIBRATION
 
     calibration = args.calibration if args.calibration is not None else DEFAULT_CALIBRATION
-    occupancy = _occupancy_path(args.occupancy, args.checkpoint)
+    occupancy = _attached_path(args.occupancy, args.checkpoint, "occupancy.safetensors")
+    pedestrians = _attached_path(args.pedestrians, args.checkpoint, "pedestrians.safetensors")
     previous = torch.get_num_threads()
     try:
-        runs = _measure_threads(args, args.precision, occupancy, calibration)
+        runs = _measure_threads(args, args.precision, occupancy, calibration, pedestrians)
         reference_runs = (
-            _measure_threads(args, args.reference, occupancy, calibration) if args.reference != "none" else []
+            _measure_threads(args, args.reference, occupancy, calibration, pedestrians)
+            if args.reference != "none"
+            else []
         )
     finally:
         torch.set_num_threads(previous)

@@ -190,3 +190,19 @@ def test_compiled_paths_match_eager(model: PerceptionNet) -> None:
         b = bf16.embed(image, CameraInfo(), route, 5.0, 9.0)
         assert bf16.compiled, bf16.fallback_reason
         assert torch.nn.functional.cosine_similarity(b, eager).item() > 0.995
+
+
+def test_bench_times_an_attached_pedestrian_detector(tmp_path) -> None:
+    """``--pedestrians PATH``: the detector's own p50 and the service's per-observation figure
+    (embedding + detection) are in every run, with the detector's version."""
+    from bench.perception import main
+    from services.perception.pedestrians import PedestrianNet
+
+    detector = tmp_path / "pedestrians.safetensors"
+    version = PedestrianNet().save(detector)
+    out = tmp_path / "perception.json"
+    argv = ["--json", str(out), "--precision", "fp32", "--no-compile", "--repeats", "2", "--warmup", "0"]
+    assert main([*argv, "--threads", "1", "--occupancy", "none", "--pedestrians", str(detector)]) == 0
+    run = json.loads(out.read_text())["runs"][0]
+    assert run["pedestrians_version"] == version
+    assert run["pedestrians_p50_ms"] > 0 and run["service_p50_ms"] > 0
