@@ -130,6 +130,70 @@ def test_the_shipped_occupancy_network_finds_the_traffic_of_fresh_town01_episode
     assert fresh["recall"][0] >= 0.5 * metrics["recall"][0]
 
 
+def test_the_shipped_pedestrian_detector_loads_in_the_default_perception_config(monkeypatch):
+    """``DGP_PERCEPTION_PEDESTRIANS`` unset: the perception service attaches the shipped detector;
+    its version, threshold and held-out figures are the metrics file's and the card's."""
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionNet
+    from services.perception.pedestrians import PedestrianNet
+    from services.perception.service import PerceptionSettings, load_pedestrians
+    from services.runtime.settings import load_settings
+
+    monkeypatch.chdir(MODELS.parent.parent)
+    monkeypatch.delenv("DGP_PERCEPTION_PEDESTRIANS", raising=False)
+    runtime = PerceptionRuntime(
+        PerceptionNet.load(MODELS / "perception.safetensors"), precision="fp32", compile=False
+    )
+    load_pedestrians(runtime, load_settings("perception", PerceptionSettings).pedestrians)
+    net = runtime.pedestrian_net
+    assert isinstance(net, PedestrianNet)
+    metrics = json.loads((MODELS / "pedestrians.metrics.json").read_text())
+    assert net.model_version == metrics["model_version"]
+    assert net.config.score_threshold == metrics["best_threshold"]
+    card = (MODELS / "README.md").read_text()
+    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
+    assert net.model_version in card
+    assert f"{best['precision']:.3f}" in card and f"{best['recall']:.3f}" in card
+
+
+@pytest.mark.slow
+def test_the_shipped_pedestrian_detector_finds_the_pedestrians_of_fresh_episodes():
+    """On two expert episodes of town01_busy with route seeds outside its collection (600-669),
+    precision and recall of the placed detections at the checkpoint's threshold are within a
+    margin of the held-out figures (a broken camera model, placement or weight file scores
+    near 0)."""
+    import tempfile
+
+    import torch
+
+    from clients.harness.collect import collect_episode
+    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+    from services.perception.pedestrians import PedestrianNet
+    from training.pedestrians import build_cache, evaluate
+
+    net = PedestrianNet.load(MODELS / "pedestrians.safetensors").eval()
+    metrics = json.loads((MODELS / "pedestrians.metrics.json").read_text())
+    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
+    with tempfile.TemporaryDirectory() as root:
+        episodes = []
+        for seed in (900, 901):
+            arrays, meta = collect_episode("town01_busy", seed, max_steps=600)
+            name = f"town01_busy_{seed:05d}"
+            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
+            episodes.append({"name": name, "route_seed": seed, **meta})
+        write_manifest(Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes})
+        cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64))
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fresh = evaluate(net, cache, thresholds=(net.config.score_threshold,))
+    finally:
+        torch.set_num_threads(previous)
+    got = fresh["by_threshold"][f"{net.config.score_threshold:.2f}"]
+    assert sum(got["pedestrians_by_range"]) >= 20  # the episodes do have pedestrians in view
+    assert got["recall"] >= 0.6 * best["recall"] and got["precision"] >= 0.6 * best["precision"]
+
+
 def test_every_default_model_path_is_the_shipped_file_from_any_working_directory(tmp_path, monkeypatch):
     """The services' default files are absolute paths into ``<repo>/models`` (one home,
     :data:`services.core.paths.MODELS_DIR`), so a service started outside the repository root
@@ -140,12 +204,12 @@ def test_every_default_model_path_is_the_shipped_file_from_any_working_directory
     from services.goal_flow.service import DEFAULT_CHECKPOINT as GOAL_FLOW
     from services.perception.int8 import DEFAULT_CALIBRATION
     from services.perception.service import DEFAULT_CHECKPOINT as PERCEPTION
-    from services.perception.service import DEFAULT_OCCUPANCY
+    from services.perception.service import DEFAULT_OCCUPANCY, DEFAULT_PEDESTRIANS
 
     monkeypatch.chdir(tmp_path)
     assert MODELS_DIR.resolve() == MODELS.resolve()
     defaults = [CIL, CALIBRATED_ACTUATION_PATH, DEFAULT_ACTUATION_PATH, GOAL_FLOW, DEFAULT_CALIBRATION]
-    defaults += [PERCEPTION, DEFAULT_OCCUPANCY]
+    defaults += [PERCEPTION, DEFAULT_OCCUPANCY, DEFAULT_PEDESTRIANS]
     for path in defaults:
         assert path.is_absolute() and path.parent == MODELS_DIR and path.is_file(), path
 
