@@ -20,7 +20,8 @@ command                                runs ``main(argv)`` of
 ``dgp table``                          ``clients.harness.table``
 ``dgp train <perception|perception-``  ``training.<name>``
 ``decoder|perception-int8|``
-``occupancy|pedestrians|goal-flow|``
+``occupancy|pedestrians|vehicles|``
+``goal-flow|``
 ``actuation|cil>``
 ``dgp predict-goals``                  ``clients.http.cli``
 ``dgp drill <name>``                   ``clients.drill.cli``
@@ -49,6 +50,7 @@ TRAIN_TARGETS = (
     "perception-int8",
     "occupancy",
     "pedestrians",
+    "vehicles",
     "goal-flow",
     "actuation",
     "cil",

@@ -50,6 +50,9 @@ PED_HEIGHT_M = 1.75
 """Height used for a pedestrian's image box in the labels [m] (the simulator's are 1.6-1.85 m)."""
 RANGES_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0))
 THRESHOLDS = (0.2, 0.3, 0.4, 0.5, 0.6)
+TARGETS = ("pedestrians", "vehicles")
+VEHICLE_HEIGHT_M = 1.5
+"""Height used for a vehicle's image box in the labels [m]."""
 
 
 @dataclass
@@ -87,17 +90,21 @@ class Args:
     """torch threads"""
     seed: int = 0
     """random seed"""
+    target: str = "pedestrians"
+    """what the detector finds: pedestrians (foot points) or vehicles (nearest footprint points; ``dgp train vehicles``)"""
     resume: bool = False
     """continue from <out stem>.train.pt"""
 
 
-def parse_args(argv: Sequence[str] | None = None) -> Args:
+def parse_args(argv: Sequence[str] | None = None, prog: str = "dgp train pedestrians") -> Args:
     from training.cli import dataclass_parser
 
-    p = dataclass_parser(Args, "dgp train pedestrians", __doc__.split("\n\n")[0])
+    p = dataclass_parser(Args, prog, __doc__.split("\n\n")[0])
     args = Args(**vars(p.parse_args(argv)))
     if args.steps < 1 or args.batch_size < 1 or args.stride < 1 or args.held_out_every < 2:
         p.error("--steps, --batch-size, --stride must be >= 1 and --held-out-every >= 2")
+    if args.target not in TARGETS:
+        p.error(f"--target must be one of {', '.join(TARGETS)}, got {args.target!r}")
     return args
 
 
@@ -110,32 +117,42 @@ def _to_vehicle(xy: np.ndarray, ego: np.ndarray) -> np.ndarray:
 
 def _vehicle_boxes_px(actors: np.ndarray, ego: np.ndarray, camera: Any) -> list[tuple[float, np.ndarray]]:
     """``(depth_m, [u0, v0, u1, v1])`` image boxes of the vehicles in front of the camera."""
+    boxes = [_vehicle_box_px(row, ego, camera) for row in actors[actors[:, 6] == VEHICLE_KIND]]
+    return [b for b in boxes if b is not None]
+
+
+def _vehicle_box_px(row: np.ndarray, ego: np.ndarray, camera: Any) -> tuple[float, np.ndarray] | None:
+    """``(depth_m, [u0, v0, u1, v1])`` of one vehicle's image box (None if not all in front of the camera)."""
     from services.perception.pedestrians import project_ground_points
 
-    out = []
-    for row in actors[actors[:, 6] == VEHICLE_KIND]:
-        c, s = math.cos(row[2]), math.sin(row[2])
-        hl, hw = row[3] / 2, row[4] / 2
-        corners = np.array(
-            [[c * a - s * b + row[0], s * a + c * b + row[1]] for a in (-hl, hl) for b in (-hw, hw)]
-        )
-        local = _to_vehicle(corners, ego)
-        pts = np.concatenate([np.c_[local, np.zeros(4)], np.c_[local, np.full(4, 1.5)]])
-        uv, depth = project_ground_points(pts, camera)
-        if (depth <= 0.5).any():
-            continue
-        out.append(
-            (float(depth.min()), np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()]))
-        )
-    return out
+    c, s = math.cos(row[2]), math.sin(row[2])
+    hl, hw = row[3] / 2, row[4] / 2
+    corners = np.array(
+        [[c * a - s * b + row[0], s * a + c * b + row[1]] for a in (-hl, hl) for b in (-hw, hw)]
+    )
+    local = _to_vehicle(corners, ego)
+    pts = np.concatenate([np.c_[local, np.zeros(4)], np.c_[local, np.full(4, VEHICLE_HEIGHT_M)]])
+    uv, depth = project_ground_points(pts, camera)
+    if (depth <= 0.5).any():
+        return None
+    return float(depth.min()), np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
 
 
 def frame_targets(
-    actors: np.ndarray, ego: np.ndarray, camera: Any, out_hw: tuple[int, int], stride: int = 4
+    actors: np.ndarray,
+    ego: np.ndarray,
+    camera: Any,
+    out_hw: tuple[int, int],
+    stride: int = 4,
+    target: str = "pedestrians",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float, float]]]:
     """Training targets of one frame (module docstring): heat ``(h, w)`` float32 in [0, 1],
     offsets ``(2, h, w)`` float32 (at the positive cells), loss mask ``(h, w)`` float32, and the
-    visible pedestrians as ``(x_m, y_m, range_m)`` in the vehicle frame (for evaluation)."""
+    visible objects as ``(x_m, y_m, range_m)`` in the vehicle frame (for evaluation): the
+    pedestrians' foot points, or with ``target="vehicles"`` the vehicles' nearest footprint
+    points (:func:`vehicle_targets`)."""
+    if target == "vehicles":
+        return vehicle_targets(actors, ego, camera, out_hw, stride)
     from services.perception.pedestrians import project_ground_points
 
     h, w = out_hw
@@ -172,6 +189,54 @@ def frame_targets(
     return heat, offset, mask, visible
 
 
+def vehicle_targets(
+    actors: np.ndarray, ego: np.ndarray, camera: Any, out_hw: tuple[int, int], stride: int = 4
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float, float]]]:
+    """:func:`frame_targets` for vehicles: the positive of a vehicle is the point of its
+    footprint nearest the camera (:func:`services.perception.vehicles.nearest_footprint_points`)
+    on the ground, if it projects into the image at 1-40 m of optical depth; one whose image box
+    lies mostly (> 60 %) inside a nearer vehicle's is masked out instead."""
+    from services.perception.pedestrians import _mount, project_ground_points
+    from services.perception.vehicles import nearest_footprint_points
+
+    h, w = out_hw
+    heat = np.zeros((h, w), np.float32)
+    offset = np.zeros((2, h, w), np.float32)
+    mask = np.ones((h, w), np.float32)
+    visible: list[tuple[float, float, float]] = []
+    cars = actors[actors[:, 6] == VEHICLE_KIND]
+    if len(cars) == 0:
+        return heat, offset, mask, visible
+    boxes = np.c_[_to_vehicle(cars[:, :2].astype(float), ego), cars[:, 2] - ego[3], cars[:, 3], cars[:, 4]]
+    near = nearest_footprint_points(boxes, _mount(camera)[1][:2])
+    foot, depth = project_ground_points(np.c_[near, np.zeros(len(near))], camera)
+    image_boxes = [_vehicle_box_px(row, ego, camera) for row in cars]
+    width_px, height_px = w * stride, h * stride
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    for k in range(len(cars)):
+        u, v = foot[k]
+        if not (np.isfinite(u) and 1.0 <= depth[k] <= 40.0 and 0 <= u < width_px and 0 <= v < height_px):
+            continue
+        j, i = int(u // stride), int(v // stride)
+        own = image_boxes[k]
+        if own is None:
+            continue
+        if any(
+            other is not None and n != k and other[0] < own[0] and _covered(own[1], other[1]) > 0.6
+            for n, other in enumerate(image_boxes)
+        ):
+            mask[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2] = 0.0
+            continue
+        box_h = own[1][3] - own[1][1]
+        sigma = float(np.clip(box_h / (6.0 * stride), 0.7, 3.0))
+        heat = np.maximum(heat, np.exp(-((xx - j) ** 2 + (yy - i) ** 2) / (2 * sigma * sigma)))
+        heat[i, j] = 1.0
+        offset[0, i, j] = u / stride - (j + 0.5)
+        offset[1, i, j] = v / stride - (i + 0.5)
+        visible.append((float(near[k, 0]), float(near[k, 1]), float(np.hypot(*near[k]))))
+    return heat, offset, mask, visible
+
+
 def _covered(box: np.ndarray, by: np.ndarray) -> float:
     """Share of ``box``'s area ``[u0, v0, u1, v1]`` inside ``by``."""
     iw = max(0.0, min(box[2], by[2]) - max(box[0], by[0]))
@@ -189,9 +254,16 @@ def split(root: str, held_out_every: int) -> tuple[list[str], list[str]]:
     return [n for n in names if n not in held], held
 
 
-def build_cache(root: str, names: list[str], stride: int, max_frames: int, out_hw: tuple[int, int]) -> dict:
-    """Images ``(N, 3, H, W)`` uint8, heat, offsets, masks and the visible pedestrians of every
-    ``stride``-th frame of ``names`` (thinned evenly to ``max_frames``)."""
+def build_cache(
+    root: str,
+    names: list[str],
+    stride: int,
+    max_frames: int,
+    out_hw: tuple[int, int],
+    target: str = "pedestrians",
+) -> dict:
+    """Images ``(N, 3, H, W)`` uint8, heat, offsets, masks and the visible ``target`` objects of
+    every ``stride``-th frame of ``names`` (thinned evenly to ``max_frames``)."""
     import torch
     from tqdm import tqdm
 
@@ -213,7 +285,9 @@ def build_cache(root: str, names: list[str], stride: int, max_frames: int, out_h
         camera = SimpleNamespace(**manifest[name]["camera"])
         images.append(torch.from_numpy(ep["images"][ts]).permute(0, 3, 1, 2).contiguous())
         for t in ts:
-            heat, off, mask, vis = frame_targets(ep["actors"][t], ep["ego_states"][t], camera, out_hw)
+            heat, off, mask, vis = frame_targets(
+                ep["actors"][t], ep["ego_states"][t], camera, out_hw, target=target
+            )
             heats.append(heat)
             offsets.append(off)
             masks.append(mask)
@@ -307,6 +381,7 @@ def train(args: Args) -> dict[str, Any]:
     from tqdm import tqdm
 
     from services.perception.pedestrians import PedestrianNet, PedestrianNetConfig
+    from services.perception.vehicles import VehicleNet
     from training.schedule import warmup_cosine_lr
 
     torch.set_num_threads(args.threads)
@@ -316,18 +391,19 @@ def train(args: Args) -> dict[str, Any]:
     stem = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path = Path(f"{stem}.train.pt")
-    net = PedestrianNet(PedestrianNetConfig())
+    net_cls = VehicleNet if args.target == "vehicles" else PedestrianNet
+    net = net_cls(PedestrianNetConfig())
     cfg = net.config
     out_hw = (cfg.image_height_px // PedestrianNet.stride, cfg.image_width_px // PedestrianNet.stride)
     train_names, held_out = split(args.data, args.held_out_every)
     t0 = time.perf_counter()
-    cache = build_cache(args.data, train_names, args.stride, args.max_frames, out_hw)
-    eval_cache = build_cache(args.data, held_out, args.eval_stride, 10**9, out_hw)
+    cache = build_cache(args.data, train_names, args.stride, args.max_frames, out_hw, args.target)
+    eval_cache = build_cache(args.data, held_out, args.eval_stride, 10**9, out_hw, args.target)
     load_s = time.perf_counter() - t0
     with_ped = np.flatnonzero(cache["heat"].flatten(1).max(1).values.numpy() >= 1.0)
     without = np.setdiff1d(np.arange(len(cache["heat"])), with_ped)
     if len(with_ped) == 0:
-        raise ValueError(f"no visible pedestrian in the training frames of {args.data}")
+        raise ValueError(f"no visible {args.target} in the training frames of {args.data}")
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: warmup_cosine_lr(1.0, k, args.steps, args.warmup_steps)
@@ -377,7 +453,7 @@ def train(args: Args) -> dict[str, Any]:
     net.config = dataclasses.replace(cfg, score_threshold=float(metrics["best_threshold"]))
     net._model_version = None
     version = net.save(out)
-    loaded = PedestrianNet.load(out)
+    loaded = net_cls.load(out)
     metrics = evaluate(loaded, eval_cache) | {
         "model_version": version,
         "score_threshold": loaded.config.score_threshold,
@@ -396,12 +472,12 @@ def train(args: Args) -> dict[str, Any]:
     return metrics
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
+def main(argv: Sequence[str] | None = None, prog: str = "dgp train pedestrians") -> int:
+    args = parse_args(argv, prog)
     try:
         metrics = train(args)
     except (OSError, ValueError) as exc:
-        print(f"dgp train pedestrians: {exc}")
+        print(f"{prog}: {exc}")
         return 2
     best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
     print(

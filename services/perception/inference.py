@@ -184,6 +184,8 @@ class PerceptionRuntime:
         """The attached occupancy network (:meth:`attach_occupancy`), or None."""
         self.pedestrian_net: Any = None
         """The attached pedestrian detector (:meth:`attach_pedestrians`), or None."""
+        self.vehicle_net: Any = None
+        """The attached vehicle detector (:meth:`attach_vehicles`), or None."""
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         self.int8_models: Path | None = None
@@ -319,6 +321,17 @@ class PerceptionRuntime:
     def attach_pedestrians(self, net: Any) -> None:
         """Also detect pedestrians with ``net`` (a :class:`~services.perception.pedestrians.PedestrianNet`)
         in :meth:`detect_pedestrians`. ``ValueError`` if it expects another image size."""
+        self._check_detector(net)
+        self.pedestrian_net = net
+
+    def attach_vehicles(self, net: Any) -> None:
+        """Also detect vehicles with ``net`` (a :class:`~services.perception.vehicles.VehicleNet`)
+        in :meth:`detect_vehicles`. ``ValueError`` if it expects another image size."""
+        self._check_detector(net)
+        self.vehicle_net = net
+
+    def _check_detector(self, net: Any) -> None:
+        """``ValueError`` unless the detector takes this model's image size; eval mode, no grads."""
         cfg, ped = self.config, net.config
         if (ped.image_height_px, ped.image_width_px) != (cfg.image_height_px, cfg.image_width_px):
             raise ValueError(
@@ -328,17 +341,24 @@ class PerceptionRuntime:
         net.eval()
         for p in net.parameters():
             p.requires_grad_(False)
-        self.pedestrian_net = net
 
     def detect_pedestrians(self, images: Tensor) -> list[np.ndarray]:
         """Per image of ``images (B, 3, H, W)`` uint8 the attached detector's pedestrians as
         ``(n, 3)`` rows ``[u_px, v_px, score]`` at its threshold
         (:func:`~services.perception.pedestrians.decode_detections`); ``ValueError`` without one."""
+        return self._detect(self.pedestrian_net, images, "pedestrian")
+
+    def detect_vehicles(self, images: Tensor) -> list[np.ndarray]:
+        """:meth:`detect_pedestrians` with the vehicle detector: ``[u_px, v_px, score]`` of each
+        vehicle's nearest ground point."""
+        return self._detect(self.vehicle_net, images, "vehicle")
+
+    @staticmethod
+    def _detect(net: Any, images: Tensor, what: str) -> list[np.ndarray]:
         from services.perception.pedestrians import decode_detections
 
-        net = self.pedestrian_net
         if net is None:
-            raise ValueError("no pedestrian detector attached")
+            raise ValueError(f"no {what} detector attached")
         with torch.inference_mode():
             return decode_detections(net(images), net.config.score_threshold)
 
@@ -346,7 +366,8 @@ class PerceptionRuntime:
     def occupancy_version(self) -> str:
         """What produced the occupancy grid: the occupancy network's version, ``+`` the pedestrian
         detector's when one is attached (empty with neither)."""
-        parts = [n.model_version for n in (self.occupancy_net, self.pedestrian_net) if n is not None]
+        nets = (self.occupancy_net, self.pedestrian_net, self.vehicle_net)
+        parts = [n.model_version for n in nets if n is not None]
         return "+".join(parts)
 
     def embed_one_with_occupancy(

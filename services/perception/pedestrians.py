@@ -60,7 +60,6 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "dgp.pedestrians"
 CHECKPOINT_FORMAT_VERSION = "1"
-_VERSION_PREFIX = "pedestrians"
 
 
 @dataclass(frozen=True)
@@ -114,6 +113,9 @@ class PedestrianNet(nn.Module):
     sub-cell offset ``(du, dv)`` (module docstring)."""
 
     stride = 4
+    kind = "pedestrians"
+    """What it detects: the checkpoint's kind and its version prefix."""
+    checkpoint_format = CHECKPOINT_FORMAT
     _MEAN = (0.485, 0.456, 0.406)
     _STD = (0.229, 0.224, 0.225)
 
@@ -143,10 +145,10 @@ class PedestrianNet(nn.Module):
 
     @property
     def model_version(self) -> str:
-        """``pedestrians-<hash>`` of the config and weights."""
+        """``<kind>-<hash>`` of the config and weights (``pedestrians-...``)."""
         if self._model_version is None:
             self._model_version = checkpoints.content_version(
-                _VERSION_PREFIX, self.config.to_dict(), checkpoints.state_tensors(self)
+                self.kind, self.config.to_dict(), checkpoints.state_tensors(self)
             )
         return self._model_version
 
@@ -155,10 +157,10 @@ class PedestrianNet(nn.Module):
         version = checkpoints.save_checkpoint(
             path,
             checkpoints.state_tensors(self, half),
-            format=CHECKPOINT_FORMAT,
+            format=self.checkpoint_format,
             format_version=CHECKPOINT_FORMAT_VERSION,
             config=self.config.to_dict(),
-            prefix=_VERSION_PREFIX,
+            prefix=self.kind,
         )
         self._model_version = version
         return version
@@ -167,10 +169,10 @@ class PedestrianNet(nn.Module):
     def load(cls, path: str | os.PathLike[str]) -> PedestrianNet:
         """Load a network written by :meth:`save` (eval mode, float32); verifies its content hash."""
         info = checkpoints.read_checkpoint_metadata(
-            path, format=CHECKPOINT_FORMAT, format_version=CHECKPOINT_FORMAT_VERSION, kind="pedestrians"
+            path, format=cls.checkpoint_format, format_version=CHECKPOINT_FORMAT_VERSION, kind=cls.kind
         )
         net = cls(PedestrianNetConfig.from_dict(info["config"]))
-        tensors = checkpoints.load_checkpoint_tensors(path, info, prefix=_VERSION_PREFIX)
+        tensors = checkpoints.load_checkpoint_tensors(path, info, prefix=cls.kind)
         checkpoints.load_state_into(net, tensors, source=path)
         net._model_version = info["model_version"]
         return net.eval()

@@ -76,6 +76,7 @@ DEFAULT_CHECKPOINT = MODELS_DIR / "perception.safetensors"
 DEFAULT_OCCUPANCY = MODELS_DIR / "occupancy.safetensors"
 """Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (the shipped one)."""
 DEFAULT_PEDESTRIANS = MODELS_DIR / "pedestrians.safetensors"
+DEFAULT_VEHICLES = MODELS_DIR / "vehicles.safetensors"
 """Pedestrian detector used when ``DGP_PERCEPTION_PEDESTRIANS`` is not set (if it exists)."""
 
 UNTRAINED_VERSION = "untrained"
@@ -105,6 +106,9 @@ class PerceptionSettings(ServiceSettings):
         pedestrians: image pedestrian detector (:mod:`services.perception.pedestrians`) whose
             detections are painted into the occupancy grid; empty = ``<repo>/models/pedestrians.safetensors``
             if present (skipped quietly otherwise); ``none`` = off.
+        vehicles: image vehicle detector (:mod:`services.perception.vehicles`) whose detections
+            in the ego's lane are painted into the occupancy grid; empty =
+            ``<repo>/models/vehicles.safetensors`` if present (skipped quietly otherwise); ``none`` = off.
         max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
             8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
             second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
@@ -117,6 +121,7 @@ class PerceptionSettings(ServiceSettings):
     checkpoint: str = ""
     occupancy: str = ""
     pedestrians: str = ""
+    vehicles: str = ""
     precision: Literal["auto", "bf16", "int8", "fp32"] = "auto"
     int8_calibration: str = ""
     compile: bool = True
@@ -140,6 +145,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
         runtime = PerceptionRuntime.from_checkpoint(path, calibration=calibration, **kwargs)
         load_occupancy(runtime, settings.occupancy)
         load_pedestrians(runtime, settings.pedestrians)
+        load_vehicles(runtime, settings.vehicles)
         return runtime, runtime.model_version, str(path)
     if untrained_asked:
         log.warning("%sCHECKPOINT=none: serving an UNTRAINED model, as asked", env_prefix(SERVICE))
@@ -175,6 +181,27 @@ def load_occupancy(runtime: PerceptionRuntime, setting: str) -> None:
     net = OccupancyNet.load(path)
     runtime.attach_occupancy(net)
     log.info("occupancy: network %s from %s", net.model_version, path)
+
+
+def load_vehicles(runtime: PerceptionRuntime, setting: str) -> None:
+    """Attach the vehicle detector named by ``setting`` (see :class:`PerceptionSettings`). A
+    named file that is missing or unreadable raises ``ValueError``; a missing default is skipped."""
+    from services.perception.vehicles import VehicleNet
+
+    if setting.strip().lower() == "none":
+        log.info("vehicles: detector disabled (%sVEHICLES=none)", env_prefix(SERVICE))
+        return
+    path = Path(setting) if setting else DEFAULT_VEHICLES
+    if not path.is_file():
+        if setting:
+            raise ValueError(f"vehicle detector {path} does not exist")
+        log.info("vehicles: no detector at %s", path)
+        return
+    net = VehicleNet.load(path)
+    runtime.attach_vehicles(net)
+    log.info(
+        "vehicles: detector %s from %s (threshold %.2f)", net.model_version, path, net.config.score_threshold
+    )
 
 
 def load_pedestrians(runtime: PerceptionRuntime, setting: str) -> None:
@@ -233,11 +260,11 @@ class Perceiver:
         model's ``H x W``, the route is not finite or the speeds are not finite."""
         image, local, speeds = self._prepare(msg)
         m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
-        if self.runtime.pedestrian_net is not None:
+        if self.runtime.pedestrian_net is not None or self.runtime.vehicle_net is not None:
             import torch
 
             batch = torch.from_numpy(image).permute(2, 0, 1)[None]
-            probs = self._with_pedestrians(msg, local, probs, self.runtime.detect_pedestrians(batch)[0])
+            probs = self._with_detections(msg, local, probs, batch, 0)
         return self._result(msg, m, probs)
 
     def compute_batch(self, msgs: Sequence[codec.ObservationMessage]) -> list[Perception]:
@@ -259,13 +286,58 @@ class Perceiver:
         cameras = CameraBatch.from_infos([msg.camera for msg in msgs])
         ms, probs = self.runtime.embed_batch_with_occupancy(images, cameras, waypoints, speed, target)
         grids = [None if probs is None else probs[i] for i in range(len(msgs))]
-        if self.runtime.pedestrian_net is not None:
-            detections = self.runtime.detect_pedestrians(images)
+        if self.runtime.pedestrian_net is not None or self.runtime.vehicle_net is not None:
+            peds = (
+                self.runtime.detect_pedestrians(images) if self.runtime.pedestrian_net is not None else None
+            )
+            cars = self.runtime.detect_vehicles(images) if self.runtime.vehicle_net is not None else None
             grids = [
-                self._with_pedestrians(msg, wp, grid, dets)
-                for msg, (_, wp, _), grid, dets in zip(msgs, prepared, grids, detections, strict=True)
+                self._paint(
+                    msg, wp, grid, None if peds is None else peds[i], None if cars is None else cars[i]
+                )
+                for i, (msg, (_, wp, _), grid) in enumerate(zip(msgs, prepared, grids, strict=True))
             ]
         return [self._result(msg, ms[i], grids[i]) for i, msg in enumerate(msgs)]
+
+    def _with_detections(
+        self,
+        msg: codec.ObservationMessage,
+        local: np.ndarray,
+        probs: np.ndarray | None,
+        batch: Any,
+        index: int,
+    ) -> np.ndarray:
+        """``probs`` with the attached detectors' findings in image ``batch[index]`` painted in."""
+        peds = (
+            self.runtime.detect_pedestrians(batch)[index] if self.runtime.pedestrian_net is not None else None
+        )
+        cars = self.runtime.detect_vehicles(batch)[index] if self.runtime.vehicle_net is not None else None
+        return self._paint(msg, local, probs, peds, cars)
+
+    def _paint(
+        self,
+        msg: codec.ObservationMessage,
+        local: np.ndarray,
+        probs: np.ndarray | None,
+        pedestrians: np.ndarray | None,
+        vehicles: np.ndarray | None,
+    ) -> np.ndarray:
+        """``probs`` with the detected pedestrians (:meth:`_with_pedestrians`) and vehicles
+        (:func:`services.perception.vehicles.paint_vehicles`: nearest ground points placed with
+        the observation's camera) painted in; either may be None (no such detector)."""
+        if pedestrians is not None:
+            probs = self._with_pedestrians(msg, local, probs, pedestrians)
+        if vehicles is not None:
+            from services.perception.pedestrians import foot_points_to_vehicle
+            from services.perception.vehicles import paint_vehicles
+
+            net = self.runtime.vehicle_net
+            xy, valid = foot_points_to_vehicle(vehicles[:, :2], msg.camera)
+            keep = valid & (np.hypot(xy[:, 0], xy[:, 1]) <= net.config.max_range_m)
+            probs = paint_vehicles(
+                probs, self.grid_spec, xy[keep], local, float(msg.route.road_half_width_m), msg.camera
+            )
+        return probs if probs is not None else np.zeros(self.grid_spec.shape, dtype=np.float32)
 
     def _with_pedestrians(
         self,
@@ -360,6 +432,8 @@ class Perceiver:
             self.runtime.embed_one_with_occupancy(frame, self.runtime.default_camera(), route, 5.0, 9.0)
             if self.runtime.pedestrian_net is not None:
                 self.runtime.detect_pedestrians(torch.from_numpy(frame).permute(2, 0, 1)[None])
+            if self.runtime.vehicle_net is not None:
+                self.runtime.detect_vehicles(torch.from_numpy(frame).permute(2, 0, 1)[None])
         if self.max_batch > 1:
             # a second batch size makes torch.compile build its dynamic-batch graph now, not at the
             # first two vehicles (the batch-1 graph stays cached beside it)
