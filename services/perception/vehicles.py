@@ -76,15 +76,17 @@ class VehiclePaintSettings:
         length_m: how far the car extends beyond its placed nearest point, along the ray [m].
         half_width_m: half its width across the ray [m] (the simulator's cars are 1.8-2.0 m wide).
         range_growth: the half width grows by this times the detection's range [m/m].
-        corridor_margin_m: painted only within the lane's half width plus this of the route [m]
-            (``inf``: everywhere).
+        corridor_margin_m: painted only when the point lies within the lane's half width plus
+            this of the route [m] (``inf``: everywhere). An oncoming car's nearest point is its
+            front corner on the lane line side, about 2.5 m from the route for 1.75 m lanes: left
+            out, since painted as standing it would block the ego's lane at every passing car.
     """
 
     paint_p: float = 0.9
     length_m: float = 4.5
-    half_width_m: float = 1.0
+    half_width_m: float = 0.9
     range_growth: float = 0.02
-    corridor_margin_m: float = 1.0
+    corridor_margin_m: float = 0.25
 
 
 def paint_vehicles(

@@ -99,6 +99,8 @@ def test_painting_covers_the_car_beyond_its_nearest_point_in_every_channel() -> 
     assert got[0, cell(9.4, 0.0)[0], cell(9.4, 0.0)[1]] == 0.0  # nothing before its near edge
     assert got[0, cell(15.5, 0.0)[0], cell(15.5, 0.0)[1]] == 0.0  # nor past its length
     assert got[:, cell(13.0, 8.0)[0], cell(13.0, 8.0)[1]].max() == 0.0  # outside the ego's corridor
+    oncoming = paint_vehicles(None, spec, np.array([[15.0, 2.55]]), route, 1.75, DEFAULT_CAMERA, cfg)
+    assert oncoming.max() == 0.0  # an oncoming car's nearest corner, in the next lane
     everywhere = paint_vehicles(
         got,
         spec,
