@@ -181,7 +181,9 @@ def test_the_shipped_pedestrian_detector_finds_the_pedestrians_of_fresh_episodes
             name = f"town01_busy_{seed:05d}"
             write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
             episodes.append({"name": name, "route_seed": seed, **meta})
-        write_manifest(Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes})
+        write_manifest(
+            Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes}
+        )
         cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64))
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
