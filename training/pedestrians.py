@@ -168,7 +168,6 @@ def frame_targets(
     head, _ = project_ground_points(np.c_[local, np.full(len(local), PED_HEIGHT_M)], camera)
     width_px, height_px = w * stride, h * stride
     cars = None
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     for k in range(len(peds)):
         u, v = foot[k]
         if not (np.isfinite(u) and 1.0 <= depth[k] <= 40.0 and 0 <= u < width_px and 0 <= v < height_px):
@@ -180,11 +179,9 @@ def frame_targets(
         if any(d < depth[k] and _covered(box, b) > 0.6 for d, b in cars):
             mask[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2] = 0.0
             continue
-        sigma = float(np.clip((v - head[k, 1]) / (6.0 * stride), 0.7, 2.0))
-        heat = np.maximum(heat, np.exp(-((xx - j) ** 2 + (yy - i) ** 2) / (2 * sigma * sigma)))
-        heat[i, j] = 1.0
-        offset[0, i, j] = u / stride - (j + 0.5)
-        offset[1, i, j] = v / stride - (i + 0.5)
+        heat = _add_positive(
+            heat, offset, u, v, stride, float(np.clip((v - head[k, 1]) / (6.0 * stride), 0.7, 2.0))
+        )
         visible.append((float(local[k, 0]), float(local[k, 1]), float(np.hypot(*local[k]))))
     return heat, offset, mask, visible
 
@@ -212,7 +209,6 @@ def vehicle_targets(
     foot, depth = project_ground_points(np.c_[near, np.zeros(len(near))], camera)
     image_boxes = [_vehicle_box_px(row, ego, camera) for row in cars]
     width_px, height_px = w * stride, h * stride
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     for k in range(len(cars)):
         u, v = foot[k]
         if not (np.isfinite(u) and 1.0 <= depth[k] <= 40.0 and 0 <= u < width_px and 0 <= v < height_px):
@@ -228,13 +224,24 @@ def vehicle_targets(
             mask[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2] = 0.0
             continue
         box_h = own[1][3] - own[1][1]
-        sigma = float(np.clip(box_h / (6.0 * stride), 0.7, 3.0))
-        heat = np.maximum(heat, np.exp(-((xx - j) ** 2 + (yy - i) ** 2) / (2 * sigma * sigma)))
-        heat[i, j] = 1.0
-        offset[0, i, j] = u / stride - (j + 0.5)
-        offset[1, i, j] = v / stride - (i + 0.5)
+        heat = _add_positive(heat, offset, u, v, stride, float(np.clip(box_h / (6.0 * stride), 0.7, 3.0)))
         visible.append((float(near[k, 0]), float(near[k, 1]), float(np.hypot(*near[k]))))
     return heat, offset, mask, visible
+
+
+def _add_positive(
+    heat: np.ndarray, offset: np.ndarray, u: float, v: float, stride: int, sigma: float
+) -> np.ndarray:
+    """``heat`` with a Gaussian bump (``sigma`` cells) peaking at 1 on the cell of pixel ``(u, v)``;
+    that cell's sub-cell offset written into ``offset (2, h, w)`` in place."""
+    h, w = heat.shape
+    j, i = int(u // stride), int(v // stride)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    heat = np.maximum(heat, np.exp(-((xx - j) ** 2 + (yy - i) ** 2) / (2 * sigma * sigma)))
+    heat[i, j] = 1.0
+    offset[0, i, j] = u / stride - (j + 0.5)
+    offset[1, i, j] = v / stride - (i + 0.5)
+    return heat
 
 
 def _covered(box: np.ndarray, by: np.ndarray) -> float:

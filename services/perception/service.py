@@ -188,20 +188,9 @@ def load_vehicles(runtime: PerceptionRuntime, setting: str) -> None:
     named file that is missing or unreadable raises ``ValueError``; a missing default is skipped."""
     from services.perception.vehicles import VehicleNet
 
-    if setting.strip().lower() == "none":
-        log.info("vehicles: detector disabled (%sVEHICLES=none)", env_prefix(SERVICE))
-        return
-    path = Path(setting) if setting else DEFAULT_VEHICLES
-    if not path.is_file():
-        if setting:
-            raise ValueError(f"vehicle detector {path} does not exist")
-        log.info("vehicles: no detector at %s", path)
-        return
-    net = VehicleNet.load(path)
-    runtime.attach_vehicles(net)
-    log.info(
-        "vehicles: detector %s from %s (threshold %.2f)", net.model_version, path, net.config.score_threshold
-    )
+    net = _load_detector(VehicleNet, setting, DEFAULT_VEHICLES, "vehicle")
+    if net is not None:
+        runtime.attach_vehicles(net)
 
 
 def load_pedestrians(runtime: PerceptionRuntime, setting: str) -> None:
@@ -209,23 +198,29 @@ def load_pedestrians(runtime: PerceptionRuntime, setting: str) -> None:
     named file that is missing or unreadable raises ``ValueError``; a missing default is skipped."""
     from services.perception.pedestrians import PedestrianNet
 
+    net = _load_detector(PedestrianNet, setting, DEFAULT_PEDESTRIANS, "pedestrian")
+    if net is not None:
+        runtime.attach_pedestrians(net)
+
+
+def _load_detector(net_cls: Any, setting: str, default: Path, what: str) -> Any:
+    """The detector ``setting`` names (``none``: None; empty: ``default`` if it exists, else None;
+    a path: that file, ``ValueError`` if missing), loaded with ``net_cls.load``."""
+    env = f"{env_prefix(SERVICE)}{net_cls.kind.upper()}"
     if setting.strip().lower() == "none":
-        log.info("pedestrians: detector disabled (%sPEDESTRIANS=none)", env_prefix(SERVICE))
-        return
-    path = Path(setting) if setting else DEFAULT_PEDESTRIANS
+        log.info("%ss: detector disabled (%s=none)", what, env)
+        return None
+    path = Path(setting) if setting else default
     if not path.is_file():
         if setting:
-            raise ValueError(f"pedestrian detector {path} does not exist")
-        log.info("pedestrians: no detector at %s (the occupancy network alone)", path)
-        return
-    net = PedestrianNet.load(path)
-    runtime.attach_pedestrians(net)
+            raise ValueError(f"{what} detector {path} does not exist")
+        log.info("%ss: no detector at %s", what, path)
+        return None
+    net = net_cls.load(path)
     log.info(
-        "pedestrians: detector %s from %s (threshold %.2f)",
-        net.model_version,
-        path,
-        net.config.score_threshold,
+        "%ss: detector %s from %s (threshold %.2f)", what, net.model_version, path, net.config.score_threshold
     )
+    return net
 
 
 @dataclass(frozen=True)

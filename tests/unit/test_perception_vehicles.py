@@ -17,7 +17,6 @@ from services.perception.pedestrians import (
     PedestrianNet,
     PedestrianNetConfig,
     foot_points_to_vehicle,
-    project_ground_points,
 )
 from services.perception.vehicles import (
     VehicleNet,
@@ -127,22 +126,15 @@ def test_the_vehicle_checkpoint_has_its_own_format_and_version(tmp_path) -> None
         PedestrianNet.load(tmp_path / "v.safetensors")
 
 
-class _FixedVehicleDetector(VehicleNet):
-    """Always finds one vehicle, whose nearest ground point is ``ground_xy``."""
+def _fixed_vehicle_detector(ground_xy: tuple[float, float], camera) -> VehicleNet:
+    """A vehicle detector that always finds one vehicle, whose nearest ground point is ``ground_xy``
+    (the pedestrian tests' fixed detector, as a :class:`VehicleNet`)."""
+    from tests.unit.test_perception_pedestrians import _FixedDetector
 
-    def __init__(self, ground_xy: tuple[float, float], camera) -> None:
-        super().__init__(PedestrianNetConfig(image_height_px=64, image_width_px=128, score_threshold=0.5))
-        uv, _ = project_ground_points(np.array([[*ground_xy, 0.0]]), camera)
-        self.cell = (int(uv[0, 1] // 4), int(uv[0, 0] // 4))
-        self.offset = (uv[0, 0] / 4 - (self.cell[1] + 0.5), uv[0, 1] / 4 - (self.cell[0] + 0.5))
+    class _FixedVehicleDetector(_FixedDetector, VehicleNet):
+        pass
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        out = torch.full((image.shape[0], 3, 16, 32), -9.0)
-        out[:, 1:] = 0.0
-        i, j = self.cell
-        out[:, 0, i, j] = 4.0
-        out[:, 1, i, j], out[:, 2, i, j] = self.offset
-        return out
+    return _FixedVehicleDetector(ground_xy, camera)
 
 
 def test_the_perceiver_paints_the_detectors_vehicle_in_the_ego_lane(tmp_path, monkeypatch) -> None:
@@ -156,7 +148,7 @@ def test_the_perceiver_paints_the_detectors_vehicle_in_the_ego_lane(tmp_path, mo
     runtime = _tiny_runtime()
     perceiver = Perceiver(runtime, "perception-test")
     msg = _observation(EgoState(30.0, -4.0, 5.0, 0.7), camera)
-    runtime.attach_vehicles(_FixedVehicleDetector((11.0, 0.0), camera))
+    runtime.attach_vehicles(_fixed_vehicle_detector((11.0, 0.0), camera))
     grid = perceiver.compute(msg).occupancy
     i = int(13.0 / 0.5)
     j = int((0.0 + 20.0) / 0.5)
