@@ -1,7 +1,9 @@
 """Mid-episode drill: SIGSTOP or SIGKILL a service while a real evaluation drives through it.
 
 An evaluation of ``agent`` (default ``route-mpc``, which needs only the mpc) starts on the
-running stack; ``stop_after_s`` into it the drill signals ``service``:
+running stack; once the harness has received ``stop_after_steps`` controls on the bus (wall time
+is no measure: an episode of route-mpc runs at a few hundred steps a second, and ends before
+any fixed delay on a fast machine) the drill signals ``service``:
 
 * ``signal_name="stop"``: SIGSTOP for ``stop_for_s`` (longer than the 40 missed deadlines that
   end an episode as an infrastructure failure), then SIGCONT;
@@ -44,7 +46,8 @@ def run_episode_drill(
     *,
     service: str = "mpc",
     agent: str = "route-mpc",
-    stop_after_s: float = 3.0,
+    stop_after_steps: int = 40,
+    first_step_timeout_s: float = 60.0,
     stop_for_s: float = 6.0,
     signal_name: str = "stop",
     restart_budget_s: float = 30.0,
@@ -67,15 +70,18 @@ def run_episode_drill(
     status: dict[str, int] = {}
 
     watch = TokenWatch(session, service)
+    controls = ControlCount(session)
     runner = threading.Thread(target=_evaluate, args=(eval_main, args, status, "first"), daemon=True)
     runner.start()
-    time.sleep(stop_after_s)
+    seen = controls.wait_for(stop_after_steps, first_step_timeout_s)
+    controls.close()
+    when = f"after {seen} controls"
     if signal_name == "stop":
         gone, back = _stop_for(watch, pid, instance, stop_for_s), None
-        what = f"SIGSTOP after {stop_after_s:g} s for {stop_for_s:g} s, then SIGCONT"
+        what = f"SIGSTOP {when} for {stop_for_s:g} s, then SIGCONT"
     else:
         gone, back = kill_timed(watch, pid, instance, restart_budget_s)
-        what = f"SIGKILL after {stop_after_s:g} s"
+        what = f"SIGKILL {when}"
     report.tried.append(f"an eval of {agent} (hills r0 s0) through {service} {instance!r}; {what}")
     runner.join(300.0)
     stored = EpisodeStore(folder).load_all(infrastructure=True)
@@ -101,6 +107,32 @@ def run_episode_drill(
         }
     )
     return report
+
+
+class ControlCount:
+    """Counts the Control messages on the bus (every vehicle): the steps an evaluation has driven."""
+
+    def __init__(self, session: Any) -> None:
+        from services.runtime import topics
+
+        self.count = 0
+        self._cv = threading.Condition()
+        self._sub = session.declare_subscriber(topics.CONTROL.wildcard(), self._on_control)
+
+    def _on_control(self, _sample: Any) -> None:
+        with self._cv:
+            self.count += 1
+            self._cv.notify_all()
+
+    def wait_for(self, steps: int, timeout_s: float) -> int:
+        """Block until ``steps`` controls were seen or ``timeout_s`` passed; the count then."""
+        with self._cv:
+            self._cv.wait_for(lambda: self.count >= steps, timeout=timeout_s)
+            return self.count
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        self._sub.undeclare()
 
 
 def _evaluate(
