@@ -32,12 +32,13 @@ import json
 import logging
 import queue
 import secrets
+import signal
 import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from clients.harness.metrics import (
     EpisodeRecord,
@@ -262,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     driver = _EpisodeDriver(args.out, store, max_steps=args.max_steps, video=not args.no_video)
     parallel = min(args.parallel, max(len(todo), 1))
     vehicles = [args.vehicle] if parallel == 1 else [f"{args.vehicle}-{i}" for i in range(parallel)]
+    previous_sigterm = _sigterm_as_interrupt()
     try:
         with make_agents(
             args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms, tls_dir=args.tls_dir
@@ -275,7 +277,23 @@ def main(argv: list[str] | None = None) -> int:
     except (RunConfigError, BusError) as exc:
         print(f"dgp eval: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
     return _write_outputs(args, plan, store)
+
+
+def _sigterm_as_interrupt() -> Any:
+    """Make SIGTERM raise KeyboardInterrupt (as Ctrl-C does), so that a terminated eval unwinds
+    and stops the local stack it started; the previous handler, or ``None`` off the main thread
+    (where no handler can be set: the drills call :func:`main` from threads)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(_signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt("SIGTERM")
+
+    return signal.signal(signal.SIGTERM, interrupt)
 
 
 def _episodes_to_do(args: argparse.Namespace, plan: list[_Episode], store: EpisodeStore) -> list[_Episode]:

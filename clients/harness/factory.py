@@ -56,6 +56,8 @@ class LocalStack:
             self.endpoint,
             "--services",
             ",".join(self.services),
+            "--exit-with-parent",
+            str(os.getpid()),
         ]
         self.process = subprocess.Popen(
             cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True

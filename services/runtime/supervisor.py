@@ -173,8 +173,10 @@ class Supervisor:
         replicas: dict[str, int] | None = None,
         unresponsive_restart_s: float = 15.0,
         tls_dir: str | os.PathLike[str] | None = None,
+        parent_pid: int | None = None,
     ) -> None:
         self.endpoint = router or listen
+        self.parent_pid = parent_pid
         self.tls_dir = None if tls_dir is None else str(tls_dir)
         self.restart = restart
         self.unresponsive_restart_s = unresponsive_restart_s
@@ -284,6 +286,9 @@ class Supervisor:
                 f"supervising {', '.join(c.shown for c in self.services) or 'no services'}; Ctrl-C stops"
             )
             while not self.stop_event.wait(0.2):
+                if self.parent_pid is not None and not _alive(self.parent_pid):
+                    self.say(f"parent process {self.parent_pid} is gone; stopping")
+                    break
                 for child in ([self.router] if self.router else []) + self.services:
                     self._check(child)
             return 0
@@ -380,6 +385,21 @@ def _add_restart_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (a zombie counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
 def _parser() -> argparse.ArgumentParser:
     """The command line of ``dgp up``."""
     parser = argparse.ArgumentParser(
@@ -415,6 +435,14 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         help="run N instances of a service that share the vehicles (replica group 'up', instance ids "
         "<name>-0 .. <name>-<N-1>), e.g. --replicas perception=2",
+    )
+    parser.add_argument(
+        "--exit-with-parent",
+        metavar="PID",
+        type=int,
+        default=None,
+        help="stop everything when process PID is gone (dgp eval passes its own pid, so that a "
+        "killed eval leaves no stack behind)",
     )
     _add_secure_options(parser)
     _add_restart_options(parser)
@@ -481,6 +509,7 @@ def main(argv: list[str] | None = None) -> int:
         stop_timeout_s=args.stop_timeout,
         replicas=replicas,
         unresponsive_restart_s=args.unresponsive_restart,
+        parent_pid=args.exit_with_parent,
     )
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: supervisor.stop_event.set())

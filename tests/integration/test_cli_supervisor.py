@@ -134,3 +134,68 @@ def test_up_kills_and_restarts_a_stopped_service_whose_token_is_gone(tmp_path):
         if session is not None:
             session.close()
         stop_process(proc)
+
+
+def _pid_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    with open(f"/proc/{pid}/stat", encoding="ascii") as stat:  # a zombie: exited, not yet reaped
+        return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
+
+
+def test_up_stops_everything_when_the_parent_named_by_exit_with_parent_is_gone(tmp_path):
+    parent = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    port = free_port()
+    log_path = tmp_path / "up.log"
+    proc = start_process(
+        [
+            "up",
+            "--services",
+            "mpc",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--exit-with-parent",
+            str(parent.pid),
+        ],
+        log_path,
+    )
+    try:
+        wait_for(lambda: "mpc: ready" in log_path.read_text(), READY_TIMEOUT_S, "mpc to be ready", log_path)
+        mpc_pid = int(re.search(r"mpc: started, pid (\d+)", log_path.read_text()).group(1))
+        assert proc.poll() is None  # the parent lives: dgp up supervises on
+        parent.kill()
+        parent.wait()
+        assert proc.wait(30) == 0, tail(log_path)
+        assert f"parent process {parent.pid} is gone; stopping" in log_path.read_text()
+        assert not port_open(port)
+        assert _pid_gone(mpc_pid)
+    finally:
+        parent.kill()
+        stop_process(proc)
+
+
+@pytest.mark.slow
+def test_a_terminated_eval_leaves_no_local_stack_behind(tmp_path):
+    """``dgp eval`` without ``--router`` starts ``dgp up`` in its own session; SIGTERM of the eval
+    (and even SIGKILL, through ``--exit-with-parent``) must stop it."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        log_path = tmp_path / f"eval-{sig.name}.log"
+        out = tmp_path / f"eval-{sig.name}"
+        args = ["eval", "--suite", "hills", "--seeds", "3", "--agent", "route-mpc", "--out", str(out)]
+        proc = start_process([*args, "--no-video"], log_path)
+        try:
+            wait_for(lambda: "warm-up" in log_path.read_text(), READY_TIMEOUT_S, "the stack", log_path)
+            ups = subprocess.run(
+                ["pgrep", "-f", f"clients.cli up .*--exit-with-parent {proc.pid}"],
+                capture_output=True,
+                text=True,
+                check=False,
+            ).stdout.split()
+            assert len(ups) == 1, (ups, tail(log_path))
+            proc.send_signal(sig)
+            proc.wait(30)
+            wait_for(lambda: _pid_gone(int(ups[0])), 30.0, f"dgp up to stop after {sig.name}", log_path)
+        finally:
+            stop_process(proc)
