@@ -186,7 +186,7 @@ def test_a_terminated_eval_leaves_no_local_stack_behind(tmp_path):
         args = ["eval", "--suite", "hills", "--seeds", "3", "--agent", "route-mpc", "--out", str(out)]
         proc = start_process([*args, "--no-video"], log_path)
         try:
-            wait_for(lambda: "warm-up" in log_path.read_text(), READY_TIMEOUT_S, "the stack", log_path)
+            wait_for(lambda p=log_path: "warm-up" in p.read_text(), READY_TIMEOUT_S, "the stack", log_path)
             ups = subprocess.run(
                 ["pgrep", "-f", f"clients.cli up .*--exit-with-parent {proc.pid}"],
                 capture_output=True,
@@ -196,6 +196,7 @@ def test_a_terminated_eval_leaves_no_local_stack_behind(tmp_path):
             assert len(ups) == 1, (ups, tail(log_path))
             proc.send_signal(sig)
             proc.wait(30)
-            wait_for(lambda: _pid_gone(int(ups[0])), 30.0, f"dgp up to stop after {sig.name}", log_path)
+            up_pid = int(ups[0])
+            wait_for(lambda p=up_pid: _pid_gone(p), 30.0, f"dgp up to stop after {sig.name}", log_path)
         finally:
             stop_process(proc)
