@@ -72,6 +72,8 @@ class MpcSettings(ServiceSettings):
             exists, else the uncalibrated ``models/actuation_default.json``.
         min_clearance_m: smallest admissible gap to predicted occupancy [m].
         w_progress: weight of the route progress in the choice rule [1/m].
+        accel_gain_per_s: gain of the longitudinal integral correction
+            (:class:`services.mpc.accel_observer.AccelObserver`) [1/s]; 0 turns it off.
         solver: ``ilqr`` (ours) or ``mpc-pytorch`` (the paper's; slow, for
             ``dgp bench pipeline --reference-solver``).
     """
@@ -81,6 +83,7 @@ class MpcSettings(ServiceSettings):
     actuation: str = ""
     min_clearance_m: float = Field(default=0.3, ge=0.0, le=10.0)
     w_progress: float = Field(default=0.1, ge=0.0, le=10.0)
+    accel_gain_per_s: float = Field(default=0.0, ge=0.0, le=10.0)
     solver: Literal["ilqr", "mpc-pytorch"] = "ilqr"
 
     def planner_config(self) -> PlannerConfig:
@@ -88,7 +91,10 @@ class MpcSettings(ServiceSettings):
         from services.mpc.planner import PlannerConfig
 
         return PlannerConfig(
-            min_clearance_m=self.min_clearance_m, w_progress=self.w_progress, solver=self.solver
+            min_clearance_m=self.min_clearance_m,
+            w_progress=self.w_progress,
+            accel_gain_per_s=self.accel_gain_per_s,
+            solver=self.solver,
         )
 
 
