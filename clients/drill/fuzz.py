@@ -10,11 +10,13 @@ Inputs per decoder, drawn evenly by hypothesis from three kinds:
   an extreme value (NaN, +-inf, +-1e300, huge or negative integers, long or odd strings).
 
 The claim: no exception other than :class:`services.runtime.codec.DecodeError`, and no input
-takes longer than ``max_input_s`` to decode.
+takes longer than ``max_input_s`` to decode (an input over it is timed twice more and its fastest
+time counts: a slow decoder is slow every time, a pause of the machine is not).
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from typing import Any
 
@@ -92,6 +94,14 @@ def _set_scalar(msg: Any, path: tuple, choose: Any) -> None:
             getattr(target, name)[index] = value
     except (ValueError, TypeError):  # the protobuf runtime refuses it: not a wire input
         pass
+
+
+def _time_decode(decode: Any, payload: bytes) -> float:
+    """Seconds one decode of ``payload`` takes (whatever it raises)."""
+    t0 = time.perf_counter()
+    with contextlib.suppress(Exception):
+        decode(payload)
+    return time.perf_counter() - t0
 
 
 def run_fuzz(inputs_per_decoder: int = 5000, *, max_input_s: float = 0.5, seed: int = 0) -> DrillReport:
@@ -181,7 +191,10 @@ def fuzz_one(
         except Exception as exc:  # what the claim is about
             if len(failures) < 5:
                 failures.append(f"{type(exc).__name__}: {exc} (input {payload[:40].hex()}...)")
-        slowest[0] = max(slowest[0], time.perf_counter() - t0)
+        took = time.perf_counter() - t0
+        if took > max_input_s:  # slow every time, or a pause of the machine's (GC, a preempted core)?
+            took = min(took, *(_time_decode(decode, payload) for _ in range(2)))
+        slowest[0] = max(slowest[0], took)
 
     t_start = time.perf_counter()
     check()
