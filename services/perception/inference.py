@@ -186,6 +186,7 @@ class PerceptionRuntime:
         """The attached pedestrian detector (:meth:`attach_pedestrians`), or None."""
         self.vehicle_net: Any = None
         """The attached vehicle detector (:meth:`attach_vehicles`), or None."""
+        self._stacked: Any = None  # both detectors as one network (:meth:`detect`), built on first use
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         self.int8_models: Path | None = None
@@ -323,12 +324,14 @@ class PerceptionRuntime:
         in :meth:`detect_pedestrians`. ``ValueError`` if it expects another image size."""
         self._check_detector(net)
         self.pedestrian_net = net
+        self._stacked = None
 
     def attach_vehicles(self, net: Any) -> None:
         """Also detect vehicles with ``net`` (a :class:`~services.perception.vehicles.VehicleNet`)
         in :meth:`detect_vehicles`. ``ValueError`` if it expects another image size."""
         self._check_detector(net)
         self.vehicle_net = net
+        self._stacked = None
 
     def _check_detector(self, net: Any) -> None:
         """``ValueError`` unless the detector takes this model's image size; eval mode, no grads."""
@@ -352,6 +355,29 @@ class PerceptionRuntime:
         """:meth:`detect_pedestrians` with the vehicle detector: ``[u_px, v_px, score]`` of each
         vehicle's nearest ground point."""
         return self._detect(self.vehicle_net, images, "vehicle")
+
+    def detect(self, images: Tensor) -> tuple[list[np.ndarray] | None, list[np.ndarray] | None]:
+        """``(pedestrians, vehicles)``: :meth:`detect_pedestrians` and :meth:`detect_vehicles` of
+        ``images`` (``None`` for a detector not attached). With both attached and of one
+        architecture they run as one network in one pass
+        (:class:`~services.perception.detectors.StackedDetectors`, the same outputs)."""
+        from services.perception.detectors import StackedDetectors, stackable
+        from services.perception.pedestrians import decode_detections
+
+        peds, cars = self.pedestrian_net, self.vehicle_net
+        if peds is None or cars is None or not stackable([peds, cars]):
+            return (
+                None if peds is None else self.detect_pedestrians(images),
+                None if cars is None else self.detect_vehicles(images),
+            )
+        if self._stacked is None:
+            self._stacked = StackedDetectors([peds, cars])
+        with torch.inference_mode():
+            out_peds, out_cars = self._stacked(images)
+            return (
+                decode_detections(out_peds, peds.config.score_threshold),
+                decode_detections(out_cars, cars.config.score_threshold),
+            )
 
     @staticmethod
     def _detect(net: Any, images: Tensor, what: str) -> list[np.ndarray]:

@@ -282,10 +282,7 @@ class Perceiver:
         ms, probs = self.runtime.embed_batch_with_occupancy(images, cameras, waypoints, speed, target)
         grids = [None if probs is None else probs[i] for i in range(len(msgs))]
         if self.runtime.pedestrian_net is not None or self.runtime.vehicle_net is not None:
-            peds = (
-                self.runtime.detect_pedestrians(images) if self.runtime.pedestrian_net is not None else None
-            )
-            cars = self.runtime.detect_vehicles(images) if self.runtime.vehicle_net is not None else None
+            peds, cars = self.runtime.detect(images)
             grids = [
                 self._paint(
                     msg, wp, grid, None if peds is None else peds[i], None if cars is None else cars[i]
@@ -303,11 +300,10 @@ class Perceiver:
         index: int,
     ) -> np.ndarray:
         """``probs`` with the attached detectors' findings in image ``batch[index]`` painted in."""
-        peds = (
-            self.runtime.detect_pedestrians(batch)[index] if self.runtime.pedestrian_net is not None else None
+        peds, cars = self.runtime.detect(batch)
+        return self._paint(
+            msg, local, probs, None if peds is None else peds[index], None if cars is None else cars[index]
         )
-        cars = self.runtime.detect_vehicles(batch)[index] if self.runtime.vehicle_net is not None else None
-        return self._paint(msg, local, probs, peds, cars)
 
     def _paint(
         self,
