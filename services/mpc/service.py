@@ -73,7 +73,8 @@ class MpcSettings(ServiceSettings):
         min_clearance_m: smallest admissible gap to predicted occupancy [m].
         w_progress: weight of the route progress in the choice rule [1/m].
         accel_gain_per_s: gain of the longitudinal integral correction
-            (:class:`services.mpc.accel_observer.AccelObserver`) [1/s]; 0 turns it off.
+            (:class:`services.mpc.accel_observer.AccelObserver`) [1/s]; 0 turns it off. On (1/s)
+            since the vehicle detector shipped (models/README.md, "Fifteenth round").
         solver: ``ilqr`` (ours) or ``mpc-pytorch`` (the paper's; slow, for
             ``dgp bench pipeline --reference-solver``).
     """
@@ -83,7 +84,7 @@ class MpcSettings(ServiceSettings):
     actuation: str = ""
     min_clearance_m: float = Field(default=0.3, ge=0.0, le=10.0)
     w_progress: float = Field(default=0.1, ge=0.0, le=10.0)
-    accel_gain_per_s: float = Field(default=0.0, ge=0.0, le=10.0)
+    accel_gain_per_s: float = Field(default=1.0, ge=0.0, le=10.0)
     solver: Literal["ilqr", "mpc-pytorch"] = "ilqr"
 
     def planner_config(self) -> PlannerConfig:

@@ -76,8 +76,9 @@ DEFAULT_CHECKPOINT = MODELS_DIR / "perception.safetensors"
 DEFAULT_OCCUPANCY = MODELS_DIR / "occupancy.safetensors"
 """Occupancy network used when ``DGP_PERCEPTION_OCCUPANCY`` is not set (the shipped one)."""
 DEFAULT_PEDESTRIANS = MODELS_DIR / "pedestrians.safetensors"
-DEFAULT_VEHICLES = MODELS_DIR / "vehicles.safetensors"
 """Pedestrian detector used when ``DGP_PERCEPTION_PEDESTRIANS`` is not set (if it exists)."""
+DEFAULT_VEHICLES = MODELS_DIR / "vehicles.safetensors"
+"""Vehicle detector used when ``DGP_PERCEPTION_VEHICLES`` is not set (if it exists)."""
 
 UNTRAINED_VERSION = "untrained"
 """``model_version`` published when no checkpoint was found."""
@@ -502,6 +503,7 @@ def _parser() -> argparse.ArgumentParser:
             ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
             ("PEDESTRIANS", f"pedestrian detector (default {DEFAULT_PEDESTRIANS} if present; none = off)"),
+            ("VEHICLES", f"vehicle detector (default {DEFAULT_VEHICLES} if present; none = off)"),
         ),
     )
     parser.add_argument("--checkpoint", help="model checkpoint (safetensors)")

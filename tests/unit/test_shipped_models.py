@@ -196,6 +196,80 @@ def test_the_shipped_pedestrian_detector_finds_the_pedestrians_of_fresh_episodes
     assert got["recall"] >= 0.6 * best["recall"] and got["precision"] >= 0.6 * best["precision"]
 
 
+def test_the_shipped_vehicle_detector_loads_in_the_default_perception_config(monkeypatch):
+    """``DGP_PERCEPTION_VEHICLES`` unset: the perception service attaches the shipped vehicle
+    detector; its version, threshold and held-out figures are the metrics file's and the card's,
+    and with the shipped pedestrian detector both run in one pass."""
+    import torch
+
+    from services.perception.inference import PerceptionRuntime
+    from services.perception.model import PerceptionNet
+    from services.perception.service import PerceptionSettings, load_pedestrians, load_vehicles
+    from services.perception.vehicles import VehicleNet
+    from services.runtime.settings import load_settings
+
+    monkeypatch.chdir(MODELS.parent.parent)
+    monkeypatch.delenv("DGP_PERCEPTION_VEHICLES", raising=False)
+    monkeypatch.delenv("DGP_PERCEPTION_PEDESTRIANS", raising=False)
+    runtime = PerceptionRuntime(
+        PerceptionNet.load(MODELS / "perception.safetensors"), precision="fp32", compile=False
+    )
+    settings = load_settings("perception", PerceptionSettings)
+    load_vehicles(runtime, settings.vehicles)
+    load_pedestrians(runtime, settings.pedestrians)
+    net = runtime.vehicle_net
+    assert isinstance(net, VehicleNet)
+    metrics = json.loads((MODELS / "vehicles.metrics.json").read_text())
+    assert net.model_version == metrics["model_version"]
+    assert net.config.score_threshold == metrics["best_threshold"]
+    card = (MODELS / "README.md").read_text()
+    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
+    assert net.model_version in card
+    assert f"{best['precision']:.3f}" in card and f"{best['recall']:.3f}" in card
+    images = torch.randint(0, 256, (1, 3, 144, 256), dtype=torch.uint8)
+    peds, cars = runtime.detect(images)
+    assert runtime._stacked is not None and peds is not None and cars is not None
+
+
+@pytest.mark.slow
+def test_the_shipped_vehicle_detector_finds_the_vehicles_of_fresh_episodes():
+    """On two expert episodes of town01_busy with route seeds outside its collection (600-669),
+    precision and recall of the placed nearest points at the checkpoint's threshold are within a
+    margin of the held-out figures."""
+    import tempfile
+
+    import torch
+
+    from clients.harness.collect import collect_episode
+    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+    from services.perception.vehicles import VehicleNet
+    from training.pedestrians import build_cache, evaluate
+
+    net = VehicleNet.load(MODELS / "vehicles.safetensors").eval()
+    metrics = json.loads((MODELS / "vehicles.metrics.json").read_text())
+    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
+    with tempfile.TemporaryDirectory() as root:
+        episodes = []
+        for seed in (902, 903):
+            arrays, meta = collect_episode("town01_busy", seed, max_steps=400)
+            name = f"town01_busy_{seed:05d}"
+            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
+            episodes.append({"name": name, "route_seed": seed, **meta})
+        write_manifest(
+            Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes}
+        )
+        cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64), "vehicles")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fresh = evaluate(net, cache, thresholds=(net.config.score_threshold,))
+    finally:
+        torch.set_num_threads(previous)
+    got = fresh["by_threshold"][f"{net.config.score_threshold:.2f}"]
+    assert sum(got["pedestrians_by_range"]) >= 20  # the episodes do have vehicles in view
+    assert got["recall"] >= 0.6 * best["recall"] and got["precision"] >= 0.6 * best["precision"]
+
+
 def test_every_default_model_path_is_the_shipped_file_from_any_working_directory(tmp_path, monkeypatch):
     """The services' default files are absolute paths into ``<repo>/models`` (one home,
     :data:`services.core.paths.MODELS_DIR`), so a service started outside the repository root
