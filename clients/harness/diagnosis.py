@@ -22,7 +22,9 @@ Detections:
   the route within that distance, or a junction lane the ego asked a ticket for and was not
   granted / must yield on (stop point within that distance). ``blocker`` is the most frequent
   of those (``"vehicle 12"``, ``"pedestrian 3"``, ``"crosswalk 4"``, ``"junction 57: no
-  ticket"``, ``"junction 57: yield"``), else None.
+  ticket"``, ``"junction 57: yield"``), else None; a vehicle that stands because it yields to
+  the ego at a junction (its nearest conflict zone waits for the ego's ticket) is labelled
+  ``"vehicle 12 (yields to the ego)"``: the two wait for each other, a deadlock.
 * **Fail-safe streak**: a maximal run of consecutive steps whose answer was the harness's
   fail-safe brake (``AgentStep.fail_safe``: the control missed its deadline). Controls the
   services flagged ``fail_safe`` themselves (``AgentStep.service_fail_safe``: no admissible
@@ -359,9 +361,12 @@ def lane_blocker(world, gap_m: float = BLOCK_GAP_M) -> str | None:
             so, do, _ = route.project_many(xy[near], s - 5.0, s + gap_m + 15.0)
             gap = so - half_len - front
             inside = (np.abs(do) < half_wid + CORRIDOR_MARGIN_M) & (gap > -1.0) & (gap <= gap_m)
+            yielding = getattr(tr.junctions, "yielding_to_ego", set())
             for k in np.flatnonzero(inside):
                 i = int(near[k])
                 label = f"vehicle {i}" if i < n_tr else f"pedestrian {i - n_tr}"
+                if i in yielding:
+                    label += " (yields to the ego)"
                 cands.append((float(gap[k]), label))
     return nearest_blocker(cands, gap_m)
 

@@ -19,8 +19,9 @@ Output: one JSON object per step (``--out``, JSON lines), then a summary line on
 * perception: ``occupied_cells`` per time channel at the planner's threshold;
 * ground truth (privileged, for the diagnosis only; the agent never sees it): ``gt_ahead_cells``,
   the cells of other road users in the corridor ``0 <= x < 12 m``, ``|y| < 1.6 m`` of the vehicle
-  frame now, ``gt_ahead_x_m`` the nearest one's ``x``, and ``predicted_p_on_gt`` the network's
-  largest probability on them;
+  frame now, ``gt_ahead_x_m`` the nearest one's ``x``, ``predicted_p_on_gt`` the network's
+  largest probability on them, and ``gt_yielding_to_ego`` how many NPCs stand yielding to the
+  ego at a junction;
 * ``lane_invasion``: the kind when one starts at this step.
 
 Example::
@@ -108,7 +109,9 @@ class _Tally:
     """What the summary counts over the steps: lane invasions ``[step, kind]``, the fail-safe,
     creeping and patient plans, the largest |longitudinal correction| [m/s^2], and the steps
     the ego stood (below :data:`STUCK_SPEED_MPS`) with something (``held_blocked_steps``) or nothing
-    (``held_free_steps``) of the ground truth in the corridor ahead."""
+    (``held_free_steps``) of the ground truth in the corridor ahead; of the blocked ones, those
+    while some NPC stood yielding to the ego at a junction (``held_mutual_steps``: the two may
+    be waiting for each other)."""
 
     invasions: list[list[Any]] = dataclasses.field(default_factory=list)
     fail_safe_steps: int = 0
@@ -117,6 +120,7 @@ class _Tally:
     max_abs_accel_offset: float = 0.0
     held_blocked_steps: int = 0
     held_free_steps: int = 0
+    held_mutual_steps: int = 0
 
     def count(self, plan: Plan, row: dict[str, Any]) -> None:
         """Add one step's plan and its row."""
@@ -127,6 +131,7 @@ class _Tally:
         if row["speed_mps"] < STUCK_SPEED_MPS:
             if row["gt_ahead_cells"] > 0:
                 self.held_blocked_steps += 1
+                self.held_mutual_steps += int(row.get("gt_yielding_to_ego", 0) > 0)
             else:
                 self.held_free_steps += 1
 
@@ -254,6 +259,8 @@ def _perception_fields(
     row["predicted_p_on_gt"] = (
         round(float(occupancy.probs[0][ahead].max()), 3) if occupancy is not None and ahead.any() else None
     )
+    world = env.world
+    row["gt_yielding_to_ego"] = 0 if world is None else len(world.traffic.junctions.yielding_to_ego)
 
 
 def _summary(
@@ -290,6 +297,7 @@ def _summary(
         "max_abs_accel_offset_mps2": tally.max_abs_accel_offset,
         "held_blocked_steps": tally.held_blocked_steps,
         "held_free_steps": tally.held_free_steps,
+        "held_mutual_steps": tally.held_mutual_steps,
         "planner_overrides": planner_overrides or {},
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -119,7 +119,8 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     party's kind (``collision_with``; ``"unknown"`` when empty), ``timeouts``, ``other`` failures
     by reason, ``fail_safe_steps``, ``held_blocked_steps`` / ``held_free_steps`` (steps below 0.5 m/s
     with / without ground truth in the corridor ahead; 0 for summaries written before these
-    counts existed), and ``collision_modes``: the collisions by motion, from the
+    counts existed), ``held_mutual_steps`` (of the blocked ones, those while an NPC stood yielding
+    to the ego), and ``collision_modes``: the collisions by motion, from the
     summaries' ``collision`` geometry (:func:`collision_mode`)."""
 
     from clients.harness.metrics import infractions_per_km
@@ -161,6 +162,7 @@ def summarise(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "fail_safe_steps": int(sum(r.get("fail_safe_steps", 0) for r in rows)),
             "held_blocked_steps": int(sum(r.get("held_blocked_steps", 0) for r in rows)),
             "held_free_steps": int(sum(r.get("held_free_steps", 0) for r in rows)),
+            "held_mutual_steps": int(sum(r.get("held_mutual_steps", 0) for r in rows)),
             "lane_invasions": int(sum(len(r.get("lane_invasions") or []) for r in rows)),
             "distance_km": round(sum(float(r.get("distance_m", 0.0)) for r in rows) / 1000.0, 3),
             "infractions_per_km_mean": round(float(np.mean(per_km)), 6) if per_km else None,
@@ -178,8 +180,8 @@ def format_table(table: dict[str, Any]) -> str:
     lines = [
         "| suite | episodes | success (mean ± std over seeds) | infractions/km | collisions (by party) "
         "| collisions (by motion) | lane invasions | timeouts | other | fail-safe controls "
-        "| held steps (blocked / free) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| held steps (blocked / free) | of the blocked: an NPC yields to the ego |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for suite, b in table.items():
         rate = (
@@ -198,7 +200,8 @@ def format_table(table: dict[str, Any]) -> str:
         lines.append(
             f"| {suite} | {b['episodes']} | {rate} | {per_km} | {b['collision_episodes']}: {coll} | {modes} "
             f"| {b.get('lane_invasions', 0)} | {b['timeouts']} | {other} | {b['fail_safe_steps']} "
-            f"| {b.get('held_blocked_steps', 0)} / {b.get('held_free_steps', 0)} |"
+            f"| {b.get('held_blocked_steps', 0)} / {b.get('held_free_steps', 0)} "
+            f"| {b.get('held_mutual_steps', 0)} |"
         )
     return "\n".join(lines)
 

@@ -149,6 +149,7 @@ class JunctionManager:
         self.exit = np.full((n, _SLOTS), -1, dtype=np.int64)
         self.ego: dict[int, tuple[int, int]] = {}  # lane -> (ticket, step issued)
         self.ego_stop: dict[int, float] = {}  # lane -> arc length where the ego must stop yielding
+        self.yielding_to_ego: set[int] = set()  # NPCs whose nearest stop this step is for the ego
         self._front: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> front distance to the lane start
         self.precede: set[tuple[int, int, int, int]] = set()  # (first, second, lane of first, lane of second)
         self.counter = 0
@@ -285,6 +286,7 @@ class JunctionManager:
         live = {(i, ln) for i, ln in self._front}
         self.precede = {p for p in self.precede if (p[0], p[2]) in live and (p[1], p[3]) in live}
         self.ego_stop = {}
+        self.yielding_to_ego = set()
 
     def _blocking_triples(
         self, rows: _TicketRows, m: np.ndarray
@@ -355,6 +357,9 @@ class JunctionManager:
                 self.ego_stop[int(t_lane[pm[s0]])] = float(self.zone_ain[z[s0]])
             elif dist[s0] > 0.0:
                 gap[vid] = min(gap[vid], max(float(dist[s0]) - 0.5, 0.0))
+                nearest = dist[s0:s1] == dist[s0]
+                if (ids[r[s0:s1]][nearest] == EGO_ID).any():
+                    self.yielding_to_ego.add(vid)
 
     # --------------------------------------------------------- yielding
     def _can_overtake(self, vid: int, blockers: list, tr: VehicleArrays, ego: EgoInput) -> bool:

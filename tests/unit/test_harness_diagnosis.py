@@ -226,6 +226,9 @@ def test_lane_blocker_sees_vehicles_and_pedestrians_on_the_route_ahead():
     tr.xy[3] = w.route.point_at(front + 2.0 + tr.length[3] / 2.0)  # 2 m ahead of the bumper
     tr.yaw[3] = heading
     assert lane_blocker(w) == "vehicle 3"
+    tr.junctions.yielding_to_ego = {3}  # it stands for the ego at a junction: a deadlock
+    assert lane_blocker(w) == "vehicle 3 (yields to the ego)"
+    tr.junctions.yielding_to_ego = set()
     tr.xy[3] = w.route.point_at(front + 12.0 + tr.length[3] / 2.0)  # 12 m ahead: free
     assert lane_blocker(w) is None
     side = np.array([-math.sin(heading), math.cos(heading)])

@@ -155,3 +155,28 @@ def test_vehicles_stop_for_an_occupied_crosswalk_and_pedestrians_stay_off_the_ro
         walking = pd.mode != CROSS
         assert not np.any(on_road(pd.xy[walking]))
     assert tr.lane[0] == lane and tr.v[0] < 0.05
+
+
+def test_npcs_listed_as_yielding_to_the_ego_wait_at_a_zone_of_an_ego_ticket_lane():
+    """The expert drives busy_town; every step, each NPC in ``yielding_to_ego`` (the diagnosis's
+    "yields to the ego") holds or asks for a junction lane that conflicts with a lane the ego holds
+    a ticket for, and stands or slows rather than entering; at least one NPC yields in the run."""
+    from clients.sim.expert import Expert
+
+    env = SimEnv("busy_town", 1, 3, render=False)
+    obs = env.reset()
+    expert = Expert(env, noise_std=0.0, seed=0)
+    junctions = env.world.traffic.junctions
+    net = env.world.net
+    seen = 0
+    for _ in range(600):
+        obs, info = env.step(expert.act(obs))
+        ego_lanes = set(junctions.ego)
+        for vid in junctions.yielding_to_ego:
+            ahead = set(int(x) for x in env.world.traffic.path[vid]) | {int(env.world.traffic.lane[vid])}
+            conflicting = {b for lane in ego_lanes for b in net.lanes[lane].conflicts}
+            assert ahead & conflicting, (vid, ahead, ego_lanes)
+            seen += 1
+        if info.done:
+            break
+    assert seen > 0
