@@ -15,13 +15,15 @@ With ``--occupancy`` (default: the shipped network when ``--checkpoint`` is give
 occupancy network is timed too (``occupancy_p50_ms``) and ``service_p50_ms`` is what the service
 computes per observation (embedding + occupancy, + the pedestrian detector's forward pass and
 decoding when one is attached: ``--pedestrians``, default the shipped detector with
-``--checkpoint``, timed alone as ``pedestrians_p50_ms``; placing and painting its detections, a
+``--checkpoint``, timed alone as ``pedestrians_p50_ms``; and the vehicle detector's,
+``--vehicles``, the same way: ``detectors_p50_ms`` times what the service runs, the attached
+detectors in one pass when there are two; placing and painting its detections, a
 few numpy calls, is in ``dgp bench pipeline``'s figures, not here). ``--reference fp32`` also measures the
 compiled float32 path in the same run and reports the speed-up of the chosen path over it.
 
 Usage: ``python -m bench.perception [--json PATH] [--precision auto|bf16|int8|fp32]
 [--reference fp32] [--repeats 200] [--warmup 20] [--threads 2] [--no-compile] [--checkpoint PATH]
-[--occupancy PATH|none] [--pedestrians PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
+[--occupancy PATH|none] [--pedestrians PATH|none] [--vehicles PATH|none] [--calibration PATH]`` (also ``dgp bench perception``). With several
 thread counts (``--threads 1,2``) each is measured and the fastest is reported at the top level.
 Budget (docs/design.md §3): p50 <= 12 ms.
 """
@@ -60,6 +62,7 @@ def _make_runtime(
     occupancy: Path | None,
     calibration: Path | None,
     pedestrians: Path | None = None,
+    vehicles: Path | None = None,
 ) -> PerceptionRuntime:
     """The runtime to time: ``threads`` torch threads, seeded, untrained or ``checkpoint``'s model."""
     import torch
@@ -78,6 +81,10 @@ def _make_runtime(
         from services.perception.pedestrians import PedestrianNet
 
         runtime.attach_pedestrians(PedestrianNet.load(pedestrians).eval())
+    if vehicles is not None:
+        from services.perception.vehicles import VehicleNet
+
+        runtime.attach_vehicles(VehicleNet.load(vehicles).eval())
     return runtime
 
 
@@ -133,6 +140,9 @@ def _time_stages(
     if runtime.pedestrian_net is not None:
         detect = runtime.detect_pedestrians
         stages["pedestrians_p50_ms"] = time_calls(lambda i: detect(images[i % _POOL]), n, w)["p50_ms"]
+    if runtime.pedestrian_net is not None or runtime.vehicle_net is not None:
+        both = runtime.detect  # what the service runs: the attached detectors, in one pass when two
+        stages["detectors_p50_ms"] = time_calls(lambda i: both(images[i % _POOL]), n, w)["p50_ms"]
     return stages, layers
 
 
@@ -151,8 +161,8 @@ def _time_service(
 
     def service_call(i: int) -> object:
         out = runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0)
-        if runtime.pedestrian_net is not None:
-            runtime.detect_pedestrians(images[i % _POOL])
+        if runtime.pedestrian_net is not None or runtime.vehicle_net is not None:
+            runtime.detect(images[i % _POOL])
         return out
 
     service = time_calls(service_call, repeats, warmup)
@@ -169,9 +179,12 @@ def _measure(
     occupancy: Path | None = None,
     calibration: Path | None = None,
     pedestrians: Path | None = None,
+    vehicles: Path | None = None,
 ) -> dict[str, Any]:
     """One run at ``precision`` with ``threads`` threads: end-to-end and per-stage timings [ms]."""
-    runtime = _make_runtime(precision, threads, compile_, checkpoint, occupancy, calibration, pedestrians)
+    runtime = _make_runtime(
+        precision, threads, compile_, checkpoint, occupancy, calibration, pedestrians, vehicles
+    )
     cfg = runtime.config
     camera = runtime.default_camera()
     images, route = _inputs(cfg)
@@ -201,6 +214,7 @@ def _measure(
         "load_average_1min": os.getloadavg()[0],
         "model_version": info["model_version"],
         "pedestrians_version": getattr(runtime.pedestrian_net, "model_version", None),
+        "vehicles_version": getattr(runtime.vehicle_net, "model_version", None),
     }
 
 
@@ -229,6 +243,11 @@ def _parser() -> argparse.ArgumentParser:
         "--pedestrians",
         default="",
         help="pedestrian detector to time with it, or none (default: models/pedestrians.safetensors with --checkpoint, when it exists)",
+    )
+    parser.add_argument(
+        "--vehicles",
+        default="",
+        help="vehicle detector to time with it (in one pass with the pedestrian detector when both are attached), or none (default: models/vehicles.safetensors with --checkpoint, when it exists)",
     )
     parser.add_argument(
         "--calibration",
@@ -265,6 +284,7 @@ def _measure_threads(
     occupancy: Path | None,
     calibration: Path,
     pedestrians: Path | None = None,
+    vehicles: Path | None = None,
 ) -> list[dict[str, Any]]:
     """One :func:`_measure` run at ``precision`` for each ``--threads`` count."""
     return [
@@ -278,6 +298,7 @@ def _measure_threads(
             occupancy,
             calibration,
             pedestrians,
+            vehicles,
         )
         for t in args.threads
     ]
@@ -287,6 +308,7 @@ def _print_run(r: dict[str, Any]) -> None:
     """Print one run's summary line (timings in ms)."""
     occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
     occ += f", pedestrians {r['pedestrians_p50_ms']:.2f}" if "pedestrians_p50_ms" in r else ""
+    occ += f", detectors {r['detectors_p50_ms']:.2f}" if "detectors_p50_ms" in r else ""
     svc = f"; as the service computes it p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
     print(
         f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
@@ -381,11 +403,12 @@ def main(argv: list[str] | None = None) -> int:
     calibration = args.calibration if args.calibration is not None else DEFAULT_CALIBRATION
     occupancy = _attached_path(args.occupancy, args.checkpoint, "occupancy.safetensors")
     pedestrians = _attached_path(args.pedestrians, args.checkpoint, "pedestrians.safetensors")
+    vehicles = _attached_path(args.vehicles, args.checkpoint, "vehicles.safetensors")
     previous = torch.get_num_threads()
     try:
-        runs = _measure_threads(args, args.precision, occupancy, calibration, pedestrians)
+        runs = _measure_threads(args, args.precision, occupancy, calibration, pedestrians, vehicles)
         reference_runs = (
-            _measure_threads(args, args.reference, occupancy, calibration, pedestrians)
+            _measure_threads(args, args.reference, occupancy, calibration, pedestrians, vehicles)
             if args.reference != "none"
             else []
         )

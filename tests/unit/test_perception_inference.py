@@ -206,3 +206,24 @@ def test_bench_times_an_attached_pedestrian_detector(tmp_path) -> None:
     run = json.loads(out.read_text())["runs"][0]
     assert run["pedestrians_version"] == version
     assert run["pedestrians_p50_ms"] > 0 and run["service_p50_ms"] > 0
+
+
+def test_bench_times_both_detectors_in_the_services_one_pass(tmp_path) -> None:
+    """``--pedestrians PATH --vehicles PATH``: both versions, the pedestrian detector alone and
+    ``detectors_p50_ms`` (the one pass the service runs) are in the run; ``--vehicles none``
+    leaves the vehicle detector out."""
+    from bench.perception import main
+    from services.perception.pedestrians import PedestrianNet
+    from services.perception.vehicles import VehicleNet
+
+    peds, cars = tmp_path / "pedestrians.safetensors", tmp_path / "vehicles.safetensors"
+    ped_version, car_version = PedestrianNet().save(peds), VehicleNet().save(cars)
+    out = tmp_path / "perception.json"
+    argv = ["--json", str(out), "--precision", "fp32", "--no-compile", "--repeats", "2", "--warmup", "0"]
+    argv += ["--threads", "1", "--occupancy", "none", "--pedestrians", str(peds)]
+    assert main([*argv, "--vehicles", str(cars)]) == 0
+    run = json.loads(out.read_text())["runs"][0]
+    assert (run["pedestrians_version"], run["vehicles_version"]) == (ped_version, car_version)
+    assert run["pedestrians_p50_ms"] > 0 and run["detectors_p50_ms"] > 0 and run["service_p50_ms"] > 0
+    assert main([*argv, "--vehicles", "none"]) == 0
+    assert json.loads(out.read_text())["runs"][0]["vehicles_version"] is None
