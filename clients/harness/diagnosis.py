@@ -361,7 +361,7 @@ def lane_blocker(world, gap_m: float = BLOCK_GAP_M) -> str | None:
             so, do, _ = route.project_many(xy[near], s - 5.0, s + gap_m + 15.0)
             gap = so - half_len - front
             inside = (np.abs(do) < half_wid + CORRIDOR_MARGIN_M) & (gap > -1.0) & (gap <= gap_m)
-            yielding = getattr(tr.junctions, "yielding_to_ego", set())
+            yielding = tr.junctions.yielding_to_ego
             for k in np.flatnonzero(inside):
                 i = int(near[k])
                 label = f"vehicle {i}" if i < n_tr else f"pedestrian {i - n_tr}"

@@ -68,7 +68,7 @@ class StackedDetectors(nn.Module):
             raise ValueError(
                 "StackedDetectors needs two or more detectors with the same channels and image size"
             )
-        self.count = m = len(nets)
+        m = len(nets)
         self.register_buffer("_mean", nets[0]._mean.clone(), persistent=False)
         self.register_buffer("_std", nets[0]._std.clone(), persistent=False)
         layers: list[nn.Module] = []

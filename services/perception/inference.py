@@ -186,7 +186,7 @@ class PerceptionRuntime:
         """The attached pedestrian detector (:meth:`attach_pedestrians`), or None."""
         self.vehicle_net: Any = None
         """The attached vehicle detector (:meth:`attach_vehicles`), or None."""
-        self._stacked: Any = None  # both detectors as one network (:meth:`detect`), built on first use
+        self._stacked: Any = None  # both detectors as one network (:meth:`detect`), set by :meth:`_restack`
         self._front: Callable[[Tensor], Tensor] = self.model.front
         self._head: Callable[[Tensor, Tensor, Tensor], Tensor] = self.model.head_mean
         self.int8_models: Path | None = None
@@ -324,14 +324,22 @@ class PerceptionRuntime:
         in :meth:`detect_pedestrians`. ``ValueError`` if it expects another image size."""
         self._check_detector(net)
         self.pedestrian_net = net
-        self._stacked = None
+        self._restack()
 
     def attach_vehicles(self, net: Any) -> None:
         """Also detect vehicles with ``net`` (a :class:`~services.perception.vehicles.VehicleNet`)
         in :meth:`detect_vehicles`. ``ValueError`` if it expects another image size."""
         self._check_detector(net)
         self.vehicle_net = net
-        self._stacked = None
+        self._restack()
+
+    def _restack(self) -> None:
+        """Build the one-pass network of the attached detectors when there are two of one
+        architecture (:class:`~services.perception.detectors.StackedDetectors`), else none."""
+        from services.perception.detectors import StackedDetectors, stackable
+
+        nets = [n for n in (self.pedestrian_net, self.vehicle_net) if n is not None]
+        self._stacked = StackedDetectors(nets) if stackable(nets) else None
 
     def _check_detector(self, net: Any) -> None:
         """``ValueError`` unless the detector takes this model's image size; eval mode, no grads."""
@@ -361,17 +369,14 @@ class PerceptionRuntime:
         ``images`` (``None`` for a detector not attached). With both attached and of one
         architecture they run as one network in one pass
         (:class:`~services.perception.detectors.StackedDetectors`, the same outputs)."""
-        from services.perception.detectors import StackedDetectors, stackable
         from services.perception.pedestrians import decode_detections
 
         peds, cars = self.pedestrian_net, self.vehicle_net
-        if peds is None or cars is None or not stackable([peds, cars]):
+        if self._stacked is None:
             return (
                 None if peds is None else self.detect_pedestrians(images),
                 None if cars is None else self.detect_vehicles(images),
             )
-        if self._stacked is None:
-            self._stacked = StackedDetectors([peds, cars])
         with torch.inference_mode():
             out_peds, out_cars = self._stacked(images)
             return (

@@ -57,7 +57,8 @@ def test_the_runtimes_one_pass_detection_equals_the_detectors_one_by_one() -> No
         peds.head.bias[0] = 2.0
         cars.head.bias[0] = 2.0
     runtime = PerceptionRuntime.__new__(PerceptionRuntime)  # only the detector attributes are used
-    runtime.pedestrian_net, runtime.vehicle_net, runtime._stacked = peds, cars, None
+    runtime.pedestrian_net, runtime.vehicle_net = peds, cars
+    runtime._restack()
     images = torch.randint(0, 256, (2, 3, 144, 256), dtype=torch.uint8)
     found_peds, found_cars = runtime.detect(images)
     assert runtime._stacked is not None  # the one-pass path ran
@@ -69,5 +70,6 @@ def test_the_runtimes_one_pass_detection_equals_the_detectors_one_by_one() -> No
         for g, w in zip(got, want, strict=True):
             np.testing.assert_allclose(g, w, atol=1e-3)
     runtime.vehicle_net = None  # one detector: its own pass, no stacking
+    runtime._restack()
     only_peds, no_cars = runtime.detect(images)
     assert no_cars is None and [len(g) for g in only_peds] == [len(w) for w in want_peds]

@@ -147,13 +147,7 @@ def test_the_shipped_pedestrian_detector_loads_in_the_default_perception_config(
     load_pedestrians(runtime, load_settings("perception", PerceptionSettings).pedestrians)
     net = runtime.pedestrian_net
     assert isinstance(net, PedestrianNet)
-    metrics = json.loads((MODELS / "pedestrians.metrics.json").read_text())
-    assert net.model_version == metrics["model_version"]
-    assert net.config.score_threshold == metrics["best_threshold"]
-    card = (MODELS / "README.md").read_text()
-    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
-    assert net.model_version in card
-    assert f"{best['precision']:.3f}" in card and f"{best['recall']:.3f}" in card
+    _assert_detector_is_the_cards(net, "pedestrians")
 
 
 @pytest.mark.slow
@@ -162,36 +156,12 @@ def test_the_shipped_pedestrian_detector_finds_the_pedestrians_of_fresh_episodes
     precision and recall of the placed detections at the checkpoint's threshold are within a
     margin of the held-out figures (a broken camera model, placement or weight file scores
     near 0)."""
-    import tempfile
-
-    import torch
-
-    from clients.harness.collect import collect_episode
-    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
     from services.perception.pedestrians import PedestrianNet
-    from training.pedestrians import build_cache, evaluate
 
     net = PedestrianNet.load(MODELS / "pedestrians.safetensors").eval()
     metrics = json.loads((MODELS / "pedestrians.metrics.json").read_text())
     best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
-    with tempfile.TemporaryDirectory() as root:
-        episodes = []
-        for seed in (900, 901):
-            arrays, meta = collect_episode("town01_busy", seed, max_steps=600)
-            name = f"town01_busy_{seed:05d}"
-            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
-            episodes.append({"name": name, "route_seed": seed, **meta})
-        write_manifest(
-            Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes}
-        )
-        cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64))
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        fresh = evaluate(net, cache, thresholds=(net.config.score_threshold,))
-    finally:
-        torch.set_num_threads(previous)
-    got = fresh["by_threshold"][f"{net.config.score_threshold:.2f}"]
+    got = _fresh_detector_figures(net, (900, 901), 600, "pedestrians")
     assert sum(got["pedestrians_by_range"]) >= 20  # the episodes do have pedestrians in view
     assert got["recall"] >= 0.6 * best["recall"] and got["precision"] >= 0.6 * best["precision"]
 
@@ -219,13 +189,7 @@ def test_the_shipped_vehicle_detector_loads_in_the_default_perception_config(mon
     load_pedestrians(runtime, settings.pedestrians)
     net = runtime.vehicle_net
     assert isinstance(net, VehicleNet)
-    metrics = json.loads((MODELS / "vehicles.metrics.json").read_text())
-    assert net.model_version == metrics["model_version"]
-    assert net.config.score_threshold == metrics["best_threshold"]
-    card = (MODELS / "README.md").read_text()
-    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
-    assert net.model_version in card
-    assert f"{best['precision']:.3f}" in card and f"{best['recall']:.3f}" in card
+    _assert_detector_is_the_cards(net, "vehicles")
     images = torch.randint(0, 256, (1, 3, 144, 256), dtype=torch.uint8)
     peds, cars = runtime.detect(images)
     assert runtime._stacked is not None and peds is not None and cars is not None
@@ -236,36 +200,12 @@ def test_the_shipped_vehicle_detector_finds_the_vehicles_of_fresh_episodes():
     """On two expert episodes of town01_busy with route seeds outside its collection (600-669),
     precision and recall of the placed nearest points at the checkpoint's threshold are within a
     margin of the held-out figures."""
-    import tempfile
-
-    import torch
-
-    from clients.harness.collect import collect_episode
-    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
     from services.perception.vehicles import VehicleNet
-    from training.pedestrians import build_cache, evaluate
 
     net = VehicleNet.load(MODELS / "vehicles.safetensors").eval()
     metrics = json.loads((MODELS / "vehicles.metrics.json").read_text())
     best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
-    with tempfile.TemporaryDirectory() as root:
-        episodes = []
-        for seed in (902, 903):
-            arrays, meta = collect_episode("town01_busy", seed, max_steps=400)
-            name = f"town01_busy_{seed:05d}"
-            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
-            episodes.append({"name": name, "route_seed": seed, **meta})
-        write_manifest(
-            Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes}
-        )
-        cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64), "vehicles")
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        fresh = evaluate(net, cache, thresholds=(net.config.score_threshold,))
-    finally:
-        torch.set_num_threads(previous)
-    got = fresh["by_threshold"][f"{net.config.score_threshold:.2f}"]
+    got = _fresh_detector_figures(net, (902, 903), 400, "vehicles")
     assert sum(got["pedestrians_by_range"]) >= 20  # the episodes do have vehicles in view
     assert got["recall"] >= 0.6 * best["recall"] and got["precision"] >= 0.6 * best["precision"]
 
@@ -302,3 +242,46 @@ def test_perception_checkpoint_none_serves_the_untrained_network_on_purpose(tmp_
     assert version == source == UNTRAINED_VERSION and runtime.occupancy_net is None
     with pytest.raises(ValueError, match="int8 needs a checkpoint"):
         load_runtime(PerceptionSettings(checkpoint=" None ", precision="int8", compile=False))
+
+
+def _assert_detector_is_the_cards(net, kind: str) -> None:
+    """``net``'s version and threshold are ``models/<kind>.metrics.json``'s, and its version and
+    held-out precision / recall at that threshold are in the model card."""
+    metrics = json.loads((MODELS / f"{kind}.metrics.json").read_text())
+    assert net.model_version == metrics["model_version"]
+    assert net.config.score_threshold == metrics["best_threshold"]
+    card = (MODELS / "README.md").read_text()
+    best = metrics["by_threshold"][f"{metrics['best_threshold']:.2f}"]
+    assert net.model_version in card
+    assert f"{best['precision']:.3f}" in card and f"{best['recall']:.3f}" in card
+
+
+def _fresh_detector_figures(net, seeds: tuple[int, ...], max_steps: int, target: str) -> dict:
+    """Precision / recall of detector ``net`` at its threshold on town01_busy expert episodes of
+    ``seeds`` (``max_steps`` each, outside its training collection), labelled for ``target``."""
+    import tempfile
+
+    import torch
+
+    from clients.harness.collect import collect_episode
+    from clients.harness.dataset import FORMAT_VERSION, write_episode, write_manifest
+    from training.pedestrians import build_cache, evaluate
+
+    with tempfile.TemporaryDirectory() as root:
+        episodes = []
+        for seed in seeds:
+            arrays, meta = collect_episode("town01_busy", seed, max_steps=max_steps)
+            name = f"town01_busy_{seed:05d}"
+            write_episode(Path(root) / "episodes" / f"{name}.npz", arrays)
+            episodes.append({"name": name, "route_seed": seed, **meta})
+        write_manifest(
+            Path(root), {"format_version": FORMAT_VERSION, "town": "town01_busy", "episodes": episodes}
+        )
+        cache = build_cache(root, [e["name"] for e in episodes], 10, 10**9, (36, 64), target)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fresh = evaluate(net, cache, thresholds=(net.config.score_threshold,))
+    finally:
+        torch.set_num_threads(previous)
+    return fresh["by_threshold"][f"{net.config.score_threshold:.2f}"]
