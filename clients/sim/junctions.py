@@ -12,7 +12,13 @@ holder heading there.
 
 Rule: a vehicle with ticket ``t`` on ``A`` stops (front bumper) 0.5 m before ``a_in`` while
 a vehicle with an earlier ticket on a conflicting ``B`` has not yet cleared that zone (its rear
-before ``b_out + 1`` m). Because every vehicle only ever waits for earlier tickets, the
+before ``b_out + 1`` m); when that vehicle is the ego, the NPC stops
+:data:`EGO_YIELD_MARGIN_M` (2 m) earlier. The 3 m zone keeps the bodies of two centre-line
+followers apart; the ego is not one. It drives up to a lane's half width off the centre line, and
+in a junction turn its front corner sweeps ~0.7 m outside its rear axle's path. An NPC stopped
+3.5 m from the centre line of the ego's lane can then stand a few centimetres from the ego's
+swept body: the ego's planner rightly sees no room, the NPC waits for the ego, and both wait
+until the step limit (the junction deadlock of models/README.md, sixteenth round). Because every vehicle only ever waits for earlier tickets, the
 waiting relation has no cycles (no deadlock) and two vehicles are never inside the same
 conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
 its blockers are NPCs still approaching that cannot reach their zones until 1.5 s after it has
@@ -59,6 +65,9 @@ class VehicleArrays(Protocol):
 
 EGO_ID = -1
 """Id of the ego in the ticket tables."""
+EGO_YIELD_MARGIN_M = 2.0
+"""Extra distance [m] an NPC keeps before a conflict zone when it yields to the ego (module
+docstring): the zone is drawn for centre-line followers, and the ego is not one."""
 _SLOTS = 3
 _FORCED = -1
 
@@ -128,8 +137,11 @@ def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
 class JunctionManager:
     """Tickets of the NPCs (``(N, 3)`` slots) and of the ego, and the yielding they imply."""
 
-    def __init__(self, network: RoadNetwork, n: int):
+    def __init__(self, network: RoadNetwork, n: int, ego_yield_margin_m: float | None = None):
         self.net = network
+        self.ego_yield_margin_m = (
+            EGO_YIELD_MARGIN_M if ego_yield_margin_m is None else float(ego_yield_margin_m)
+        )
         # zones[A] = [(B, a_in, b_out)] for every lane B conflicting with A.
         self.zones: list[list[tuple[int, float, float]]] = [
             [
@@ -356,9 +368,10 @@ class JunctionManager:
             if vid == EGO_ID:
                 self.ego_stop[int(t_lane[pm[s0]])] = float(self.zone_ain[z[s0]])
             elif dist[s0] > 0.0:
-                gap[vid] = min(gap[vid], max(float(dist[s0]) - 0.5, 0.0))
-                nearest = dist[s0:s1] == dist[s0]
-                if (ids[r[s0:s1]][nearest] == EGO_ID).any():
+                for_ego = ids[r[s0:s1]] == EGO_ID
+                stop = dist[s0:s1] - 0.5 - np.where(for_ego, self.ego_yield_margin_m, 0.0)
+                gap[vid] = min(gap[vid], max(float(stop.min()), 0.0))
+                if for_ego[stop == stop.min()].any():
                     self.yielding_to_ego.add(vid)
 
     # --------------------------------------------------------- yielding

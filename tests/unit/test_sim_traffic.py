@@ -180,3 +180,37 @@ def test_npcs_listed_as_yielding_to_the_ego_wait_at_a_zone_of_an_ego_ticket_lane
         if info.done:
             break
     assert seen > 0
+
+
+def test_npcs_yielding_to_the_ego_keep_the_ego_margin_before_its_zone():
+    """The expert drives busy_town; every NPC that stands (below 0.05 m/s) yielding to the ego has
+    its front bumper at least ``EGO_YIELD_MARGIN_M`` before the nearest conflict zone with a lane
+    the ego holds a ticket for (0.5 m is the NPC-NPC distance; without the margin they stand
+    there), and at least one such stop happens in the run."""
+    from clients.sim.expert import Expert
+    from clients.sim.junctions import EGO_YIELD_MARGIN_M
+
+    assert EGO_YIELD_MARGIN_M >= 1.0
+    env = SimEnv("busy_town", 0, 1, render=False)  # NPCs stand for the ego here
+    obs = env.reset()
+    expert = Expert(env, noise_std=0.0, seed=0)
+    tr, junctions, net = env.world.traffic, env.world.traffic.junctions, env.world.net
+    stops = 0
+    for _ in range(600):
+        obs, info = env.step(expert.act(obs))
+        for vid in junctions.yielding_to_ego:
+            if tr.v[vid] > 0.05:
+                continue
+            to_zone = [
+                front + net.lanes[lane].conflict_span[ego_lane][0]
+                for (i, lane), front in junctions._front.items()
+                if i == vid
+                for ego_lane in junctions.ego
+                if ego_lane in net.lanes[lane].conflicts
+            ]
+            to_zone = [d for d in to_zone if d > 0.0]
+            assert to_zone and min(to_zone) >= EGO_YIELD_MARGIN_M, (vid, to_zone)
+            stops += 1
+        if info.done:
+            break
+    assert stops > 0
