@@ -19,7 +19,9 @@ in a junction turn its front corner sweeps ~0.7 m outside its rear axle's path. 
 3.5 m from the centre line of the ego's lane can then stand a few centimetres from the ego's
 swept body: the ego's planner rightly sees no room, the NPC waits for the ego, and both wait
 until the step limit (the junction deadlock of models/README.md, sixteenth round). Because every vehicle only ever waits for earlier tickets, the
-waiting relation has no cycles (no deadlock) and two vehicles are never inside the same
+waiting for zones has no cycles (but following the vehicle ahead adds waits this argument does
+not cover: NPC gridlocks round a full roundabout ring do happen, models/README.md, sixteenth
+round) and two vehicles are never inside the same
 conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
 its blockers are NPCs still approaching that cannot reach their zones until 1.5 s after it has
 cleared them and can stop comfortably before them; the order of those pairs is then swapped
