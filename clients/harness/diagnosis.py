@@ -24,7 +24,12 @@ Detections:
   of those (``"vehicle 12"``, ``"pedestrian 3"``, ``"crosswalk 4"``, ``"junction 57: no
   ticket"``, ``"junction 57: yield"``), else None; a vehicle that stands because it yields to
   the ego at a junction (its nearest conflict zone waits for the ego's ticket) is labelled
-  ``"vehicle 12 (yields to the ego)"``: the two wait for each other, a deadlock.
+  ``"vehicle 12 (yields to the ego)"``: the two wait for each other, a deadlock. A vehicle
+  standing in front of the ego (its centre less than :data:`BLOCK_GAP_M` + its half length ahead
+  of the ego's front bumper and within 4 m to either side, heading at least 30 degrees away from
+  the ego's) because the object it follows is the ego's own body (``Traffic.lead_is_ego``) also
+  blocks, labelled ``"vehicle 12 (stopped by the ego's body)"``: the ego took a junction out
+  of turn and the two stand nose to nose, whether or not the other car is on the route.
 * **Fail-safe streak**: a maximal run of consecutive steps whose answer was the harness's
   fail-safe brake (``AgentStep.fail_safe``: the control missed its deadline). Controls the
   services flagged ``fail_safe`` themselves (``AgentStep.service_fail_safe``: no admissible
@@ -368,7 +373,27 @@ def lane_blocker(world, gap_m: float = BLOCK_GAP_M) -> str | None:
                 if i in yielding:
                     label += " (yields to the ego)"
                 cands.append((float(gap[k]), label))
+        cands.extend(_stopped_by_the_ego(world, near[near < n_tr], fwd, lat, gap_m))
     return nearest_blocker(cands, gap_m)
+
+
+def _stopped_by_the_ego(
+    world, near: np.ndarray, fwd: np.ndarray, lat: np.ndarray, gap_m: float
+) -> list[tuple[float, str]]:
+    """Blocker candidates ``(gap [m], label)``: NPC vehicles among ``near`` (indices; ``fwd``, ``lat``
+    every actor's centre in the ego frame from its reference point [m]) that stand in front of the
+    ego, cross or face it, and follow the ego's body (module docstring)."""
+    tr, ego = world.traffic, world.ego
+    lead_is_ego = tr.lead_is_ego
+    out = []
+    front = ego.front_offset_m()
+    for i in near.tolist():
+        rel = abs((float(tr.yaw[i]) - ego.yaw + math.pi) % (2.0 * math.pi) - math.pi)
+        gap = float(fwd[i]) - front - float(tr.length[i]) / 2.0
+        facing = rel >= math.radians(30.0) and abs(lat[i]) < 4.0
+        if lead_is_ego[i] and tr.v[i] < 0.1 and facing and -float(tr.length[i]) < gap <= gap_m:
+            out.append((max(gap, 0.0), f"vehicle {i} (stopped by the ego's body)"))
+    return out
 
 
 def _dominated(flags: Sequence[bool], lo: int, hi: int, first_step: int, share: float) -> bool:

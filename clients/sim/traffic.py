@@ -101,6 +101,7 @@ class Traffic:
             self.path[:, k] = [self._choose(int(j)) for j in self.path[:, k - 1]]
         self.junctions = JunctionManager(network, n)
         self.last_gaps = (np.zeros(n), np.zeros(n), np.zeros(n))
+        self.lead_is_ego = np.zeros(n, dtype=bool)  # the object each NPC follows is the ego (diagnostics)
         self.step_count = 0
         self.xy = np.zeros((n, 2))
         self.yaw = np.zeros(n)
@@ -203,6 +204,7 @@ class Traffic:
         lead_len = np.where(j >= 0, o_len[np.maximum(j, 0)], 0.0)
         lead_gap = lead_dist - half - lead_len / 2.0
         lead_v = np.where(j >= 0, o_v[np.maximum(j, 0)], 0.0)
+        self.lead_is_ego = (j >= 0) & (order[np.maximum(j, 0)] >= n + int(rear.sum()))
         # Stop points: occupied crosswalks.
         stop_gap = np.full(n, np.inf)
         sl, ss = stop_points

@@ -236,3 +236,32 @@ def test_lane_blocker_sees_vehicles_and_pedestrians_on_the_route_ahead():
     assert lane_blocker(w) is None
     pd.xy[5] = w.route.point_at(front + 1.5)
     assert lane_blocker(w) == "pedestrian 5"
+
+
+def test_lane_blocker_names_a_car_that_stands_across_the_ego_s_path_for_its_body():
+    """A car standing 3 m in front of the ego's bumper, 2.5 m to the side of the route and at right
+    angles to it, is outside the route corridor: free road, unless the object it follows is the
+    ego's body (the ego took a junction out of turn and the two stand nose to nose)."""
+    from clients.sim.env import SimEnv
+
+    env = SimEnv("hills", 0, 0, render=False)
+    env.reset()
+    w = env.world
+    tr, pd = w.traffic, w.pedestrians
+    tr.xy[:] = 1e4
+    pd.xy[:] = -1e4
+    tr.v[:] = 0.0
+    front = w.route_s + w.ego.front_offset_m()
+    heading = w.route.heading_at(front)
+    side = np.array([-math.sin(heading), math.cos(heading)])
+    tr.xy[3] = w.route.point_at(front + 3.0 + tr.length[3] / 2.0) - 2.5 * side
+    tr.yaw[3] = heading + math.pi / 2.0
+    tr.lead_is_ego[:] = False
+    assert lane_blocker(w) is None
+    tr.lead_is_ego[3] = True
+    assert lane_blocker(w) == "vehicle 3 (stopped by the ego's body)"
+    tr.v[3] = 2.0  # moving: not standing for the ego
+    assert lane_blocker(w) is None
+    tr.v[3] = 0.0
+    tr.yaw[3] = heading  # the same heading: a car queued ahead, not one the ego cut off
+    assert lane_blocker(w) is None

@@ -128,6 +128,7 @@ def test_npc_stops_for_an_ego_standing_across_its_lane_with_only_its_nose_in_it(
             break
     assert tr.lane[0] == lane and tr.v[0] < 0.05
     assert tr.s[0] + tr.length[0] / 2.0 < s_ego - 0.3
+    assert tr.lead_is_ego[0]  # what it stopped for is the ego's body (the diagnosis reads this)
 
 
 def test_vehicles_stop_for_an_occupied_crosswalk_and_pedestrians_stay_off_the_road():
