@@ -384,14 +384,12 @@ def _stopped_by_the_ego(
     every actor's centre in the ego frame from its reference point [m]) that stand in front of the
     ego, cross or face it, and follow the ego's body (module docstring)."""
     tr, ego = world.traffic, world.ego
-    lead_is_ego = tr.lead_is_ego
     out = []
     front = ego.front_offset_m()
     for i in near.tolist():
-        rel = abs((float(tr.yaw[i]) - ego.yaw + math.pi) % (2.0 * math.pi) - math.pi)
         gap = float(fwd[i]) - front - float(tr.length[i]) / 2.0
-        facing = rel >= math.radians(30.0) and abs(lat[i]) < 4.0
-        if lead_is_ego[i] and tr.v[i] < 0.1 and facing and -float(tr.length[i]) < gap <= gap_m:
+        facing = abs(_wrap(float(tr.yaw[i]) - ego.yaw)) >= math.radians(30.0) and abs(lat[i]) < 4.0
+        if tr.lead_is_ego[i] and tr.v[i] < 0.1 and facing and -float(tr.length[i]) < gap <= gap_m:
             out.append((max(gap, 0.0), f"vehicle {i} (stopped by the ego's body)"))
     return out
 

@@ -18,11 +18,12 @@ followers apart; the ego is not one. It drives up to a lane's half width off the
 in a junction turn its front corner sweeps ~0.7 m outside its rear axle's path. An NPC stopped
 3.5 m from the centre line of the ego's lane can then stand a few centimetres from the ego's
 swept body: the ego's planner rightly sees no room, the NPC waits for the ego, and both wait
-until the step limit (the junction deadlock of models/README.md, sixteenth round). Because every vehicle only ever waits for earlier tickets, the
-waiting for zones has no cycles (but following the vehicle ahead adds waits this argument does
-not cover: NPC gridlocks round a full roundabout ring do happen, models/README.md, sixteenth
-round) and two vehicles are never inside the same
-conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
+until the step limit (the junction deadlock of models/README.md, sixteenth round).
+
+Because every vehicle only ever waits for earlier tickets, the waiting for zones has no cycles
+(following the vehicle ahead adds waits this argument does not cover: NPC gridlocks round a full
+roundabout ring do happen, models/README.md, sixteenth round), and two vehicles are never inside
+the same conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
 its blockers are NPCs still approaching that cannot reach their zones until 1.5 s after it has
 cleared them and can stop comfortably before them; the order of those pairs is then swapped
 (the overtaker never waits again, so no cycle can form). A vehicle found on a junction lane
@@ -139,11 +140,8 @@ def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
 class JunctionManager:
     """Tickets of the NPCs (``(N, 3)`` slots) and of the ego, and the yielding they imply."""
 
-    def __init__(self, network: RoadNetwork, n: int, ego_yield_margin_m: float | None = None):
+    def __init__(self, network: RoadNetwork, n: int):
         self.net = network
-        self.ego_yield_margin_m = (
-            EGO_YIELD_MARGIN_M if ego_yield_margin_m is None else float(ego_yield_margin_m)
-        )
         # zones[A] = [(B, a_in, b_out)] for every lane B conflicting with A.
         self.zones: list[list[tuple[int, float, float]]] = [
             [
@@ -371,7 +369,7 @@ class JunctionManager:
                 self.ego_stop[int(t_lane[pm[s0]])] = float(self.zone_ain[z[s0]])
             elif dist[s0] > 0.0:
                 for_ego = ids[r[s0:s1]] == EGO_ID
-                stop = dist[s0:s1] - 0.5 - np.where(for_ego, self.ego_yield_margin_m, 0.0)
+                stop = dist[s0:s1] - 0.5 - np.where(for_ego, EGO_YIELD_MARGIN_M, 0.0)
                 gap[vid] = min(gap[vid], max(float(stop.min()), 0.0))
                 if for_ego[stop == stop.min()].any():
                     self.yielding_to_ego.add(vid)
