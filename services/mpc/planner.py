@@ -58,6 +58,15 @@ admissible when it gets no closer to any occupied cell than standing still
 (``release_hold_m``, :meth:`Planner._hold_clearance`; off by default, since it measured worse).
 ``creep_after_s = 0`` turns this off.
 
+Brake latch. A fail-safe stop from speed often alternates with plans that have one or two
+admissible candidates passing 0.3-0.5 m from a car crossing ahead; the score then picks one
+that keeps rolling, or even accelerates, towards it, and the car stops metres further on,
+in the other car's path (the nose-to-nose junction deadlock of models/README.md). With
+``brake_latch_s > 0``, for that long after a fail-safe plan and until the ego has stopped
+(``stopped_speed_mps``), a candidate is admissible only when its clearance is at least
+``brake_latch_clearance_m``; otherwise the fail-safe stop goes on. Once stopped, the normal rule
+(and creeping, patience) applies again. Off by default.
+
 Patience: breaking a deadlock. A car held by the fail-safe in a junction often waits for a
 car that waits for it: the other driver yields to the ego, stands a metre or two from its
 path, and the occupancy network's blob of it reaches further towards the ego than the car
@@ -197,6 +206,10 @@ class PlannerConfig:
             0 turns patience off.
         patience_threshold: the occupancy probability from which a cell counts as occupied
             for a patient plan (at least ``occupancy_threshold``).
+        brake_latch_s, brake_latch_clearance_m: the brake latch (module docstring): for
+            ``brake_latch_s`` [s] after a fail-safe plan, until the ego has stopped, a candidate is
+            admissible only with an occupancy clearance of at least ``brake_latch_clearance_m``
+            [m]; 0 (the default) turns it off.
         accel_gain_per_s, accel_correction_max_mps2, accel_lag_s: the integral correction of the
             longitudinal command (:class:`services.mpc.accel_observer.AccelObserver`: its
             ``gain_per_s``, ``max_mps2``, ``lag_s``; ``accel_deadband_mps2`` its
@@ -248,6 +261,8 @@ class PlannerConfig:
     creep_release_speed_mps: float = 2.0
     patience_after_s: float = 0.0
     patience_threshold: float = 0.8
+    brake_latch_s: float = 0.0
+    brake_latch_clearance_m: float = 1.0
     accel_gain_per_s: float = 0.0
     accel_correction_max_mps2: float = 2.0
     accel_lag_s: float = 0.2
@@ -294,6 +309,8 @@ class PlannerConfig:
             "creep_trigger_speed_mps",
             "creep_release_speed_mps",
             "patience_after_s",
+            "brake_latch_s",
+            "brake_latch_clearance_m",
             "accel_gain_per_s",
             "accel_correction_max_mps2",
             "accel_lag_s",
@@ -406,6 +423,7 @@ class Planner:
         "_held_s",
         "_last_fail_safe",
         "_last_time_s",
+        "_latch_left_s",
     )
     """What :meth:`plan` changes from one call to the next (besides the memory, the tracker and
     the longitudinal correction); :meth:`warmup` keeps it."""
@@ -421,6 +439,7 @@ class Planner:
         self._held_s = 0.0
         self._last_fail_safe = False
         self._last_time_s: float | None = None
+        self._latch_left_s = 0.0
         self._memory = NearRangeMemory(
             near_m=self.config.memory_near_m,
             support_p=self.config.memory_support_p,
@@ -471,6 +490,7 @@ class Planner:
         self._held_s = 0.0
         self._last_fail_safe = False
         self._last_time_s = None
+        self._latch_left_s = 0.0
         self._accel.reset()
 
     def _update_creep(self, speed_mps: float, time_s: float | None) -> bool:
@@ -544,6 +564,9 @@ class Planner:
         creeping = self._update_creep(ego.speed_mps, time_s)
         self._accel.update(time_s, ego.speed_mps)
         admissible, patient = self._patient_admissible(checks, fit.in_band)
+        if not admissible.any():  # a fail-safe by the normal rule (re)arms the brake latch
+            self._latch_left_s = cfg.brake_latch_s + cfg.ilqr.dt_s
+        admissible = self._latched(admissible, checks.clearance, ego.speed_mps, patient)
         fail_safe = not admissible.any()
         self._last_fail_safe = fail_safe
         stop_decel, stop_steer = self._stop(x0, path, checks.occupancy) if fail_safe else (0.0, 0.0)
@@ -659,6 +682,20 @@ class Planner:
             admissible = in_band & checks.static_ok & (lenient >= cfg.min_clearance_m)
             return admissible, bool(admissible.any())
         return admissible, False
+
+    def _latched(
+        self, admissible: np.ndarray, clearance_m: np.ndarray, speed_mps: float, patient: bool
+    ) -> np.ndarray:
+        """``admissible`` less the candidates closer than ``brake_latch_clearance_m`` to occupancy
+        while the brake latch holds (module docstring); counts the latch down by one step."""
+        cfg = self.config
+        if self._latch_left_s <= 0.0:
+            return admissible
+        self._latch_left_s -= cfg.ilqr.dt_s
+        if speed_mps < cfg.stopped_speed_mps or patient:
+            self._latch_left_s = 0.0
+            return admissible
+        return admissible & (clearance_m >= cfg.brake_latch_clearance_m)
 
     def _patient(self) -> bool:
         """Whether the patience rule applies now (held by the fail-safe for ``patience_after_s``)."""
