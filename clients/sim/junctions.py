@@ -20,10 +20,17 @@ in a junction turn its front corner sweeps ~0.7 m outside its rear axle's path. 
 swept body: the ego's planner rightly sees no room, the NPC waits for the ego, and both wait
 until the step limit (the junction deadlock of models/README.md, sixteenth round).
 
-Because every vehicle only ever waits for earlier tickets, the waiting for zones has no cycles
-(following the vehicle ahead adds waits this argument does not cover: NPC gridlocks round a full
-roundabout ring do happen, models/README.md, sixteenth round), and two vehicles are never inside
-the same conflict zone at once (no collision). Overtaking: a waiting vehicle may go first when *all*
+Because every vehicle only ever waits for earlier tickets, the waiting for zones has no cycles,
+and two vehicles are never inside the same conflict zone at once (no collision). Following the
+vehicle ahead adds waits this argument does not cover. One such cycle is removed: a vehicle never
+waits for an earlier ticket holder that queues behind it (follows it through up to
+:data:`_CHAIN` lead links, ``VehicleArrays.lead_id``), which cannot reach its zone before the
+waiter moves: the pair's order is swapped as for an overtake, so the one behind then waits for
+the zone (it no longer follows the waiter once their lanes part). Before 2026-12-25 this
+happened where two lanes diverge: the ego, or an NPC that merged in front of it, waited at the
+split for the car behind, and the expert timed out in roundabouts r03 s117 and s118
+(models/README.md, seventeenth round). Other NPC gridlocks round a full roundabout ring can
+still happen (sixteenth round). Overtaking: a waiting vehicle may go first when *all*
 its blockers are NPCs still approaching that cannot reach their zones until 1.5 s after it has
 cleared them and can stop comfortably before them; the order of those pairs is then swapped
 (the overtaker never waits again, so no cycle can form). A vehicle found on a junction lane
@@ -41,7 +48,7 @@ import numpy as np
 
 from clients.sim.network import RoadNetwork
 
-__all__ = ["EGO_ID", "EgoInput", "JunctionManager", "VehicleArrays"]
+__all__ = ["EGO_ID", "NO_LEAD", "EgoInput", "JunctionManager", "VehicleArrays"]
 
 
 class VehicleArrays(Protocol):
@@ -55,6 +62,9 @@ class VehicleArrays(Protocol):
         s: ``(n,)`` arc length of the body centre along ``lane`` [m].
         v: ``(n,)`` speed [m/s].
         length: ``(n,)`` body length [m].
+        lead_id: ``(n,)`` whom each follows this step (an NPC id, :data:`EGO_ID`, or
+            :data:`NO_LEAD`), ``lead_gap_m`` the gap to it [m]; optional, without them no queue
+            check is made.
     """
 
     n: int
@@ -68,11 +78,19 @@ class VehicleArrays(Protocol):
 
 EGO_ID = -1
 """Id of the ego in the ticket tables."""
+NO_LEAD = -2
+"""``lead_id`` of an NPC that follows nothing."""
 EGO_YIELD_MARGIN_M = 2.0
 """Extra distance [m] an NPC keeps before a conflict zone when it yields to the ego (module
 docstring): the zone is drawn for centre-line followers, and the ego is not one."""
 _SLOTS = 3
 _FORCED = -1
+_CHAIN = 8
+"""How many lead links :meth:`JunctionManager._queues_behind` follows to find that a blocker
+queues behind the vehicle it would hold up ..."""
+_QUEUE_REACH_M = 30.0
+"""... within this many metres of queue (gaps plus body lengths); a longer chain of leads can run
+round a block and back to the waiter from the front."""
 
 
 @dataclass(frozen=True)
@@ -162,6 +180,9 @@ class JunctionManager:
         self.ego: dict[int, tuple[int, int]] = {}  # lane -> (ticket, step issued)
         self.ego_stop: dict[int, float] = {}  # lane -> arc length where the ego must stop yielding
         self.yielding_to_ego: set[int] = set()  # NPCs whose nearest stop this step is for the ego
+        self._lead: np.ndarray | None = None  # whom each NPC follows this step (VehicleArrays.lead_id)
+        self._lead_gap: np.ndarray | None = None
+        self._lengths: np.ndarray | None = None
         self._front: dict[tuple[int, int], float] = {}  # (vehicle, lane) -> front distance to the lane start
         self.precede: set[tuple[int, int, int, int]] = set()  # (first, second, lane of first, lane of second)
         self.counter = 0
@@ -177,6 +198,9 @@ class JunctionManager:
     def update(self, tr: VehicleArrays, D: np.ndarray, lead_rear: np.ndarray, ego: EgoInput) -> np.ndarray:
         """Update tickets for one step; return each NPC's gap [m] (front bumper) to where it must stop."""
         self.step += 1
+        self._lead = getattr(tr, "lead_id", None)
+        self._lead_gap = getattr(tr, "lead_gap_m", None)
+        self._lengths = tr.length
         net, n = self.net, tr.n
         half = tr.length / 2.0
         # Drop tickets of lanes the vehicle has left; give one to a vehicle on a junction lane without.
@@ -326,6 +350,16 @@ class JunctionManager:
                     first[n_] = False
                 elif (b, a, lb, la) in self.precede:
                     first[n_] = True
+        behind = first & self._queues_behind(ids[r], ids[pm])
+        if behind.any():  # the waiter goes first, and the one behind then waits for it
+            for x in np.flatnonzero(behind):
+                if (int(ids[r[x]]), int(ids[pm[x]]), int(t_lane[r[x]]), int(t_lane[pm[x]])) in self.precede:
+                    behind[x] = False  # never both orders
+            first &= ~behind
+            self.precede.update(
+                (int(ids[pm[x]]), int(ids[r[x]]), int(t_lane[pm[x]]), int(t_lane[r[x]]))
+                for x in np.flatnonzero(behind)
+            )
         block = first & (ids[r] != ids[pm]) & (rows.rear[r] < self.zone_bout[z] + 1.0)
         if not block.any():
             return None
@@ -373,6 +407,26 @@ class JunctionManager:
                 gap[vid] = min(gap[vid], max(float(stop.min()), 0.0))
                 if for_ego[stop == stop.min()].any():
                     self.yielding_to_ego.add(vid)
+
+    def _queues_behind(self, blocker: np.ndarray, waiter: np.ndarray) -> np.ndarray:
+        """Whether NPC ``blocker[x]`` follows ``waiter[x]`` (an NPC or the ego) through at most
+        :data:`_CHAIN` lead links and :data:`_QUEUE_REACH_M` of queue: it cannot reach its zone
+        before the waiter moves, so the waiter must not wait for it (that wait, with the queue,
+        is a cycle: module docstring)."""
+        out = np.zeros(len(blocker), dtype=bool)
+        if self._lead is None or self._lead_gap is None or len(blocker) == 0:
+            return out
+        cur = np.where(blocker >= 0, blocker, NO_LEAD)
+        reach = np.zeros(len(blocker))
+        for _ in range(_CHAIN):
+            npc = cur >= 0
+            if not npc.any():
+                break
+            at = np.maximum(cur, 0)
+            reach = reach + np.where(npc, self._lead_gap[at] + self._lengths[at], 0.0)
+            cur = np.where(npc & (reach <= _QUEUE_REACH_M), self._lead[at], NO_LEAD)
+            out |= (cur != NO_LEAD) & (cur == waiter)
+        return out
 
     # --------------------------------------------------------- yielding
     def _can_overtake(self, vid: int, blockers: list, tr: VehicleArrays, ego: EgoInput) -> bool:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.sim.junctions import EGO_ID, EgoInput, JunctionManager
+from clients.sim.junctions import EGO_ID, NO_LEAD, EgoInput, JunctionManager
 from clients.sim.network import RoadNetwork
 
 __all__ = ["EGO_ID", "PATH_LANES", "EgoInput", "IDMParams", "Traffic"]
@@ -102,6 +102,8 @@ class Traffic:
         self.junctions = JunctionManager(network, n)
         self.last_gaps = (np.zeros(n), np.zeros(n), np.zeros(n))
         self.lead_is_ego = np.zeros(n, dtype=bool)  # the object each NPC follows is the ego (diagnostics)
+        self.lead_id = np.full(n, NO_LEAD, dtype=np.int64)  # whom each NPC follows (_lead_ids)
+        self.lead_gap_m = np.full(n, np.inf)  # its gap [m] to that lead
         self.step_count = 0
         self.xy = np.zeros((n, 2))
         self.yaw = np.zeros(n)
@@ -204,7 +206,9 @@ class Traffic:
         lead_len = np.where(j >= 0, o_len[np.maximum(j, 0)], 0.0)
         lead_gap = lead_dist - half - lead_len / 2.0
         lead_v = np.where(j >= 0, o_v[np.maximum(j, 0)], 0.0)
-        self.lead_is_ego = (j >= 0) & (order[np.maximum(j, 0)] >= n + int(rear.sum()))
+        self.lead_id = self._lead_ids(j, order, rear)
+        self.lead_is_ego = self.lead_id == EGO_ID
+        self.lead_gap_m = lead_gap
         # Stop points: occupied crosswalks.
         stop_gap = np.full(n, np.inf)
         sl, ss = stop_points
@@ -243,6 +247,17 @@ class Traffic:
         self.s = self.s + ds
         self._advance_lanes()
         self._update_pose()
+
+    def _lead_ids(self, j: np.ndarray, order: np.ndarray, rear: np.ndarray) -> np.ndarray:
+        """Who each NPC follows: the NPC id of its lead object (a rear proxy counts as its NPC),
+        :data:`~clients.sim.junctions.EGO_ID` for the ego, :data:`~clients.sim.junctions.NO_LEAD`
+        for none; ``j`` the lead's index in the sorted objects (-1: none), ``order`` the sort."""
+        n = self.n
+        rear_ids = np.append(np.flatnonzero(rear), 0)
+        obj = order[np.maximum(j, 0)]
+        npc = np.where(obj < n, obj, rear_ids[np.clip(obj - n, 0, len(rear_ids) - 1)])
+        ids = np.where(obj < n + len(rear_ids) - 1, npc, EGO_ID)
+        return np.where(j >= 0, ids, NO_LEAD).astype(np.int64)
 
     def _advance_lanes(self) -> None:
         over = np.flatnonzero(self.s >= self.net.length[self.lane])

@@ -390,6 +390,22 @@ class ConditionedGoalFlow:
                 log_prob = log_prob + ladj
             return mean + self._normaliser_std * y, log_prob
 
+    def log_prob(self, goals: Tensor | np.ndarray) -> Tensor:
+        """``log p(goals | context)`` in original units, the same as :meth:`GoalFlow.log_prob` with
+        this object's context but without encoding it again: goals ``(R, goal_dim)`` give ``(R,)``;
+        for a batch of ``B`` contexts, ``(B, R, goal_dim)`` give ``(B, R)`` (row ``b`` under
+        context ``b``). One pass per stage, ``u -> f(u; phi(u))`` (the forward of a masked
+        autoregressive transform needs no iteration), then ``log N(z) + sum log|det| + log|det|``
+        of the normaliser."""
+        with torch.inference_mode():
+            mean = self._normaliser_mean
+            u = (torch.as_tensor(goals, dtype=mean.dtype) - mean) / self._normaliser_std
+            ladj = torch.full(u.shape[:-1], float(self._normaliser_ladj), dtype=mean.dtype)
+            for stage in self._stages:
+                u, stage_ladj = stage.forward_and_ladj(u)
+                ladj = ladj + stage_ladj
+            return _std_normal_log_prob(u) + ladj
+
 
 class _Stage:
     """One zuko ``MaskedAutoregressiveTransform`` with its context folded into the first layer."""
@@ -426,6 +442,17 @@ class _Stage:
         for layer in self.rest:
             phi = layer(phi)
         return phi.unflatten(-1, (-1, self.total))
+
+    def forward_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``y = f(x)`` and ``log|det df/dx|`` at ``x`` ``(K,)``: one hyper-network pass."""
+        phi = self._params(x)
+        if self.univariate is MonotonicAffineTransform:
+            shift, raw = phi[..., 0], phi[..., 1]
+            log_scale = raw / (1.0 + (raw / _AFFINE_LOG_SLOPE).abs())
+            return x * torch.exp(log_scale) + shift, log_scale.sum(-1)
+        g = self.univariate(*unpack(phi, self.shapes))
+        y = g(x)
+        return y, g.log_abs_det_jacobian(x, y).sum(-1)
 
     def inverse_and_ladj(self, y: Tensor) -> tuple[Tensor, Tensor]:
         """``x = f^{-1}(y)`` and the forward ``log|det df/dx|`` at ``x`` ``(K,)``."""

@@ -34,10 +34,10 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from google.protobuf.message import Message
@@ -154,9 +154,9 @@ class GoalSampler:
         :attr:`context_dim`, ``ValueError`` if the route cannot carry a spline or the flow
         produced non-finite goals.
         """
-        values = self._values(msg)
-        goals, log_prob = self.flow.condition(values).sample(self.num_goals, self.generator)
-        return self._goal_set(msg, values, goals.double().numpy(), log_prob.double().numpy())
+        conditioned = self.flow.condition(self._values(msg))
+        goals, log_prob = conditioned.sample(self.num_goals, self.generator)
+        return self._goal_set(msg, conditioned.log_prob, goals.double().numpy(), log_prob.double().numpy())
 
     def sample_goals_batch(self, msgs: Sequence[codec.EmbeddingMessage]) -> list[GoalSet]:
         """:meth:`sample_goals` of several vehicles' embeddings with one conditioning and one
@@ -169,7 +169,7 @@ class GoalSampler:
         goals, log_prob = self.flow.condition_batch(np.stack(values)).sample(self.num_goals, self.generator)
         frenet, lp = goals.double().numpy(), log_prob.double().numpy()
         return [
-            self._goal_set(msg, v, frenet[b], lp[b])
+            self._goal_set(msg, self.flow.condition(v).log_prob, frenet[b], lp[b])
             for b, (msg, v) in enumerate(zip(msgs, values, strict=True))
         ]
 
@@ -184,9 +184,15 @@ class GoalSampler:
         return values
 
     def _goal_set(
-        self, msg: codec.EmbeddingMessage, values: np.ndarray, frenet: np.ndarray, lp: np.ndarray
+        self,
+        msg: codec.EmbeddingMessage,
+        log_prob: Callable[[np.ndarray], Any],
+        frenet: np.ndarray,
+        lp: np.ndarray,
     ) -> GoalSet:
-        """The samples plus the route proposals, as world states on the message's route."""
+        """The samples plus the route proposals, as world states on the message's route;
+        ``log_prob`` maps Frenet goals ``(R, 4)`` to their log-density under the message's
+        conditioned flow (:meth:`services.goal_flow.model.ConditionedGoalFlow.log_prob`)."""
         from services.core.frenet import frenet_to_states
         from services.core.route_goals import route_goals
         from services.core.spline import CubicSplinePath
@@ -206,7 +212,7 @@ class GoalSampler:
                 path=path,
             ).frenet
             frenet = np.concatenate([frenet, proposals])
-            lp = np.concatenate([lp, self.log_prob(values, proposals)])
+            lp = np.concatenate([lp, log_prob(proposals).double().numpy()])
         if not (np.all(np.isfinite(frenet)) and np.all(np.isfinite(lp))):
             raise ValueError("the goal flow produced non-finite goals or log-densities")
         return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=lp)

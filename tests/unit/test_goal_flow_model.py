@@ -193,6 +193,24 @@ def test_sample_log_prob_equals_log_prob(flow: str) -> None:
     torch.testing.assert_close(again, goals, atol=0, rtol=0)  # reproducible with a generator
 
 
+@pytest.mark.parametrize("flow", FLOWS)
+def test_conditioned_log_prob_equals_the_models_for_one_context_and_a_batch(flow: str) -> None:
+    """``condition(c).log_prob`` (no second context encoding, one pass per stage) is
+    :meth:`GoalFlow.log_prob`, for goals off the samples too; batched, row ``b`` under context ``b``."""
+    model = _random_model(flow, seed=8)
+    contexts = torch.randn(3, 256)
+    goals = _goals(5, seed=9)
+    with torch.no_grad():
+        for c in contexts:
+            want = model.log_prob(goals, c.expand(len(goals), -1))
+            torch.testing.assert_close(model.condition(c).log_prob(goals), want, atol=1e-4, rtol=1e-5)
+        batched = model.condition_batch(contexts).log_prob(goals.expand(3, -1, -1))
+        assert batched.shape == (3, 5)
+        for b, c in enumerate(contexts):
+            want = model.log_prob(goals, c.expand(len(goals), -1))
+            torch.testing.assert_close(batched[b], want, atol=1e-4, rtol=1e-5)
+
+
 # ------------------------------------------------------------------ (f) checkpoints and inputs
 @pytest.mark.parametrize("flow", FLOWS)
 def test_save_load_round_trip(tmp_path, monkeypatch, flow: str) -> None:

@@ -215,3 +215,46 @@ def test_npcs_yielding_to_the_ego_keep_the_ego_margin_before_its_zone():
         if info.done:
             break
     assert stops > 0
+
+
+def test_lead_ids_name_whom_each_npc_follows_and_the_queue_check_follows_them():
+    """``Traffic.lead_id`` is an NPC id, ``EGO_ID`` or ``NO_LEAD``; ``_queues_behind`` is true
+    exactly when the blocker's chain of leads reaches the waiter."""
+    from clients.sim.junctions import EGO_ID, NO_LEAD, JunctionManager
+
+    env = SimEnv("busy_town", 0, 1, render=False)
+    env.reset()
+    tr = env.world.traffic
+    for _ in range(40):
+        env.world.step(BRAKE)
+    ids = tr.lead_id
+    assert ids.shape == (tr.n,) and np.all((ids >= 0) | (ids == EGO_ID) | (ids == NO_LEAD))
+    assert np.all(ids != np.arange(tr.n))
+    # a queue 3 -> 2 -> 1 -> ego (3 follows 2, ...), and 4 follows nothing
+    jm = JunctionManager(env.world.net, 5)
+    jm._lead = np.array([NO_LEAD, EGO_ID, 1, 2, NO_LEAD])
+    jm._lead_gap = np.full(5, 2.0)
+    jm._lengths = np.full(5, 4.5)
+    blocker = np.array([3, 3, 2, 4, 1, 1])
+    waiter = np.array([1, EGO_ID, 3, 1, EGO_ID, 2])
+    assert jm._queues_behind(blocker, waiter).tolist() == [True, True, False, False, True, False]
+    # a chain of leads longer than _QUEUE_REACH_M (it may run round a block) does not count
+    jm._lead_gap = np.full(5, 12.0)
+    assert jm._queues_behind(blocker, waiter).tolist() == [False, False, False, False, True, False]
+
+
+@pytest.mark.parametrize("seed", [117, 118])
+def test_the_expert_does_not_wait_at_a_split_for_the_car_queued_behind_it(seed: int):
+    """roundabouts r03: the ego waits to leave the ring where its exit and the next ring lane
+    diverge; the car behind it holds the earlier ticket for the other branch and follows the ego.
+    Before the queue check the two waited for each other until the step limit."""
+    from clients.sim.expert import Expert
+
+    env = SimEnv("roundabouts", 3, seed, render=False, max_steps=1500)
+    obs = env.reset()
+    expert = Expert(env, noise_std=0.0, seed=0)
+    while True:
+        obs, info = env.step(expert.act(obs))
+        if info.done:
+            break
+    assert info.reason == "success", (info.reason, obs.step)
