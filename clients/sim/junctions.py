@@ -63,8 +63,7 @@ class VehicleArrays(Protocol):
         v: ``(n,)`` speed [m/s].
         length: ``(n,)`` body length [m].
         lead_id: ``(n,)`` whom each follows this step (an NPC id, :data:`EGO_ID`, or
-            :data:`NO_LEAD`), ``lead_gap_m`` the gap to it [m]; optional, without them no queue
-            check is made.
+            :data:`NO_LEAD`); ``lead_gap_m`` the gap to it [m].
     """
 
     n: int
@@ -74,6 +73,8 @@ class VehicleArrays(Protocol):
     s: np.ndarray
     v: np.ndarray
     length: np.ndarray
+    lead_id: np.ndarray
+    lead_gap_m: np.ndarray
 
 
 EGO_ID = -1
@@ -198,9 +199,7 @@ class JunctionManager:
     def update(self, tr: VehicleArrays, D: np.ndarray, lead_rear: np.ndarray, ego: EgoInput) -> np.ndarray:
         """Update tickets for one step; return each NPC's gap [m] (front bumper) to where it must stop."""
         self.step += 1
-        self._lead = getattr(tr, "lead_id", None)
-        self._lead_gap = getattr(tr, "lead_gap_m", None)
-        self._lengths = tr.length
+        self._lead, self._lead_gap, self._lengths = tr.lead_id, tr.lead_gap_m, tr.length
         net, n = self.net, tr.n
         half = tr.length / 2.0
         # Drop tickets of lanes the vehicle has left; give one to a vehicle on a junction lane without.
@@ -414,7 +413,7 @@ class JunctionManager:
         before the waiter moves, so the waiter must not wait for it (that wait, with the queue,
         is a cycle: module docstring)."""
         out = np.zeros(len(blocker), dtype=bool)
-        if self._lead is None or self._lead_gap is None or len(blocker) == 0:
+        if self._lead is None or len(blocker) == 0:
             return out
         cur = np.where(blocker >= 0, blocker, NO_LEAD)
         reach = np.zeros(len(blocker))

@@ -101,7 +101,6 @@ class Traffic:
             self.path[:, k] = [self._choose(int(j)) for j in self.path[:, k - 1]]
         self.junctions = JunctionManager(network, n)
         self.last_gaps = (np.zeros(n), np.zeros(n), np.zeros(n))
-        self.lead_is_ego = np.zeros(n, dtype=bool)  # the object each NPC follows is the ego (diagnostics)
         self.lead_id = np.full(n, NO_LEAD, dtype=np.int64)  # whom each NPC follows (_lead_ids)
         self.lead_gap_m = np.full(n, np.inf)  # its gap [m] to that lead
         self.step_count = 0
@@ -207,7 +206,6 @@ class Traffic:
         lead_gap = lead_dist - half - lead_len / 2.0
         lead_v = np.where(j >= 0, o_v[np.maximum(j, 0)], 0.0)
         self.lead_id = self._lead_ids(j, order, rear)
-        self.lead_is_ego = self.lead_id == EGO_ID
         self.lead_gap_m = lead_gap
         # Stop points: occupied crosswalks.
         stop_gap = np.full(n, np.inf)
@@ -247,6 +245,11 @@ class Traffic:
         self.s = self.s + ds
         self._advance_lanes()
         self._update_pose()
+
+    @property
+    def lead_is_ego(self) -> np.ndarray:
+        """``(n,)`` whether the object each NPC follows is the ego's body (for the diagnosis)."""
+        return self.lead_id == EGO_ID
 
     def _lead_ids(self, j: np.ndarray, order: np.ndarray, rear: np.ndarray) -> np.ndarray:
         """Who each NPC follows: the NPC id of its lead object (a rear proxy counts as its NPC),

@@ -217,15 +217,6 @@ class GoalSampler:
             raise ValueError("the goal flow produced non-finite goals or log-densities")
         return GoalSet(frenet=frenet, cartesian=frenet_to_states(path, frenet), log_prob=lp)
 
-    def log_prob(self, values: np.ndarray, frenet: np.ndarray) -> np.ndarray:
-        """``log p(goal | m)`` of Frenet goals ``(R, 4)`` under the flow for embedding ``values``."""
-        import torch
-
-        with torch.inference_mode():
-            goals = torch.as_tensor(frenet, dtype=torch.float32)
-            context = torch.as_tensor(values, dtype=torch.float32).reshape(1, -1).expand(len(goals), -1)
-            return self.flow.log_prob(goals, context).double().numpy()
-
     def _check_perception_version(self, version: str) -> None:
         if self._versions is None:
             self._versions = VersionWarner(self.perception_model_version, "this goal flow", log)

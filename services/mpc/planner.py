@@ -564,7 +564,7 @@ class Planner:
         creeping = self._update_creep(ego.speed_mps, time_s)
         self._accel.update(time_s, ego.speed_mps)
         admissible, patient = self._patient_admissible(checks, fit.in_band)
-        if not admissible.any():  # a fail-safe by the normal rule (re)arms the brake latch
+        if cfg.brake_latch_s > 0.0 and not admissible.any():  # a normal-rule fail-safe arms the latch
             self._latch_left_s = cfg.brake_latch_s + cfg.ilqr.dt_s
         admissible = self._latched(admissible, checks.clearance, ego.speed_mps, patient)
         fail_safe = not admissible.any()

@@ -256,9 +256,11 @@ def test_lane_blocker_names_a_car_that_stands_across_the_ego_s_path_for_its_body
     side = np.array([-math.sin(heading), math.cos(heading)])
     tr.xy[3] = w.route.point_at(front + 3.0 + tr.length[3] / 2.0) - 2.5 * side
     tr.yaw[3] = heading + math.pi / 2.0
-    tr.lead_is_ego[:] = False
+    from clients.sim.junctions import EGO_ID, NO_LEAD
+
+    tr.lead_id[:] = NO_LEAD
     assert lane_blocker(w) is None
-    tr.lead_is_ego[3] = True
+    tr.lead_id[3] = EGO_ID
     assert lane_blocker(w) == "vehicle 3 (stopped by the ego's body)"
     tr.v[3] = 2.0  # moving: not standing for the ego
     assert lane_blocker(w) is None
