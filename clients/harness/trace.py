@@ -56,7 +56,14 @@ if TYPE_CHECKING:
     from services.perception.service import Perceiver, Perception
     from services.runtime.codec import GoalSetMessage
 
-__all__ = ["InProcessAgent", "main", "parse_planner_overrides", "trace_episode"]
+__all__ = [
+    "InProcessAgent",
+    "PlannerOverrides",
+    "apply_planner_overrides",
+    "main",
+    "parse_planner_overrides",
+    "trace_episode",
+]
 
 CORRIDOR_X_M = 12.0
 """Forward extent of the ground-truth corridor [m]."""
@@ -64,22 +71,66 @@ CORRIDOR_HALF_WIDTH_M = 1.6
 """Half width of the ground-truth corridor [m]."""
 
 
-def parse_planner_overrides(items: Sequence[str]) -> dict[str, float]:
-    """``["front_margin_m=0", ...]`` -> ``{"front_margin_m": 0.0}`` for the float fields of
-    :class:`services.mpc.planner.PlannerConfig`; ``ValueError`` naming them for anything else."""
+PlannerOverrides = dict[str, float | list[float]]
+"""``--planner`` overrides: a :class:`~services.mpc.planner.PlannerConfig` float field -> value, or
+``"ilqr.<field>"`` -> value (a float field of :class:`~services.mpc.ilqr.ILQRConfig`) or list of
+values (one of its tuple fields, e.g. ``ilqr.q_diag``)."""
+
+
+def parse_planner_overrides(items: Sequence[str]) -> PlannerOverrides:
+    """``["front_margin_m=0", "ilqr.q_diag=10,10,1,3", ...]`` -> ``{"front_margin_m": 0.0,
+    "ilqr.q_diag": [10.0, 10.0, 1.0, 3.0]}``: the float fields of
+    :class:`services.mpc.planner.PlannerConfig`, and with an ``ilqr.`` prefix the float and float
+    tuple fields of :class:`services.mpc.ilqr.ILQRConfig` (a tuple as comma-separated numbers of
+    the field's length); ``ValueError`` naming them for anything else. The values are checked
+    by the configs themselves when :func:`apply_planner_overrides` builds them."""
+    from services.mpc.ilqr import ILQRConfig
     from services.mpc.planner import PlannerConfig
 
     numeric = {f.name for f in dataclasses.fields(PlannerConfig) if f.type in ("float", float)}
-    out: dict[str, float] = {}
+    ilqr_fields = {f.name: f.type for f in dataclasses.fields(ILQRConfig)}
+    ilqr_float = {n for n, t in ilqr_fields.items() if t in ("float", float)}
+    ilqr_tuple = {n: len(getattr(ILQRConfig(), n)) for n, t in ilqr_fields.items() if "tuple" in str(t)}
+    known = sorted(numeric) + sorted(f"ilqr.{n}" for n in ilqr_float | set(ilqr_tuple))
+    out: PlannerOverrides = {}
     for item in items:
         name, sep, value = item.partition("=")
-        if not sep or name not in numeric:
-            raise ValueError(f"--planner {item!r}: expected NAME=NUMBER with NAME one of {sorted(numeric)}")
+        field = name.removeprefix("ilqr.")
+        is_ilqr = name.startswith("ilqr.")
+        if not sep or not (
+            (not is_ilqr and name in numeric) or (is_ilqr and (field in ilqr_float or field in ilqr_tuple))
+        ):
+            raise ValueError(f"--planner {item!r}: expected NAME=NUMBER with NAME one of {known}")
         try:
-            out[name] = float(value)
-        except ValueError:
+            if is_ilqr and field in ilqr_tuple:
+                values = [float(v) for v in value.split(",")]
+                if len(values) != ilqr_tuple[field]:
+                    raise ValueError(
+                        f"--planner {item!r}: {name} takes {ilqr_tuple[field]} comma-separated numbers"
+                    )
+                out[name] = values
+            else:
+                out[name] = float(value)
+        except ValueError as exc:
+            if str(exc).startswith("--planner"):
+                raise
             raise ValueError(f"--planner {item!r}: {value!r} is not a number") from None
     return out
+
+
+def apply_planner_overrides(config: PlannerConfig, overrides: PlannerOverrides | None) -> PlannerConfig:
+    """``config`` with the :func:`parse_planner_overrides` values in place (``ilqr.*`` ones in its
+    :class:`~services.mpc.ilqr.ILQRConfig`, tuples from lists)."""
+    overrides = overrides or {}
+    plain = {k: v for k, v in overrides.items() if not k.startswith("ilqr.")}
+    nested = {
+        k.removeprefix("ilqr."): tuple(v) if isinstance(v, list) else v
+        for k, v in overrides.items()
+        if k.startswith("ilqr.")
+    }
+    if nested:
+        plain["ilqr"] = dataclasses.replace(config.ilqr, **nested)
+    return dataclasses.replace(config, **plain)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,7 +187,7 @@ class _Tally:
                 self.held_free_steps += 1
 
 
-def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -> _Pipeline:
+def _load_pipeline(num_goals: int, planner_overrides: PlannerOverrides | None) -> _Pipeline:
     """Load perception, the goal sampler (``num_goals`` samples, seed 0) and the planners with the
     overrides, on one torch thread."""
     import torch
@@ -156,7 +207,7 @@ def _load_pipeline(num_goals: int, planner_overrides: dict[str, float] | None) -
         seed=0,
         route_proposals=flow_settings.route_proposals,
     )
-    config = dataclasses.replace(MpcSettings().planner_config(), **(planner_overrides or {}))
+    config = apply_planner_overrides(MpcSettings().planner_config(), planner_overrides)
     planners = VehiclePlanners(config)
     planner = planners.get("ego", "trace")  # the one every step's compute uses
     return _Pipeline(perceiver=perceiver, sampler=sampler, planners=planners, planner=planner, config=config)
@@ -169,7 +220,7 @@ class InProcessAgent:
     per episode so that the goal samples' random draws and the planner's state start afresh (an
     episode then drives exactly as ``dgp trace`` drives it)."""
 
-    def __init__(self, num_goals: int = 64, planner_overrides: dict[str, float] | None = None) -> None:
+    def __init__(self, num_goals: int = 64, planner_overrides: PlannerOverrides | None = None) -> None:
         self._pipeline = _load_pipeline(num_goals, planner_overrides)
         self._sequence = 0
 
@@ -271,7 +322,7 @@ def _summary(
     obs: Obs,
     info: StepInfo,
     tally: _Tally,
-    planner_overrides: dict[str, float] | None,
+    planner_overrides: PlannerOverrides | None,
     t0: float,
 ) -> dict[str, Any]:
     """The episode's summary (:func:`trace_episode`) once it is done; ``t0`` its start
@@ -310,7 +361,7 @@ def trace_episode(
     *,
     max_steps: int = 1500,
     num_goals: int = 64,
-    planner_overrides: dict[str, float] | None = None,
+    planner_overrides: PlannerOverrides | None = None,
     out: Any = None,
 ) -> dict[str, Any]:
     """Drive one episode and write one JSON line per step to ``out`` (a text file, or None);
@@ -366,7 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="*",
         default=[],
         metavar="NAME=VALUE",
-        help="override numeric PlannerConfig fields, e.g. front_margin_m=0 memory_near_m=8",
+        help="override numeric PlannerConfig fields, or ILQRConfig ones as ilqr.NAME (tuples comma-"
+        "separated), e.g. front_margin_m=0 memory_near_m=8 ilqr.q_diag=10,10,1,3",
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="JSON-lines file for the per-step log (default: none)"

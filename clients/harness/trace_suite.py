@@ -35,9 +35,12 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from clients.harness.trace import PlannerOverrides
 
 __all__ = ["collision_mode", "episode_path", "main", "parse_episode", "plan_episodes", "summarise"]
 
@@ -77,12 +80,12 @@ def episode_path(out: Path, suite: str, route: int, seed: int) -> Path:
     return out / f"{suite}_r{route:02d}_s{seed}.json"
 
 
-def _settings(args: argparse.Namespace, overrides: dict[str, float]) -> dict[str, Any]:
+def _settings(args: argparse.Namespace, overrides: PlannerOverrides) -> dict[str, Any]:
     env = {k: v for k, v in sorted(os.environ.items()) if k.startswith("DGP_PERCEPTION_")}
     return {"planner": overrides, "max_steps": args.max_steps, "goals": args.goals, "env": env}
 
 
-def _run_one(job: tuple[str, int, int, int, int, dict[str, float], str]) -> dict[str, Any]:
+def _run_one(job: tuple[str, int, int, int, int, PlannerOverrides, str]) -> dict[str, Any]:
     """Worker: trace one episode and write its summary atomically."""
     from clients.harness.metrics import atomic_write_json
     from clients.harness.trace import trace_episode
@@ -232,7 +235,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-steps", type=int, default=1500, help="step limit (default: 1500)")
     parser.add_argument("--goals", type=int, default=64, help="goal samples per step (default: 64)")
     parser.add_argument(
-        "--planner", nargs="*", default=[], metavar="NAME=VALUE", help="override numeric PlannerConfig fields"
+        "--planner",
+        nargs="*",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override numeric PlannerConfig fields, or ILQRConfig ones as ilqr.NAME (tuples comma-separated: ilqr.q_diag=10,10,1,3)",
     )
     parser.add_argument(
         "--episodes",

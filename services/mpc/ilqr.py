@@ -3,9 +3,20 @@
 For each of K goals ``g`` (states ``[x_m, y_m, speed_mps, yaw_rad]``) from an initial state
 ``x0`` the solver minimises, over controls ``u_0 .. u_{N-1}`` (``[accel_mps2, steer_rad]``)::
 
-    J(u) = (x_N - g)^T Q (x_N - g) + sum_k u_k^T R u_k
+    J(u) = (x_N - g)^T Q (x_N - g) + sum_k u_k^T R u_k + w_lane sum_{k=1..N} e_k^2
     s.t.   x_{k+1} = step(x_k, u_k)          (explicit-Euler bicycle, services.core.bicycle)
            u_min <= u_k <= u_max             (element-wise box)
+
+where ``e_k = n_k . (p_k - r_k)`` is the offset of the position ``p_k = (x_k, y_k)`` from a
+*lane reference* ``(r_k, n_k)`` (a point and a unit normal per state, ``lane=`` of :func:`solve`;
+the planner places them on the route, :meth:`services.mpc.planner.Planner.lane_reference`): the
+running cost that keeps the path in its lane between the start and the goal. The terminal cost
+alone leaves the path free, and for a goal just inside a sharp bend, which carries the bend's
+heading, the cheapest way to it from a straight approach is an S that first swings to the
+outside (models/README.md, "Eighteenth round"). ``w_lane = 0`` (or no ``lane``) drops the term;
+it is quadratic in the state, so it adds ``2 w n n^T`` to ``V_xx`` and ``2 w e n`` to ``V_x`` at
+each state in the backward pass, and mpc.pytorch takes it as a quadratic cost
+(:mod:`services.mpc.reference`).
 
 with diagonal ``Q = diag(q_diag)``, ``R = diag(r_diag)``. The goal's yaw is first unwrapped
 relative to the initial yaw, ``g_yaw = x0_yaw + wrap(g_yaw - x0_yaw)``, so the yaw error is a
@@ -91,6 +102,8 @@ class ILQRConfig:
             the default.
         second_order: add the dynamics' second derivatives (DDP) to the Gauss-Newton model.
         multi_start: on a cold solve also start from the pure-pursuit guess; keep the better.
+        w_lane_per_m2: weight of the running lane cost ``w_lane sum e_k^2`` [1/m^2] (module
+            docstring); used only when :func:`solve` is given a ``lane`` reference; 0 turns it off.
     """
 
     horizon: int = 40
@@ -110,6 +123,7 @@ class ILQRConfig:
     parallel: bool = False
     second_order: bool = True
     multi_start: bool = True
+    w_lane_per_m2: float = 0.0
 
     def __post_init__(self) -> None:
         if int(self.horizon) != self.horizon or self.horizon < 1:
@@ -118,6 +132,8 @@ class ILQRConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be positive and finite, got {value}")
+        if not (math.isfinite(self.w_lane_per_m2) and self.w_lane_per_m2 >= 0.0):
+            raise ValueError(f"w_lane_per_m2 must be >= 0 and finite, got {self.w_lane_per_m2}")
         if not (math.isfinite(self.mu_init) and self.mu_init >= 0.0):
             raise ValueError(f"mu_init must be >= 0, got {self.mu_init}")
         if not (math.isfinite(self.mu_factor) and self.mu_factor > 1.0):
@@ -170,7 +186,12 @@ _step_scalar = bicycle.step_scalar
 _derivative_entries = bicycle.derivative_entries
 
 
-def _rollout_cost(x0, g, u, q, r, L, dt, xs):  # pragma: no cover - compiled
+def _lane_offset(xs, lane, k):  # pragma: no cover - compiled
+    """``e_k = n_k . (p_k - r_k)``: the lateral offset of state ``k`` from its lane reference."""
+    return (xs[k, 0] - lane[k, 0]) * lane[k, 2] + (xs[k, 1] - lane[k, 1]) * lane[k, 3]
+
+
+def _rollout_cost(x0, g, u, q, r, L, dt, xs, lane, w_lane):  # pragma: no cover - compiled
     n = u.shape[0]
     for i in range(4):
         xs[0, i] = x0[i]
@@ -180,6 +201,9 @@ def _rollout_cost(x0, g, u, q, r, L, dt, xs):  # pragma: no cover - compiled
             xs[k, 0], xs[k, 1], xs[k, 2], xs[k, 3], u[k, 0], u[k, 1], L, dt
         )
         J += r[0] * u[k, 0] * u[k, 0] + r[1] * u[k, 1] * u[k, 1]
+        if w_lane > 0.0:
+            e = _lane_offset(xs, lane, k + 1)
+            J += w_lane * e * e
     for i in range(4):
         e = xs[n, i] - g[i]
         J += q[i] * e * e
@@ -219,7 +243,9 @@ def _box_qp2(h00, h01, h11, g0, g1, lb0, ub0, lb1, ub1):  # pragma: no cover - c
     return True, z0, z1, free0, free1
 
 
-def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  # pragma: no cover
+def _backward(
+    xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff, lane, w_lane
+):  # pragma: no cover
     """Backward pass about ``(xs, u)``; fills ``Kfb (N, 2, 4)`` and ``kff (N, 2)``.
 
     Returns ``(ok, dV1, dV2)``: ``ok`` False when a regularised ``Q_uu`` is not positive
@@ -230,7 +256,8 @@ def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  #
     products use the sparsity of the bicycle's derivatives (``bicycle.derivative_entries``):
     ``A = I + E`` with ``E`` non-zero only at (0,2), (0,3), (1,2), (1,3), (3,2), ``B`` only at
     (2,0), (3,1), and six non-zero second derivatives (checked against ``bicycle.jacobians`` and
-    finite differences in the tests).
+    finite differences in the tests). The running lane cost of state ``k`` (``k >= 1``) adds
+    ``2 w n_k n_k^T`` to ``V_xx`` and ``2 w e_k n_k`` to ``V_x`` at ``k``.
     """
     n = u.shape[0]
     v00 = 2.0 * q[0]
@@ -242,6 +269,15 @@ def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  #
     l1 = 2.0 * q[1] * (xs[n, 1] - g[1])
     l2 = 2.0 * q[2] * (xs[n, 2] - g[2])
     l3 = 2.0 * q[3] * (xs[n, 3] - g[3])
+    if w_lane > 0.0:
+        e = _lane_offset(xs, lane, n)
+        nx = lane[n, 2]
+        ny = lane[n, 3]
+        v00 += 2.0 * w_lane * nx * nx
+        v01 += 2.0 * w_lane * nx * ny
+        v11 += 2.0 * w_lane * ny * ny
+        l0 += 2.0 * w_lane * e * nx
+        l1 += 2.0 * w_lane * e * ny
     dV1 = 0.0
     dV2 = 0.0
     for k in range(n - 1, -1, -1):
@@ -403,10 +439,21 @@ def _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff):  #
             K02 * m03 + K12 * m13 + u02 * K03 + u12 * K13 + K03 * m02 + K13 * m12 + u03 * K02 + u13 * K12
         )
         v33 = x33 + K03 * m03 + K13 * m13 + u03 * K03 + u13 * K13
+        if w_lane > 0.0 and k >= 1:
+            e = _lane_offset(xs, lane, k)
+            nx = lane[k, 2]
+            ny = lane[k, 3]
+            v00 += 2.0 * w_lane * nx * nx
+            v01 += 2.0 * w_lane * nx * ny
+            v11 += 2.0 * w_lane * ny * ny
+            l0 += 2.0 * w_lane * e * nx
+            l1 += 2.0 * w_lane * e * ny
     return True, dV1, dV2
 
 
-def _forward(x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_new):  # pragma: no cover
+def _forward(
+    x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_new, lane, w_lane
+):  # pragma: no cover
     """Closed-loop forward pass with step ``alpha``; returns the true cost of the new rollout."""
     n = u.shape[0]
     for i in range(4):
@@ -424,6 +471,9 @@ def _forward(x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_
             xs_new[k, 0], xs_new[k, 1], xs_new[k, 2], xs_new[k, 3], us_new[k, 0], us_new[k, 1], L, dt
         )
         J += r[0] * us_new[k, 0] * us_new[k, 0] + r[1] * us_new[k, 1] * us_new[k, 1]
+        if w_lane > 0.0:
+            e = _lane_offset(xs_new, lane, k + 1)
+            J += w_lane * e * e
     for i in range(4):
         e = xs_new[n, i] - g[i]
         J += q[i] * e * e
@@ -431,10 +481,10 @@ def _forward(x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_
 
 
 # Float solver parameters travel in one array, in this order.
-_L, _DT, _TOL, _MU0, _MU_MIN, _MU_MAX, _MU_FACTOR = range(7)
+_L, _DT, _TOL, _MU0, _MU_MIN, _MU_MAX, _MU_FACTOR, _W_LANE = range(8)
 
 
-def _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alphas):  # pragma: no cover
+def _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alphas, lane):  # pragma: no cover
     """Solve one problem in place (``u`` is the initial guess on entry, the solution on exit).
 
     Returns ``(cost, iterations, converged)``.
@@ -443,6 +493,7 @@ def _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alph
     L = prm[_L]
     dt = prm[_DT]
     tol = prm[_TOL]
+    w_lane = prm[_W_LANE]
     Kfb = np.empty((n, 2, 4))
     kff = np.empty((n, 2))
     xs_new = np.empty((n + 1, 4))
@@ -450,17 +501,17 @@ def _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alph
     for k in range(n):
         for a in range(2):
             u[k, a] = min(max(u[k, a], umin[a]), umax[a])
-    J = _rollout_cost(x0, g, u, q, r, L, dt, xs)
+    J = _rollout_cost(x0, g, u, q, r, L, dt, xs, lane, w_lane)
     mu = prm[_MU0]
     it = 0
     converged = False
     while it < max_iter:
         it += 1
-        ok, dV1, dV2 = _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff)
+        ok, dV1, dV2 = _backward(xs, u, g, q, r, umin, umax, L, dt, second_order, mu, Kfb, kff, lane, w_lane)
         if not ok and second_order:
             # The full-DDP Q_uu is indefinite here (large co-states far from the optimum): take a
             # Gauss-Newton (iLQR) step instead, whose Q_uu >= 2R is always positive definite.
-            ok, dV1, dV2 = _backward(xs, u, g, q, r, umin, umax, L, dt, False, mu, Kfb, kff)
+            ok, dV1, dV2 = _backward(xs, u, g, q, r, umin, umax, L, dt, False, mu, Kfb, kff, lane, w_lane)
         if not ok:
             mu = max(mu * prm[_MU_FACTOR], prm[_MU_MIN])
             if mu > prm[_MU_MAX]:
@@ -472,7 +523,9 @@ def _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alph
         accepted = False
         J_new = J
         for alpha in alphas:
-            J_new = _forward(x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_new)
+            J_new = _forward(
+                x0, g, xs, u, Kfb, kff, alpha, q, r, umin, umax, L, dt, xs_new, us_new, lane, w_lane
+            )
             if J_new < J:
                 accepted = True
                 break
@@ -518,15 +571,17 @@ def _pursuit_guess(x0, g, umin, umax, L, dt, u):  # pragma: no cover
 
 
 def _solve_problem(
-    x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+    x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas, lane
 ):  # pragma: no cover
     """Solve from ``u``; with ``multi_start`` also from :func:`_pursuit_guess`, keeping the lower cost."""
-    J, it, conv = _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alphas)
+    J, it, conv = _solve_one(x0, g, u, xs, q, r, umin, umax, prm, max_iter, second_order, alphas, lane)
     if multi_start:
         u2 = np.empty_like(u)
         xs2 = np.empty_like(xs)
         _pursuit_guess(x0, g, umin, umax, prm[_L], prm[_DT], u2)
-        J2, it2, conv2 = _solve_one(x0, g, u2, xs2, q, r, umin, umax, prm, max_iter, second_order, alphas)
+        J2, it2, conv2 = _solve_one(
+            x0, g, u2, xs2, q, r, umin, umax, prm, max_iter, second_order, alphas, lane
+        )
         it += it2
         if J2 < J:
             J = J2
@@ -537,20 +592,78 @@ def _solve_problem(
 
 
 def _solve_batch_serial(
-    x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+    x0s,
+    goals,
+    us,
+    xs,
+    costs,
+    iters,
+    conv,
+    q,
+    r,
+    umin,
+    umax,
+    prm,
+    max_iter,
+    second_order,
+    multi_start,
+    alphas,
+    lanes,
 ):  # pragma: no cover
     for b in range(goals.shape[0]):
         costs[b], iters[b], conv[b] = _solve_problem(
-            x0s[b], goals[b], us[b], xs[b], q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+            x0s[b],
+            goals[b],
+            us[b],
+            xs[b],
+            q,
+            r,
+            umin,
+            umax,
+            prm,
+            max_iter,
+            second_order,
+            multi_start,
+            alphas,
+            lanes[b],
         )
 
 
 def _solve_batch_parallel(
-    x0s, goals, us, xs, costs, iters, conv, q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+    x0s,
+    goals,
+    us,
+    xs,
+    costs,
+    iters,
+    conv,
+    q,
+    r,
+    umin,
+    umax,
+    prm,
+    max_iter,
+    second_order,
+    multi_start,
+    alphas,
+    lanes,
 ):  # pragma: no cover
     for b in _prange(goals.shape[0]):
         costs[b], iters[b], conv[b] = _solve_problem(
-            x0s[b], goals[b], us[b], xs[b], q, r, umin, umax, prm, max_iter, second_order, multi_start, alphas
+            x0s[b],
+            goals[b],
+            us[b],
+            xs[b],
+            q,
+            r,
+            umin,
+            umax,
+            prm,
+            max_iter,
+            second_order,
+            multi_start,
+            alphas,
+            lanes[b],
         )
 
 
@@ -574,6 +687,7 @@ def _compile() -> None:
         inline = dict(cache=True, inline="always")
         mod["_step_scalar"] = numba.njit(**inline)(bicycle.step_scalar)
         mod["_derivative_entries"] = numba.njit(**inline)(bicycle.derivative_entries)
+        mod["_lane_offset"] = numba.njit(**inline)(_lane_offset)
         for name in (
             "_rollout_cost",
             "_box_qp2",
@@ -605,7 +719,11 @@ def prepare_goals(x0: np.ndarray, goals: np.ndarray) -> np.ndarray:
 
 
 def objective(
-    x0: np.ndarray, goals: np.ndarray, controls: np.ndarray, config: ILQRConfig | None = None
+    x0: np.ndarray,
+    goals: np.ndarray,
+    controls: np.ndarray,
+    config: ILQRConfig | None = None,
+    lane: np.ndarray | None = None,
 ) -> np.ndarray:
     """The objective ``J`` of control sequences on the true dynamics (numpy rollout).
 
@@ -614,6 +732,8 @@ def objective(
         goals: ``(K, 4)`` goal states (yaw unwrapped as in :func:`solve`).
         controls: ``(K, N, 2)`` controls; they are evaluated as given (not clipped).
         config: weights, ``dt_s`` and ``wheelbase_m``.
+        lane: the lane reference of :func:`solve` (its running cost is added when given and
+            ``config.w_lane_per_m2 > 0``).
 
     Returns:
         ``(K,)`` costs.
@@ -628,7 +748,24 @@ def objective(
     err = states[:, -1] - g
     q = np.asarray(cfg.q_diag)
     r = np.asarray(cfg.r_diag)
-    return np.einsum("ki,i,ki->k", err, q, err) + np.einsum("kni,i,kni->k", controls, r, controls)
+    cost = np.einsum("ki,i,ki->k", err, q, err) + np.einsum("kni,i,kni->k", controls, r, controls)
+    lane = _validate_lane(lane, goals.shape[0], controls.shape[1])
+    if lane is not None and cfg.w_lane_per_m2 > 0.0:
+        e = np.einsum("kni,kni->kn", states[:, 1:, :2] - lane[:, 1:, :2], lane[:, 1:, 2:])
+        cost = cost + cfg.w_lane_per_m2 * np.sum(e * e, axis=1)
+    return cost
+
+
+def _validate_lane(lane: np.ndarray | None, k: int, n: int) -> np.ndarray | None:
+    """``lane`` as a ``(K, N + 1, 4)`` float array ``[r_x, r_y, n_x, n_y]`` (``ValueError`` otherwise)."""
+    if lane is None:
+        return None
+    lane = np.asarray(lane, dtype=float)
+    if lane.shape != (k, n + 1, 4):
+        raise ValueError(f"lane must have shape (K={k}, N+1={n + 1}, 4), got {lane.shape}")
+    if not np.all(np.isfinite(lane)):
+        raise ValueError("lane must be finite")
+    return lane
 
 
 def _validate(
@@ -660,7 +797,11 @@ def _validate(
 
 
 def solve(
-    x0: np.ndarray, goals: np.ndarray, config: ILQRConfig | None = None, u_init: np.ndarray | None = None
+    x0: np.ndarray,
+    goals: np.ndarray,
+    config: ILQRConfig | None = None,
+    u_init: np.ndarray | None = None,
+    lane: np.ndarray | None = None,
 ) -> ILQRSolution:
     """Solve K goal-reaching problems with box-constrained iLQR.
 
@@ -671,6 +812,9 @@ def solve(
         config: problem and solver settings (default :class:`ILQRConfig`).
         u_init: initial controls ``(N, 2)`` (shared) or ``(K, N, 2)``; clipped into the box.
             Default zeros (a cold start).
+        lane: ``(K, N + 1, 4)`` lane reference ``[r_x_m, r_y_m, n_x, n_y]`` per state (a point
+            and a unit normal; row 0 is not used) for the running lane cost, weighted by
+            ``config.w_lane_per_m2``; None (or a zero weight): no running cost.
 
     Returns:
         :class:`ILQRSolution`.
@@ -685,6 +829,9 @@ def solve(
     k, n = goals.shape[0], cfg.horizon
     g = prepare_goals(x0, goals)
     x0s = np.ascontiguousarray(x0, dtype=float)
+    lane = _validate_lane(lane, k, n)
+    w_lane = float(cfg.w_lane_per_m2) if lane is not None else 0.0
+    lanes = np.ascontiguousarray(lane) if lane is not None else np.zeros((k, 1, 4))
     us = np.zeros((k, n, CONTROL_DIM)) if u_init is None else np.array(u_init, dtype=float, order="C")
     xs = np.empty((k, n + 1, STATE_DIM))
     costs = np.empty(k)
@@ -693,7 +840,8 @@ def solve(
     alphas = 10.0 ** np.linspace(0.0, -3.0, cfg.line_search_steps)
     kernel = _solve_batch_parallel if cfg.parallel else _solve_batch_serial
     prm = np.array(
-        [cfg.wheelbase_m, cfg.dt_s, cfg.tol, cfg.mu_init, cfg.mu_min, cfg.mu_max, cfg.mu_factor], dtype=float
+        [cfg.wheelbase_m, cfg.dt_s, cfg.tol, cfg.mu_init, cfg.mu_min, cfg.mu_max, cfg.mu_factor, w_lane],
+        dtype=float,
     )
     kernel(
         x0s,
@@ -712,6 +860,7 @@ def solve(
         bool(cfg.second_order),
         bool(cfg.multi_start and u_init is None),
         alphas,
+        lanes,
     )
     elapsed_ms = (time.perf_counter() - t0) * 1e3
     return ILQRSolution(

@@ -550,8 +550,8 @@ class Planner:
         cfg = self.config
         _check_goals(goals)
         x0 = ego.as_array()
-        sol = self._solve(x0, goals)
         path = self._route_path(route)
+        sol = self._solve(x0, goals, path)
         fit = self._route_fit(sol.states, path, route)
         checks = self._clearance_checks(sol.states, x0, fit.in_band, occupancy, time_s)
         scores = (
@@ -594,15 +594,48 @@ class Planner:
             patient=patient,
         )
 
-    def _solve(self, x0: np.ndarray, goals: GoalSet) -> ilqr.ILQRSolution:
+    def _solve(self, x0: np.ndarray, goals: GoalSet, path: CubicSplinePath) -> ilqr.ILQRSolution:
         """The K candidate trajectories from ``x0`` to the goals, by the configured solver (ours
-        warm-started from the last plan, or the reference ``mpc-pytorch`` one)."""
+        warm-started from the last plan, or the reference ``mpc-pytorch`` one), with the lane
+        reference along ``path`` when the running lane cost is on."""
         cfg = self.config
+        lane = self.lane_reference(x0, goals, path) if cfg.ilqr.w_lane_per_m2 > 0.0 else None
         if cfg.solver == "mpc-pytorch":
             from services.mpc import reference
 
-            return reference.solve(x0, goals.cartesian, cfg.ilqr)
-        return ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls())
+            return reference.solve(x0, goals.cartesian, cfg.ilqr, lane=lane)
+        return ilqr.solve(x0, goals.cartesian, cfg.ilqr, u_init=self.warm_start_controls(), lane=lane)
+
+    def lane_reference(self, x0: np.ndarray, goals: GoalSet, path: CubicSplinePath) -> np.ndarray:
+        """The running lane cost's reference ``(K, N + 1, 4)`` ``[r_x_m, r_y_m, n_x, n_y]``.
+
+        For goal ``k`` at Frenet ``(s_g, d_g)`` and the ego at ``(s_0, d_0)``, state ``j`` (time
+        ``t = j dt``, horizon ``T``) refers to the route point at ``s_j = s_0 + v_0 t + a t^2 / 2``
+        with ``a = 2 (s_g - s_0 - v_0 T) / T^2`` (constant acceleration from the ego's speed,
+        covering the goal's progress in the horizon; held at ``s_0`` or beyond when the goal lies
+        behind, never past the goal and never going back once a braking schedule has stopped),
+        offset to ``d_j = d_0 + (d_g - d_0) (s_j - s_0) / (s_g - s_0)`` along the route's
+        unit normal ``n(s_j)`` there: so the cost measures how far each state is from the lane
+        line that runs from the ego to its goal, not from the route's centre line, and a goal
+        off the centre (overtaking, a stop at the kerb) costs nothing for being there.
+        """
+        n = self.config.ilqr.horizon
+        dt = self.config.ilqr.dt_s
+        s0, d0 = (float(v) for v in path.to_frenet(x0[:2]))
+        s_goal, d_goal = path.to_frenet(goals.cartesian[:, :2])  # on this planner's own spline
+        s_goal, d_goal = s_goal[:, None], d_goal[:, None]
+        t = np.arange(n + 1)[None, :] * dt
+        horizon_s = n * dt
+        v0 = max(float(x0[2]), 0.0)
+        accel = 2.0 * (s_goal - s0 - v0 * horizon_s) / horizon_s**2
+        s = np.maximum.accumulate(np.maximum(s0 + v0 * t + 0.5 * accel * t * t, s0), axis=1)
+        s = np.minimum(s, np.maximum(s_goal, s0))  # a braking schedule stops at its goal
+        span = s_goal - s0
+        frac = np.where(np.abs(span) > 1e-6, (s - s0) / np.where(np.abs(span) > 1e-6, span, 1.0), 1.0)
+        d = d0 + (d_goal - d0) * np.clip(frac, 0.0, 1.0)
+        centre, tangent = path.frame(s)
+        normal = np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)
+        return np.concatenate([centre + d[..., None] * normal, normal], axis=-1)
 
     def _route_fit(self, states: np.ndarray, path: CubicSplinePath, route: Route) -> _RouteFit:
         """How the candidates ``states (K, N + 1, 4)`` lie along the route: lateral offsets [m],

@@ -11,7 +11,8 @@ counts states ``x_0..x_{T-1}`` and gives every step a control, so it runs with `
 ``u_N`` only carries its own cost and is discarded. Its cost ``sum_t 0.5 tau_t^T C_t tau_t +
 c_t^T tau_t`` over ``tau_t = [x_t, u_t]`` matches our ``J = (x_N - g)^T Q (x_N - g) + sum_k
 u_k^T R u_k`` up to the constant ``g^T Q g`` with ``C_t = blockdiag(0, 2R)`` for ``t < N``,
-``C_N = blockdiag(2Q, 2R)``, ``c_N = [-2 Q g, 0]`` (terminal-only state cost). The returned
+``C_N = blockdiag(2Q, 2R)``, ``c_N = [-2 Q g, 0]``, plus, with a lane reference, the running lane
+cost of every state ``t >= 1`` (quadratic in ``x_t``, :func:`solve_reference`). The returned
 states and costs are those of the controls on our own dynamics (:func:`ilqr.objective`).
 """
 
@@ -67,11 +68,15 @@ def torch_bicycle(wheelbase_m: float, dt_s: float) -> Any:
     return EulerBicycle()
 
 
-def solve_reference(x0: np.ndarray, goals: np.ndarray, cfg: ilqr.ILQRConfig) -> tuple[np.ndarray, float, int]:
+def solve_reference(
+    x0: np.ndarray, goals: np.ndarray, cfg: ilqr.ILQRConfig, lane: np.ndarray | None = None
+) -> tuple[np.ndarray, float, int]:
     """Solve with mpc.pytorch; returns ``(controls (K, N, 2), wall_ms, warnings_printed)``.
 
     ``x0`` holds the ``(K, 4)`` initial states; ``goals`` must already have their yaw unwrapped
-    relative to them (:func:`ilqr.prepare_goals`).
+    relative to them (:func:`ilqr.prepare_goals`). ``lane`` (``(K, N + 1, 4)``, as for
+    :func:`ilqr.solve`) adds the running lane cost ``w (n_t . (p_t - r_t))^2`` at every state
+    ``t >= 1`` as the quadratic ``p^T (2 w n n^T) p / 2 - 2 w (n . r) n^T p``.
     """
     import torch
     from mpc import mpc
@@ -86,6 +91,12 @@ def solve_reference(x0: np.ndarray, goals: np.ndarray, cfg: ilqr.ILQRConfig) -> 
     C[-1, :, :4, :4] = torch.diag(2.0 * q)
     c = torch.zeros(t, k, 6, dtype=dt)
     c[-1, :, :4] = -2.0 * q * torch.as_tensor(goals, dtype=dt)
+    if lane is not None and cfg.w_lane_per_m2 > 0.0:
+        ref = torch.as_tensor(np.asarray(lane, dtype=float), dtype=dt).transpose(0, 1)  # (T, K, 4)
+        normal, point = ref[1:, :, 2:], ref[1:, :, :2]
+        w = cfg.w_lane_per_m2
+        C[1:, :, :2, :2] += 2.0 * w * normal[..., :, None] * normal[..., None, :]
+        c[1:, :, :2] += -2.0 * w * (normal * point).sum(-1, keepdim=True) * normal
     u_lower = torch.tensor(cfg.u_min, dtype=dt).expand(t, k, 2).contiguous()
     u_upper = torch.tensor(cfg.u_max, dtype=dt).expand(t, k, 2).contiguous()
     dynamics = torch_bicycle(cfg.wheelbase_m, cfg.dt_s)
@@ -112,21 +123,25 @@ def solve_reference(x0: np.ndarray, goals: np.ndarray, cfg: ilqr.ILQRConfig) -> 
 
 
 def solve(
-    x0: np.ndarray, goals: np.ndarray, config: ilqr.ILQRConfig | None = None, u_init: np.ndarray | None = None
+    x0: np.ndarray,
+    goals: np.ndarray,
+    config: ilqr.ILQRConfig | None = None,
+    u_init: np.ndarray | None = None,
+    lane: np.ndarray | None = None,
 ) -> ilqr.ILQRSolution:
     """:func:`ilqr.solve`'s interface with mpc.pytorch as the solver (module docstring); ``u_init``
     is ignored (mpc.pytorch starts from its own guess), ``iterations`` is its ``lqr_iter`` bound
-    and ``converged`` is not known (``False``)."""
+    and ``converged`` is not known (``False``); ``lane`` as for :func:`ilqr.solve`."""
     cfg = config or ilqr.ILQRConfig()
     x0 = np.asarray(x0, dtype=float).reshape(-1)
     if x0.shape != (4,) or not np.all(np.isfinite(x0)):
         raise ValueError(f"x0 must be 4 finite values, got {x0}")
     t0 = time.perf_counter()
     g = ilqr.prepare_goals(x0, np.asarray(goals, dtype=float))
-    controls, _, _ = solve_reference(np.repeat(x0[None], len(g), axis=0), g, cfg)
+    controls, _, _ = solve_reference(np.repeat(x0[None], len(g), axis=0), g, cfg, lane)
     controls = np.clip(controls, cfg.u_min, cfg.u_max)
     states = bicycle.rollout(x0, controls, cfg.wheelbase_m, cfg.dt_s)
-    costs = ilqr.objective(x0, g, controls, cfg)
+    costs = ilqr.objective(x0, g, controls, cfg, lane)
     k = len(g)
     return ilqr.ILQRSolution(
         states=states,

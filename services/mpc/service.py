@@ -77,6 +77,10 @@ class MpcSettings(ServiceSettings):
             since the vehicle detector shipped (models/README.md, "Fifteenth round").
         solver: ``ilqr`` (ours) or ``mpc-pytorch`` (the paper's; slow, for
             ``dgp bench pipeline --reference-solver``).
+        w_lane_per_m2: weight of the running lane cost of the trajectory optimiser
+            (:class:`services.mpc.ilqr.ILQRConfig` ``w_lane_per_m2``; the reference along the route
+            from :meth:`services.mpc.planner.Planner.lane_reference`) [1/m^2]; 0 gives the paper's
+            terminal-only objective. On since 2026-12-25 (models/README.md, "Eighteenth round").
     """
 
     model_config = SettingsConfigDict(env_prefix=env_prefix("mpc"))  # MpcSettings() reads DGP_MPC_*
@@ -86,12 +90,15 @@ class MpcSettings(ServiceSettings):
     w_progress: float = Field(default=0.1, ge=0.0, le=10.0)
     accel_gain_per_s: float = Field(default=1.0, ge=0.0, le=10.0)
     solver: Literal["ilqr", "mpc-pytorch"] = "ilqr"
+    w_lane_per_m2: float = Field(default=0.5, ge=0.0, le=100.0)
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`PlannerConfig` these settings select."""
+        from services.mpc.ilqr import ILQRConfig
         from services.mpc.planner import PlannerConfig
 
         return PlannerConfig(
+            ilqr=ILQRConfig(w_lane_per_m2=self.w_lane_per_m2),
             min_clearance_m=self.min_clearance_m,
             w_progress=self.w_progress,
             accel_gain_per_s=self.accel_gain_per_s,

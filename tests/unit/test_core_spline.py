@@ -293,3 +293,11 @@ def test_consecutive_duplicates_are_dropped() -> None:
     assert path.waypoints_xy_m.shape == (3, 2)
     reference = CubicSplinePath([[0.0, 0.0], [5.0, 0.0], [10.0, 2.0]])
     assert path.length_m == reference.length_m
+
+
+def test_frame_is_position_and_tangent_in_one_evaluation() -> None:
+    path = CubicSplinePath([[0.0, 0.0], [5.0, 0.0], [10.0, 2.0], [14.0, 6.0]])
+    s = np.linspace(-2.0, path.length_m + 3.0, 57).reshape(3, 19)  # beyond both ends too
+    position, tangent = path.frame(s)
+    np.testing.assert_array_equal(position, path.position(s))
+    np.testing.assert_array_equal(tangent, path.tangent(s))

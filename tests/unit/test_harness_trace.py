@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-from clients.harness.trace import main, parse_planner_overrides, trace_episode
+from clients.harness.trace import apply_planner_overrides, main, parse_planner_overrides, trace_episode
+from services.mpc.planner import PlannerConfig
 
 
 def test_planner_overrides_parse_float_fields_and_refuse_the_rest() -> None:
@@ -18,6 +19,21 @@ def test_planner_overrides_parse_float_fields_and_refuse_the_rest() -> None:
     for bad in (["front_margin_m"], ["no_such_field=1"], ["warm_start=1"], ["front_margin_m=fast"]):
         with pytest.raises(ValueError, match="--planner"):
             parse_planner_overrides(bad)
+
+
+def test_ilqr_overrides_reach_the_nested_solver_config_and_refuse_wrong_lengths() -> None:
+    overrides = parse_planner_overrides(["ilqr.q_diag=10,10,1,3", "ilqr.tol=1e-5", "w_cost=0.2"])
+    assert overrides == {"ilqr.q_diag": [10.0, 10.0, 1.0, 3.0], "ilqr.tol": 1e-5, "w_cost": 0.2}
+    config = apply_planner_overrides(PlannerConfig(), overrides)
+    assert config.ilqr.q_diag == (10.0, 10.0, 1.0, 3.0)
+    assert config.ilqr.tol == 1e-5 and config.w_cost == 0.2
+    assert config.ilqr.r_diag == PlannerConfig().ilqr.r_diag  # the rest untouched
+    assert apply_planner_overrides(PlannerConfig(), None) == PlannerConfig()
+    for bad in (["ilqr.q_diag=1,2"], ["ilqr.no_such=1"], ["ilqr.q_diag=a,b,c,d"], ["ilqr.parallel=1"]):
+        with pytest.raises(ValueError, match="--planner"):
+            parse_planner_overrides(bad)
+    with pytest.raises(ValueError, match="q_diag"):  # the config's own check on the values
+        apply_planner_overrides(PlannerConfig(), parse_planner_overrides(["ilqr.q_diag=1,1,1,-1"]))
 
 
 def test_cli_refuses_a_route_out_of_range(capsys: pytest.CaptureFixture[str]) -> None:

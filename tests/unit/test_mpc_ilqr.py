@@ -13,16 +13,19 @@ from services.mpc import ilqr
 from services.mpc.ilqr import ILQRConfig, objective, solve
 
 
-def _torch_objective(x0: np.ndarray, goal: np.ndarray, cfg: ILQRConfig):
-    """Single-shooting objective J(u) and its gradient by torch autograd (independent of iLQR)."""
+def _torch_objective(x0: np.ndarray, goal: np.ndarray, cfg: ILQRConfig, lane: np.ndarray | None = None):
+    """Single-shooting objective J(u) and its gradient by torch autograd (independent of iLQR);
+    ``lane (N + 1, 4)`` adds the running lane cost ``w sum_k (n_k . (p_k - r_k))^2``."""
     L, dt = cfg.wheelbase_m, cfg.dt_s
     q = torch.tensor(cfg.q_diag, dtype=torch.float64)
     r = torch.tensor(cfg.r_diag, dtype=torch.float64)
     g = torch.tensor(ilqr.prepare_goals(x0, goal[None])[0], dtype=torch.float64)
+    ref = None if lane is None else torch.tensor(lane, dtype=torch.float64)
 
     def fun(flat: np.ndarray) -> tuple[float, np.ndarray]:
         u = torch.tensor(flat.reshape(cfg.horizon, 2), dtype=torch.float64, requires_grad=True)
         x, y, v, yaw = (torch.tensor(float(c), dtype=torch.float64) for c in x0)
+        J = torch.zeros((), dtype=torch.float64)
         for k in range(cfg.horizon):
             x, y, v, yaw = (
                 x + dt * v * torch.cos(yaw),
@@ -30,16 +33,21 @@ def _torch_objective(x0: np.ndarray, goal: np.ndarray, cfg: ILQRConfig):
                 v + dt * u[k, 0],
                 yaw + dt * v * torch.tan(u[k, 1]) / L,
             )
+            if ref is not None:
+                e = (x - ref[k + 1, 0]) * ref[k + 1, 2] + (y - ref[k + 1, 1]) * ref[k + 1, 3]
+                J = J + cfg.w_lane_per_m2 * e * e
         err = torch.stack([x, y, v, yaw]) - g
-        J = (q * err * err).sum() + (r * u * u).sum()
+        J = J + (q * err * err).sum() + (r * u * u).sum()
         (grad,) = torch.autograd.grad(J, u)
         return float(J.detach()), grad.numpy().ravel().copy()
 
     return fun
 
 
-def _lbfgsb(x0: np.ndarray, goal: np.ndarray, cfg: ILQRConfig) -> tuple[float, np.ndarray]:
-    fun = _torch_objective(x0, goal, cfg)
+def _lbfgsb(
+    x0: np.ndarray, goal: np.ndarray, cfg: ILQRConfig, lane: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
+    fun = _torch_objective(x0, goal, cfg, lane)
     bounds = [(cfg.u_min[0], cfg.u_max[0]), (cfg.u_min[1], cfg.u_max[1])] * cfg.horizon
     res = minimize(
         fun,
@@ -87,6 +95,91 @@ def test_agrees_with_lbfgsb_on_small_problems() -> None:
         np.testing.assert_allclose(sol.controls[i], ref_u, atol=2e-3)
     # the third problem really exercises the box
     assert np.isclose(sol.controls[2, :, 0], cfg.u_max[0]).sum() >= 5
+
+
+def _arc_lane(x0: np.ndarray, radius_m: float, k: int, n: int, speed_mps: float, dt: float) -> np.ndarray:
+    """A lane reference ``(k, n + 1, 4)`` on a left arc of ``radius_m`` tangent to the start pose,
+    one point per state at constant speed, with the arc's unit normals (to the left)."""
+    t = np.arange(n + 1) * dt
+    phi = speed_mps * t / radius_m
+    c, s = np.cos(x0[3]), np.sin(x0[3])
+    local_x, local_y = radius_m * np.sin(phi), radius_m * (1.0 - np.cos(phi))
+    px = x0[0] + c * local_x - s * local_y
+    py = x0[1] + s * local_x + c * local_y
+    heading = x0[3] + phi
+    lane = np.stack([px, py, -np.sin(heading), np.cos(heading)], axis=-1)
+    return np.broadcast_to(lane, (k, n + 1, 4)).copy()
+
+
+def test_the_lane_cost_agrees_with_lbfgsb_and_with_the_objective() -> None:
+    """With a running lane cost the solution is still the constrained optimum (an independent
+    single-shooting L-BFGS-B on the torch objective) and ``objective(..., lane)`` is its cost."""
+    cfg = ILQRConfig(horizon=15, w_lane_per_m2=2.0)
+    goals = _goals_ahead(X0, np.array([[5.0, 0.9, 6.5, 0.35], [4.0, -0.6, 4.0, -0.2]]))
+    lane = _arc_lane(X0, 12.0, len(goals), cfg.horizon, 6.0, cfg.dt_s)
+    sol = solve(X0, goals, cfg, lane=lane)
+    assert sol.converged.all()
+    np.testing.assert_allclose(sol.costs, objective(X0, goals, sol.controls, cfg, lane), rtol=1e-12)
+    for i, goal in enumerate(goals):
+        ref_cost, ref_u = _lbfgsb(X0, goal, cfg, lane[i])
+        assert sol.costs[i] <= ref_cost * (1 + 1e-3)
+        assert sol.costs[i] == pytest.approx(ref_cost, rel=1e-5)
+        np.testing.assert_allclose(sol.controls[i], ref_u, atol=2e-3)
+    # the term is really there: without it the same controls cost less, and the optimum differs
+    plain = ILQRConfig(horizon=15)
+    assert np.all(objective(X0, goals, sol.controls, plain) < sol.costs)
+    assert not np.allclose(solve(X0, goals, plain).controls, sol.controls, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("x_start_m", "into_bend_m", "speed_mps"),
+    [
+        (4.0, 2.0, 8.0),  # a goal just inside the bend, 10 m ahead: an S out to the right first
+        (0.0, 6.0, 7.0),  # a goal deep in the bend, 18 m ahead: the chord cuts the corner
+    ],
+)
+def test_the_lane_cost_keeps_a_bend_in_its_lane(
+    x_start_m: float, into_bend_m: float, speed_mps: float
+) -> None:
+    """What the lane cost is for: from a straight approach to a sharp left bend (R = 8 m), a goal
+    on the route with the route's heading. The terminal cost alone leaves the path free between:
+    it swings out of the lane line or cuts the corner by metres; with the lane cost along the
+    route (the planner's schedule: constant acceleration to the goal's arc length) it stays near."""
+    from services.core.spline import CubicSplinePath
+
+    straight = np.column_stack([np.arange(-10.0, 12.0, 1.0), np.zeros(22)])
+    phi = np.linspace(0.0, np.pi / 2, 14)[1:]
+    bend = np.column_stack([12.0 + 8.0 * np.sin(phi), 8.0 * (1.0 - np.cos(phi))])
+    path = CubicSplinePath(np.vstack([straight, bend]))
+    x0 = np.array([x_start_m, 0.0, speed_mps, 0.0])
+    s0 = float(path.to_frenet(x0[:2])[0])
+    s_goal = float(path.to_frenet(np.array([12.0, 0.0]))[0]) + into_bend_m
+    goal_xy = path.position(s_goal)
+    goals = np.array([[goal_xy[0], goal_xy[1], 5.0, float(path.heading(s_goal))]])
+    cfg = ILQRConfig(w_lane_per_m2=0.5)
+    horizon_s = cfg.horizon * cfg.dt_s
+    t = np.arange(cfg.horizon + 1) * cfg.dt_s
+    accel = 2.0 * (s_goal - s0 - speed_mps * horizon_s) / horizon_s**2
+    s_ref = s0 + speed_mps * t + 0.5 * accel * t * t
+    tangent = path.tangent(s_ref)
+    lane = np.concatenate([path.position(s_ref), np.stack([-tangent[:, 1], tangent[:, 0]], -1)], -1)[None]
+    _, d_plain = path.to_frenet(solve(x0, goals, ILQRConfig()).states[0, :, :2])
+    _, d_lane = path.to_frenet(solve(x0, goals, cfg, lane=lane).states[0, :, :2])
+    assert np.abs(d_plain).max() > 1.0
+    assert np.abs(d_lane).max() < min(0.5, 0.5 * np.abs(d_plain).max())
+
+
+def test_lane_reference_shapes_are_checked() -> None:
+    goals = _goals_ahead(X0, np.array([[5.0, 0.0, 6.0, 0.0]]))
+    cfg = ILQRConfig(horizon=10, w_lane_per_m2=1.0)
+    with pytest.raises(ValueError, match="lane must have shape"):
+        solve(X0, goals, cfg, lane=np.zeros((1, 10, 4)))
+    bad = np.zeros((1, 11, 4))
+    bad[0, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="lane must be finite"):
+        solve(X0, goals, cfg, lane=bad)
+    with pytest.raises(ValueError, match="w_lane_per_m2"):
+        ILQRConfig(w_lane_per_m2=-1.0)
 
 
 def test_controls_respect_the_box_exactly() -> None:

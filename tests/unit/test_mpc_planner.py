@@ -150,3 +150,58 @@ def test_plan_fields_and_bad_input() -> None:
         PlannerConfig(w_cost=-1.0)
     with pytest.raises(ValueError):
         replace(cfg, road_half_width_m=0.0)
+
+
+def test_the_lane_reference_runs_from_the_ego_to_each_goal_along_the_route() -> None:
+    """``Planner.lane_reference``: state 0 at the ego, state N at the goal, points on the route's
+    normals (offset linearly from the ego's to the goal's lateral offset), unit normals, and
+    never going back along the route, also for a goal that stops short of where the ego could be."""
+    from services.mpc.ilqr import ILQRConfig
+
+    bend = Route(
+        np.column_stack([np.linspace(0.0, 40.0, 41), 0.01 * np.linspace(0.0, 40.0, 41) ** 2]),
+        road_half_width_m=1.75,
+    )
+    planner = Planner(PlannerConfig(ilqr=ILQRConfig(w_lane_per_m2=0.5)))
+    path = CubicSplinePath(bend.waypoints_xy_m)
+    ego = EgoState.from_array(np.concatenate([path.from_frenet(2.0, 0.4), [6.0, float(path.heading(2.0))]]))
+    goals = _goals(bend, [[16.0, -0.5, 6.0, 0.0], [4.0, 0.0, 0.0, 0.0]], [0.0, 0.0])
+    lane = planner.lane_reference(ego.as_array(), goals, path)
+    n = planner.config.ilqr.horizon
+    assert lane.shape == (2, n + 1, 4)
+    np.testing.assert_allclose(lane[:, 0, :2], np.broadcast_to(ego.as_array()[:2], (2, 2)), atol=1e-6)
+    np.testing.assert_allclose(lane[:, -1, :2], goals.cartesian[:, :2], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(lane[..., 2:], axis=-1), 1.0, atol=1e-12)
+    s, d = path.to_frenet(lane[..., :2])
+    assert np.all(np.diff(s, axis=1) >= -1e-9)  # the braking goal's schedule holds, never reverses
+    tangent = path.tangent(s)
+    np.testing.assert_allclose(np.einsum("kni,kni->kn", tangent, lane[..., 2:]), 0.0, atol=1e-9)
+    frac = (s[0] - s[0, 0]) / (s[0, -1] - s[0, 0])
+    np.testing.assert_allclose(d[0], 0.4 + (-0.5 - 0.4) * frac, atol=1e-6)
+
+
+def test_the_lane_cost_reaches_the_planner_and_both_solvers() -> None:
+    """With the running lane cost on, the candidates keep nearer the route than without, and the
+    paper's solver (mpc.pytorch) plans the same candidates with it (the cost is the same problem)."""
+    from services.mpc.ilqr import ILQRConfig
+
+    phi = np.linspace(0.0, np.pi / 2, 14)[1:]
+    route = Route(
+        np.vstack(
+            [
+                np.column_stack([np.arange(-10.0, 12.0, 1.0), np.zeros(22)]),
+                np.column_stack([12.0 + 8.0 * np.sin(phi), 8.0 * (1.0 - np.cos(phi))]),
+            ]
+        ),
+        road_half_width_m=1.75,
+    )
+    ego = EgoState(4.0, 0.0, 8.0, 0.0)
+    goals = _goals(route, [[24.0, 0.0, 5.0, 0.0]], [0.0])  # 2 m into the bend, 10 m ahead
+    on = PlannerConfig(ilqr=ILQRConfig(w_lane_per_m2=0.5))
+    off = PlannerConfig(ilqr=ILQRConfig(w_lane_per_m2=0.0))
+    with_lane = Planner(on).plan(ego, route, goals)
+    without = Planner(off).plan(ego, route, goals)
+    assert with_lane.max_route_offset_m[0] < 0.5 * without.max_route_offset_m[0]
+    paper = Planner(replace(on, solver="mpc-pytorch")).plan(ego, route, goals)
+    np.testing.assert_allclose(paper.states, with_lane.states, atol=0.05)
+    np.testing.assert_allclose(paper.costs, with_lane.costs, rtol=0.02, atol=1e-3)
