@@ -42,7 +42,15 @@ import numpy as np
 if TYPE_CHECKING:
     from clients.harness.trace import PlannerOverrides
 
-__all__ = ["collision_mode", "episode_path", "main", "parse_episode", "plan_episodes", "summarise"]
+__all__ = [
+    "collision_mode",
+    "die_with_parent",
+    "episode_path",
+    "main",
+    "parse_episode",
+    "plan_episodes",
+    "summarise",
+]
 
 SUITE_GROUPS = {"carnovel-lite": ("abnormal_turns", "busy_town", "hills", "roundabouts")}
 """Names that stand for several suites."""
@@ -83,6 +91,26 @@ def episode_path(out: Path, suite: str, route: int, seed: int) -> Path:
 def _settings(args: argparse.Namespace, overrides: PlannerOverrides) -> dict[str, Any]:
     env = {k: v for k, v in sorted(os.environ.items()) if k.startswith("DGP_PERCEPTION_")}
     return {"planner": overrides, "max_steps": args.max_steps, "goals": args.goals, "env": env}
+
+
+def die_with_parent() -> None:
+    """Worker initializer: on Linux, ask the kernel to send this process SIGTERM when its parent
+    dies (``prctl(PR_SET_PDEATHSIG)``), so that a killed ``dgp trace-suite`` does not leave its
+    workers driving episodes and writing summaries into ``--out`` (they once did, into the folder
+    of a restarted run). Elsewhere, or if libc cannot be loaded, it does nothing."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    except OSError:
+        return
+    pr_set_pdeathsig = 1
+    libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() == 1:  # the parent died before the call: nobody will send the signal
+        os._exit(1)
 
 
 def _run_one(job: tuple[str, int, int, int, int, PlannerOverrides, str]) -> dict[str, Any]:
@@ -308,7 +336,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         jobs = [(s, r, seed, args.max_steps, args.goals, overrides, str(out)) for s, r, seed in todo]
         from tqdm import tqdm
 
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=args.jobs, mp_context=get_context("spawn"), initializer=die_with_parent
+        ) as pool:
             futures = [pool.submit(_run_one, job) for job in jobs]
             bar = tqdm(as_completed(futures), total=len(futures), unit="ep", dynamic_ncols=True)
             for future in bar:
