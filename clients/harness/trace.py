@@ -88,9 +88,13 @@ def parse_planner_overrides(items: Sequence[str]) -> PlannerOverrides:
     from services.mpc.planner import PlannerConfig
 
     numeric = {f.name for f in dataclasses.fields(PlannerConfig) if f.type in ("float", float)}
-    ilqr_fields = {f.name: f.type for f in dataclasses.fields(ILQRConfig)}
-    ilqr_float = {n for n, t in ilqr_fields.items() if t in ("float", float)}
-    ilqr_tuple = {n: len(getattr(ILQRConfig(), n)) for n, t in ilqr_fields.items() if "tuple" in str(t)}
+    defaults = ILQRConfig()
+    ilqr_float = {f.name for f in dataclasses.fields(ILQRConfig) if f.type in ("float", float)}
+    ilqr_tuple = {
+        f.name: len(getattr(defaults, f.name))
+        for f in dataclasses.fields(ILQRConfig)
+        if isinstance(getattr(defaults, f.name), tuple)
+    }
     known = sorted(numeric) + sorted(f"ilqr.{n}" for n in ilqr_float | set(ilqr_tuple))
     out: PlannerOverrides = {}
     for item in items:

@@ -191,6 +191,21 @@ def _lane_offset(xs, lane, k):  # pragma: no cover - compiled
     return (xs[k, 0] - lane[k, 0]) * lane[k, 2] + (xs[k, 1] - lane[k, 1]) * lane[k, 3]
 
 
+def _lane_derivatives(xs, lane, k, w_lane):  # pragma: no cover - compiled
+    """The lane cost ``w e_k^2`` of state ``k``: its Hessian entries ``(xx, xy, yy) = 2 w n n^T``
+    and gradient ``(x, y) = 2 w e_k n`` in the position."""
+    e = _lane_offset(xs, lane, k)
+    nx = lane[k, 2]
+    ny = lane[k, 3]
+    return (
+        2.0 * w_lane * nx * nx,
+        2.0 * w_lane * nx * ny,
+        2.0 * w_lane * ny * ny,
+        2.0 * w_lane * e * nx,
+        2.0 * w_lane * e * ny,
+    )
+
+
 def _rollout_cost(x0, g, u, q, r, L, dt, xs, lane, w_lane):  # pragma: no cover - compiled
     n = u.shape[0]
     for i in range(4):
@@ -270,14 +285,12 @@ def _backward(
     l2 = 2.0 * q[2] * (xs[n, 2] - g[2])
     l3 = 2.0 * q[3] * (xs[n, 3] - g[3])
     if w_lane > 0.0:
-        e = _lane_offset(xs, lane, n)
-        nx = lane[n, 2]
-        ny = lane[n, 3]
-        v00 += 2.0 * w_lane * nx * nx
-        v01 += 2.0 * w_lane * nx * ny
-        v11 += 2.0 * w_lane * ny * ny
-        l0 += 2.0 * w_lane * e * nx
-        l1 += 2.0 * w_lane * e * ny
+        dh00, dh01, dh11, dg0, dg1 = _lane_derivatives(xs, lane, n, w_lane)
+        v00 += dh00
+        v01 += dh01
+        v11 += dh11
+        l0 += dg0
+        l1 += dg1
     dV1 = 0.0
     dV2 = 0.0
     for k in range(n - 1, -1, -1):
@@ -440,14 +453,12 @@ def _backward(
         )
         v33 = x33 + K03 * m03 + K13 * m13 + u03 * K03 + u13 * K13
         if w_lane > 0.0 and k >= 1:
-            e = _lane_offset(xs, lane, k)
-            nx = lane[k, 2]
-            ny = lane[k, 3]
-            v00 += 2.0 * w_lane * nx * nx
-            v01 += 2.0 * w_lane * nx * ny
-            v11 += 2.0 * w_lane * ny * ny
-            l0 += 2.0 * w_lane * e * nx
-            l1 += 2.0 * w_lane * e * ny
+            dh00, dh01, dh11, dg0, dg1 = _lane_derivatives(xs, lane, k, w_lane)
+            v00 += dh00
+            v01 += dh01
+            v11 += dh11
+            l0 += dg0
+            l1 += dg1
     return True, dV1, dV2
 
 
@@ -688,6 +699,7 @@ def _compile() -> None:
         mod["_step_scalar"] = numba.njit(**inline)(bicycle.step_scalar)
         mod["_derivative_entries"] = numba.njit(**inline)(bicycle.derivative_entries)
         mod["_lane_offset"] = numba.njit(**inline)(_lane_offset)
+        mod["_lane_derivatives"] = numba.njit(**inline)(_lane_derivatives)
         for name in (
             "_rollout_cost",
             "_box_qp2",

@@ -630,8 +630,8 @@ class Planner:
         accel = 2.0 * (s_goal - s0 - v0 * horizon_s) / horizon_s**2
         s = np.maximum.accumulate(np.maximum(s0 + v0 * t + 0.5 * accel * t * t, s0), axis=1)
         s = np.minimum(s, np.maximum(s_goal, s0))  # a braking schedule stops at its goal
-        span = s_goal - s0
-        frac = np.where(np.abs(span) > 1e-6, (s - s0) / np.where(np.abs(span) > 1e-6, span, 1.0), 1.0)
+        span = s_goal - s0  # s stays at s0 when span <= 0, so only a positive span divides
+        frac = np.divide(s - s0, span, out=np.ones_like(s), where=span > 1e-6)
         d = d0 + (d_goal - d0) * np.clip(frac, 0.0, 1.0)
         centre, tangent = path.frame(s)
         normal = np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)
