@@ -15,7 +15,8 @@ Output: one JSON object per step (``--out``, JSON lines), then a summary line on
 * ``step``, ``time_s``, ``speed_mps``, ``target_speed_mps``;
 * the plan: ``fail_safe``, ``creeping``, ``patient``, ``admissible`` (how many of the K candidates),
   ``chosen``, ``chosen_clearance_m`` (capped at 99), ``chosen_score``, ``chosen_log_prob``,
-  ``chosen_max_offset_m`` (rear axle), ``accel_mps2``, ``steer_rad``, ``goal_speed_median_mps``;
+  ``chosen_max_offset_m`` (rear axle), ``accel_mps2``, ``steer_rad``, ``goal_speed_median_mps``,
+  ``still_scene`` (the planner judged a still scene, ``PlannerConfig.still_scene_s``);
 * perception: ``occupied_cells`` per time channel at the planner's threshold;
 * ground truth (privileged, for the diagnosis only; the agent never sees it): ``gt_ahead_cells``,
   the cells of other road users in the corridor ``0 <= x < 12 m``, ``|y| < 1.6 m`` of the vehicle
@@ -162,7 +163,7 @@ class _Corridor:
 @dataclasses.dataclass
 class _Tally:
     """What the summary counts over the steps: lane invasions ``[step, kind]``, the fail-safe,
-    creeping and patient plans, the largest |longitudinal correction| [m/s^2], and the steps
+    creeping and patient plans, the plans that judged a still scene, the largest |longitudinal correction| [m/s^2], and the steps
     the ego stood (below :data:`STUCK_SPEED_MPS`) with something (``held_blocked_steps``) or nothing
     (``held_free_steps``) of the ground truth in the corridor ahead; of the blocked ones, those
     while some NPC stood yielding to the ego at a junction (``held_mutual_steps``: the two may
@@ -172,6 +173,7 @@ class _Tally:
     fail_safe_steps: int = 0
     creeping_steps: int = 0
     patient_steps: int = 0
+    still_scene_steps: int = 0
     max_abs_accel_offset: float = 0.0
     held_blocked_steps: int = 0
     held_free_steps: int = 0
@@ -182,6 +184,7 @@ class _Tally:
         self.fail_safe_steps += int(plan.fail_safe)
         self.creeping_steps += int(plan.creeping)
         self.patient_steps += int(plan.patient)
+        self.still_scene_steps += int(row.get("still_scene", False))
         self.max_abs_accel_offset = max(self.max_abs_accel_offset, abs(row["accel_offset_mps2"]))
         if row["speed_mps"] < STUCK_SPEED_MPS:
             if row["gt_ahead_cells"] > 0:
@@ -286,6 +289,7 @@ def _plan_row(obs: Obs, result: MpcResult, goal_msg: GoalSetMessage, planner: Pl
         "chosen_max_offset_m": round(float(plan.max_route_offset_m[plan.chosen]), 3),
         "accel_mps2": round(result.accel_mps2, 3),
         "accel_offset_mps2": round(planner.accel_correction_mps2, 3),
+        "still_scene": planner.still_scene,
         "steer_rad": round(result.steer_rad, 4),
         "goal_speed_median_mps": round(float(np.median(goal_msg.goals.frenet[:, 2])), 3),
     }
@@ -349,6 +353,7 @@ def _summary(
         "fail_safe_steps": tally.fail_safe_steps,
         "creeping_steps": tally.creeping_steps,
         "patient_steps": tally.patient_steps,
+        "still_scene_steps": tally.still_scene_steps,
         "max_abs_accel_offset_mps2": tally.max_abs_accel_offset,
         "held_blocked_steps": tally.held_blocked_steps,
         "held_free_steps": tally.held_free_steps,
@@ -372,7 +377,7 @@ def trace_episode(
     returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
     without a collision, ``collision``: the first hit's geometry
     (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
-    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``held_blocked_steps`` and
+    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``still_scene_steps``, ``held_blocked_steps`` and
     ``held_free_steps`` (below 0.5 m/s with / without ground truth in the corridor ahead), ``wall_s``)."""
     from clients.sim.env import SimEnv
 

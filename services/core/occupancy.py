@@ -216,6 +216,23 @@ class OccupancyGrid:
             self._distance[threshold] = cached
         return cached
 
+    def cell_index(self, xy_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i, j, inside)``: the cell indices of world points ``xy_m (..., 2)`` [m] in this grid
+        (``inside`` False where they fall outside it; ``i``, ``j`` are then out of range)."""
+        spec = self.spec
+        local = _world_to_vehicle(np.asarray(xy_m, dtype=float), self.pose)
+        i = np.floor((local[..., 0] - spec.x_min_m) / spec.resolution_m).astype(np.int64)
+        j = np.floor((local[..., 1] - spec.y_min_m) / spec.resolution_m).astype(np.int64)
+        return i, j, (i >= 0) & (i < spec.nx) & (j >= 0) & (j < spec.ny)
+
+    def cell_world_xy(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """World coordinates ``(M, 2)`` [m] of the centres of the cells ``(i, j)``."""
+        xc, yc = self.spec.cell_centres()
+        x0, y0, yaw = self.pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx, ly = xc[i], yc[j]
+        return np.column_stack([x0 + c * lx - s * ly, y0 + s * lx + c * ly])
+
     def clearance(
         self,
         states: np.ndarray,
@@ -250,10 +267,7 @@ class OccupancyGrid:
         offsets = np.asarray(fp.offsets_m)
         cx = st[..., 0:1] + offsets * np.cos(st[..., 3:4])  # (K, n, D)
         cy = st[..., 1:2] + offsets * np.sin(st[..., 3:4])
-        local = _world_to_vehicle(np.stack([cx, cy], axis=-1), self.pose)
-        i = np.floor((local[..., 0] - spec.x_min_m) / spec.resolution_m).astype(np.int64)
-        j = np.floor((local[..., 1] - spec.y_min_m) / spec.resolution_m).astype(np.int64)
-        inside = (i >= 0) & (i < spec.nx) & (j >= 0) & (j < spec.ny)
+        i, j, inside = self.cell_index(np.stack([cx, cy], axis=-1))
         ch = np.broadcast_to(channel[None, :, None], i.shape)
         d = np.full(i.shape, np.inf)
         d[inside] = dist[ch[inside], i[inside], j[inside]]
@@ -353,9 +367,7 @@ class NearRangeMemory:
         if fresh and points is not None and len(points) and seen.any():
             from scipy.ndimage import distance_transform_edt
 
-            local = _world_to_vehicle(points[:, :2], grid.pose)
-            i = np.floor((local[:, 0] - spec.x_min_m) / res).astype(np.int64)
-            j = np.floor((local[:, 1] - spec.y_min_m) / res).astype(np.int64)
+            i, j, _ = grid.cell_index(points[:, :2])
             inside = (i >= rows[0]) & (i <= rows[-1]) & (j >= cols[0]) & (j <= cols[-1])
             young = time_s - points[:, 3] <= self.max_hold_s
             keep = inside & young
@@ -370,11 +382,8 @@ class NearRangeMemory:
         block = now[zone]
         ii, jj = np.nonzero(block >= self.support_p)
         if len(ii):
-            x0, y0, yaw = grid.pose
-            c, s = math.cos(yaw), math.sin(yaw)
-            lx, ly = xc[rows[ii]], yc[cols[jj]]
             added = np.column_stack(
-                [x0 + c * lx - s * ly, y0 + s * lx + c * ly, block[ii, jj], np.full(len(ii), float(time_s))]
+                [grid.cell_world_xy(rows[ii], cols[jj]), block[ii, jj], np.full(len(ii), float(time_s))]
             )
             points = np.concatenate([points, added])[-self.max_points :]
         self._points, self._time_s = points, float(time_s)

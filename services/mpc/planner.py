@@ -81,6 +81,13 @@ the fail-safe plans while stopped, also across moments when a creep candidate wa
 ``creep_release_speed_mps``. A plan admissible at the normal threshold is always preferred.
 ``patience_after_s = 0`` turns it off.
 
+The still scene. The occupancy network predicts a car that stands yielding to the ego to
+drive off into the ego's path, frame after frame. With ``still_scene_s > 0`` the grid first goes
+through a :class:`services.core.still_scene.StillScene`: once the ego is slow and the present
+occupancy near it has not changed for ``still_scene_s``, the future channels there are replaced
+by the present one (what stands goes on standing; the present channel itself is untouched, so
+nothing standing becomes admissible to drive into). Off by default here; on in the mpc service.
+
 Time comes from :meth:`Planner.plan`'s ``time_s`` (the
 observation's simulation time), else one ``ilqr.dt_s`` per call.
 
@@ -115,6 +122,7 @@ from services.core.frenet import frenet_to_states
 from services.core.occupancy import EgoFootprint, NearRangeMemory, OccupancyGrid
 from services.core.occupancy_motion import OccupancyMotion
 from services.core.spline import CubicSplinePath
+from services.core.still_scene import StillScene
 from services.core.types import EgoState, GoalSet, NormalisedControl, Plan, Route
 from services.mpc import ilqr
 from services.mpc.accel_observer import AccelObserver
@@ -185,6 +193,14 @@ class PlannerConfig:
             (:class:`services.core.occupancy_motion.OccupancyMotion`, one per planner): blobs of the
             present channel moving at least this fast [m/s] are extrapolated at constant velocity
             into the future channels before the clearance check; 0 (the default) turns it off.
+        still_scene_s, still_scene_radius_m, still_scene_speed_mps, still_scene_release_s: the
+            still scene (:class:`services.core.still_scene.StillScene`, one per planner: its
+            ``still_s``, ``radius_m``, ``slow_speed_mps``, ``release_s``; released above
+            ``creep_release_speed_mps``): while the ego is slower than ``still_scene_speed_mps``
+            and the present occupancy within ``still_scene_radius_m`` has not changed for
+            ``still_scene_s`` [s], the future channels there are replaced by the present one (what
+            stands is predicted to go on standing), also for ``still_scene_release_s`` [s] as it
+            moves off; 0 (the default) turns it off.
         fail_safe_decel_mps2: deceleration of the fail-safe controlled stop [m/s^2] (> 0).
         stop_lookahead_min_m, stop_lookahead_s: pure-pursuit lookahead of the fail-safe stop,
             ``max(min, s * speed)`` [m], [s].
@@ -251,6 +267,10 @@ class PlannerConfig:
     memory_corridor_half_width_m: float = 2.0
     memory_max_hold_s: float = 10.0
     motion_min_speed_mps: float = 0.0
+    still_scene_s: float = 0.0
+    still_scene_radius_m: float = 15.0
+    still_scene_speed_mps: float = 1.0
+    still_scene_release_s: float = 3.0
     fail_safe_decel_mps2: float = 2.5
     stop_lookahead_min_m: float = 4.0
     stop_lookahead_s: float = 1.0
@@ -302,6 +322,10 @@ class PlannerConfig:
             "memory_corridor_half_width_m",
             "memory_max_hold_s",
             "motion_min_speed_mps",
+            "still_scene_s",
+            "still_scene_radius_m",
+            "still_scene_speed_mps",
+            "still_scene_release_s",
             "stop_lookahead_min_m",
             "stop_lookahead_s",
             "stopped_speed_mps",
@@ -450,12 +474,25 @@ class Planner:
         self._motion = OccupancyMotion(
             threshold=self.config.occupancy_threshold, min_speed_mps=self.config.motion_min_speed_mps
         )
+        self._still = StillScene(
+            still_s=self.config.still_scene_s,
+            radius_m=self.config.still_scene_radius_m,
+            threshold=self.config.occupancy_threshold,
+            slow_speed_mps=self.config.still_scene_speed_mps,
+            release_s=self.config.still_scene_release_s,
+            release_speed_mps=self.config.creep_release_speed_mps,
+        )
         self._accel = AccelObserver(
             gain_per_s=self.config.accel_gain_per_s,
             max_mps2=self.config.accel_correction_max_mps2,
             lag_s=self.config.accel_lag_s,
             deadband_mps2=self.config.accel_deadband_mps2,
         )
+
+    @property
+    def still_scene(self) -> bool:
+        """Whether the last plan judged the future channels as a still scene (``still_scene_s``)."""
+        return self._still.active
 
     @property
     def accel_correction_mps2(self) -> float:
@@ -485,6 +522,7 @@ class Planner:
         self._previous_controls = None
         self._memory.reset()
         self._motion.reset()
+        self._still.reset()
         self._stopped_s = 0.0
         self._creeping = False
         self._held_s = 0.0
@@ -687,6 +725,7 @@ class Planner:
                 raise ValueError(f"clearance_fn must return shape ({k},), got {static.shape}")
             static_ok = static >= cfg.min_clearance_m
         if occupancy is not None:
+            occupancy = self._still.update(occupancy, float(x0[2]), time_s)
             occupancy = self._motion.update(occupancy, time_s)
             occupancy = self._near_boosted(self._memory.fuse(occupancy, time_s))
             extended = self._extended(states)

@@ -81,6 +81,10 @@ class MpcSettings(ServiceSettings):
             (:class:`services.mpc.ilqr.ILQRConfig` ``w_lane_per_m2``; the reference along the route
             from :meth:`services.mpc.planner.Planner.lane_reference`) [1/m^2]; 0 gives the paper's
             terminal-only objective. On since 2026-12-25 (models/README.md, "Eighteenth round").
+        still_scene_s: how long the occupancy near a slow ego must stay unchanged before its
+            predicted motion is dropped there (:class:`services.core.still_scene.StillScene`,
+            ``PlannerConfig.still_scene_s``) [s]; 0 turns it off. On (3 s) since 2026-12-25
+            (models/README.md, "Nineteenth round").
     """
 
     model_config = SettingsConfigDict(env_prefix=env_prefix("mpc"))  # MpcSettings() reads DGP_MPC_*
@@ -91,6 +95,7 @@ class MpcSettings(ServiceSettings):
     accel_gain_per_s: float = Field(default=1.0, ge=0.0, le=10.0)
     solver: Literal["ilqr", "mpc-pytorch"] = "ilqr"
     w_lane_per_m2: float = Field(default=0.5, ge=0.0, le=100.0)
+    still_scene_s: float = Field(default=3.0, ge=0.0, le=60.0)
 
     def planner_config(self) -> PlannerConfig:
         """The :class:`PlannerConfig` these settings select."""
@@ -103,6 +108,7 @@ class MpcSettings(ServiceSettings):
             w_progress=self.w_progress,
             accel_gain_per_s=self.accel_gain_per_s,
             solver=self.solver,
+            still_scene_s=self.still_scene_s,
         )
 
 

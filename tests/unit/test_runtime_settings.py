@@ -121,6 +121,9 @@ def test_each_services_settings_class_reads_its_own_prefix_when_built_directly(m
     assert MpcSettings().planner_config().accel_gain_per_s == 1.5  # the setting reaches the planner
     monkeypatch.setenv("DGP_MPC_W_LANE_PER_M2", "0")  # the paper's terminal-only objective
     assert MpcSettings().planner_config().ilqr.w_lane_per_m2 == 0.0
+    assert MpcSettings().planner_config().still_scene_s == 3.0  # on by default in the service
+    monkeypatch.setenv("DGP_MPC_STILL_SCENE_S", "0")
+    assert MpcSettings().planner_config().still_scene_s == 0.0
     assert GoalFlowSettings().num_goals == 5
     assert CilSettings().log_level == "DEBUG"
     assert GatewaySettings().log_level == "WARNING"
