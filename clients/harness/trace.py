@@ -201,12 +201,13 @@ def _load_pipeline(num_goals: int, planner_overrides: PlannerOverrides | None) -
 
     from services.goal_flow.service import GoalFlowSettings, load_sampler
     from services.mpc.service import MpcSettings, VehiclePlanners
-    from services.perception.service import Perceiver, PerceptionSettings, load_runtime
+    from services.perception.service import Perceiver, PerceptionSettings, load_runtime, vehicle_tracks
     from services.runtime.settings import load_settings
 
     torch.set_num_threads(1)
-    runtime, version, _ = load_runtime(load_settings("perception", PerceptionSettings))
-    perceiver = Perceiver(runtime, version)
+    perception_settings = load_settings("perception", PerceptionSettings)
+    runtime, version, _ = load_runtime(perception_settings)
+    perceiver = Perceiver(runtime, version, tracks=vehicle_tracks(perception_settings))
     flow_settings = load_settings("goal-flow", GoalFlowSettings)  # DGP_GOAL_FLOW_CHECKPOINT, as the service
     sampler = load_sampler(
         flow_settings.checkpoint or None,

@@ -333,11 +333,14 @@ def paint_pedestrians(
     route_xy: np.ndarray,
     lane_half_width_m: float,
     settings: PaintSettings | None = None,
+    extra_radius_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """``probs (C, X, Y)`` (a copy; zeros when None) with the pedestrians at ``points_xy (n, 2)``
     (vehicle frame [m]) painted in, the crossing ones swept towards the ego's lane (module
     docstring). ``route_xy (P, 2)``: the route ahead in the vehicle frame; ``lane_half_width_m``:
-    half the ego lane's width [m]."""
+    half the ego lane's width [m]; ``extra_radius_m (n,)``: added to each point's disc radius
+    (a tracked pedestrian's uncertainty, :mod:`services.perception.pedestrian_tracks`; zeros
+    when None)."""
     cfg = settings or PaintSettings()
     out = (
         np.zeros(spec.shape, dtype=np.float32)
@@ -345,7 +348,13 @@ def paint_pedestrians(
         else np.array(probs, dtype=np.float32, copy=True)
     )
     pts = np.asarray(points_xy, dtype=float).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    extra = (
+        np.zeros(len(pts)) if extra_radius_m is None else np.asarray(extra_radius_m, dtype=float).reshape(-1)
+    )
+    if len(extra) != len(pts):
+        raise ValueError(f"extra_radius_m has {len(extra)} values for {len(pts)} points")
+    finite = np.isfinite(pts).all(axis=1) & np.isfinite(extra)
+    pts, extra = pts[finite], extra[finite]
     if len(pts) == 0:
         return out
     try:
@@ -353,8 +362,8 @@ def paint_pedestrians(
     except ValueError:
         d, tangent = np.full(len(pts), np.nan), np.zeros((len(pts), 2))
     far_edge = 3.0 * lane_half_width_m + cfg.kerb_margin_m
-    for (x, y), di, tan in zip(pts, d, tangent, strict=True):
-        r = cfg.radius_m + cfg.range_growth * math.hypot(x, y)
+    for (x, y), di, tan, grow in zip(pts, d, tangent, extra, strict=True):
+        r = cfg.radius_m + cfg.range_growth * math.hypot(x, y) + grow
         crossing = cfg.walk_speed_mps > 0.0 and lane_half_width_m < di <= far_edge
         right = np.array([tan[1], -tan[0]])  # towards smaller d
         for ch, tau in enumerate(spec.times_s):

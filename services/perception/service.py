@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from google.protobuf.message import Message
+from pydantic import Field
 from pydantic_settings import SettingsConfigDict
 
 from services.core.occupancy import DEFAULT_SPEC, OccupancyGrid, OccupancySpec
@@ -53,6 +54,7 @@ from services.runtime.topics import EMBEDDING, OBS, Topic
 
 if TYPE_CHECKING:
     from services.perception.inference import PerceptionRuntime
+    from services.perception.pedestrian_tracks import VehicleTracks
 
 __all__ = [
     "SERVICE",
@@ -113,6 +115,9 @@ class PerceptionSettings(ServiceSettings):
         max_batch: most vehicles embedded in one forward pass (1: one at a time; 0, the default:
             8 on the int8 and eager paths, 1 on a torch.compile'd path, where batches would cost a
             second compilation at start-up: 48 s measured for fp32 on the 2-core AMD EPYC).
+        pedestrian_coast_s: a pedestrian the detector tracked and then lost goes on being painted
+            at its predicted position for this long [s] (:mod:`services.perception.pedestrian_tracks`;
+            0: off, each frame's detections alone).
     """
 
     model_config = SettingsConfigDict(
@@ -128,6 +133,7 @@ class PerceptionSettings(ServiceSettings):
     compile: bool = True
     torch_threads: int = 1
     max_batch: int = 0
+    pedestrian_coast_s: float = Field(default=2.0, ge=0.0, le=10.0)
 
 
 def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
@@ -235,17 +241,20 @@ class Perception:
 
 @dataclass
 class Perceiver:
-    """Check and embed decoded observations with one runtime (shared by every vehicle; stateless).
+    """Check and embed decoded observations with one runtime (shared by every vehicle).
 
     Args:
         runtime: the prepared model.
         model_version: published in every ``SceneEmbedding``.
         max_batch: most observations :meth:`compute_batch` gets from the service loop.
+        tracks: the pedestrian tracks per vehicle (the only state: what the detector lost is
+            painted a little longer, :mod:`services.perception.pedestrian_tracks`); None: off.
     """
 
     runtime: PerceptionRuntime
     model_version: str
     max_batch: int = 8
+    tracks: VehicleTracks | None = None
 
     def compute(self, msg: codec.ObservationMessage) -> Perception:
         """Embedding ``(embedding_dim,)`` float32 (and occupancy) of one decoded observation: route waypoints
@@ -347,7 +356,24 @@ class Perceiver:
         net = self.runtime.pedestrian_net
         xy, valid = foot_points_to_vehicle(detections[:, :2], msg.camera)
         keep = valid & (np.hypot(xy[:, 0], xy[:, 1]) <= net.config.max_range_m)
-        return paint_pedestrians(probs, self.grid_spec, xy[keep], local, float(msg.route.road_half_width_m))
+        points, grow = xy[keep], None
+        if self.tracks is not None:
+            ego = msg.ego
+            coasted = self.tracks.update(
+                msg.header.vehicle_id,
+                msg.header.episode_id,
+                float(ego.time_s),
+                (ego.x_m, ego.y_m, ego.yaw_rad),
+                points,
+            )
+            if len(coasted):
+                grow = np.concatenate(
+                    [np.zeros(len(points)), self.tracks.settings.growth_mps * coasted.coasted_s]
+                )
+                points = np.concatenate([points, coasted.xy_m])
+        return paint_pedestrians(
+            probs, self.grid_spec, points, local, float(msg.route.road_half_width_m), extra_radius_m=grow
+        )
 
     @property
     def grid_spec(self) -> OccupancySpec:
@@ -478,7 +504,16 @@ def main(argv: list[str] | None = None) -> int:
     _log_start(settings, runtime, version, source)
     max_batch = settings.max_batch or (1 if runtime.compiled else 8)
     log.info("perception: up to %d vehicle(s) per forward pass", max_batch)
-    return run_service(build_spec(Perceiver(runtime, version, max_batch)), settings)
+    return run_service(build_spec(Perceiver(runtime, version, max_batch, vehicle_tracks(settings))), settings)
+
+
+def vehicle_tracks(settings: PerceptionSettings) -> VehicleTracks | None:
+    """The pedestrian tracks the settings ask for (None with ``pedestrian_coast_s = 0``)."""
+    from services.perception.pedestrian_tracks import TrackSettings, VehicleTracks
+
+    if settings.pedestrian_coast_s <= 0.0:
+        return None
+    return VehicleTracks(TrackSettings(coast_s=settings.pedestrian_coast_s))
 
 
 def _parser() -> argparse.ArgumentParser:
