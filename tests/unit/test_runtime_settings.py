@@ -124,6 +124,11 @@ def test_each_services_settings_class_reads_its_own_prefix_when_built_directly(m
     assert MpcSettings().planner_config().still_scene_s == 3.0  # on by default in the service
     monkeypatch.setenv("DGP_MPC_STILL_SCENE_S", "0")
     assert MpcSettings().planner_config().still_scene_s == 0.0
+    from services.perception.service import vehicle_tracks
+
+    assert vehicle_tracks(PerceptionSettings()).settings.coast_s == 2.0  # tracks on by default
+    monkeypatch.setenv("DGP_PERCEPTION_PEDESTRIAN_COAST_S", "0")
+    assert vehicle_tracks(PerceptionSettings()) is None
     assert GoalFlowSettings().num_goals == 5
     assert CilSettings().log_level == "DEBUG"
     assert GatewaySettings().log_level == "WARNING"
