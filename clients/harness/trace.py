@@ -17,7 +17,9 @@ Output: one JSON object per step (``--out``, JSON lines), then a summary line on
   ``chosen``, ``chosen_clearance_m`` (capped at 99), ``chosen_score``, ``chosen_log_prob``,
   ``chosen_max_offset_m`` (rear axle), ``accel_mps2``, ``steer_rad``, ``goal_speed_median_mps``,
   ``still_scene`` (the planner judged a still scene, ``PlannerConfig.still_scene_s``);
-* perception: ``occupied_cells`` per time channel at the planner's threshold;
+* perception: ``occupied_cells`` per time channel at the planner's threshold,
+  ``coasted_pedestrians`` (tracked pedestrians the detector lost, painted where they are
+  predicted to be: :mod:`services.perception.pedestrian_tracks`);
 * ground truth (privileged, for the diagnosis only; the agent never sees it): ``gt_ahead_cells``,
   the cells of other road users in the corridor ``0 <= x < 12 m``, ``|y| < 1.6 m`` of the vehicle
   frame now, ``gt_ahead_x_m`` the nearest one's ``x``, ``predicted_p_on_gt`` the network's
@@ -163,7 +165,8 @@ class _Corridor:
 @dataclasses.dataclass
 class _Tally:
     """What the summary counts over the steps: lane invasions ``[step, kind]``, the fail-safe,
-    creeping and patient plans, the plans that judged a still scene, the largest |longitudinal correction| [m/s^2], and the steps
+    creeping and patient plans, the plans that judged a still scene, the steps with a coasted
+    pedestrian, the largest |longitudinal correction| [m/s^2], and the steps
     the ego stood (below :data:`STUCK_SPEED_MPS`) with something (``held_blocked_steps``) or nothing
     (``held_free_steps``) of the ground truth in the corridor ahead; of the blocked ones, those
     while some NPC stood yielding to the ego at a junction (``held_mutual_steps``: the two may
@@ -174,6 +177,7 @@ class _Tally:
     creeping_steps: int = 0
     patient_steps: int = 0
     still_scene_steps: int = 0
+    coasted_steps: int = 0
     max_abs_accel_offset: float = 0.0
     held_blocked_steps: int = 0
     held_free_steps: int = 0
@@ -185,6 +189,7 @@ class _Tally:
         self.creeping_steps += int(plan.creeping)
         self.patient_steps += int(plan.patient)
         self.still_scene_steps += int(row.get("still_scene", False))
+        self.coasted_steps += int(row.get("coasted_pedestrians", 0) > 0)
         self.max_abs_accel_offset = max(self.max_abs_accel_offset, abs(row["accel_offset_mps2"]))
         if row["speed_mps"] < STUCK_SPEED_MPS:
             if row["gt_ahead_cells"] > 0:
@@ -355,6 +360,7 @@ def _summary(
         "creeping_steps": tally.creeping_steps,
         "patient_steps": tally.patient_steps,
         "still_scene_steps": tally.still_scene_steps,
+        "coasted_steps": tally.coasted_steps,
         "max_abs_accel_offset_mps2": tally.max_abs_accel_offset,
         "held_blocked_steps": tally.held_blocked_steps,
         "held_free_steps": tally.held_free_steps,
@@ -378,7 +384,7 @@ def trace_episode(
     returns the summary (``reason``, ``collision_with``: the kinds of the actors hit, ``[]``
     without a collision, ``collision``: the first hit's geometry
     (:func:`clients.harness.diagnosis.collision_geometry`, None without one), ``steps``, ``distance_m``, ``route_progress``, ``lane_invasions`` as
-    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``still_scene_steps``, ``held_blocked_steps`` and
+    ``[step, kind]``, ``fail_safe_steps``, ``creeping_steps``, ``patient_steps``, ``still_scene_steps``, ``coasted_steps`` (steps with a coasted pedestrian), ``held_blocked_steps`` and
     ``held_free_steps`` (below 0.5 m/s with / without ground truth in the corridor ahead), ``wall_s``)."""
     from clients.sim.env import SimEnv
 
@@ -394,6 +400,8 @@ def trace_episode(
         perceived, goal_msg, result = _run_pipeline(pipeline, obs, sequence)
         row = _plan_row(obs, result, goal_msg, pipeline.planner)
         _perception_fields(row, perceived, pipeline.config.occupancy_threshold, env, obs, corridor)
+        tracks = pipeline.perceiver.tracks
+        row["coasted_pedestrians"] = 0 if tracks is None else tracks.coasting("ego")
         tally.count(result.plan, row)
         obs, info = env.step(result.control)
         kind = info.events.lane_invasion

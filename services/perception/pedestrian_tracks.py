@@ -153,10 +153,12 @@ class PedestrianTracks:
     settings: TrackSettings = field(default_factory=TrackSettings)
     _tracks: list[_Track] = field(default_factory=list, repr=False)
     _time_s: float | None = field(default=None, repr=False)
+    coasting: int = 0
+    """How many tracks the last :meth:`update` coasted."""
 
     def reset(self) -> None:
         """Forget every track (a new episode)."""
-        self._tracks, self._time_s = [], None
+        self._tracks, self._time_s, self.coasting = [], None, 0
 
     def __len__(self) -> int:
         return len(self._tracks)
@@ -196,6 +198,7 @@ class PedestrianTracks:
                 kept.append(track)
         kept.sort(key=lambda tr: tr.last_time_s, reverse=True)
         self._tracks = kept[: cfg.max_tracks]
+        self.coasting = len(coasted_w)
         if not coasted_w:
             return CoastedPedestrians(np.zeros((0, 2)), np.zeros(0))
         rel = np.asarray(coasted_w) - np.array([x0, y0])
@@ -256,3 +259,8 @@ class VehicleTracks:
         while len(self._by_vehicle) > self.max_vehicles:
             self._by_vehicle.popitem(last=False)
         return entry[1].update(time_s, ego_pose, detections_xy_m)
+
+    def coasting(self, vehicle_id: str) -> int:
+        """How many of ``vehicle_id``'s tracks its last update coasted (0 for an unknown vehicle)."""
+        entry = self._by_vehicle.get(vehicle_id)
+        return 0 if entry is None else entry[1].coasting

@@ -60,12 +60,14 @@ def test_a_short_trace_logs_every_step_with_the_planner_view() -> None:
         "admissible",
         "chosen_clearance_m",
         "occupied_cells",
+        "coasted_pedestrians",
         "gt_ahead_cells",
     ):
         assert key in first
     assert 0 <= first["admissible"] <= 16 + 3  # the samples and the route proposals
     assert len(first["occupied_cells"]) == 5
     assert summary["fail_safe_steps"] == sum(r["fail_safe"] for r in rows)
+    assert summary["coasted_steps"] == sum(r["coasted_pedestrians"] > 0 for r in rows)
     held = [r for r in rows if r["speed_mps"] < 0.5]
     assert summary["held_blocked_steps"] == sum(r["gt_ahead_cells"] > 0 for r in held)
     assert summary["held_free_steps"] == len(held) - summary["held_blocked_steps"]
