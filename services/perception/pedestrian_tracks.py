@@ -22,9 +22,14 @@ the ground in the vehicle frame):
    than ``min_hits`` positions or while they span less than ``min_velocity_span_s``, its norm
    clipped to ``max_speed_mps`` (a pedestrian's).
 4. *Coasting*: a track seen in at least ``min_hits`` observations (a confirmed one; a single
-   false detection never coasts) that has no detection now is reported at its predicted
-   position for up to ``coast_s`` after it was last seen, then dropped; an unconfirmed one is
-   dropped once unmatched for more than ``unconfirmed_drop_s``.
+   false detection never coasts), last seen within ``coast_range_m`` of the ego (the loss that
+   matters: close in front; far out there is time to see it again), that has no detection now
+   is reported at its predicted position for up to ``coast_s`` after it was last seen, then
+   dropped; an unconfirmed one is dropped once unmatched for more than ``unconfirmed_drop_s``.
+   A coasted position within ``duplicate_m`` of a detection of this observation is not reported
+   and its track dropped: the detector sees a pedestrian there (its placement jumped past the gate
+   and a new track took it; on sloping roads the flat-ground placement jitters, and without
+   this one pedestrian left a trail of coasted copies).
 
 :meth:`update` returns the coasted tracks' positions in the vehicle frame and how long each has
 been coasted; the perception service paints them like detections, with a disc that grows by
@@ -54,6 +59,8 @@ class TrackSettings:
 
     Attributes:
         coast_s: how long a confirmed track is reported after its last detection [s] (0: off).
+        coast_range_m: only a track last seen within this range of the ego coasts [m].
+        duplicate_m: a coasted position this close to a detection is a copy, dropped [m].
         min_hits: detections that confirm a track (and the fewest for a velocity).
         gate_m, gate_range_fraction: association gate ``max(gate_m, fraction * range)`` [m].
         velocity_window_s: positions of the last this many seconds give the velocity [s].
@@ -67,6 +74,8 @@ class TrackSettings:
     """
 
     coast_s: float = 2.0
+    coast_range_m: float = 12.0
+    duplicate_m: float = 2.0
     min_hits: int = 4
     gate_m: float = 1.0
     gate_range_fraction: float = 0.1
@@ -81,6 +90,8 @@ class TrackSettings:
     def __post_init__(self) -> None:
         for name in (
             "coast_s",
+            "coast_range_m",
+            "duplicate_m",
             "gate_m",
             "gate_range_fraction",
             "velocity_window_s",
@@ -115,6 +126,7 @@ class CoastedPedestrians:
 class _Track:
     times_s: list[float]
     xy_m: list[np.ndarray]  # world positions, one per detection
+    range_m: float  # from the ego at the last detection
     hits: int = 1
 
     @property
@@ -138,9 +150,10 @@ class _Track:
     def predict(self, time_s: float, cfg: TrackSettings) -> np.ndarray:
         return self.xy_m[-1] + self.velocity(cfg) * (time_s - self.last_time_s)
 
-    def add(self, time_s: float, xy_m: np.ndarray, cfg: TrackSettings) -> None:
+    def add(self, time_s: float, xy_m: np.ndarray, range_m: float, cfg: TrackSettings) -> None:
         self.times_s.append(time_s)
         self.xy_m.append(xy_m)
+        self.range_m = range_m
         self.hits += 1
         cut = next((i for i, t in enumerate(self.times_s) if t >= time_s - cfg.velocity_window_s - 1e-9), 0)
         del self.times_s[:cut], self.xy_m[:cut]
@@ -181,18 +194,23 @@ class PedestrianTracks:
         det_w = np.column_stack(
             [x0 + c * det_v[:, 0] - s * det_v[:, 1], y0 + s * det_v[:, 0] + c * det_v[:, 1]]
         )
-        matched = self._associate(time_s, det_v, det_w)
+        det_range = np.hypot(det_v[:, 0], det_v[:, 1])
+        gate = np.maximum(cfg.gate_m, cfg.gate_range_fraction * det_range)
+        matched = self._associate(time_s, det_w, det_range, gate)
         for k in sorted(set(range(len(det_w))) - set(matched.values())):
-            self._tracks.append(_Track(times_s=[time_s], xy_m=[det_w[k]]))
+            self._tracks.append(_Track(times_s=[time_s], xy_m=[det_w[k]], range_m=float(det_range[k])))
         coasted_w, ages = [], []
         kept: list[_Track] = []
         for i, track in enumerate(self._tracks):
             age = time_s - track.last_time_s
             if i in matched or age <= 1e-9:
                 kept.append(track)
-            elif track.hits >= cfg.min_hits and age <= cfg.coast_s:
+            elif track.hits >= cfg.min_hits and age <= cfg.coast_s and track.range_m <= cfg.coast_range_m:
+                where = track.predict(time_s, cfg)
+                if len(det_w) and (np.linalg.norm(det_w - where, axis=1) <= cfg.duplicate_m).any():
+                    continue  # a detection is there now: a duplicate of the track that took it
                 kept.append(track)
-                coasted_w.append(track.predict(time_s, cfg))
+                coasted_w.append(where)
                 ages.append(age)
             elif track.hits < cfg.min_hits and age <= cfg.unconfirmed_drop_s:
                 kept.append(track)
@@ -205,15 +223,17 @@ class PedestrianTracks:
         xy_v = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]])
         return CoastedPedestrians(xy_v, np.asarray(ages))
 
-    def _associate(self, time_s: float, det_v: np.ndarray, det_w: np.ndarray) -> dict[int, int]:
-        """``{track index: detection index}``: greedy nearest pairs within the gate; the matched
-        tracks take their detection."""
+    def _associate(
+        self, time_s: float, det_w: np.ndarray, det_range: np.ndarray, gate: np.ndarray
+    ) -> dict[int, int]:
+        """``{track index: detection index}``: greedy nearest pairs within each detection's
+        ``gate`` [m]; the matched tracks take their detection (world ``det_w``, range from the
+        ego ``det_range``)."""
         cfg = self.settings
         if not self._tracks or len(det_w) == 0:
             return {}
         pred = np.array([track.predict(time_s, cfg) for track in self._tracks])
         dist = np.linalg.norm(pred[:, None, :] - det_w[None], axis=-1)
-        gate = np.maximum(cfg.gate_m, cfg.gate_range_fraction * np.hypot(det_v[:, 0], det_v[:, 1]))
         dist[dist > gate[None]] = np.inf
         matched: dict[int, int] = {}
         for flat in np.argsort(dist, axis=None):
@@ -224,7 +244,7 @@ class PedestrianTracks:
                 continue
             matched[i] = k
             if self._tracks[i].last_time_s < time_s:
-                self._tracks[i].add(time_s, det_w[k], cfg)
+                self._tracks[i].add(time_s, det_w[k], float(det_range[k]), cfg)
         return matched
 
 

@@ -79,6 +79,26 @@ def test_two_pedestrians_keep_their_own_tracks() -> None:
     np.testing.assert_allclose(coasted.xy_m[0], [10.0, 3.0 - 12 * DT_S], atol=1e-6)
 
 
+def test_only_a_pedestrian_lost_near_the_ego_coasts() -> None:
+    pose = (0.0, 0.0, 0.0)
+    for x_m, coasts in ((11.0, True), (13.0, False)):
+        tracks = PedestrianTracks(TrackSettings(coast_range_m=12.0))
+        for k in range(10):
+            tracks.update(k * DT_S, pose, np.array([[x_m, 3.0]]))  # range 11.4 / 13.3 m
+        assert len(tracks.update(10 * DT_S, pose, np.zeros((0, 2)))) == int(coasts)
+
+
+def test_a_coasted_track_where_the_detector_sees_a_pedestrian_is_a_duplicate() -> None:
+    pose = (0.0, 0.0, 0.0)
+    for duplicate_m, coasted in ((2.0, 0), (1.0, 1)):
+        tracks = PedestrianTracks(TrackSettings(gate_m=1.0, duplicate_m=duplicate_m))
+        for k in range(10):
+            tracks.update(k * DT_S, pose, np.array([[9.0, 1.0]]))
+        # the placement jumps 1.5 m (past the gate): a new track takes it; the old one is a copy
+        assert len(tracks.update(10 * DT_S, pose, np.array([[9.0, 2.5]]))) == coasted
+        assert len(tracks) == 1 + coasted
+
+
 def test_the_velocity_is_a_pedestrians_and_needs_a_span() -> None:
     pose = (0.0, 0.0, 0.0)
     fast = PedestrianTracks(TrackSettings(max_speed_mps=3.0, gate_m=5.0))
