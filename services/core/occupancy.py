@@ -46,6 +46,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.checks import require_non_negative
+
 __all__ = [
     "DEFAULT_SPEC",
     "EgoFootprint",
@@ -324,17 +326,17 @@ class NearRangeMemory:
     _time_s: float | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        for name in (
-            "near_m",
-            "corridor_half_width_m",
-            "support_p",
-            "support_radius_m",
-            "max_hold_s",
-            "max_gap_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self,
+            (
+                "near_m",
+                "corridor_half_width_m",
+                "support_p",
+                "support_radius_m",
+                "max_hold_s",
+                "max_gap_s",
+            ),
+        )
 
     def reset(self) -> None:
         """Forget everything (a new episode)."""

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.checks import require_non_negative
 from services.core.occupancy import OccupancyGrid
 
 __all__ = ["OccupancyMotion"]
@@ -86,10 +87,9 @@ class OccupancyMotion:
     def __post_init__(self) -> None:
         if not (0.0 < self.threshold <= 1.0):
             raise ValueError(f"threshold must be in (0, 1], got {self.threshold}")
-        for name in ("min_speed_mps", "max_speed_mps", "gate_m", "window_s", "min_span_s", "max_gap_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self, ("min_speed_mps", "max_speed_mps", "gate_m", "window_s", "min_span_s", "max_gap_s")
+        )
         if self.min_cells < 1:
             raise ValueError(f"min_cells must be >= 1, got {self.min_cells}")
 

@@ -33,12 +33,12 @@ It ends at ``release_speed_mps``, after ``release_s``, or at a new episode (:met
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.checks import require_non_negative
 from services.core.occupancy import OccupancyGrid
 
 __all__ = ["StillScene"]
@@ -78,18 +78,18 @@ class StillScene:
     _active: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        for name in (
-            "still_s",
-            "radius_m",
-            "slow_speed_mps",
-            "near_blind_m",
-            "release_s",
-            "release_speed_mps",
-            "sample_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self,
+            (
+                "still_s",
+                "radius_m",
+                "slow_speed_mps",
+                "near_blind_m",
+                "release_s",
+                "release_speed_mps",
+                "sample_s",
+            ),
+        )
         if not (0.0 < self.threshold <= 1.0):
             raise ValueError(f"threshold must be in (0, 1], got {self.threshold}")
         if self.max_changed_cells < 0:

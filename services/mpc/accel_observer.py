@@ -50,6 +50,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from services.core.checks import require_non_negative
+
 __all__ = ["AccelObserver"]
 
 
@@ -81,18 +83,18 @@ class AccelObserver:
     _expected_mps2: float = field(default=0.0, repr=False)
 
     def __post_init__(self) -> None:
-        for name in (
-            "gain_per_s",
-            "max_mps2",
-            "lag_s",
-            "deadband_mps2",
-            "brake_fade_mps2",
-            "max_gap_s",
-            "stopped_speed_mps",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self,
+            (
+                "gain_per_s",
+                "max_mps2",
+                "lag_s",
+                "deadband_mps2",
+                "brake_fade_mps2",
+                "max_gap_s",
+                "stopped_speed_mps",
+            ),
+        )
 
     @property
     def enabled(self) -> bool:

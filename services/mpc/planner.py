@@ -118,6 +118,7 @@ import numpy as np
 
 from services.core.actuation import ActuationMap
 from services.core.bicycle import rollout
+from services.core.checks import require_non_negative
 from services.core.frenet import frenet_to_states
 from services.core.occupancy import EgoFootprint, NearRangeMemory, OccupancyGrid
 from services.core.occupancy_motion import OccupancyMotion
@@ -299,50 +300,50 @@ class PlannerConfig:
                 raise ValueError(f"{name} must be in (0, 1], got {value}")
         if not (math.isfinite(self.fail_safe_decel_mps2) and self.fail_safe_decel_mps2 > 0.0):
             raise ValueError(f"fail_safe_decel_mps2 must be positive, got {self.fail_safe_decel_mps2}")
-        for name in (
-            "w_log_prob",
-            "w_cost",
-            "w_route_offset",
-            "w_progress",
-            "w_clearance",
-            "comfort_clearance_m",
-            "comfort_time_gap_s",
-            "min_clearance_m",
-            "clearance_extension_s",
-            "body_front_m",
-            "body_rear_m",
-            "body_half_width_m",
-            "recovery_slack_m",
-            "swept_path_allowance",
-            "front_margin_m",
-            "near_range_m",
-            "memory_near_m",
-            "memory_support_p",
-            "memory_support_radius_m",
-            "memory_corridor_half_width_m",
-            "memory_max_hold_s",
-            "motion_min_speed_mps",
-            "still_scene_s",
-            "still_scene_radius_m",
-            "still_scene_speed_mps",
-            "still_scene_release_s",
-            "stop_lookahead_min_m",
-            "stop_lookahead_s",
-            "stopped_speed_mps",
-            "creep_after_s",
-            "creep_trigger_speed_mps",
-            "creep_release_speed_mps",
-            "patience_after_s",
-            "brake_latch_s",
-            "brake_latch_clearance_m",
-            "accel_gain_per_s",
-            "accel_correction_max_mps2",
-            "accel_lag_s",
-            "accel_deadband_mps2",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self,
+            (
+                "w_log_prob",
+                "w_cost",
+                "w_route_offset",
+                "w_progress",
+                "w_clearance",
+                "comfort_clearance_m",
+                "comfort_time_gap_s",
+                "min_clearance_m",
+                "clearance_extension_s",
+                "body_front_m",
+                "body_rear_m",
+                "body_half_width_m",
+                "recovery_slack_m",
+                "swept_path_allowance",
+                "front_margin_m",
+                "near_range_m",
+                "memory_near_m",
+                "memory_support_p",
+                "memory_support_radius_m",
+                "memory_corridor_half_width_m",
+                "memory_max_hold_s",
+                "motion_min_speed_mps",
+                "still_scene_s",
+                "still_scene_radius_m",
+                "still_scene_speed_mps",
+                "still_scene_release_s",
+                "stop_lookahead_min_m",
+                "stop_lookahead_s",
+                "stopped_speed_mps",
+                "creep_after_s",
+                "creep_trigger_speed_mps",
+                "creep_release_speed_mps",
+                "patience_after_s",
+                "brake_latch_s",
+                "brake_latch_clearance_m",
+                "accel_gain_per_s",
+                "accel_correction_max_mps2",
+                "accel_lag_s",
+                "accel_deadband_mps2",
+            ),
+        )
         if self.creep_trigger_speed_mps > self.creep_release_speed_mps:
             raise ValueError(
                 f"creep_trigger_speed_mps ({self.creep_trigger_speed_mps}) must not exceed "

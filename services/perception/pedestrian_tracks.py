@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.core.checks import require_non_negative
+
 __all__ = ["CoastedPedestrians", "PedestrianTracks", "TrackSettings", "VehicleTracks"]
 
 
@@ -88,22 +90,22 @@ class TrackSettings:
     max_gap_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in (
-            "coast_s",
-            "coast_range_m",
-            "duplicate_m",
-            "gate_m",
-            "gate_range_fraction",
-            "velocity_window_s",
-            "min_velocity_span_s",
-            "max_speed_mps",
-            "unconfirmed_drop_s",
-            "growth_mps",
-            "max_gap_s",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"TrackSettings.{name} must be finite and >= 0, got {value}")
+        require_non_negative(
+            self,
+            (
+                "coast_s",
+                "coast_range_m",
+                "duplicate_m",
+                "gate_m",
+                "gate_range_fraction",
+                "velocity_window_s",
+                "min_velocity_span_s",
+                "max_speed_mps",
+                "unconfirmed_drop_s",
+                "growth_mps",
+                "max_gap_s",
+            ),
+        )
         if self.min_hits < 2 or self.max_tracks < 1:
             raise ValueError(
                 f"TrackSettings: min_hits must be >= 2 and max_tracks >= 1, got {self.min_hits}, {self.max_tracks}"
