@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         with make_agents(
             args.agent, vehicles, router=args.router, deadline_ms=args.deadline_ms, tls_dir=args.tls_dir
         ) as agents:
+            _settle_heap(todo, render=agents[0].needs_camera or driver.video)
             bar = tqdm(total=len(todo), unit="ep", disable=args.quiet, dynamic_ncols=True)
             if parallel == 1:
                 _drive_serially(driver, agents[0], vehicles[0], todo, bar)
@@ -281,6 +282,22 @@ def main(argv: list[str] | None = None) -> int:
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
     return _write_outputs(args, plan, store)
+
+
+def _settle_heap(todo: list[_Episode], *, render: bool) -> None:
+    """Build the town (and, with ``render``, the rasters) of every suite in ``todo`` once, then
+    collect and freeze the heap (:func:`services.runtime.heap.settle_heap`): the towns are cached
+    for the process, and a full garbage collection walking them (45-65 ms here) while a control
+    is on its way would be a deadline miss. Episodes then allocate little the collector tracks."""
+    from clients.sim.env import SimEnv
+    from services.runtime.heap import settle_heap
+
+    first: dict[str, tuple[int, int]] = {}
+    for suite, route, seed in todo:
+        first.setdefault(suite, (route, seed))
+    for suite, (route, seed) in first.items():
+        SimEnv(suite, route, seed, render=render, max_steps=1).reset()
+    settle_heap("dgp eval")
 
 
 def _sigterm_as_interrupt() -> Any:

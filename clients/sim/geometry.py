@@ -21,7 +21,6 @@ __all__ = [
     "arc_points",
     "arclength",
     "bezier",
-    "box_corners",
     "boxes_overlap",
     "fillet_polyline",
     "offset_polyline",
@@ -206,19 +205,6 @@ class PolylineSet:
         idx, t = self._locate(np.asarray(ids), np.asarray(s, dtype=float))
         a = self.attributes[name]
         return a[idx] * (1.0 - t) + a[idx + 1] * t
-
-
-def box_corners(
-    cx: np.ndarray, cy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray
-) -> np.ndarray:
-    """Corners ``(..., 4, 2)`` of oriented rectangles (front-left, front-right, rear-right, rear-left)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
-    lx = np.stack([hl, hl, -hl, -hl], axis=-1)
-    ly = np.stack([hw, -hw, -hw, hw], axis=-1)
-    x = np.asarray(cx)[..., None] + lx * np.asarray(c)[..., None] - ly * np.asarray(s)[..., None]
-    y = np.asarray(cy)[..., None] + lx * np.asarray(s)[..., None] + ly * np.asarray(c)[..., None]
-    return np.stack([x, y], axis=-1)
 
 
 def boxes_overlap(

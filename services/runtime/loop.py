@@ -703,7 +703,7 @@ class Service(Generic[InT, OutT]):
     """A :class:`ServiceSpec` running on zenoh.
 
     ``start()``: open the session (unless one is given), start the metrics exporter, run
-    ``spec.warmup``, start the worker, subscribe to ``spec.input`` for ``settings.vehicle``,
+    ``spec.warmup`` (then, with ``freeze_heap``, :func:`services.runtime.heap.settle_heap`), start the worker, subscribe to ``spec.input`` for ``settings.vehicle``,
     declare the ``RPC(name)`` queryable, then the liveliness token ``ALIVE(name, instance_id)``.
     With ``settings.replica_group`` it also watches and joins that replica group and computes
     only the samples of the vehicles the group assigns to it (:mod:`services.runtime.partition`;
@@ -714,15 +714,25 @@ class Service(Generic[InT, OutT]):
         spec: the service.
         settings: a ``services.runtime.settings.ServiceSettings``.
         session: an open session to use (not closed by :meth:`stop`); ``None`` opens one.
+        freeze_heap: after the warm-up, collect and freeze the heap so that full garbage
+            collections no longer walk the loaded models (:mod:`services.runtime.heap`; what
+            :func:`run_service`, a service process's body, does; off for services started
+            inside another program, e.g. a test, whose heap is not theirs).
     """
 
     def __init__(
-        self, spec: ServiceSpec[InT, OutT], settings: Any, *, session: zenoh.Session | None = None
+        self,
+        spec: ServiceSpec[InT, OutT],
+        settings: Any,
+        *,
+        session: zenoh.Session | None = None,
+        freeze_heap: bool = False,
     ) -> None:
         from services.runtime.metrics import ServiceMetrics
 
         self.spec = spec
         self.settings = settings
+        self.freeze_heap = freeze_heap
         self.metrics = ServiceMetrics(spec.name)
         self._own_session = session is None
         self.session = session
@@ -752,6 +762,12 @@ class Service(Generic[InT, OutT]):
                 t0 = time.perf_counter()
                 self.spec.warmup()
                 log.info("%s: warm-up done in %.2f s", self.spec.name, time.perf_counter() - t0)
+            if self.freeze_heap:
+                # the loaded models and modules live as long as the process: keep full
+                # collections from walking them mid-request (services.runtime.heap)
+                from services.runtime.heap import settle_heap
+
+                settle_heap(self.spec.name)
             self._publisher = ZenohPublisher(self.session)
             self.loop = ServiceLoop(
                 self.spec,
@@ -926,7 +942,7 @@ def run_service(
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    service = Service(spec, settings)
+    service = Service(spec, settings, freeze_heap=True)
     try:
         try:
             service.start()
