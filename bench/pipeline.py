@@ -44,6 +44,7 @@ def _drive(
     """One vehicle: ``20 + steps`` paced requests on town01 (the first 20 untimed warm-up)."""
     from clients.harness.agents import EpisodeContext
     from clients.sim.env import SimEnv
+    from services.runtime.heap import settle_heap
 
     env = SimEnv("town01", seed % 8, seed, render=agent.needs_camera)
     obs = env.reset()
@@ -53,6 +54,7 @@ def _drive(
     latencies, misses = [], 0
     stages: dict[str, list[float]] = defaultdict(list)
     period = 1.0 / rate_hz
+    settle_heap(f"bench {vehicle_id}")  # as dgp eval does: no full collection over the town mid-request
     start.wait()
     next_t = time.perf_counter()
     t_timed = None
