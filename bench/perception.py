@@ -13,7 +13,9 @@ avoids that, and its value is recorded.
 
 With ``--occupancy`` (default: the shipped network when ``--checkpoint`` is given) the attached
 occupancy network is timed too (``occupancy_p50_ms``) and ``service_p50_ms`` is what the service
-computes per observation (embedding + occupancy, + the pedestrian detector's forward pass and
+computes per observation (``PerceptionRuntime.perceive`` with the side networks in their own
+thread, as served; ``service_sequential_p50_ms`` the same one after the other, in the same
+run: embedding + occupancy, + the pedestrian detector's forward pass and
 decoding when one is attached: ``--pedestrians``, default the shipped detector with
 ``--checkpoint``, timed alone as ``pedestrians_p50_ms``; and the vehicle detector's,
 ``--vehicles``, the same way: ``detectors_p50_ms`` times what the service runs, the attached
@@ -154,19 +156,28 @@ def _time_service(
     repeats: int,
     warmup: int,
 ) -> dict[str, float]:
-    """p50/p99 [ms] of what the service computes per observation (embedding + occupancy, +
-    pedestrian detection when a detector is attached)."""
-    frames = [img[0].permute(1, 2, 0).numpy() for img in images]
-    wp = route[0].numpy()
+    """p50/p99 [ms] of what the service computes per observation
+    (:meth:`PerceptionRuntime.perceive`: embedding, occupancy, detections), with the side
+    networks in their own thread as the service runs them, and one after the other in the same
+    run (``service_sequential_*``) for the ratio."""
 
     def service_call(i: int) -> object:
-        out = runtime.embed_one_with_occupancy(frames[i % _POOL], camera, wp, 5.0, 9.0)
-        if runtime.pedestrian_net is not None or runtime.vehicle_net is not None:
-            runtime.detect(images[i % _POOL])
-        return out
+        return runtime.perceive(images[i % _POOL], camera, route, 5.0, 9.0)
 
-    service = time_calls(service_call, repeats, warmup)
-    return {"service_p50_ms": service["p50_ms"], "service_p99_ms": service["p99_ms"]}
+    side = runtime.side_thread
+    try:
+        runtime.side_thread = True
+        concurrent = time_calls(service_call, repeats, warmup)
+        runtime.side_thread = False
+        sequential = time_calls(service_call, repeats, warmup)
+    finally:
+        runtime.side_thread = side
+    return {
+        "service_p50_ms": concurrent["p50_ms"],
+        "service_p99_ms": concurrent["p99_ms"],
+        "service_sequential_p50_ms": sequential["p50_ms"],
+        "service_sequential_p99_ms": sequential["p99_ms"],
+    }
 
 
 def _measure(
@@ -309,7 +320,12 @@ def _print_run(r: dict[str, Any]) -> None:
     occ = f", occupancy {r['occupancy_p50_ms']:.2f}" if "occupancy_p50_ms" in r else ""
     occ += f", pedestrians {r['pedestrians_p50_ms']:.2f}" if "pedestrians_p50_ms" in r else ""
     occ += f", detectors {r['detectors_p50_ms']:.2f}" if "detectors_p50_ms" in r else ""
-    svc = f"; as the service computes it p50 {r['service_p50_ms']:.2f} ms" if "service_p50_ms" in r else ""
+    svc = ""
+    if "service_p50_ms" in r:
+        svc = (
+            f"; as the service computes it p50 {r['service_p50_ms']:.2f} ms, side networks in their own "
+            f"thread (one after the other {r['service_sequential_p50_ms']:.2f} ms)"
+        )
     print(
         f"precision={r['precision']} compiled={r['compiled']} threads={r['threads']}: p50 {r['p50_ms']:.2f} ms, "
         f"p99 {r['p99_ms']:.2f} ms (front {r['front_p50_ms']:.2f}, oft {r['oft_p50_ms']:.2f}, route "
@@ -382,6 +398,7 @@ def _report(
         "repeats": args.repeats,
         "warmup": args.warmup,
         "service_p50_ms": best.get("service_p50_ms"),
+        "service_sequential_p50_ms": best.get("service_sequential_p50_ms"),
         "precision_reason": best["precision_reason"],
         "runs": runs,
         **comparison,

@@ -39,6 +39,8 @@ import contextlib
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +51,14 @@ from torch import Tensor
 from services.perception.model import PerceptionConfig, PerceptionNet
 from services.perception.oft import CameraBatch, as_camera_batch
 
-__all__ = ["PRECISIONS", "cpu_amx_support", "cpu_bf16_support", "resolve_precision", "PerceptionRuntime"]
+__all__ = [
+    "PRECISIONS",
+    "Perceived",
+    "PerceptionRuntime",
+    "cpu_amx_support",
+    "cpu_bf16_support",
+    "resolve_precision",
+]
 
 PRECISIONS = ("auto", "bf16", "int8", "fp32")
 """Accepted values of the ``precision`` argument."""
@@ -130,6 +139,25 @@ def resolve_precision(
     return "fp32", f"auto: {amx_why}; {no_frames}; {bf16_why}"
 
 
+@dataclass(frozen=True)
+class Perceived:
+    """What the runtime's networks compute for a batch of ``B`` frames (:meth:`PerceptionRuntime.perceive`).
+
+    Attributes:
+        embeddings: ``(B, embedding_dim)`` float32.
+        occupancy: ``(B, C, X, Y)`` float32 occupancy probabilities of the attached occupancy
+            network, or None without one.
+        pedestrians: per frame ``(n, 3)`` rows ``[u_px, v_px, score]`` of the attached pedestrian
+            detector, or None without one.
+        vehicles: the same for the vehicle detector, or None.
+    """
+
+    embeddings: np.ndarray
+    occupancy: np.ndarray | None
+    pedestrians: list[np.ndarray] | None
+    vehicles: list[np.ndarray] | None
+
+
 class PerceptionRuntime:
     """A :class:`~services.perception.model.PerceptionNet` prepared for fast inference.
 
@@ -146,6 +174,12 @@ class PerceptionRuntime:
             file), or None (no int8 path).
         int8_cache_dir: where the int8 models are cached (default
             :func:`~services.perception.int8.default_cache_dir`).
+        side_thread: in :meth:`perceive`, run the side networks (occupancy, detectors), which
+            read the same image as the embedding but nothing it computes, in a second thread
+            while the embedding runs in the caller's: the per-frame latency becomes the longer
+            branch instead of the sum of both (each branch's kernels run on one core with one
+            intra-op thread, and both ONNX Runtime and torch release the GIL inside them). The
+            outputs are the same either way.
 
     Attributes:
         precision: the precision in use, ``"bf16"``, ``"int8"`` or ``"fp32"``.
@@ -165,7 +199,10 @@ class PerceptionRuntime:
         num_threads: int | None = None,
         calibration: str | os.PathLike[str] | None = None,
         int8_cache_dir: str | os.PathLike[str] | None = None,
+        side_thread: bool = True,
     ) -> None:
+        self.side_thread = bool(side_thread)
+        self._side_pool: ThreadPoolExecutor | None = None  # made on first use by :meth:`perceive`
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         self.model = (model if model is not None else PerceptionNet(config or PerceptionConfig())).eval()
@@ -222,6 +259,7 @@ class PerceptionRuntime:
             "fallback_reason": self.fallback_reason,
             "int8_models": str(self.int8_models) if self.int8_models is not None else None,
             "threads": torch.get_num_threads(),
+            "side_thread": self.side_thread,
             "image": f"{self.config.image_height_px}x{self.config.image_width_px}",
             "model_version": self.model_version,
         }
@@ -401,6 +439,49 @@ class PerceptionRuntime:
         parts = [n.model_version for n in nets if n is not None]
         return "+".join(parts)
 
+    def perceive(
+        self, images: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
+    ) -> Perceived:
+        """Everything the service computes for ``images (B, 3, H, W)`` uint8: the embeddings
+        (:meth:`embed`, same arguments), the occupancy probabilities and the detections of the
+        attached networks. With :attr:`side_thread` the side networks run in a second thread
+        while the embedding runs in this one (class docstring); the outputs do not depend on it.
+        Not re-entrant: one call at a time per runtime (the service computes one batch at a time)."""
+        B = self.model._check_image(images)
+        cams = as_camera_batch(camera, B)
+        if self.occupancy_net is None and self.pedestrian_net is None and self.vehicle_net is None:
+            m = self.embed(images, cams, waypoints_vehicle, speed_mps, target_speed_mps).numpy()
+            return Perceived(m, None, None, None)
+        if not self.side_thread:
+            m = self.embed(images, cams, waypoints_vehicle, speed_mps, target_speed_mps).numpy()
+            return Perceived(m, *self._side(images, cams))
+        if self._side_pool is None:
+            self._side_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception-side")
+        side = self._side_pool.submit(self._side, images, cams)
+        try:
+            m = self.embed(images, cams, waypoints_vehicle, speed_mps, target_speed_mps).numpy()
+        except BaseException:
+            side.exception()  # let the side branch finish before the caller goes on
+            raise
+        return Perceived(m, *side.result())
+
+    def _side(
+        self, images: Tensor, cams: CameraBatch
+    ) -> tuple[np.ndarray | None, list[np.ndarray] | None, list[np.ndarray] | None]:
+        """``(occupancy probabilities, pedestrians, vehicles)`` of the attached side networks."""
+        with torch.inference_mode():
+            occupancy = None
+            if self.occupancy_net is not None:
+                occupancy = torch.sigmoid(self.occupancy_net(images, cams)).numpy()
+            pedestrians, vehicles = self.detect(images)
+        return occupancy, pedestrians, vehicles
+
+    def close(self) -> None:
+        """Stop the side thread (if one was started); :meth:`perceive` starts a new one if called again."""
+        if self._side_pool is not None:
+            self._side_pool.shutdown(wait=True)
+            self._side_pool = None
+
     def embed_one_with_occupancy(
         self,
         image_rgb: np.ndarray,
@@ -410,27 +491,10 @@ class PerceptionRuntime:
         target_speed_mps: float,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`embed_one` plus the occupancy probabilities ``(C, X, Y)`` float32 of the attached
-        network for the same frame and camera (``None`` without one)."""
+        network for the same frame and camera (``None`` without one): :meth:`perceive` of one frame."""
         batch, wp = self._one(image_rgb, waypoints_vehicle)
-        m = self.embed(batch, camera, wp, speed_mps, target_speed_mps)[0].numpy()
-        if self.occupancy_net is None:
-            return m, None
-        with torch.inference_mode():
-            probs = torch.sigmoid(self.occupancy_net(batch, as_camera_batch(camera, 1)))[0].numpy()
-        return m, probs
-
-    def embed_batch_with_occupancy(
-        self, images: Tensor, camera: Any, waypoints_vehicle: Tensor, speed_mps: Any, target_speed_mps: Any
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`embed` of a batch ``(B, 3, H, W)`` plus the attached occupancy network's
-        probabilities ``(B, C, X, Y)`` float32 for the same frames and cameras (``None`` without
-        one)."""
-        m = self.embed(images, camera, waypoints_vehicle, speed_mps, target_speed_mps).numpy()
-        if self.occupancy_net is None:
-            return m, None
-        with torch.inference_mode():
-            probs = torch.sigmoid(self.occupancy_net(images, as_camera_batch(camera, len(m)))).numpy()
-        return m, probs
+        out = self.perceive(batch, camera, wp, speed_mps, target_speed_mps)
+        return out.embeddings[0], None if out.occupancy is None else out.occupancy[0]
 
     # ------------------------------------------------------------------------------ internals
     def _run(self, image: Tensor, cams: CameraBatch, route: Tensor, state: Tensor) -> Tensor:

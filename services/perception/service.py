@@ -118,6 +118,9 @@ class PerceptionSettings(ServiceSettings):
         pedestrian_coast_s: a pedestrian the detector tracked and then lost goes on being painted
             at its predicted position for this long [s] (:mod:`services.perception.pedestrian_tracks`;
             0: off, each frame's detections alone).
+        side_thread: run the occupancy network and the detectors in a second thread beside the
+            embedding (:meth:`~services.perception.inference.PerceptionRuntime.perceive`): the
+            frame costs the longer branch, not the sum; false: one after the other.
     """
 
     model_config = SettingsConfigDict(
@@ -134,6 +137,7 @@ class PerceptionSettings(ServiceSettings):
     torch_threads: int = 1
     max_batch: int = 0
     pedestrian_coast_s: float = Field(default=2.0, ge=0.0, le=10.0)
+    side_thread: bool = True
 
 
 def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
@@ -143,7 +147,10 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
     from services.perception.int8 import DEFAULT_CALIBRATION
 
     kwargs: dict[str, Any] = dict(
-        precision=settings.precision, compile=settings.compile, num_threads=settings.torch_threads
+        precision=settings.precision,
+        compile=settings.compile,
+        num_threads=settings.torch_threads,
+        side_thread=settings.side_thread,
     )
     untrained_asked = settings.checkpoint.strip().lower() == "none"
     path = Path(settings.checkpoint) if settings.checkpoint and not untrained_asked else DEFAULT_CHECKPOINT
@@ -259,61 +266,42 @@ class Perceiver:
     def compute(self, msg: codec.ObservationMessage) -> Perception:
         """Embedding ``(embedding_dim,)`` float32 (and occupancy) of one decoded observation: route waypoints
         rotated into the ego's vehicle frame, the ego speed and the route's target speed, then
-        :meth:`PerceptionRuntime.embed_one`.
+        :meth:`PerceptionRuntime.perceive` (a batch of one).
 
         Raises ``DecodeError`` (reported with the observation's header) when the image is not the
         model's ``H x W``, the route is not finite or the speeds are not finite."""
-        image, local, speeds = self._prepare(msg)
-        m, probs = self.runtime.embed_one_with_occupancy(image, msg.camera, local, *speeds)
-        if self.runtime.pedestrian_net is not None or self.runtime.vehicle_net is not None:
-            import torch
-
-            batch = torch.from_numpy(image).permute(2, 0, 1)[None]
-            probs = self._with_detections(msg, local, probs, batch, 0)
-        return self._result(msg, m, probs)
+        return self.compute_batch([msg])[0]
 
     def compute_batch(self, msgs: Sequence[codec.ObservationMessage]) -> list[Perception]:
         """:meth:`compute` of several vehicles' observations in one forward pass of each network
-        (each with its own camera); equal to computing each alone up to floating-point
+        (each with its own camera; :meth:`PerceptionRuntime.perceive`, whose side networks run
+        beside the embedding); equal to computing each alone up to floating-point
         reassociation in the batched kernels. Any bad input raises (the service loop then
         computes each alone, so that only that vehicle gets the error)."""
         import torch
 
         from services.perception.oft import CameraBatch
 
-        if len(msgs) == 1:
-            return [self.compute(msgs[0])]
         prepared = [self._prepare(msg) for msg in msgs]
         images = torch.stack([torch.from_numpy(img).permute(2, 0, 1) for img, _, _ in prepared])
         waypoints = torch.from_numpy(np.stack([wp for _, wp, _ in prepared]))
         speed = torch.tensor([s[0] for _, _, s in prepared], dtype=torch.float32)
         target = torch.tensor([s[1] for _, _, s in prepared], dtype=torch.float32)
         cameras = CameraBatch.from_infos([msg.camera for msg in msgs])
-        ms, probs = self.runtime.embed_batch_with_occupancy(images, cameras, waypoints, speed, target)
-        grids = [None if probs is None else probs[i] for i in range(len(msgs))]
-        if self.runtime.pedestrian_net is not None or self.runtime.vehicle_net is not None:
-            peds, cars = self.runtime.detect(images)
-            grids = [
-                self._paint(
-                    msg, wp, grid, None if peds is None else peds[i], None if cars is None else cars[i]
+        out = self.runtime.perceive(images, cameras, waypoints, speed, target)
+        results = []
+        for i, (msg, (_, wp, _)) in enumerate(zip(msgs, prepared, strict=True)):
+            grid = None if out.occupancy is None else out.occupancy[i]
+            if out.pedestrians is not None or out.vehicles is not None:
+                grid = self._paint(
+                    msg,
+                    wp,
+                    grid,
+                    None if out.pedestrians is None else out.pedestrians[i],
+                    None if out.vehicles is None else out.vehicles[i],
                 )
-                for i, (msg, (_, wp, _), grid) in enumerate(zip(msgs, prepared, grids, strict=True))
-            ]
-        return [self._result(msg, ms[i], grids[i]) for i, msg in enumerate(msgs)]
-
-    def _with_detections(
-        self,
-        msg: codec.ObservationMessage,
-        local: np.ndarray,
-        probs: np.ndarray | None,
-        batch: Any,
-        index: int,
-    ) -> np.ndarray:
-        """``probs`` with the attached detectors' findings in image ``batch[index]`` painted in."""
-        peds, cars = self.runtime.detect(batch)
-        return self._paint(
-            msg, local, probs, None if peds is None else peds[index], None if cars is None else cars[index]
-        )
+            results.append(self._result(msg, out.embeddings[i], grid))
+        return results
 
     def _paint(
         self,
@@ -435,8 +423,10 @@ class Perceiver:
     def warmup(self) -> None:
         """Load the image decoders, compile (if enabled) and run the model on synthetic
         default-camera frames: batched
-        (``runtime.warmup``), then twice through :meth:`compute`'s own path (an ``(H, W, 3)``
-        frame, so the compiled graphs are specialised for the input layout the service sees)."""
+        (``runtime.warmup``), then twice through :meth:`compute_batch`'s own path
+        (:meth:`~services.perception.inference.PerceptionRuntime.perceive` of frames stacked as it
+        stacks them, so the compiled graphs are specialised for the input layout the service
+        feeds and the side thread is started)."""
         import torch
 
         codec.warm_image_decoders()
@@ -446,21 +436,19 @@ class Perceiver:
             0, 256, (cfg.image_height_px, cfg.image_width_px, 3), np.uint8
         )
         route = np.column_stack([np.arange(20) * 2.0, np.zeros(20)])
+        one = torch.stack([torch.from_numpy(frame).permute(2, 0, 1)])  # as compute_batch stacks it
+        route_one = torch.from_numpy(route[None].astype(np.float32))
         for _ in range(2):
-            self.runtime.embed_one_with_occupancy(frame, self.runtime.default_camera(), route, 5.0, 9.0)
-            if self.runtime.pedestrian_net is not None:
-                self.runtime.detect_pedestrians(torch.from_numpy(frame).permute(2, 0, 1)[None])
-            if self.runtime.vehicle_net is not None:
-                self.runtime.detect_vehicles(torch.from_numpy(frame).permute(2, 0, 1)[None])
+            self.runtime.perceive(
+                one, self.runtime.default_camera(), route_one, torch.tensor([5.0]), torch.tensor([9.0])
+            )
         if self.max_batch > 1:
             # a second batch size makes torch.compile build its dynamic-batch graph now, not at the
             # first two vehicles (the batch-1 graph stays cached beside it)
-            frames = torch.from_numpy(np.stack([frame, frame])).permute(0, 3, 1, 2)
+            frames = torch.cat([one, one])
             routes = torch.from_numpy(np.stack([route, route]).astype(np.float32))
             speeds = torch.tensor([5.0, 5.0])
-            self.runtime.embed_batch_with_occupancy(
-                frames, self.runtime.default_camera(), routes, speeds, speeds + 4
-            )
+            self.runtime.perceive(frames, self.runtime.default_camera(), routes, speeds, speeds + 4)
         info = self.runtime.describe()
         log.info(
             "perception warm-up: 3 embeddings in %.2f s; now precision %s, compiled %s%s",
@@ -535,6 +523,7 @@ def _parser() -> argparse.ArgumentParser:
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("TORCH_THREADS", "torch intra-op threads (default 1)"),
+            ("SIDE_THREAD", "1 | 0: occupancy and detectors in a thread beside the embedding (default 1)"),
             ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
             ("PEDESTRIANS", f"pedestrian detector (default {DEFAULT_PEDESTRIANS} if present; none = off)"),

@@ -405,3 +405,58 @@ def test_load_occupancy_none_default_and_explicit(
     with pytest.raises(ValueError, match="256x144"):
         load_occupancy(fresh, str(other))
     assert fresh.occupancy_net is None
+
+
+def test_perceive_gives_the_same_outputs_with_the_side_networks_in_their_own_thread(
+    fresh: PerceptionRuntime,
+) -> None:
+    """The side networks (occupancy, detectors) run in the side thread and change nothing: the
+    embeddings, probabilities and detections equal the one-after-the-other run's; an error in
+    the embedding still reaches the caller, after the side branch has finished."""
+    import threading
+
+    from services.perception.pedestrians import PedestrianNet, PedestrianNetConfig
+
+    torch.manual_seed(3)
+    detector = PedestrianNet(
+        PedestrianNetConfig(image_height_px=64, image_width_px=128, score_threshold=0.05)
+    )
+    with torch.no_grad():
+        detector.head.bias[0] = 1.0  # some detections to compare
+    fresh.attach_occupancy(_net())
+    fresh.attach_pedestrians(detector)
+    seen: list[str] = []
+    side = fresh._side
+
+    def recording_side(*args):
+        seen.append(threading.current_thread().name)
+        return side(*args)
+
+    fresh._side = recording_side
+    try:
+        images = _batch(3, 4)
+        cams = CameraBatch.from_infos([CAMERA, CAMERA])
+        wp = torch.from_numpy(np.stack([WAYPOINTS, WAYPOINTS]))
+        speeds, targets = torch.tensor([5.0, 2.0]), torch.tensor([9.0, 8.0])
+        fresh.side_thread = False
+        alone = fresh.perceive(images, cams, wp, speeds, targets)
+        fresh.side_thread = True
+        beside = fresh.perceive(images, cams, wp, speeds, targets)
+        assert seen[0] == threading.current_thread().name and seen[1].startswith("perception-side")
+        np.testing.assert_allclose(beside.embeddings, alone.embeddings, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            beside.embeddings, fresh.embed(images, cams, wp, speeds, targets).numpy(), atol=1e-6
+        )
+        np.testing.assert_allclose(beside.occupancy, alone.occupancy, atol=1e-6)
+        assert beside.occupancy.shape == (2, 5, 16, 16) and beside.vehicles is None
+        assert sum(len(d) for d in alone.pedestrians) > 0
+        for got, want in zip(beside.pedestrians, alone.pedestrians, strict=True):
+            np.testing.assert_allclose(got, want, atol=1e-6)
+        with pytest.raises(ValueError, match="waypoints_vehicle"):
+            fresh.perceive(images, cams, wp[:1], speeds, targets)
+        assert len(seen) == 3  # the side branch ran and finished before the error came back
+    finally:
+        del fresh._side
+        fresh.close()
+        fresh.pedestrian_net = None
+        fresh._restack()
