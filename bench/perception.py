@@ -65,8 +65,10 @@ def _make_runtime(
     calibration: Path | None,
     pedestrians: Path | None = None,
     vehicles: Path | None = None,
+    int8_threads: int = 0,
 ) -> PerceptionRuntime:
-    """The runtime to time: ``threads`` torch threads, seeded, untrained or ``checkpoint``'s model."""
+    """The runtime to time: ``threads`` torch threads (and ``int8_threads`` ONNX Runtime threads
+    on the int8 path; 0: ``threads``), seeded, untrained or ``checkpoint``'s model."""
     import torch
 
     from services.perception.inference import PerceptionRuntime
@@ -76,7 +78,13 @@ def _make_runtime(
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = PerceptionNet.load(checkpoint) if checkpoint is not None else PerceptionNet()
-    runtime = PerceptionRuntime(model, precision=precision, compile=compile_, calibration=calibration)
+    runtime = PerceptionRuntime(
+        model,
+        precision=precision,
+        compile=compile_,
+        calibration=calibration,
+        int8_threads=int8_threads or threads,
+    )
     if occupancy is not None:
         runtime.attach_occupancy(OccupancyNet.load(occupancy))
     if pedestrians is not None:
@@ -191,10 +199,11 @@ def _measure(
     calibration: Path | None = None,
     pedestrians: Path | None = None,
     vehicles: Path | None = None,
+    int8_threads: int = 0,
 ) -> dict[str, Any]:
     """One run at ``precision`` with ``threads`` threads: end-to-end and per-stage timings [ms]."""
     runtime = _make_runtime(
-        precision, threads, compile_, checkpoint, occupancy, calibration, pedestrians, vehicles
+        precision, threads, compile_, checkpoint, occupancy, calibration, pedestrians, vehicles, int8_threads
     )
     cfg = runtime.config
     camera = runtime.default_camera()
@@ -218,6 +227,7 @@ def _measure(
         "fallback_reason": runtime.fallback_reason,
         "int8_models": info["int8_models"],
         "threads": threads,
+        "int8_threads": info["int8_threads"],
         "image": info["image"],
         "warmup_s": warmup_s,
         "visible_voxels": int(plan.visible.sum()),
@@ -271,6 +281,13 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--threads", type=parse_threads, default=[2], help="torch threads, e.g. 2 or 1,2 (default 2)"
     )
+    parser.add_argument(
+        "--int8-threads",
+        type=int,
+        default=0,
+        help="ONNX Runtime threads of the int8 stages (default 0: as --threads; the service runs 2 "
+        "beside 1 torch thread: --threads 1 --int8-threads 2)",
+    )
     parser.add_argument("--no-compile", action="store_true", help="eager mode (no torch.compile)")
     parser.add_argument(
         "--checkpoint", type=Path, default=None, help="safetensors checkpoint (default: untrained)"
@@ -310,6 +327,7 @@ def _measure_threads(
             calibration,
             pedestrians,
             vehicles,
+            args.int8_threads,
         )
         for t in args.threads
     ]

@@ -180,6 +180,10 @@ class PerceptionRuntime:
             branch instead of the sum of both (each branch's kernels run on one core with one
             intra-op thread, and both ONNX Runtime and torch release the GIL inside them). The
             outputs are the same either way.
+        int8_threads: ONNX Runtime intra-op threads of the int8 stages (default: torch's
+            thread count). Its threads do not spin, so a second one costs nothing while the
+            other core is busy; on the 2-core AMD EPYC (AVX2) 2 took the service's per-frame
+            p50 from 25.3 to 21.1 ms and p99 from 35.3 to 24.6 ms beside one-thread torch.
 
     Attributes:
         precision: the precision in use, ``"bf16"``, ``"int8"`` or ``"fp32"``.
@@ -200,8 +204,10 @@ class PerceptionRuntime:
         calibration: str | os.PathLike[str] | None = None,
         int8_cache_dir: str | os.PathLike[str] | None = None,
         side_thread: bool = True,
+        int8_threads: int | None = None,
     ) -> None:
         self.side_thread = bool(side_thread)
+        self.int8_threads = int8_threads
         self._side_pool: ThreadPoolExecutor | None = None  # made on first use by :meth:`perceive`
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
@@ -259,6 +265,7 @@ class PerceptionRuntime:
             "fallback_reason": self.fallback_reason,
             "int8_models": str(self.int8_models) if self.int8_models is not None else None,
             "threads": torch.get_num_threads(),
+            "int8_threads": self.int8_threads if self.precision == "int8" else None,
             "side_thread": self.side_thread,
             "image": f"{self.config.image_height_px}x{self.config.image_width_px}",
             "model_version": self.model_version,
@@ -532,13 +539,14 @@ class PerceptionRuntime:
                 self.model_version,
                 calibration,
                 cache_dir=cache_dir,
-                threads=torch.get_num_threads(),
+                threads=self.int8_threads or torch.get_num_threads(),
             )
         except Exception as exc:  # onnxruntime missing or failing, an unreadable file
             self.fallback_reason = f"int8: {type(exc).__name__}: {exc}"[:500]
             self.precision, self.precision_reason = "fp32", "fallback after the int8 path failed"
             return
         self._front, self._head = stages.front, stages.head
+        self.int8_threads = stages.threads
 
     def _build_compiled(self) -> None:
         try:

@@ -121,6 +121,11 @@ class PerceptionSettings(ServiceSettings):
         side_thread: run the occupancy network and the detectors in a second thread beside the
             embedding (:meth:`~services.perception.inference.PerceptionRuntime.perceive`): the
             frame costs the longer branch, not the sum; false: one after the other.
+        int8_threads: ONNX Runtime threads of the int8 stages (default 2; they do not spin, so
+            they take a core only while they compute). On the 2-core AMD EPYC (AVX2) 2 gave
+            21.1 against 25.3 ms per frame (p99 24.6 against 35.3) alone; through the whole
+            stack, two paired runs each were within the run-to-run noise (49.4 / 66.0 ms
+            against 50.8 / 62.6 ms obs -> control p50).
     """
 
     model_config = SettingsConfigDict(
@@ -138,6 +143,7 @@ class PerceptionSettings(ServiceSettings):
     max_batch: int = 0
     pedestrian_coast_s: float = Field(default=2.0, ge=0.0, le=10.0)
     side_thread: bool = True
+    int8_threads: int = 2
 
 
 def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, str]:
@@ -151,6 +157,7 @@ def load_runtime(settings: PerceptionSettings) -> tuple[PerceptionRuntime, str, 
         compile=settings.compile,
         num_threads=settings.torch_threads,
         side_thread=settings.side_thread,
+        int8_threads=settings.int8_threads,
     )
     untrained_asked = settings.checkpoint.strip().lower() == "none"
     path = Path(settings.checkpoint) if settings.checkpoint and not untrained_asked else DEFAULT_CHECKPOINT
@@ -523,6 +530,7 @@ def _parser() -> argparse.ArgumentParser:
             ("INT8_CALIBRATION", "int8 calibration frames (default models/perception.calibration.npz)"),
             ("COMPILE", "1 | 0: torch.compile the model (default 1)"),
             ("TORCH_THREADS", "torch intra-op threads (default 1)"),
+            ("INT8_THREADS", "ONNX Runtime threads of the int8 stages (default 2)"),
             ("SIDE_THREAD", "1 | 0: occupancy and detectors in a thread beside the embedding (default 1)"),
             ("MAX_BATCH", "most vehicles per forward pass (default 0: 8, or 1 on a compiled path)"),
             ("OCCUPANCY", f"occupancy network (default {DEFAULT_OCCUPANCY} if present; none = off)"),
@@ -551,10 +559,10 @@ def _settings_problem(settings: PerceptionSettings) -> str | None:
             f"dgp serve perception: {env_prefix(SERVICE)}THREADS was renamed {env_prefix(SERVICE)}TORCH_THREADS "
             "(the goal-flow and cil services' name); set that instead"
         )
-    if settings.torch_threads < 1 or settings.max_batch < 0:
+    if settings.torch_threads < 1 or settings.max_batch < 0 or settings.int8_threads < 1:
         return (
-            f"dgp serve perception: bad settings: torch_threads must be >= 1 and max_batch >= 0, got "
-            f"{settings.torch_threads} and {settings.max_batch}"
+            "dgp serve perception: bad settings: torch_threads and int8_threads must be >= 1 and "
+            f"max_batch >= 0, got {settings.torch_threads}, {settings.int8_threads} and {settings.max_batch}"
         )
     return None
 
@@ -562,7 +570,7 @@ def _settings_problem(settings: PerceptionSettings) -> str | None:
 def _compile_note(runtime: PerceptionRuntime, settings: PerceptionSettings) -> str:
     """How the model runs, for the start-up log: int8 ONNX models, compiled, or why not compiled."""
     if runtime.precision == "int8":
-        return f"int8 ONNX Runtime models in {runtime.int8_models}"
+        return f"int8 ONNX Runtime models in {runtime.int8_models} ({runtime.int8_threads} thread(s))"
     if runtime.compiled:
         return "compiled (torch.compile, Inductor)"
     if settings.compile:

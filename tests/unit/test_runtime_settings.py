@@ -154,3 +154,19 @@ def test_every_torch_service_reads_its_threads_as_torch_threads_and_the_old_name
     monkeypatch.setenv("DGP_PERCEPTION_THREADS", "2")
     assert perception_service.main([]) == 2
     assert "DGP_PERCEPTION_THREADS was renamed DGP_PERCEPTION_TORCH_THREADS" in capsys.readouterr().err
+
+
+def test_perception_reads_its_int8_threads_and_side_thread_and_refuses_zero_threads(monkeypatch, capsys):
+    """``DGP_PERCEPTION_INT8_THREADS`` (default 2) and ``DGP_PERCEPTION_SIDE_THREAD`` (default on)
+    reach the settings; zero int8 threads stops the service with the reason."""
+    from services.perception import service as perception_service
+
+    defaults = perception_service.PerceptionSettings()
+    assert defaults.int8_threads == 2 and defaults.side_thread is True
+    monkeypatch.setenv("DGP_PERCEPTION_SIDE_THREAD", "0")
+    monkeypatch.setenv("DGP_PERCEPTION_INT8_THREADS", "1")
+    changed = perception_service.PerceptionSettings()
+    assert changed.int8_threads == 1 and changed.side_thread is False
+    monkeypatch.setenv("DGP_PERCEPTION_INT8_THREADS", "0")
+    assert perception_service.main([]) == 2
+    assert "int8_threads must be >= 1" in capsys.readouterr().err
