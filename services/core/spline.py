@@ -96,8 +96,6 @@ class CubicSplinePath:
             raise ValueError(f"knot_spacing_m must be finite and > 0, got {knot_spacing_m}")
         if bc_type not in ("not-a-knot", "natural"):
             raise ValueError(f"bc_type must be 'not-a-knot' or 'natural', got {bc_type!r}")
-        from scipy.interpolate import CubicSpline  # lazy: keeps the module import cheap
-
         self._waypoints = pts
         self._origin = pts.mean(axis=0)
         q = pts - self._origin  # work near the origin: no cancellation in the search
@@ -105,8 +103,13 @@ class CubicSplinePath:
         # 1. chord-length spline
         chord = np.linalg.norm(np.diff(q, axis=0), axis=1)
         t = np.concatenate([[0.0], np.cumsum(chord)])
-        chord_spline = CubicSpline(t, q, axis=0, bc_type=bc_type)
-        chord_speed = chord_spline.derivative()
+        chord_coef = _fit_cubic(t, q, bc_type, bc_type)
+
+        def chord_spline(x: np.ndarray) -> np.ndarray:
+            return _eval_cubic(t, chord_coef, x, 0)
+
+        def chord_speed(x: np.ndarray) -> np.ndarray:
+            return _eval_cubic(t, chord_coef, x, 1)
 
         # 2. dense knots in t: per chord interval, equidistribute the cost
         #    (arc length / h + heading change / _MAX_KNOT_TURN_RAD), so knots are at most ~h apart
@@ -138,9 +141,8 @@ class CubicSplinePath:
         d_knots = chord_speed(t_knots)
         u_start = d_knots[0] / np.linalg.norm(d_knots[0])
         u_end = d_knots[-1] / np.linalg.norm(d_knots[-1])
-        s_spline = CubicSpline(s_knots, r_knots, axis=0, bc_type=((1, u_start), (1, u_end)))
         # coef[j, axis, p]: coefficient of u**p, u = s - s_j in [0, h_j]
-        self._coef = np.ascontiguousarray(np.transpose(s_spline.c[::-1], (1, 2, 0)))
+        self._coef = np.ascontiguousarray(_fit_cubic(s_knots, r_knots, u_start, u_end))
         self._knots = np.ascontiguousarray(s_knots)
         self._knot_xy = np.ascontiguousarray(r_knots)
         self._length = float(s_knots[-1])
@@ -263,6 +265,121 @@ class CubicSplinePath:
             f"CubicSplinePath(waypoints={self._waypoints.shape[0]}, length_m={self._length:.3f}, "
             f"knots={self._knots.size})"
         )
+
+
+def _fit_cubic(x: np.ndarray, y: np.ndarray, start: Any, end: Any) -> np.ndarray:
+    """Coefficients ``(n - 1, D, 4)`` (``[j, axis, p]``: of ``u**p``, ``u = x - x_j``) of the C2
+    cubic spline through ``(x_i, y_i)``, ``y (n, D)``, ``x`` strictly increasing, ``n >= 2``.
+
+    Each end condition is ``"not-a-knot"`` (third derivative continuous at the second / last
+    but one knot), ``"natural"`` (zero second derivative) or a ``(D,)`` first derivative
+    (clamped). The knot slopes ``m_i`` solve the tridiagonal system (``h_i = x_{i+1} - x_i``,
+    ``delta_i = (y_{i+1} - y_i) / h_i``)::
+
+        h_i m_{i-1} + 2 (h_{i-1} + h_i) m_i + h_{i-1} m_{i+1} = 3 (h_i delta_{i-1} + h_{i-1} delta_i)
+
+    for the interior knots, with the end rows of the conditions; then per interval
+    ``c_0 = y_j``, ``c_1 = m_j``, ``c_2 = (3 delta_j - 2 m_j - m_{j+1}) / h_j`` and
+    ``c_3 = (m_j + m_{j+1} - 2 delta_j) / h_j^2``. Two points give the straight line, and three
+    with not-a-knot at both ends the parabola through them: the conventions of
+    ``scipy.interpolate.CubicSpline``, against which the tests check it (scipy's input checks
+    cost about 0.5 ms a fit; this fit runs twice per route spline, in goal-flow and in mpc, on
+    every step).
+    """
+    n = x.size
+    h = np.diff(x)
+    delta = np.diff(y, axis=0) / h[:, None]
+    start_kind, end_kind = (_bc_kind(bc) for bc in (start, end))
+    if n == 2:  # not-a-knot needs three points: the chord's slope there (two give the line)
+        if start_kind == "not-a-knot":
+            start, start_kind = delta[0], "slope"
+        if end_kind == "not-a-knot":
+            end, end_kind = delta[0], "slope"
+    lower, diag, upper = np.zeros(n), np.zeros(n), np.zeros(n)
+    rhs = np.empty_like(y, dtype=float)
+    diag[1:-1] = 2.0 * (h[:-1] + h[1:])
+    upper[1:-1] = h[:-1]
+    lower[1:-1] = h[1:]
+    rhs[1:-1] = 3.0 * (h[1:, None] * delta[:-1] + h[:-1, None] * delta[1:])
+    if n == 3 and start_kind == end_kind == "not-a-knot":  # the parabola through the three points
+        diag[0], upper[0], rhs[0] = 1.0, 1.0, 2.0 * delta[0]
+        lower[-1], diag[-1], rhs[-1] = 1.0, 1.0, 2.0 * delta[1]
+    else:
+        if start_kind == "not-a-knot":
+            span = x[2] - x[0]
+            diag[0], upper[0] = h[1], span
+            rhs[0] = ((h[0] + 2.0 * span) * h[1] * delta[0] + h[0] ** 2 * delta[1]) / span
+        elif start_kind == "natural":
+            diag[0], upper[0], rhs[0] = 2.0, 1.0, 3.0 * delta[0]
+        else:
+            diag[0], upper[0], rhs[0] = 1.0, 0.0, np.asarray(start, dtype=float)
+        if end_kind == "not-a-knot":
+            span = x[-1] - x[-3]
+            lower[-1], diag[-1] = span, h[-2]
+            rhs[-1] = (h[-1] ** 2 * delta[-2] + (2.0 * span + h[-1]) * h[-2] * delta[-1]) / span
+        elif end_kind == "natural":
+            lower[-1], diag[-1], rhs[-1] = 1.0, 2.0, 3.0 * delta[-1]
+        else:
+            lower[-1], diag[-1], rhs[-1] = 0.0, 1.0, np.asarray(end, dtype=float)
+    m = _tridiagonal_solver()(lower, diag, upper, rhs)
+    coef = np.empty((n - 1, y.shape[1], 4))
+    bend = (m[:-1] + m[1:] - 2.0 * delta) / h[:, None]
+    coef[:, :, 0] = y[:-1]
+    coef[:, :, 1] = m[:-1]
+    coef[:, :, 2] = (delta - m[:-1]) / h[:, None] - bend
+    coef[:, :, 3] = bend / h[:, None]
+    return coef
+
+
+def _bc_kind(bc: Any) -> str:
+    """``"not-a-knot"``, ``"natural"`` or ``"slope"`` (a first derivative given as an array)."""
+    return bc if isinstance(bc, str) else "slope"
+
+
+def _eval_cubic(x: np.ndarray, coef: np.ndarray, at: np.ndarray, nu: int) -> np.ndarray:
+    """Value (``nu = 0``) or first derivative (``nu = 1``) ``at.shape + (D,)`` of the spline
+    :func:`_fit_cubic` gave, extrapolating the end pieces."""
+    j = np.clip(np.searchsorted(x, at, side="right") - 1, 0, x.size - 2)
+    u = (at - x[j])[..., None]
+    a = np.take(coef, j, axis=0)
+    if nu == 0:
+        return ((a[..., 3] * u + a[..., 2]) * u + a[..., 1]) * u + a[..., 0]
+    return (3.0 * a[..., 3] * u + 2.0 * a[..., 2]) * u + a[..., 1]
+
+
+_TRIDIAGONAL: Callable[..., np.ndarray] | None = None
+
+
+def _tridiagonal_solver() -> Callable[..., np.ndarray]:
+    """The numba-compiled :func:`_solve_tridiagonal` (compiled on first use, cached on disk)."""
+    global _TRIDIAGONAL
+    if _TRIDIAGONAL is None:
+        import numba  # lazy: no numba import or compilation at module import
+
+        _TRIDIAGONAL = numba.njit(cache=True, nogil=True)(_solve_tridiagonal)
+    return _TRIDIAGONAL
+
+
+def _solve_tridiagonal(lower: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``X (n, D)`` with ``lower_i X_{i-1} + diag_i X_i + upper_i X_{i+1} = rhs_i`` (Thomas
+    algorithm, no pivoting: the spline systems are diagonally dominant except for a not-a-knot
+    end row, whose elimination leaves the next pivot at ``h_0 + h_1 > 0``)."""
+    n, d = rhs.shape
+    c = np.empty(n)
+    x = np.empty((n, d))
+    pivot = diag[0]
+    c[0] = upper[0] / pivot
+    for k in range(d):
+        x[0, k] = rhs[0, k] / pivot
+    for i in range(1, n):
+        pivot = diag[i] - lower[i] * c[i - 1]
+        c[i] = upper[i] / pivot
+        for k in range(d):
+            x[i, k] = (rhs[i, k] - lower[i] * x[i - 1, k]) / pivot
+    for i in range(n - 2, -1, -1):
+        for k in range(d):
+            x[i, k] -= c[i] * x[i + 1, k]
+    return x
 
 
 def _validated_waypoints(waypoints_xy_m: Any) -> np.ndarray:

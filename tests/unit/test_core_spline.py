@@ -301,3 +301,43 @@ def test_frame_is_position_and_tangent_in_one_evaluation() -> None:
     position, tangent = path.frame(s)
     np.testing.assert_array_equal(position, path.position(s))
     np.testing.assert_array_equal(tangent, path.tangent(s))
+
+
+@pytest.mark.parametrize("n_points", [2, 3, 4, 7, 40])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_spline_fit_equals_scipys_cubic_spline(n_points: int, seed: int) -> None:
+    """``_fit_cubic`` (the route spline's own tridiagonal fit) against
+    ``scipy.interpolate.CubicSpline`` (the independent reference) for every end condition the
+    path uses: not-a-knot, natural, clamped slopes and mixtures; values and first derivatives
+    inside and beyond the knots (the end pieces extrapolate)."""
+    from scipy.interpolate import CubicSpline
+
+    from services.core.spline import _eval_cubic, _fit_cubic
+
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([[0.0], np.cumsum(rng.uniform(0.2, 3.0, n_points - 1))])
+    y = rng.normal(0.0, 2.0, (n_points, 2))
+    slope0, slope1 = rng.normal(size=2), rng.normal(size=2)
+    at = np.linspace(-1.0, x[-1] + 1.0, 301)
+    for start, end in [
+        ("not-a-knot", "not-a-knot"),
+        ("natural", "natural"),
+        (slope0, slope1),
+        ("not-a-knot", slope1),
+        (slope0, "natural"),
+    ]:
+        ref = CubicSpline(
+            x,
+            y,
+            axis=0,
+            bc_type=(
+                start if isinstance(start, str) else (1, start),
+                end if isinstance(end, str) else (1, end),
+            ),
+        )
+        coef = _fit_cubic(x, y, start, end)
+        assert coef.shape == (n_points - 1, 2, 4)
+        scale = 1.0 + np.abs(ref(at)).max()
+        np.testing.assert_allclose(_eval_cubic(x, coef, at, 0), ref(at), atol=1e-10 * scale)
+        np.testing.assert_allclose(_eval_cubic(x, coef, at, 1), ref(at, 1), atol=1e-9 * scale)
+        np.testing.assert_allclose(_eval_cubic(x, coef, x, 0), y, atol=1e-12 * scale)  # interpolates
