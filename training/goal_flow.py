@@ -458,6 +458,65 @@ CACHE_SAVE_EVERY = 1024
 """New embeddings after which :func:`load_goal_data` writes the cache (not only at the end)."""
 
 
+class _FrameEmbedder:
+    """The ``--context perception`` rows of :func:`load_goal_data`: each frame's embedding from
+    the cache, or queued and embedded :data:`BATCH` frames at a time by the frozen encoder."""
+
+    BATCH = 32
+
+    def __init__(self, args: Args, perception: Any, cameras: dict[str, Any], ctx: list[Any]) -> None:
+        from training.embedding_cache import EmbeddingCache
+
+        self.args, self.perception, self.cameras, self.ctx = args, perception, cameras, ctx
+        self.cache = EmbeddingCache.for_encoder(args.data, perception) if args.embedding_cache else None
+        # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps)), its row and frame time
+        self.pending: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]] = []
+        self.pending_rows: list[tuple[int, float]] = []
+
+    def add(self, sample: Any, waypoints_xy_m: np.ndarray) -> None:
+        """Append ``sample``'s embedding to ``ctx`` (``None`` until the next :meth:`flush`)."""
+        from services.perception.waypoints import waypoints_to_vehicle
+
+        if sample.image is None:
+            raise ValueError(_no_images_message(self.args, sample.episode))
+        cached = self.cache.get(sample.episode, sample.t) if self.cache is not None else None
+        self.ctx.append(cached)
+        if cached is None:
+            ego = sample.ego_state
+            local = waypoints_to_vehicle(waypoints_xy_m, ego[:2], float(ego[3])).numpy()
+            speeds = (float(ego[2]), float(sample.target_speed_mps))
+            self.pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
+            self.pending_rows.append((len(self.ctx) - 1, sample.t))
+        if len(self.pending) >= self.BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Embed the queued frames into their rows (and the cache, saved every
+        :data:`CACHE_SAVE_EVERY` new ones, so that an interrupted run keeps what it embedded)."""
+        if not self.pending:
+            return
+        embedded = embed_frames(self.perception, self.pending, self.cameras)
+        for (row, t), frame, m in zip(self.pending_rows, self.pending, embedded, strict=True):
+            self.ctx[row] = m
+            if self.cache is not None:
+                self.cache.put(frame[2], t, m)
+        self.pending.clear()
+        self.pending_rows.clear()
+        if self.cache is not None and self.cache.unsaved >= CACHE_SAVE_EVERY:
+            self.cache.save()
+
+    def finish(self, progress: bool) -> None:
+        """Embed what is still queued and save the cache."""
+        self.flush()
+        if self.cache is not None:
+            self.cache.save()
+            if progress and self.cache.hits:
+                print(
+                    f"dgp train goal-flow: {self.cache.hits} embeddings from {self.cache.folder}, "
+                    f"{self.cache.misses} computed"
+                )
+
+
 def load_goal_data(
     args: Args,
     episodes: list[str],
@@ -476,30 +535,12 @@ def load_goal_data(
     from tqdm import tqdm
 
     from clients.harness.dataset import iter_samples, read_manifest
-    from training.embedding_cache import EmbeddingCache
 
     manifest = read_manifest(args.data)
     cameras = {e["name"]: e.get("camera") for e in manifest["episodes"]}
     images = contexts and args.context == "perception"
     rows: dict[str, list[Any]] = {k: [] for k in ("goals", "xy", "ctx", "wp", "ego", "kmax", "frames")}
-    # (image, waypoints_vehicle, episode, (speed_mps, target_speed_mps)) and the frame's row
-    pending: list[tuple[np.ndarray, np.ndarray, str, tuple[float, float]]] = []
-    pending_rows: list[int] = []
-    cache = EmbeddingCache.for_encoder(args.data, perception) if images and args.embedding_cache else None
-
-    def flush() -> None:
-        if pending:
-            for row, frame, m in zip(
-                pending_rows, pending, embed_frames(perception, pending, cameras), strict=True
-            ):
-                rows["ctx"][row] = m
-                if cache is not None:
-                    cache.put(frame[2], rows["frames"][row][1], m)
-            pending.clear()
-            pending_rows.clear()
-            if cache is not None and cache.unsaved >= CACHE_SAVE_EVERY:
-                cache.save()  # an interrupted run keeps what it embedded
-
+    embedder = _FrameEmbedder(args, perception, cameras, rows["ctx"]) if images else None
     samples = iter_samples(
         args.data,
         episodes,
@@ -521,29 +562,12 @@ def load_goal_data(
         rows["wp"].append(wp)
         rows["ego"].append(np.asarray(sample.ego_state, dtype=np.float64))
         rows["frames"].append((sample.episode, sample.t))
-        if images:
-            if sample.image is None:
-                raise ValueError(_no_images_message(args, sample.episode))
-            from services.perception.waypoints import waypoints_to_vehicle
-
-            cached = cache.get(sample.episode, sample.t) if cache is not None else None
-            rows["ctx"].append(cached)
-            if cached is None:
-                local = waypoints_to_vehicle(wp, sample.ego_state[:2], float(sample.ego_state[3])).numpy()
-                speeds = (float(sample.ego_state[2]), float(sample.target_speed_mps))
-                pending.append((sample.image, local.astype(np.float32), sample.episode, speeds))
-                pending_rows.append(len(rows["ctx"]) - 1)
-            if len(pending) >= 32:
-                flush()
+        if embedder is not None:
+            embedder.add(sample, wp)
         elif contexts:
             rows["ctx"].append(state_context(sample.ego_state, wp, sample.target_speed_mps, path, ego_f))
-    flush()
-    if cache is not None:
-        cache.save()
-        if progress and cache.hits:
-            print(
-                f"dgp train goal-flow: {cache.hits} embeddings from {cache.folder}, {cache.misses} computed"
-            )
+    if embedder is not None:
+        embedder.finish(progress)
     if not rows["goals"]:
         raise ValueError(f"{args.data}: no usable frames in episodes {episodes} (horizon {args.horizon})")
     kmax = np.asarray(rows["kmax"])

@@ -193,7 +193,8 @@ def vehicle_targets(
     footprint nearest the camera (:func:`services.perception.vehicles.nearest_footprint_points`)
     on the ground, if it projects into the image at 1-40 m of optical depth; one whose image box
     lies mostly (> 60 %) inside a nearer vehicle's is masked out instead."""
-    from services.perception.pedestrians import _mount, project_ground_points
+    from services.core.camera import mount_pose
+    from services.perception.pedestrians import project_ground_points
     from services.perception.vehicles import nearest_footprint_points
 
     h, w = out_hw
@@ -205,7 +206,7 @@ def vehicle_targets(
     if len(cars) == 0:
         return heat, offset, mask, visible
     boxes = np.c_[_to_vehicle(cars[:, :2].astype(float), ego), cars[:, 2] - ego[3], cars[:, 3], cars[:, 4]]
-    near = nearest_footprint_points(boxes, _mount(camera)[1][:2])
+    near = nearest_footprint_points(boxes, mount_pose(camera)[1][:2])
     foot, depth = project_ground_points(np.c_[near, np.zeros(len(near))], camera)
     image_boxes = [_vehicle_box_px(row, ego, camera) for row in cars]
     width_px, height_px = w * stride, h * stride
@@ -382,8 +383,67 @@ def _match(s: dict, xy: np.ndarray, truth: list[tuple[float, float, float]]) -> 
     s["fp"] += int((~used).sum())
 
 
+def _save_state(state_path: Path, net: Any, opt: Any, sched: Any, step: int, losses: list[float]) -> None:
+    """The resumable state after ``step`` steps, through ``<stem>.train.tmp`` (its name is part of
+    the bytes ``torch.save`` writes)."""
+    import torch
+
+    tmp = state_path.with_suffix(".tmp")
+    state = {
+        "net": net.state_dict(),
+        "opt": opt.state_dict(),
+        "sched": sched.state_dict(),
+        "step": step,
+        "losses": losses,
+    }
+    torch.save(state, tmp)
+    tmp.replace(state_path)
+
+
+def _resume(state_path: Path, net: Any, opt: Any, sched: Any) -> tuple[int, list[float]]:
+    """Load the state written by :func:`_save_state` into ``net``, ``opt`` and ``sched``; returns
+    ``(step, losses)``."""
+    import torch
+
+    state = torch.load(state_path, weights_only=True)
+    net.load_state_dict(state["net"])
+    opt.load_state_dict(state["opt"])
+    sched.load_state_dict(state["sched"])
+    print(f"resumed from {state_path} at step {int(state['step'])}")
+    return int(state["step"]), list(state["losses"])
+
+
+def _finish(
+    args: Args, net: Any, eval_cache: dict[str, Any], facts: dict[str, Any], losses: list[float]
+) -> dict[str, Any]:
+    """Pick the score threshold on the held-out frames, save ``net`` to ``args.out``, score the
+    written file, and write ``<stem>.metrics.json`` and ``<stem>.args.json``."""
+    out = Path(args.out)
+    stem = out.with_suffix("")
+    metrics = evaluate(net, eval_cache)
+    net.config = dataclasses.replace(net.config, score_threshold=float(metrics["best_threshold"]))
+    net._model_version = None
+    version = net.save(out)
+    loaded = type(net).load(out)
+    metrics = evaluate(loaded, eval_cache) | {
+        "model_version": version,
+        "score_threshold": loaded.config.score_threshold,
+        "steps": args.steps,
+        **facts,
+        "loss_first_50": round(float(np.mean(losses[:50])), 5),
+        "loss_last_50": round(float(np.mean(losses[-50:])), 5),
+    }
+    write_json(Path(f"{stem}.metrics.json"), metrics, sort_keys=False)
+    write_json(Path(f"{stem}.args.json"), asdict(args), sort_keys=False)
+    return metrics
+
+
 def train(args: Args) -> dict[str, Any]:
-    """Fit the network; write the checkpoint (with the best threshold), args and metrics."""
+    """Fit the network; write the checkpoint (with the best threshold), args and metrics.
+
+    Each step draws ``batch_size`` frames, ``empty_fraction`` of them without a visible target,
+    and minimises :func:`loss_fn`; the state is saved every ``checkpoint_every`` steps and
+    ``--resume`` goes on from it."""
     import torch
     from tqdm import tqdm
 
@@ -395,13 +455,13 @@ def train(args: Args) -> dict[str, Any]:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     out = Path(args.out)
-    stem = out.with_suffix("")
     out.parent.mkdir(parents=True, exist_ok=True)
-    state_path = Path(f"{stem}.train.pt")
-    net_cls = VehicleNet if args.target == "vehicles" else PedestrianNet
-    net = net_cls(PedestrianNetConfig())
-    cfg = net.config
-    out_hw = (cfg.image_height_px // PedestrianNet.stride, cfg.image_width_px // PedestrianNet.stride)
+    state_path = Path(f"{out.with_suffix('')}.train.pt")
+    net = (VehicleNet if args.target == "vehicles" else PedestrianNet)(PedestrianNetConfig())
+    out_hw = (
+        net.config.image_height_px // PedestrianNet.stride,
+        net.config.image_width_px // PedestrianNet.stride,
+    )
     train_names, held_out = split(args.data, args.held_out_every)
     t0 = time.perf_counter()
     cache = build_cache(args.data, train_names, args.stride, args.max_frames, out_hw, args.target)
@@ -417,13 +477,8 @@ def train(args: Args) -> dict[str, Any]:
     )
     start, losses = 0, []
     if args.resume and state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        sched.load_state_dict(state["sched"])
-        start, losses = int(state["step"]), list(state["losses"])
+        start, losses = _resume(state_path, net, opt, sched)
         rng = np.random.default_rng([args.seed, start])
-        print(f"resumed from {state_path} at step {start}")
     net.train()
     n_empty = int(round(args.batch_size * args.empty_fraction)) if len(without) else 0
     t1 = time.perf_counter()
@@ -443,40 +498,16 @@ def train(args: Args) -> dict[str, Any]:
         losses.append(float(loss.detach()))
         bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         if (step + 1) % args.checkpoint_every == 0 or step + 1 == args.steps:
-            tmp = state_path.with_suffix(".tmp")
-            torch.save(
-                {
-                    "net": net.state_dict(),
-                    "opt": opt.state_dict(),
-                    "sched": sched.state_dict(),
-                    "step": step + 1,
-                    "losses": losses,
-                },
-                tmp,
-            )
-            tmp.replace(state_path)
-    train_s = time.perf_counter() - t1
-    metrics = evaluate(net, eval_cache)
-    net.config = dataclasses.replace(cfg, score_threshold=float(metrics["best_threshold"]))
-    net._model_version = None
-    version = net.save(out)
-    loaded = net_cls.load(out)
-    metrics = evaluate(loaded, eval_cache) | {
-        "model_version": version,
-        "score_threshold": loaded.config.score_threshold,
-        "steps": args.steps,
+            _save_state(state_path, net, opt, sched, step + 1, losses)
+    facts = {
         "train_frames": len(cache["images"]),
         "train_frames_with_pedestrians": len(with_ped),
         "train_episodes": len(train_names),
         "held_out_episodes": held_out,
         "cache_seconds": round(load_s, 1),
-        "train_seconds_this_run": round(train_s, 1),
-        "loss_first_50": round(float(np.mean(losses[:50])), 5),
-        "loss_last_50": round(float(np.mean(losses[-50:])), 5),
+        "train_seconds_this_run": round(time.perf_counter() - t1, 1),
     }
-    write_json(Path(f"{stem}.metrics.json"), metrics, sort_keys=False)
-    write_json(Path(f"{stem}.args.json"), asdict(args), sort_keys=False)
-    return metrics
+    return _finish(args, net, eval_cache, facts, losses)
 
 
 def main(argv: Sequence[str] | None = None, prog: str = "dgp train pedestrians") -> int:

@@ -42,7 +42,7 @@ import math
 import sys
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -99,6 +99,49 @@ def expert_goal_label(env: SimEnv, horizon_steps: int) -> np.ndarray:
     return obs.ego.as_array()
 
 
+ROW_KEYS = (
+    "images",
+    "ego_states",
+    "ego_z_m",
+    "ego_pitch_rad",
+    "waypoints_xy_m",
+    "target_speed_mps",
+    "sim_time_s",
+    "expert_controls",
+    "applied_controls",
+    "actors",
+)
+"""The per-step arrays of a collected episode (the dataset format), in the order they are written."""
+
+
+def _perturbed(clean: Any, n_steer: float, n_long: float) -> Any:
+    """The expert's command with action noise: ``n_long`` on ``throttle - brake`` (split back
+    into throttle and brake) and ``n_steer`` on the steer, each clipped to its range."""
+    from services.core.types import NormalisedControl
+
+    longitudinal = clean.throttle - clean.brake + n_long
+    return NormalisedControl(
+        throttle=float(np.clip(longitudinal, 0.0, 1.0)),
+        brake=float(np.clip(-longitudinal, 0.0, 1.0)),
+        steer=float(np.clip(clean.steer + n_steer, -1.0, 1.0)),
+    )
+
+
+def _record(rows: dict[str, list], obs: Any, actors: Any, clean: Any, applied: Any, images: bool) -> None:
+    """Append one step (the observation, the actors' boxes, both commands) to ``rows``."""
+    if images:
+        rows["images"].append(obs.image)
+    rows["ego_states"].append(obs.ego.as_array())
+    rows["ego_z_m"].append(obs.ego_z_m)
+    rows["ego_pitch_rad"].append(obs.ego_pitch_rad)
+    rows["waypoints_xy_m"].append(obs.waypoints_xy_m)
+    rows["target_speed_mps"].append(obs.target_speed_mps)
+    rows["sim_time_s"].append(obs.sim_time_s)
+    rows["expert_controls"].append((clean.throttle, clean.brake, clean.steer))
+    rows["applied_controls"].append((applied.throttle, applied.brake, applied.steer))
+    rows["actors"].append(actors)
+
+
 def collect_episode(
     town: str,
     route_seed: int,
@@ -118,7 +161,6 @@ def collect_episode(
     (``expert_goal_states``)."""
     from clients.sim.env import SimEnv
     from clients.sim.expert import Expert
-    from services.core.types import NormalisedControl
 
     if driver not in DRIVERS:
         raise ValueError(f"driver must be one of {DRIVERS}, got {driver!r}")
@@ -133,11 +175,7 @@ def collect_episode(
 
         agent = InProcessAgent()
     noise = OrnsteinUhlenbeck(noise_std, noise_tau_s, env.dt_s, 2, np.random.default_rng(route_seed + 7919))
-    rows: dict[str, list] = {
-        k: [] for k in ("images", "ego_states", "ego_z_m", "ego_pitch_rad", "waypoints_xy_m")
-    }
-    rows |= {k: [] for k in ("target_speed_mps", "sim_time_s", "expert_controls", "applied_controls")}
-    rows["actors"] = []
+    rows: dict[str, list] = {k: [] for k in ROW_KEYS}
     labels: list[np.ndarray] = []
     info = None
     while True:
@@ -146,24 +184,8 @@ def collect_episode(
         if agent is not None:
             applied = agent.act(obs).control
         elif noise_std > 0:
-            n_steer, n_long = noise()
-            longitudinal = clean.throttle - clean.brake + n_long
-            applied = NormalisedControl(
-                throttle=float(np.clip(longitudinal, 0.0, 1.0)),
-                brake=float(np.clip(-longitudinal, 0.0, 1.0)),
-                steer=float(np.clip(clean.steer + n_steer, -1.0, 1.0)),
-            )
-        if images:
-            rows["images"].append(obs.image)
-        rows["ego_states"].append(obs.ego.as_array())
-        rows["ego_z_m"].append(obs.ego_z_m)
-        rows["ego_pitch_rad"].append(obs.ego_pitch_rad)
-        rows["waypoints_xy_m"].append(obs.waypoints_xy_m)
-        rows["target_speed_mps"].append(obs.target_speed_mps)
-        rows["sim_time_s"].append(obs.sim_time_s)
-        rows["expert_controls"].append((clean.throttle, clean.brake, clean.steer))
-        rows["applied_controls"].append((applied.throttle, applied.brake, applied.steer))
-        rows["actors"].append(env.actor_boxes())
+            applied = _perturbed(clean, *noise())
+        _record(rows, obs, env.actor_boxes(), clean, applied, images)
         if goal_labels_every > 0:
             due = obs.step % goal_labels_every == 0
             labels.append(expert_goal_label(env, goal_label_horizon) if due else np.full(4, np.nan))

@@ -82,19 +82,20 @@ class LocalStack:
 
 
 def _wait_services(session, services: tuple[str, ...], timeout_s: float, stack: LocalStack | None) -> None:
-    from services.runtime.liveliness import alive_instances
+    """Wait until every one of ``services`` has a liveliness token, checking that the local
+    ``stack`` (if any) still runs; ``RuntimeError`` naming the missing ones after ``timeout_s``."""
+    from services.runtime.liveliness import alive_instances, wait_alive
 
     deadline = time.monotonic() + timeout_s
-    missing = list(services)
-    while time.monotonic() < deadline:
-        alive = {svc for svc, _ in alive_instances(session, None, timeout_s=0.5)}
-        missing = [s for s in services if s not in alive]
-        if not missing:
-            return
-        if stack is not None:
-            stack.check()
-        time.sleep(0.2)
-    raise RuntimeError(f"services not alive after {timeout_s:.0f} s: {', '.join(missing)}")
+    check = stack.check if stack is not None else None
+    for service in services:
+        left_s = max(0.0, deadline - time.monotonic())
+        if not wait_alive(session, service, timeout_s=left_s, poll_s=0.2, check=check):
+            alive = {svc for svc, _ in alive_instances(session, None, timeout_s=0.5)}
+            missing = [s for s in services if s not in alive]
+            raise RuntimeError(
+                f"services not alive after {timeout_s:.0f} s: {', '.join(missing or [service])}"
+            )
 
 
 @contextlib.contextmanager

@@ -39,6 +39,7 @@ __all__ = [
     "CameraLike",
     "CameraModel",
     "camera_problem",
+    "mount_pose",
     "pinhole_from_fov",
 ]
 
@@ -146,3 +147,39 @@ def camera_problem(values: Mapping[str, float | int]) -> str | None:
         if not abs(values[name]) <= math.pi:
             return f"{name}: {values[name]} must be within [-pi, pi]"
     return None
+
+
+BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+"""``M`` with ``p_body = M @ p_opt``: optical z (the viewing direction) = body x, optical x
+(image right) = -body y, optical y (image down) = -body z."""
+
+
+def mount_pose(camera: CameraLike) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_vo (3, 3), t (3,))``: the optical-to-vehicle rotation and the mount position [m].
+
+    ``R_vo = R_z(yaw) R_y(pitch) R_x(roll) M`` with ``M`` = :data:`BODY_FROM_OPTICAL`, so a
+    vehicle-frame point ``p`` is ``p_opt = R_vo^T (p - t)`` in the optical frame (the numpy twin
+    of ``services.perception.oft.vehicle_to_optical``, which a test holds it to).
+    """
+    yaw, pitch, roll = (
+        float(camera.mount_yaw_rad),
+        float(camera.mount_pitch_rad),
+        float(camera.mount_roll_rad),
+    )
+    cy, sy, cp, sp, cr, sr = (
+        math.cos(yaw),
+        math.sin(yaw),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(roll),
+        math.sin(roll),
+    )
+    r_vb = np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+    t = np.array([float(camera.mount_x_m), float(camera.mount_y_m), float(camera.mount_z_m)])
+    return r_vb @ BODY_FROM_OPTICAL, t

@@ -43,6 +43,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from services.core.camera import mount_pose
 from services.core.occupancy import OccupancySpec
 from services.runtime import checkpoints
 
@@ -197,36 +198,11 @@ def decode_detections(out: Tensor, threshold: float, max_detections: int = 32) -
     return result
 
 
-def _mount(camera: Any) -> tuple[np.ndarray, np.ndarray]:
-    """``(R_vo (3, 3), t (3,))``: optical-to-vehicle rotation and the mount position."""
-    yaw, pitch, roll = (
-        float(getattr(camera, f)) for f in ("mount_yaw_rad", "mount_pitch_rad", "mount_roll_rad")
-    )
-    cy, sy, cp, sp, cr, sr = (
-        math.cos(yaw),
-        math.sin(yaw),
-        math.cos(pitch),
-        math.sin(pitch),
-        math.cos(roll),
-        math.sin(roll),
-    )
-    r_vb = np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-    body_from_optical = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-    t = np.array([float(camera.mount_x_m), float(camera.mount_y_m), float(camera.mount_z_m)])
-    return r_vb @ body_from_optical, t
-
-
 def project_ground_points(points_vehicle: np.ndarray, camera: Any) -> tuple[np.ndarray, np.ndarray]:
     """Vehicle-frame points ``(n, 3)`` [m] -> pixels ``(n, 2)`` and optical depth ``(n,)`` [m]
     (pixels NaN where the depth is not positive). The same pinhole as
     :func:`services.perception.oft.project_vehicle_points`, in numpy."""
-    r_vo, t = _mount(camera)
+    r_vo, t = mount_pose(camera)
     p = (np.asarray(points_vehicle, dtype=float).reshape(-1, 3) - t) @ r_vo
     depth = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -242,7 +218,7 @@ def foot_points_to_vehicle(uv: np.ndarray, camera: Any) -> tuple[np.ndarray, np.
     ``(x, y)`` [m] and a validity mask (the ray points down and meets the ground ahead of the
     camera); invalid rows are NaN."""
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-    r_vo, t = _mount(camera)
+    r_vo, t = mount_pose(camera)
     rays = np.stack(
         [
             (uv[:, 0] - float(camera.cx_px)) / float(camera.fx_px),

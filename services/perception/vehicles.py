@@ -33,8 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.core.camera import mount_pose
 from services.core.occupancy import OccupancySpec
-from services.perception.pedestrians import PedestrianNet, _mount, route_frenet
+from services.perception.pedestrians import PedestrianNet, route_frenet
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -113,7 +114,7 @@ def paint_vehicles(
         except ValueError:
             return out
         pts = pts[np.abs(d) <= lane_half_width_m + cfg.corridor_margin_m]
-    origin = _mount(camera)[1][:2]
+    origin = mount_pose(camera)[1][:2]
     for p in pts:
         ray = p - origin
         norm = float(np.hypot(*ray))

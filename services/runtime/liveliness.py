@@ -19,7 +19,7 @@ import zenoh
 
 from services.runtime.topics import ALIVE
 
-__all__ = ["declare_alive", "alive_instances", "wait_alive", "wait_gone", "watch_alive", "main"]
+__all__ = ["declare_alive", "alive_instances", "wait_alive", "watch_alive", "main"]
 
 
 def declare_alive(session: zenoh.Session, service: str, instance: str) -> zenoh.LivelinessToken:
@@ -41,39 +41,28 @@ def alive_instances(
     return sorted(found)
 
 
-def _wait(predicate: Callable[[], bool], timeout_s: float, poll_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if predicate():
-            return True
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(poll_s)
-
-
 def wait_alive(
     session: zenoh.Session,
     service: str,
     instance: str | None = None,
     timeout_s: float = 30.0,
     poll_s: float = 0.1,
+    check: Callable[[], None] | None = None,
 ) -> bool:
-    """Wait until ``service`` (a given ``instance``, or any) has a token; ``False`` on timeout."""
+    """Wait until ``service`` (a given ``instance``, or any) has a token; ``False`` on timeout.
 
-    def present() -> bool:
+    ``check`` runs once per poll and may raise to end the wait early (the local stack's process
+    died, say); the exception propagates."""
+    deadline = time.monotonic() + timeout_s
+    while True:
         live = alive_instances(session, service, timeout_s=max(poll_s, 0.5))
-        return any(instance is None or inst == instance for _, inst in live)
-
-    return _wait(present, timeout_s, poll_s)
-
-
-def wait_gone(
-    session: zenoh.Session, service: str, instance: str, timeout_s: float = 10.0, poll_s: float = 0.1
-) -> bool:
-    """Wait until the token of ``instance`` of ``service`` has disappeared; ``False`` on timeout."""
-    return _wait(
-        lambda: (service, instance) not in alive_instances(session, service, timeout_s=0.5), timeout_s, poll_s
-    )
+        if any(instance is None or inst == instance for _, inst in live):
+            return True
+        if check is not None:
+            check()
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
 
 
 def watch_alive(

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from services.runtime import bus
-from services.runtime.liveliness import wait_alive
+from services.runtime.liveliness import alive_instances, wait_alive
 from services.runtime.settings import env_prefix
 
 READY_TIMEOUT_S = float(os.environ.get("DGP_TEST_READY_TIMEOUT_S", "180"))
@@ -82,6 +82,16 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> int:
     with contextlib.suppress(ProcessLookupError, PermissionError):  # leftovers (e.g. a supervisor's children)
         os.killpg(proc.pid, signal.SIGKILL)
     return proc.returncode
+
+
+def wait_gone(session, service: str, instance: str, timeout_s: float = 10.0, poll_s: float = 0.1) -> bool:
+    """Wait until the liveliness token of ``instance`` of ``service`` has gone; ``False`` on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while (service, instance) in alive_instances(session, service, timeout_s=0.5):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
 
 
 def publish_until(session, key: str, payload: bytes, q: queue.Queue, accept: Callable[[object], bool]):

@@ -9,11 +9,11 @@ import signal
 import threading
 import time
 
-from services.runtime.liveliness import alive_instances, wait_alive, wait_gone
+from services.runtime.liveliness import alive_instances, wait_alive
 from services.runtime.loop import Service
 from services.runtime.settings import load_settings
 from services.runtime.topics import GOALS
-from tests.integration.conftest import start_service, stop_process, tail
+from tests.integration.conftest import start_service, stop_process, tail, wait_gone
 from tests.unit.loop_helpers import goals_payload, hung_spec
 
 

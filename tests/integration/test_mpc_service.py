@@ -10,9 +10,16 @@ import pytest
 from protos.dgp.v1 import error_pb2
 from services.core.types import EgoState, GoalSet, Route
 from services.runtime import codec
-from services.runtime.liveliness import alive_instances, wait_gone
+from services.runtime.liveliness import alive_instances
 from services.runtime.topics import CONTROL, ERROR, GOALS, PLAN, RPC
-from tests.integration.conftest import client_settings, publish_until, start_service, stop_process, tail
+from tests.integration.conftest import (
+    client_settings,
+    publish_until,
+    start_service,
+    stop_process,
+    tail,
+    wait_gone,
+)
 from tests.integration.messages import collect
 
 K_GOALS = 6

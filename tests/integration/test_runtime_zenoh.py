@@ -15,11 +15,11 @@ import numpy as np
 
 from services.core.types import NormalisedControl
 from services.runtime import codec
-from services.runtime.liveliness import wait_gone, watch_alive
+from services.runtime.liveliness import watch_alive
 from services.runtime.loop import Service, ServiceSpec
 from services.runtime.settings import load_settings
 from services.runtime.topics import CONTROL, GOALS
-from tests.integration.conftest import free_port
+from tests.integration.conftest import free_port, wait_gone
 from tests.unit.loop_helpers import goals_payload
 
 

@@ -1,11 +1,13 @@
 """The camera's one home (:mod:`services.core.camera`): every default camera is the same twelve
-numbers, bit for bit, and the codec and the HTTP schema apply the same bounds."""
+numbers, bit for bit, the codec and the HTTP schema apply the same bounds, and the numpy mount
+pose is the OFT's."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 
 from services.core.camera import (
@@ -14,6 +16,7 @@ from services.core.camera import (
     MAX_FOCAL_PX,
     CameraModel,
     camera_problem,
+    mount_pose,
     pinhole_from_fov,
 )
 
@@ -82,3 +85,30 @@ def test_the_codec_decodes_into_the_core_camera_and_refuses_by_the_same_rule() -
     bad.mount_z_m = -1.0
     with pytest.raises(DecodeError, match="mount_z_m"):
         codec.decode_camera_info(bad)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mount_pose_is_a_rotation_and_equals_the_ofts_vehicle_to_optical(seed: int) -> None:
+    import torch
+
+    from services.perception.oft import CameraBatch, vehicle_to_optical
+
+    rng = np.random.default_rng(seed)
+    camera = dataclasses.replace(
+        DEFAULT_CAMERA,
+        mount_x_m=float(rng.uniform(0.5, 2.5)),
+        mount_y_m=float(rng.uniform(-0.5, 0.5)),
+        mount_z_m=float(rng.uniform(1.0, 2.0)),
+        mount_yaw_rad=float(rng.uniform(-0.5, 0.5)),
+        mount_pitch_rad=float(rng.uniform(-0.3, 0.3)),
+        mount_roll_rad=float(rng.uniform(-0.2, 0.2)),
+    )
+    r_vo, t = mount_pose(camera)
+    np.testing.assert_allclose(r_vo.T @ r_vo, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r_vo) == pytest.approx(1.0)
+    points = rng.uniform(-20.0, 20.0, (64, 3))
+    ref = vehicle_to_optical(torch.from_numpy(points)[None], CameraBatch.from_infos([camera.as_dict()]))
+    np.testing.assert_allclose((points - t) @ r_vo, ref[0].numpy(), atol=1e-9)
+    # the optical axis of a level, straight camera is the vehicle's x axis
+    level, _ = mount_pose(DEFAULT_CAMERA)
+    np.testing.assert_allclose(level @ np.array([0.0, 0.0, 1.0]), [1.0, 0.0, 0.0], atol=1e-15)

@@ -221,7 +221,7 @@ def _shading(weather: Weather) -> _Shading:
 def _ground_kernel_args(
     texture: GroundTexture, view: _View, ground: _Ground, shading: _Shading, max_distance_m: float
 ) -> tuple[object, ...]:
-    """The arguments of :func:`_kernels.render_ground` after ``img`` and ``depth``, in its order."""
+    """The arguments of :func:`kernels.render_ground` after ``img`` and ``depth``, in its order."""
     has_elev = ground.elev is not None
     elev_res = ground.elev_res
     return (
@@ -259,7 +259,7 @@ def _ground_kernel_args(
 def _box_kernel_args(
     boxes: Boxes, view: _View, shading: _Shading, near_m: float, box_cull_distance_m: float
 ) -> tuple[object, ...]:
-    """The arguments of :func:`_kernels.draw_boxes` after ``img`` and ``depth``, in its order."""
+    """The arguments of :func:`kernels.draw_boxes` after ``img`` and ``depth``, in its order."""
     light_dir = np.asarray(LIGHT_DIR, dtype=np.float64)
     return (
         np.ascontiguousarray(boxes.centers_xyz_m, dtype=np.float64).reshape(-1, 3),
@@ -298,7 +298,7 @@ def render_camera_and_depth(
         box_cull_distance_m: boxes whose centre is farther (horizontally) are skipped.
         near_m: near clipping plane for boxes [m].
     """
-    from clients.sim.render import _kernels  # numba: imported and compiled on first use
+    from clients.sim.render import kernels  # numba: imported and compiled on first use
 
     cam = scene.camera
     H, W = int(cam.height_px), int(cam.width_px)
@@ -310,12 +310,12 @@ def render_camera_and_depth(
 
     img = np.empty((H, W, 3), dtype=np.uint8)
     depth = np.empty((H, W), dtype=np.float64)
-    _kernels.render_ground(
+    kernels.render_ground(
         img, depth, *_ground_kernel_args(scene.ground, view, ground, shading, max_distance_m)
     )
     boxes = scene.boxes
     if len(boxes):
-        _kernels.draw_boxes(img, depth, *_box_kernel_args(boxes, view, shading, near_m, box_cull_distance_m))
+        kernels.draw_boxes(img, depth, *_box_kernel_args(boxes, view, shading, near_m, box_cull_distance_m))
     return img, depth
 
 
