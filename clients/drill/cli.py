@@ -182,7 +182,7 @@ def _api_key(args: argparse.Namespace) -> str | None:
     """``--api-key``, else with ``--gateway`` the key in the gateway's key file, else None."""
     api_key = args.api_key
     if args.gateway and api_key is None:
-        from services.gateway.auth import default_api_key_path, read_api_key_file
+        from services.runtime.api_key_file import default_api_key_path, read_api_key_file
 
         api_key = read_api_key_file(default_api_key_path())
     return api_key

@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         api_key = args.api_key
         if api_key is None:
-            from services.gateway.auth import default_api_key_path, read_api_key_file
+            from services.runtime.api_key_file import default_api_key_path, read_api_key_file
 
             api_key = read_api_key_file(default_api_key_path())
         with GatewayClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:

@@ -7,8 +7,9 @@ Rule (:func:`resolve_api_key`):
 * ``auth = "api-key"`` and no ``api_key``: the key in ``api_key_file``
   (``$XDG_CONFIG_HOME/dgp/gateway-api-key``, else ``~/.config/dgp/gateway-api-key``); when the
   file does not exist, a new random key (``secrets.token_urlsafe(32)``, 256 bits) is written
-  there with mode 0600 in a 0700 folder. ``dgp predict-goals`` reads the same file, so a local
-  user needs no setup, and other local users cannot read it.
+  there with mode 0600 in a 0700 folder. ``dgp predict-goals`` reads the same file
+  (:mod:`services.runtime.api_key_file`), so a local user needs no setup, and other local users
+  cannot read it.
 
 The key guards ``/v1/*`` and, unless ``metrics_public``, ``/metrics``. Keys are compared in
 constant time (``hmac.compare_digest``).
@@ -21,26 +22,11 @@ import os
 import secrets
 from pathlib import Path
 
-__all__ = ["API_KEY_FILE_NAME", "default_api_key_path", "read_api_key_file", "resolve_api_key"]
+from services.runtime.api_key_file import read_api_key_file
+
+__all__ = ["resolve_api_key"]
 
 log = logging.getLogger("dgp.gateway")
-
-API_KEY_FILE_NAME = "gateway-api-key"
-
-
-def default_api_key_path() -> Path:
-    """``$XDG_CONFIG_HOME/dgp/gateway-api-key`` (``~/.config`` when unset)."""
-    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
-    return Path(base) / "dgp" / API_KEY_FILE_NAME
-
-
-def read_api_key_file(path: str | os.PathLike[str]) -> str | None:
-    """The key stored in ``path`` (stripped), ``None`` when the file is missing or empty."""
-    try:
-        text = Path(path).read_text(encoding="utf-8").strip()
-    except FileNotFoundError:
-        return None
-    return text or None
 
 
 def _write_new_key(path: Path) -> str:

@@ -27,8 +27,8 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import NoDecode, SettingsConfigDict
 
-from services.gateway.auth import default_api_key_path
 from services.runtime import codec
+from services.runtime.api_key_file import default_api_key_path
 from services.runtime.settings import ServiceSettings, env_prefix, load_settings
 
 __all__ = ["SERVICE", "REQUIRED_SERVICES", "GatewaySettings", "load_settings"]

@@ -9,8 +9,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from services.gateway.app import create_app
-from services.gateway.auth import default_api_key_path, read_api_key_file, resolve_api_key
+from services.gateway.auth import resolve_api_key
 from services.gateway.settings import GatewaySettings
+from services.runtime.api_key_file import default_api_key_path, read_api_key_file
 from tests.unit.gateway_session import Session
 
 
