@@ -384,11 +384,9 @@ def _match(s: dict, xy: np.ndarray, truth: list[tuple[float, float, float]]) -> 
 
 
 def _save_state(state_path: Path, net: Any, opt: Any, sched: Any, step: int, losses: list[float]) -> None:
-    """The resumable state after ``step`` steps, through ``<stem>.train.tmp`` (its name is part of
-    the bytes ``torch.save`` writes)."""
-    import torch
+    """The resumable state after ``step`` steps (:func:`training.artefacts.save_torch_state`)."""
+    from training.artefacts import save_torch_state
 
-    tmp = state_path.with_suffix(".tmp")
     state = {
         "net": net.state_dict(),
         "opt": opt.state_dict(),
@@ -396,8 +394,7 @@ def _save_state(state_path: Path, net: Any, opt: Any, sched: Any, step: int, los
         "step": step,
         "losses": losses,
     }
-    torch.save(state, tmp)
-    tmp.replace(state_path)
+    save_torch_state(state_path, state)
 
 
 def _resume(state_path: Path, net: Any, opt: Any, sched: Any) -> tuple[int, list[float]]:

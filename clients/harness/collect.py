@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from clients.harness.dataset import FORMAT_VERSION, add_to_manifest, write_episode
+from clients.harness.dataset import EPISODE_KEYS, FORMAT_VERSION, add_to_manifest, write_episode
 
 if TYPE_CHECKING:
     from clients.sim.env import SimEnv
@@ -99,18 +99,7 @@ def expert_goal_label(env: SimEnv, horizon_steps: int) -> np.ndarray:
     return obs.ego.as_array()
 
 
-ROW_KEYS = (
-    "images",
-    "ego_states",
-    "ego_z_m",
-    "ego_pitch_rad",
-    "waypoints_xy_m",
-    "target_speed_mps",
-    "sim_time_s",
-    "expert_controls",
-    "applied_controls",
-    "actors",
-)
+ROW_KEYS = ("images", *EPISODE_KEYS, "actors")
 """The per-step arrays of a collected episode (the dataset format), in the order they are written."""
 
 
